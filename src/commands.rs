@@ -1,0 +1,155 @@
+//! What each subcommand does: load the config, call the library, print the result.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use trainer::config::JobConfig;
+use trainer::data::batch::PretrainBatch;
+use trainer::data::pipeline;
+use trainer::data::sampler::Sampler;
+use trainer::data::shards::TokenDataset;
+use trainer::storage::Storage;
+use trainer::tokenize::vocab::VocabLayout;
+use trainer::train::{CpuBackend, Resume, TrainOptions};
+
+use crate::ConfigArgs;
+use crate::progress::{BarObserver, DataBar};
+
+/// The effective config: file (or embedded defaults) + overrides, validated.
+pub fn load_config(args: &ConfigArgs) -> Result<JobConfig> {
+    let (text, location) = match &args.config {
+        Some(path) => (
+            std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?,
+            path.display().to_string(),
+        ),
+        None => (String::new(), "embedded defaults".to_string()),
+    };
+    Ok(JobConfig::from_toml_with_overrides(&text, &location, &args.overrides)?)
+}
+
+pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>) -> Result<()> {
+    let cfg = load_config(args)?;
+    if cfg.cluster.world_size() != 1 {
+        bail!(
+            "cluster: this config describes {} workers; `hyworld train` runs one process (use --set cluster.nodes=1 --set cluster.workers_per_node=1)",
+            cfg.cluster.world_size()
+        );
+    }
+    if cfg.cluster.backend != trainer::config::Backend::Ndarray {
+        bail!("cluster.backend: this build trains on the ndarray (CPU) backend only");
+    }
+    let resume = resume.map(|r| if r == "latest" { Resume::Latest } else { Resume::At(r) });
+    let opts = TrainOptions { resume, stop_after };
+    let started = std::time::Instant::now();
+    let mut observer = BarObserver::new(cfg.train.log_every);
+    let summary = trainer::train::train::<CpuBackend>(&cfg, &opts, &Default::default(), &mut observer)?;
+    observer.finish();
+    if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last()) {
+        println!(
+            "trained steps {}..{} in {:.1}s: loss {:.4} -> {:.4} (ce_language {:.3}, ce_action {:.3}, ce_vision {:.3}, latent_mse {:.4})",
+            first.step,
+            last.step,
+            started.elapsed().as_secs_f64(),
+            first.loss,
+            last.loss,
+            last.ce_language,
+            last.ce_action,
+            last.ce_vision,
+            last.latent_mse
+        );
+    }
+    println!("metrics: {}", summary.metrics_path.display());
+    if let Some(url) = summary.last_checkpoint {
+        println!("checkpoint: {url}");
+    }
+    Ok(())
+}
+
+pub fn data_synth(args: &ConfigArgs) -> Result<()> {
+    let cfg = load_config(args)?;
+    let raw = Storage::open(&cfg.data.raw_url)?;
+    let mut bar = DataBar::default();
+    let index = pipeline::synthesize(&cfg, &raw, &mut |s, d, t| bar.update(s, d, t))?;
+    bar.finish();
+    println!("wrote {} clips to {}", index.clips.len(), raw.url());
+    Ok(())
+}
+
+pub fn data_tokenize(args: &ConfigArgs) -> Result<()> {
+    let cfg = load_config(args)?;
+    let raw = Storage::open(&cfg.data.raw_url)?;
+    let out = Storage::open(&cfg.data.url)?;
+    let mut bar = DataBar::default();
+    let clips = pipeline::read_raw(&raw, &mut |s, d, t| bar.update(s, d, t))?;
+    let index = pipeline::tokenize(&cfg, &clips, raw.url(), &out, &mut |s, d, t| bar.update(s, d, t))?;
+    bar.finish();
+    println!("wrote {} samples in {} shards to {}", index.num_samples, index.shards.len(), out.url());
+    Ok(())
+}
+
+pub fn config_print(args: &ConfigArgs) -> Result<()> {
+    let cfg = load_config(args)?;
+    print!("{}", cfg.to_toml());
+    println!(
+        "# derived: vocab_size = {}, latent_dim = {}, global_batch = {}, world_size = {}",
+        cfg.tokens.vocab_size(),
+        cfg.data.latent_dim(),
+        cfg.global_batch(),
+        cfg.cluster.world_size()
+    );
+    Ok(())
+}
+
+pub fn config_validate(args: &ConfigArgs) -> Result<()> {
+    let cfg = load_config(args)?;
+    println!("ok: job {} ({} workers, global batch {})", cfg.job.name, cfg.cluster.world_size(), cfg.global_batch());
+    Ok(())
+}
+
+/// The first global batch of the job, as one batch.
+pub fn dump_batch(args: &ConfigArgs, out: &Path) -> Result<()> {
+    let cfg = load_config(args)?;
+    let mut bar = DataBar::default();
+    let storage = pipeline::ensure_dataset(&cfg, &mut |s, d, t| bar.update(s, d, t))?;
+    bar.finish();
+    let dataset = TokenDataset::open(storage)?;
+    let layout = VocabLayout::new(&cfg.tokens);
+    let indices = Sampler::new(dataset.len(), cfg.job.seed).next_indices(cfg.global_batch());
+    let samples = indices.iter().map(|&i| dataset.get(i)).collect::<trainer::Result<Vec<_>>>()?;
+    let batch = PretrainBatch::from_samples(&samples.iter().collect::<Vec<_>>(), &layout, cfg.loss.lambda_vision);
+    std::fs::write(out, batch.to_safetensors()?).with_context(|| format!("writing {}", out.display()))?;
+    println!("wrote batch of {} × {} tokens to {}", batch.batch, batch.seq_len, out.display());
+    Ok(())
+}
+
+pub fn eval_loss(args: &ConfigArgs, checkpoint: &str, batch_path: &Path) -> Result<()> {
+    type B = burn::backend::NdArray<f32>;
+    let cfg = load_config(args)?;
+    let layout = VocabLayout::new(&cfg.tokens);
+    let bytes = std::fs::read(batch_path).with_context(|| format!("reading {}", batch_path.display()))?;
+    let batch = PretrainBatch::from_safetensors(&bytes, &batch_path.display().to_string(), &layout)?;
+    let device = Default::default();
+    let (model, dims) = trainer::train::model_from_checkpoint::<B>(checkpoint, &device)?;
+    if dims.vocab_size != layout.vocab_size() as usize || dims.latent_dim != batch.latent_dim {
+        bail!(
+            "{checkpoint}: model has vocab {} and latent_dim {}, the batch/config need {} and {}",
+            dims.vocab_size,
+            dims.latent_dim,
+            layout.vocab_size(),
+            batch.latent_dim
+        );
+    }
+    let terms = trainer::step::evaluate_batch(&model, &batch, cfg.loss.lambda_latent, &device);
+    println!(
+        "{}",
+        serde_json::json!({
+            "ce": terms.ce,
+            "ce_language": terms.ce_language,
+            "ce_action": terms.ce_action,
+            "ce_vision": terms.ce_vision,
+            "latent_mse": terms.latent_mse,
+            "total": terms.total,
+        })
+    );
+    Ok(())
+}

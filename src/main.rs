@@ -1,0 +1,130 @@
+//! `hyworld`: the one command users type. Subcommands map to the rooms of the workspace;
+//! everything real lives in the `trainer` library.
+
+mod commands;
+mod progress;
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::{Args, Parser, Subcommand};
+
+/// Distributed trainer for HyWorldVLA (world-model pre-training on CPU or GPU).
+#[derive(Parser, Debug)]
+#[command(name = "hyworld", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Where the job config comes from.
+#[derive(Args, Debug, Clone)]
+pub struct ConfigArgs {
+    /// Job config (TOML); without it the embedded tiny CPU defaults are used.
+    #[arg(long, short = 'c')]
+    pub config: Option<PathBuf>,
+    /// Override a config value, e.g. `--set train.steps=50` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Train in this process (single-process CPU mode by default).
+    Train {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Resume from `latest` (newest valid checkpoint of the job) or a checkpoint URL/path.
+        #[arg(long)]
+        resume: Option<String>,
+        /// Stop after this many steps of this invocation (the schedule still targets train.steps).
+        #[arg(long)]
+        stop_after: Option<u64>,
+    },
+    /// Dataset commands.
+    Data {
+        #[command(subcommand)]
+        command: DataCommand,
+    },
+    /// Show or check a config.
+    Config {
+        #[command(subcommand)]
+        command: ConfigCommand,
+    },
+    /// Debugging contract for cross-checking against other implementations.
+    Debug {
+        #[command(subcommand)]
+        command: DebugCommand,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum DataCommand {
+    /// Generate raw clips from the procedural driving world into `data.raw_url`.
+    Synth {
+        #[command(flatten)]
+        config: ConfigArgs,
+    },
+    /// Fit the tokenizers on the raw clips at `data.raw_url` and write shards to `data.url`.
+    Tokenize {
+        #[command(flatten)]
+        config: ConfigArgs,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum ConfigCommand {
+    /// Print the effective config (defaults + file + overrides) as TOML.
+    Print {
+        #[command(flatten)]
+        config: ConfigArgs,
+    },
+    /// Check a config and report the first bad field.
+    Validate {
+        #[command(flatten)]
+        config: ConfigArgs,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum DebugCommand {
+    /// Write the first global batch of the job as safetensors
+    /// (`input_ids`, `labels`, `loss_weights`, `q_positions`, `z2`).
+    DumpBatch {
+        #[command(flatten)]
+        config: ConfigArgs,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Print the loss terms of a batch file under a checkpoint's weights, as JSON.
+    EvalLoss {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Checkpoint directory (URL or path).
+        #[arg(long)]
+        checkpoint: String,
+        #[arg(long)]
+        batch: PathBuf,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Train { config, resume, stop_after } => commands::train(&config, resume, stop_after),
+        Command::Data { command: DataCommand::Synth { config } } => commands::data_synth(&config),
+        Command::Data { command: DataCommand::Tokenize { config } } => commands::data_tokenize(&config),
+        Command::Config { command: ConfigCommand::Print { config } } => commands::config_print(&config),
+        Command::Config { command: ConfigCommand::Validate { config } } => commands::config_validate(&config),
+        Command::Debug { command: DebugCommand::DumpBatch { config, out } } => commands::dump_batch(&config, &out),
+        Command::Debug { command: DebugCommand::EvalLoss { config, checkpoint, batch } } => {
+            commands::eval_loss(&config, &checkpoint, &batch)
+        }
+    }
+}

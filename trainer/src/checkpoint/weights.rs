@@ -1,0 +1,171 @@
+//! Model weights in HF-named safetensors: the model config stored in the file's metadata, and
+//! loading with a key map so Emu3/Llama-style files (and files saved by wrappers that add
+//! prefixes such as `module.`) load into our parameter table.
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::ModelConfig;
+use crate::model::params::{HostTensor, ParamTable, from_disk_layout};
+use crate::model::world_model::WorldModelDims;
+use crate::{Error, Result};
+
+/// The model config as stored under the `config` metadata key (HF Llama names).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HfModelConfig {
+    pub architectures: Vec<String>,
+    pub model_type: String,
+    pub hidden_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    pub num_key_value_heads: usize,
+    pub intermediate_size: usize,
+    pub vocab_size: usize,
+    pub rope_theta: f64,
+    pub rms_norm_eps: f64,
+    pub hidden_act: String,
+    pub tie_word_embeddings: bool,
+    pub initializer_range: f64,
+    /// dim(z2), the latent head's output.
+    pub latent_dim: usize,
+    pub latent_hidden_size: usize,
+}
+
+impl HfModelConfig {
+    pub fn from_dims(dims: &WorldModelDims) -> Self {
+        let m = &dims.model;
+        HfModelConfig {
+            architectures: vec!["HyWorldVLAWorldModel".into()],
+            model_type: "llama".into(),
+            hidden_size: m.hidden_size,
+            num_hidden_layers: m.num_hidden_layers,
+            num_attention_heads: m.num_attention_heads,
+            num_key_value_heads: m.num_key_value_heads,
+            intermediate_size: m.intermediate_size,
+            vocab_size: dims.vocab_size,
+            rope_theta: m.rope_theta,
+            rms_norm_eps: m.rms_norm_eps,
+            hidden_act: "silu".into(),
+            tie_word_embeddings: false,
+            initializer_range: m.initializer_range,
+            latent_dim: dims.latent_dim,
+            latent_hidden_size: m.latent_hidden_size,
+        }
+    }
+
+    pub fn dims(&self) -> WorldModelDims {
+        WorldModelDims {
+            model: ModelConfig {
+                hidden_size: self.hidden_size,
+                num_hidden_layers: self.num_hidden_layers,
+                num_attention_heads: self.num_attention_heads,
+                num_key_value_heads: self.num_key_value_heads,
+                intermediate_size: self.intermediate_size,
+                rope_theta: self.rope_theta,
+                rms_norm_eps: self.rms_norm_eps,
+                latent_hidden_size: self.latent_hidden_size,
+                initializer_range: self.initializer_range,
+            },
+            vocab_size: self.vocab_size,
+            latent_dim: self.latent_dim,
+        }
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).unwrap_or_default()
+    }
+
+    pub fn from_json(text: &str, location: &str) -> Result<Self> {
+        serde_json::from_str(text).map_err(|e| Error::format(location, format!("model config metadata: {e}")))
+    }
+}
+
+/// Prefix rewrites applied to file tensor names before matching our names.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct KeyMap {
+    /// (file prefix, our prefix), first match wins.
+    pub rules: Vec<(String, String)>,
+}
+
+impl KeyMap {
+    /// Our own files: names match exactly.
+    pub fn identity() -> Self {
+        KeyMap::default()
+    }
+
+    /// Emu3/Llama files, possibly saved through DDP/DeepSpeed/PEFT wrappers.
+    pub fn emu3() -> Self {
+        KeyMap {
+            rules: vec![
+                ("module.".into(), String::new()),
+                ("base_model.model.".into(), String::new()),
+                ("_orig_mod.".into(), String::new()),
+            ],
+        }
+    }
+
+    pub fn map(&self, name: &str) -> String {
+        for (from, to) in &self.rules {
+            if let Some(rest) = name.strip_prefix(from.as_str()) {
+                return format!("{to}{rest}");
+            }
+        }
+        name.to_string()
+    }
+}
+
+/// What a weight load did.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct LoadReport {
+    /// Our parameters that got values from the file.
+    pub applied: Vec<String>,
+    /// Our parameters the file lacked (kept at their current values).
+    pub missing: Vec<String>,
+    /// File tensors that matched nothing.
+    pub unused: Vec<String>,
+}
+
+/// Match file tensors to the table; returns burn-layout values per parameter (None = missing).
+/// With `allow_missing = false` a missing parameter is an error naming it.
+pub fn match_weights(
+    table: &ParamTable,
+    tensors: &[HostTensor],
+    key_map: &KeyMap,
+    allow_missing: bool,
+    location: &str,
+) -> Result<(Vec<Option<Vec<f32>>>, LoadReport)> {
+    let mut by_name = std::collections::HashMap::new();
+    for t in tensors {
+        by_name.insert(key_map.map(&t.name), t);
+    }
+    let mut report = LoadReport::default();
+    let mut values = Vec::with_capacity(table.len());
+    for spec in &table.specs {
+        match by_name.remove(spec.name.as_str()) {
+            Some(t) => {
+                values.push(Some(from_disk_layout(spec, t, location)?));
+                report.applied.push(spec.name.clone());
+            }
+            None if allow_missing => {
+                values.push(None);
+                report.missing.push(spec.name.clone());
+            }
+            None => return Err(Error::format(location, format!("no tensor for parameter {}", spec.name))),
+        }
+    }
+    report.unused = by_name.into_keys().collect();
+    report.unused.sort();
+    Ok((values, report))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn emu3_key_map_strips_wrapper_prefixes() {
+        let k = KeyMap::emu3();
+        assert_eq!(k.map("module.model.norm.weight"), "model.norm.weight");
+        assert_eq!(k.map("base_model.model.lm_head.weight"), "lm_head.weight");
+        assert_eq!(k.map("model.norm.weight"), "model.norm.weight");
+    }
+}

@@ -1,0 +1,641 @@
+//! The job configuration: one TOML file is the single source of truth for a run.
+//!
+//! Every section is a typed struct with `deny_unknown_fields`; every field has a default (the
+//! embedded defaults are the tiny CPU job, identical to `configs/tiny-cpu.toml`) and is checked
+//! by [`JobConfig::validate`], whose errors name the dotted field path.
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// A whole job: what to train, on what data, how, and where to store it.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct JobConfig {
+    pub job: JobSection,
+    pub model: ModelConfig,
+    pub tokens: TokensConfig,
+    pub data: DataConfig,
+    pub loss: LossConfig,
+    pub optim: OptimConfig,
+    pub train: TrainConfig,
+    pub checkpoint: CheckpointConfig,
+    pub cluster: ClusterConfig,
+}
+
+/// Which training stage a job runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    /// World-model pre-training: weighted next-token CE over L/V/A tokens + latent MSE.
+    #[default]
+    Pretrain,
+}
+
+/// Identity of the job.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct JobSection {
+    /// Job name; names the run directory `runs/<name>/` and the checkpoint prefix.
+    pub name: String,
+    /// Seed of every random stream (weights, data synthesis, sampler order).
+    pub seed: u64,
+    /// Training stage.
+    pub stage: Stage,
+    /// Local directory for metrics and logs of this job (a subdirectory `<name>` is used).
+    pub run_dir: String,
+}
+
+impl Default for JobSection {
+    fn default() -> Self {
+        JobSection { name: "tiny-cpu".into(), seed: 42, stage: Stage::Pretrain, run_dir: "runs".into() }
+    }
+}
+
+/// Backbone (Llama-style decoder) and latent head sizes. Names follow the HF Llama config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// Width d of the residual stream.
+    pub hidden_size: usize,
+    /// Number of decoder blocks.
+    pub num_hidden_layers: usize,
+    /// Query heads; `hidden_size / num_attention_heads` is the head dim (must be even for RoPE).
+    pub num_attention_heads: usize,
+    /// Key/value heads (grouped-query attention); must divide `num_attention_heads`.
+    pub num_key_value_heads: usize,
+    /// SwiGLU inner width.
+    pub intermediate_size: usize,
+    /// RoPE base θ.
+    pub rope_theta: f64,
+    /// RMSNorm epsilon.
+    pub rms_norm_eps: f64,
+    /// Hidden width of the latent head MLP (d → latent_hidden → dim(z2)).
+    pub latent_hidden_size: usize,
+    /// Standard deviation of the normal initialisation of weight matrices and embeddings.
+    pub initializer_range: f64,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            hidden_size: 64,
+            num_hidden_layers: 2,
+            num_attention_heads: 4,
+            num_key_value_heads: 2,
+            intermediate_size: 176,
+            rope_theta: 10_000.0,
+            rms_norm_eps: 1e-5,
+            latent_hidden_size: 128,
+            initializer_range: 0.02,
+        }
+    }
+}
+
+impl ModelConfig {
+    /// Dimension of one attention head.
+    pub fn head_dim(&self) -> usize {
+        self.hidden_size / self.num_attention_heads.max(1)
+    }
+}
+
+/// Layout of the one shared vocabulary `[specials | language | visual | action]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TokensConfig {
+    /// Number of special ids at the start of the vocabulary (at least 8 are used).
+    pub specials: u32,
+    /// Size of the language (word) range.
+    pub language_vocab: u32,
+    /// Size of the visual code range (= VQ codebook size).
+    pub visual_codebook: u32,
+    /// Size of the action range (= FAST BPE vocabulary size).
+    pub action_vocab: u32,
+    /// FAST: DCT coefficients are multiplied by this before rounding.
+    pub fast_scale: f64,
+    /// k-means iterations when fitting the VQ codebook.
+    pub vq_kmeans_iters: usize,
+}
+
+impl Default for TokensConfig {
+    fn default() -> Self {
+        TokensConfig {
+            specials: 16,
+            language_vocab: 32,
+            visual_codebook: 64,
+            action_vocab: 256,
+            fast_scale: 10.0,
+            vq_kmeans_iters: 15,
+        }
+    }
+}
+
+impl TokensConfig {
+    /// Total vocabulary size (rows of the embedding and the LM head).
+    pub fn vocab_size(&self) -> u32 {
+        self.specials + self.language_vocab + self.visual_codebook + self.action_vocab
+    }
+}
+
+/// The dataset: where it lives, and (for the synthetic world) how to generate it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    /// Tokenized dataset location (path or object-store URL); `index.json` is read from it.
+    pub url: String,
+    /// Raw clips location (path or URL) that `data tokenize` reads and `data synth` writes.
+    pub raw_url: String,
+    /// Generate the synthetic dataset when `url` has no `index.json`.
+    pub synthesize_if_missing: bool,
+    /// Number of synthetic clips to generate.
+    pub num_clips: usize,
+    /// Length of one synthetic clip in seconds.
+    pub clip_seconds: f32,
+    /// Camera frame height in pixels (multiple of 8).
+    pub image_height: usize,
+    /// Camera frame width in pixels (multiple of 8).
+    pub image_width: usize,
+    /// Other vehicles per synthetic clip (at most).
+    pub max_agents: usize,
+    /// Fixed length every token sequence is padded to.
+    pub seq_len: usize,
+    /// History H in seconds.
+    pub history_seconds: f32,
+    /// Future T in seconds.
+    pub future_seconds: f32,
+    /// Chunk length in seconds (one L/V/A triple per chunk).
+    pub chunk_seconds: f32,
+    /// Number of chunks N; must equal (H + T) / chunk + 1.
+    pub chunks: usize,
+    /// Log rate of poses and frames in Hz.
+    pub hz: f32,
+    /// Stride between consecutive samples in one clip, in seconds.
+    pub sample_stride_seconds: f32,
+    /// Channels c′ of the latent target z2.
+    pub latent_channels: usize,
+    /// Future frames encoded into z2 (T frames; z2 has T/4 temporal slots).
+    pub latent_frames: usize,
+    /// Samples per tokenized shard file.
+    pub shard_samples: usize,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        DataConfig {
+            url: "runs/data/tiny-v1/tokens".into(),
+            raw_url: "runs/data/tiny-v1/raw".into(),
+            synthesize_if_missing: true,
+            num_clips: 48,
+            clip_seconds: 12.0,
+            image_height: 32,
+            image_width: 64,
+            max_agents: 4,
+            seq_len: 320,
+            history_seconds: 1.0,
+            future_seconds: 4.0,
+            chunk_seconds: 1.0,
+            chunks: 6,
+            hz: 2.0,
+            sample_stride_seconds: 0.5,
+            latent_channels: 4,
+            latent_frames: 8,
+            shard_samples: 256,
+        }
+    }
+}
+
+impl DataConfig {
+    /// Visual tokens per frame (8× down-sampling in both directions).
+    pub fn tokens_per_frame(&self) -> usize {
+        (self.image_height / 8) * (self.image_width / 8)
+    }
+
+    /// Shape of z2: c′ × T/4 × H/8 × W/8.
+    pub fn latent_shape(&self) -> [usize; 4] {
+        [self.latent_channels, self.latent_frames / 4, self.image_height / 8, self.image_width / 8]
+    }
+
+    /// Number of values in z2.
+    pub fn latent_dim(&self) -> usize {
+        self.latent_shape().iter().product()
+    }
+
+    /// Log steps per chunk (2 at 2 Hz and 1 s chunks).
+    pub fn steps_per_chunk(&self) -> usize {
+        (self.chunk_seconds * self.hz).round() as usize
+    }
+}
+
+/// Loss weights λ1, λ2.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossConfig {
+    /// λ1: weight of vision-token targets in the weighted CE (language and action weigh 1).
+    pub lambda_vision: f64,
+    /// λ2: weight of the latent MSE ‖ẑ2 − z2‖².
+    pub lambda_latent: f64,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        LossConfig { lambda_vision: 0.5, lambda_latent: 0.1 }
+    }
+}
+
+/// AdamW and the learning-rate schedule.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimConfig {
+    /// Peak learning rate (reached after warmup).
+    pub lr: f64,
+    /// Floor of the cosine decay.
+    pub min_lr: f64,
+    /// Linear warmup steps from 0 to `lr`.
+    pub warmup_steps: u64,
+    /// AdamW β1.
+    pub beta1: f64,
+    /// AdamW β2.
+    pub beta2: f64,
+    /// AdamW ε.
+    pub eps: f64,
+    /// Decoupled weight decay (not applied to norms and biases).
+    pub weight_decay: f64,
+    /// Global gradient-norm clip; 0 disables clipping.
+    pub grad_clip: f64,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        OptimConfig {
+            lr: 3e-3,
+            min_lr: 3e-4,
+            warmup_steps: 20,
+            beta1: 0.9,
+            beta2: 0.95,
+            eps: 1e-6,
+            weight_decay: 0.1,
+            grad_clip: 1.0,
+        }
+    }
+}
+
+/// The training loop.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Optimizer steps to run.
+    pub steps: u64,
+    /// Samples per micro-batch on one worker.
+    pub micro_batch: usize,
+    /// Micro-batches accumulated per optimizer step.
+    pub grad_accum: usize,
+    /// Print a log line every this many steps (metrics JSONL gets every step).
+    pub log_every: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig { steps: 200, micro_batch: 8, grad_accum: 1, log_every: 10 }
+    }
+}
+
+/// Where and how often checkpoints are written.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CheckpointConfig {
+    /// Base location (path or object-store URL); checkpoints go to `<url>/<job>/step-NNNNNNNNN/`.
+    pub url: String,
+    /// Save every this many steps (0: only at the end).
+    pub every_steps: u64,
+}
+
+impl Default for CheckpointConfig {
+    fn default() -> Self {
+        CheckpointConfig { url: "runs/checkpoints".into(), every_steps: 100 }
+    }
+}
+
+/// Compute backend of a worker.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// CPU (burn-ndarray), always available.
+    #[default]
+    Ndarray,
+    /// NVIDIA GPU (burn-cuda); needs a binary built with `--features cuda`.
+    Cuda,
+}
+
+/// The shape of the data-parallel job.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClusterConfig {
+    /// Compute backend.
+    pub backend: Backend,
+    /// Nodes in the job.
+    pub nodes: usize,
+    /// Worker processes (one per accelerator) on each node.
+    pub workers_per_node: usize,
+}
+
+impl Default for ClusterConfig {
+    fn default() -> Self {
+        ClusterConfig { backend: Backend::Ndarray, nodes: 1, workers_per_node: 1 }
+    }
+}
+
+impl ClusterConfig {
+    /// Total number of data-parallel workers.
+    pub fn world_size(&self) -> usize {
+        self.nodes * self.workers_per_node
+    }
+}
+
+impl JobConfig {
+    /// Parse a TOML document; `location` names it in errors.
+    pub fn from_toml_str(text: &str, location: &str) -> Result<Self> {
+        Self::from_toml_with_overrides(text, location, &[])
+    }
+
+    /// Read a TOML file.
+    pub fn from_file(path: &std::path::Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Parse TOML (empty text = embedded defaults), apply `key=value` overrides, validate.
+    ///
+    /// Overrides use dotted paths (`train.steps=50`); the value is parsed as a TOML value and
+    /// falls back to a plain string, so `job.name=foo` needs no quotes.
+    pub fn from_toml_with_overrides(text: &str, location: &str, overrides: &[String]) -> Result<Self> {
+        let mut doc: toml::Table = toml::from_str(text).map_err(|e| Error::format(location, e.to_string()))?;
+        let known: toml::Table = toml::Table::try_from(JobConfig::default())
+            .map_err(|e| Error::Invalid(format!("serialising defaults: {e}")))?;
+        for item in overrides {
+            apply_override(&mut doc, &known, item)?;
+        }
+        let config: JobConfig = toml::Value::Table(doc)
+            .try_into()
+            .map_err(|e: toml::de::Error| Error::format(location, e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The config as TOML text (what `config print` shows and checkpoints store).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_else(|e| format!("# cannot serialise config: {e}\n"))
+    }
+
+    /// A stable hash of the config (hex SHA-256 of its canonical TOML), recorded in checkpoints.
+    pub fn hash(&self) -> String {
+        use sha2::Digest;
+        hex::encode(sha2::Sha256::digest(self.to_toml().as_bytes()))
+    }
+
+    /// Global batch in samples: micro_batch × grad_accum × world.
+    pub fn global_batch(&self) -> usize {
+        self.train.micro_batch * self.train.grad_accum * self.cluster.world_size()
+    }
+
+    /// Check every value; the error names the first offending field.
+    pub fn validate(&self) -> Result<()> {
+        let m = &self.model;
+        positive("model.hidden_size", m.hidden_size)?;
+        positive("model.num_hidden_layers", m.num_hidden_layers)?;
+        positive("model.num_attention_heads", m.num_attention_heads)?;
+        positive("model.num_key_value_heads", m.num_key_value_heads)?;
+        positive("model.intermediate_size", m.intermediate_size)?;
+        positive("model.latent_hidden_size", m.latent_hidden_size)?;
+        if m.hidden_size % m.num_attention_heads != 0 {
+            return Err(Error::config(
+                "model.num_attention_heads",
+                format!("must divide model.hidden_size ({})", m.hidden_size),
+            ));
+        }
+        if m.num_attention_heads % m.num_key_value_heads != 0 {
+            return Err(Error::config(
+                "model.num_key_value_heads",
+                format!("must divide model.num_attention_heads ({})", m.num_attention_heads),
+            ));
+        }
+        if m.head_dim() % 2 != 0 {
+            return Err(Error::config(
+                "model.num_attention_heads",
+                format!("head dim hidden_size/num_attention_heads = {} must be even for RoPE", m.head_dim()),
+            ));
+        }
+        positive_f("model.rope_theta", m.rope_theta)?;
+        positive_f("model.rms_norm_eps", m.rms_norm_eps)?;
+        positive_f("model.initializer_range", m.initializer_range)?;
+
+        let t = &self.tokens;
+        if t.specials < crate::tokenize::vocab::MIN_SPECIALS {
+            return Err(Error::config(
+                "tokens.specials",
+                format!("must be at least {}", crate::tokenize::vocab::MIN_SPECIALS),
+            ));
+        }
+        positive("tokens.language_vocab", t.language_vocab as usize)?;
+        if t.visual_codebook < 2 {
+            return Err(Error::config("tokens.visual_codebook", "must be at least 2"));
+        }
+        if t.action_vocab < 2 {
+            return Err(Error::config("tokens.action_vocab", "must be at least 2"));
+        }
+        positive_f("tokens.fast_scale", t.fast_scale)?;
+        positive("tokens.vq_kmeans_iters", t.vq_kmeans_iters)?;
+
+        let d = &self.data;
+        non_empty("data.url", &d.url)?;
+        non_empty("data.raw_url", &d.raw_url)?;
+        for (field, v) in [("data.image_height", d.image_height), ("data.image_width", d.image_width)] {
+            if v == 0 || v % 8 != 0 {
+                return Err(Error::config(field, format!("must be a positive multiple of 8, got {v}")));
+            }
+        }
+        positive("data.num_clips", d.num_clips)?;
+        positive("data.seq_len", d.seq_len)?;
+        positive("data.shard_samples", d.shard_samples)?;
+        positive_f("data.hz", d.hz as f64)?;
+        positive_f("data.chunk_seconds", d.chunk_seconds as f64)?;
+        positive_f("data.sample_stride_seconds", d.sample_stride_seconds as f64)?;
+        if d.history_seconds < d.chunk_seconds {
+            return Err(Error::config("data.history_seconds", "must be at least data.chunk_seconds"));
+        }
+        let expected_chunks = ((d.history_seconds + d.future_seconds) / d.chunk_seconds).round() as usize + 1;
+        if d.chunks != expected_chunks {
+            return Err(Error::config(
+                "data.chunks",
+                format!(
+                    "must equal (history_seconds + future_seconds) / chunk_seconds + 1 = {expected_chunks}, got {}",
+                    d.chunks
+                ),
+            ));
+        }
+        if d.steps_per_chunk() == 0 || ((d.chunk_seconds * d.hz) - d.steps_per_chunk() as f32).abs() > 1e-4 {
+            return Err(Error::config("data.chunk_seconds", "chunk_seconds × hz must be a positive integer"));
+        }
+        if d.latent_frames == 0 || d.latent_frames % 4 != 0 {
+            return Err(Error::config("data.latent_frames", "must be a positive multiple of 4"));
+        }
+        positive("data.latent_channels", d.latent_channels)?;
+        let needed_clip = d.history_seconds + d.future_seconds + d.chunk_seconds + 1.0;
+        if d.clip_seconds < needed_clip {
+            return Err(Error::config(
+                "data.clip_seconds",
+                format!("must be at least history + future + one chunk + 1 s = {needed_clip}"),
+            ));
+        }
+
+        let l = &self.loss;
+        non_negative_f("loss.lambda_vision", l.lambda_vision)?;
+        non_negative_f("loss.lambda_latent", l.lambda_latent)?;
+
+        let o = &self.optim;
+        positive_f("optim.lr", o.lr)?;
+        non_negative_f("optim.min_lr", o.min_lr)?;
+        if o.min_lr > o.lr {
+            return Err(Error::config("optim.min_lr", "must not exceed optim.lr"));
+        }
+        for (field, b) in [("optim.beta1", o.beta1), ("optim.beta2", o.beta2)] {
+            if !(0.0..1.0).contains(&b) {
+                return Err(Error::config(field, format!("must be in [0, 1), got {b}")));
+            }
+        }
+        positive_f("optim.eps", o.eps)?;
+        non_negative_f("optim.weight_decay", o.weight_decay)?;
+        non_negative_f("optim.grad_clip", o.grad_clip)?;
+
+        let tr = &self.train;
+        positive("train.steps", tr.steps as usize)?;
+        positive("train.micro_batch", tr.micro_batch)?;
+        positive("train.grad_accum", tr.grad_accum)?;
+        positive("train.log_every", tr.log_every as usize)?;
+
+        non_empty("checkpoint.url", &self.checkpoint.url)?;
+        non_empty("job.name", &self.job.name)?;
+        if self.job.name.contains('/') || self.job.name.contains("..") {
+            return Err(Error::config("job.name", "must not contain '/' or '..'"));
+        }
+        positive("cluster.nodes", self.cluster.nodes)?;
+        positive("cluster.workers_per_node", self.cluster.workers_per_node)?;
+        Ok(())
+    }
+}
+
+fn positive(field: &str, v: usize) -> Result<()> {
+    if v == 0 { Err(Error::config(field, "must be positive")) } else { Ok(()) }
+}
+
+fn positive_f(field: &str, v: f64) -> Result<()> {
+    if v.is_finite() && v > 0.0 { Ok(()) } else { Err(Error::config(field, format!("must be positive, got {v}"))) }
+}
+
+fn non_negative_f(field: &str, v: f64) -> Result<()> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(Error::config(field, format!("must be non-negative, got {v}")))
+    }
+}
+
+fn non_empty(field: &str, v: &str) -> Result<()> {
+    if v.trim().is_empty() { Err(Error::config(field, "must not be empty")) } else { Ok(()) }
+}
+
+/// Apply one `a.b.c=value` override to a TOML document, refusing keys the config does not have.
+fn apply_override(doc: &mut toml::Table, known: &toml::Table, item: &str) -> Result<()> {
+    let (key, raw) = item
+        .split_once('=')
+        .ok_or_else(|| Error::Invalid(format!("--set {item}: expected key=value")))?;
+    let key = key.trim();
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.len() != 2 || parts.iter().any(|p| p.is_empty()) {
+        return Err(Error::config(key, "overrides take the form section.field=value"));
+    }
+    let known_section = known
+        .get(parts[0])
+        .and_then(|v| v.as_table())
+        .ok_or_else(|| Error::config(key, format!("unknown config section `{}`", parts[0])))?;
+    if !known_section.contains_key(parts[1]) {
+        return Err(Error::config(key, "unknown config key"));
+    }
+    let raw = raw.trim();
+    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let section = doc
+        .entry(parts[0].to_string())
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+        .as_table_mut()
+        .ok_or_else(|| Error::config(parts[0], "is not a table"))?;
+    section.insert(parts[1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_defaults_validate_and_round_trip_through_toml() {
+        let c = JobConfig::default();
+        c.validate().unwrap();
+        let back = JobConfig::from_toml_str(&c.to_toml(), "roundtrip").unwrap();
+        assert_eq!(back, c);
+        assert_eq!(c.hash(), back.hash());
+    }
+
+    #[test]
+    fn kv_heads_must_divide_heads_and_error_names_the_field() {
+        let err = JobConfig::from_toml_with_overrides("", "t", &["model.num_key_value_heads=3".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("model.num_key_value_heads must divide model.num_attention_heads"), "{err}");
+    }
+
+    #[test]
+    fn unknown_fields_and_keys_are_refused_by_name() {
+        let err = JobConfig::from_toml_str("[model]\nhidden = 3\n", "f.toml").unwrap_err().to_string();
+        assert!(err.contains("f.toml") && err.contains("hidden"), "{err}");
+        let err = JobConfig::from_toml_with_overrides("", "t", &["train.stepz=3".into()]).unwrap_err().to_string();
+        assert!(err.contains("train.stepz"), "{err}");
+        let err = JobConfig::from_toml_with_overrides("", "t", &["nope.x=3".into()]).unwrap_err().to_string();
+        assert!(err.contains("nope"), "{err}");
+    }
+
+    #[test]
+    fn overrides_parse_numbers_and_bare_strings() {
+        let c = JobConfig::from_toml_with_overrides(
+            "",
+            "t",
+            &["train.steps=7".into(), "job.name=abc".into(), "optim.lr=1e-4".into()],
+        )
+        .unwrap();
+        assert_eq!(c.train.steps, 7);
+        assert_eq!(c.job.name, "abc");
+        assert_eq!(c.optim.lr, 1e-4);
+    }
+
+    #[test]
+    fn chunk_count_must_match_horizon() {
+        let err = JobConfig::from_toml_with_overrides("", "t", &["data.chunks=5".into()]).unwrap_err().to_string();
+        assert!(err.starts_with("data.chunks"), "{err}");
+        let err = JobConfig::from_toml_with_overrides("", "t", &["data.image_width=60".into()]).unwrap_err().to_string();
+        assert!(err.starts_with("data.image_width"), "{err}");
+    }
+
+    #[test]
+    fn shipped_configs_parse_and_tiny_equals_embedded_defaults() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let tiny = JobConfig::from_file(&root.join("tiny-cpu.toml")).unwrap();
+        assert_eq!(tiny, JobConfig::default());
+        let paper = JobConfig::from_file(&root.join("pretrain-2x16.toml")).unwrap();
+        assert_eq!(paper.model.hidden_size, 4096);
+        assert_eq!(paper.tokens.vocab_size(), 184_622);
+        assert_eq!(paper.cluster.world_size(), 32);
+        assert_eq!(paper.global_batch(), 128);
+        assert_eq!(paper.data.latent_dim(), 5832);
+    }
+}

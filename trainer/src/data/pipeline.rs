@@ -1,0 +1,296 @@
+//! The two data commands: `synthesize` writes raw clips from the procedural world, `tokenize`
+//! fits the tokenizers on raw clips and writes the pre-tokenized shards training reads.
+//!
+//! Sample geometry (frame indices at `data.hz`): for the current frame k, chunk j starts at
+//! `k + (j − H/chunk)·steps_per_chunk`; its L is the command there, its V that frame's VQ
+//! codes, its A the FAST tokens of the next `steps_per_chunk` normalised SE(2) deltas. z2
+//! encodes frames k+1 … k+latent_frames. The history (3 deltas) and the future
+//! (T·hz deltas) are stored raw for co-fine-tuning.
+
+use serde::{Deserialize, Serialize};
+
+use super::clip::{COMMAND_TEXTS, Clip};
+use super::latent::encode_future_frames;
+use super::sequence::{ChunkTokens, build_pretrain_sequence};
+use super::shards::{DatasetIndex, FORMAT, INDEX_FILE, Sample, ShardEntry, write_shard};
+use super::world::{WorldConfig, synth_clip};
+use crate::config::JobConfig;
+use crate::storage::Storage;
+use crate::tokenize::actions::{ActionNormalizer, cumulate, relative_deltas};
+use crate::tokenize::fast::FastTokenizer;
+use crate::tokenize::vocab::VocabLayout;
+use crate::tokenize::vq::{VqCodebook, patch_features};
+use crate::tokenize::words::WordTokenizer;
+use crate::{Error, Result};
+
+/// Past deltas stored per sample (DriveVLA-W0's 3 past steps).
+pub const HISTORY_DELTAS: usize = 3;
+/// Format tag of the raw clip index.
+pub const RAW_INDEX_FORMAT: &str = "hyworld-raw-index-v1";
+/// Format tag of the tokenizer artefact.
+pub const TOKENIZER_FORMAT: &str = "hyworld-tokenizers-v1";
+pub const TOKENIZER_FILE: &str = "tokenizer.json";
+pub const VQ_FILE: &str = "vq_codebook.safetensors";
+
+/// Progress reports: (stage, done, total).
+pub type Progress<'a> = &'a mut dyn FnMut(&str, usize, usize);
+
+/// The raw dataset's `index.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RawIndex {
+    pub format: String,
+    pub clips: Vec<String>,
+}
+
+/// The fitted tokenizers, stored next to the shards.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Tokenizers {
+    pub format: String,
+    pub words: WordTokenizer,
+    pub fast: FastTokenizer,
+    pub normalizer: ActionNormalizer,
+}
+
+/// The world generator's settings from the job config.
+pub fn world_config(cfg: &JobConfig) -> WorldConfig {
+    WorldConfig {
+        height: cfg.data.image_height,
+        width: cfg.data.image_width,
+        seconds: cfg.data.clip_seconds,
+        hz: cfg.data.hz,
+        max_agents: cfg.data.max_agents,
+        ..WorldConfig::default()
+    }
+}
+
+/// Generate `data.num_clips` clips into `raw` (clip files first, `index.json` last).
+pub fn synthesize(cfg: &JobConfig, raw: &Storage, progress: Progress<'_>) -> Result<RawIndex> {
+    let world = world_config(cfg);
+    world.validate("data")?;
+    let n = cfg.data.num_clips;
+    let mut clips = Vec::with_capacity(n);
+    for i in 0..n {
+        let id = format!("clip-{i:06}");
+        let clip = synth_clip(&world, crate::rng::Rng::derive(cfg.job.seed, "clip", i as u64).next_u64(), &id);
+        let file = format!("{id}.safetensors");
+        raw.put(&file, clip.to_safetensors()?)?;
+        clips.push(file);
+        progress("synthesize clips", i + 1, n);
+    }
+    let index = RawIndex { format: RAW_INDEX_FORMAT.into(), clips };
+    raw.put(INDEX_FILE, serde_json::to_vec_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?)?;
+    Ok(index)
+}
+
+/// Read the raw index and every clip.
+pub fn read_raw(raw: &Storage, progress: Progress<'_>) -> Result<Vec<Clip>> {
+    let location = raw.url_of(INDEX_FILE);
+    let index: RawIndex =
+        serde_json::from_slice(&raw.get(INDEX_FILE)?).map_err(|e| Error::format(&location, e.to_string()))?;
+    if index.format != RAW_INDEX_FORMAT {
+        return Err(Error::format(&location, format!("format is `{}`, expected `{RAW_INDEX_FORMAT}`", index.format)));
+    }
+    let mut clips = Vec::with_capacity(index.clips.len());
+    for (i, file) in index.clips.iter().enumerate() {
+        clips.push(Clip::from_safetensors(&raw.get(file)?, &raw.url_of(file))?);
+        progress("read clips", i + 1, index.clips.len());
+    }
+    Ok(clips)
+}
+
+/// Where samples sit in clips.
+#[derive(Clone, Copy, Debug)]
+struct Geometry {
+    steps_per_chunk: usize,
+    history_chunks: usize,
+    chunks: usize,
+    future_steps: usize,
+    latent_frames: usize,
+    stride: usize,
+}
+
+impl Geometry {
+    fn new(cfg: &JobConfig) -> Self {
+        let d = &cfg.data;
+        Geometry {
+            steps_per_chunk: d.steps_per_chunk(),
+            history_chunks: (d.history_seconds / d.chunk_seconds).round() as usize,
+            chunks: d.chunks,
+            future_steps: (d.future_seconds * d.hz).round() as usize,
+            latent_frames: d.latent_frames,
+            stride: ((d.sample_stride_seconds * d.hz).round() as usize).max(1),
+        }
+    }
+
+    /// Current-frame indices of every sample in a clip of `frames` frames.
+    fn sample_frames(&self, frames: usize) -> Vec<usize> {
+        let first = HISTORY_DELTAS.max(self.history_chunks * self.steps_per_chunk);
+        let after = ((self.chunks - self.history_chunks) * self.steps_per_chunk)
+            .max(self.future_steps)
+            .max(self.latent_frames);
+        if frames <= first + after {
+            return Vec::new();
+        }
+        (first..frames - after).step_by(self.stride).collect()
+    }
+
+    fn chunk_start(&self, k: usize, j: usize) -> usize {
+        k + j * self.steps_per_chunk - self.history_chunks * self.steps_per_chunk
+    }
+}
+
+/// Normalised deltas of one action chunk, row-major [steps][3].
+fn chunk_actions(deltas: &[[f32; 3]], start: usize, steps: usize, norm: &ActionNormalizer) -> Vec<f32> {
+    deltas[start..start + steps].iter().flat_map(|d| norm.normalize(*d)).collect()
+}
+
+/// Fit the tokenizers on `clips` and write shards, tokenizers and `index.json` (last) to `out`.
+pub fn tokenize(cfg: &JobConfig, clips: &[Clip], source: &str, out: &Storage, progress: Progress<'_>) -> Result<DatasetIndex> {
+    let geo = Geometry::new(cfg);
+    let layout = VocabLayout::new(&cfg.tokens);
+    let (h, w) = (cfg.data.image_height, cfg.data.image_width);
+    for (i, clip) in clips.iter().enumerate() {
+        if clip.height != h || clip.width != w {
+            return Err(Error::config(
+                "data.image_height",
+                format!("clip {i} ({}) is {}×{}, the config says {h}×{w}", clip.id, clip.height, clip.width),
+            ));
+        }
+    }
+    let deltas: Vec<Vec<[f32; 3]>> = clips.iter().map(|c| relative_deltas(&c.poses)).collect();
+    let windows: Vec<(usize, usize)> = clips
+        .iter()
+        .enumerate()
+        .flat_map(|(ci, c)| geo.sample_frames(c.num_frames()).into_iter().map(move |k| (ci, k)))
+        .collect();
+    if windows.is_empty() {
+        return Err(Error::config("data.clip_seconds", "clips are too short to hold a single sample"));
+    }
+
+    // Fit: action normaliser and FAST on every chunk, VQ on every frame, words on the commands.
+    let all_deltas: Vec<[f32; 3]> = deltas.iter().flatten().copied().collect();
+    let normalizer = ActionNormalizer::fit(&all_deltas)?;
+    let mut fast_chunks = Vec::new();
+    for &(ci, k) in &windows {
+        for j in 0..geo.chunks {
+            fast_chunks.push(chunk_actions(&deltas[ci], geo.chunk_start(k, j), geo.steps_per_chunk, &normalizer));
+        }
+    }
+    progress("fit FAST", 0, 1);
+    let fast = FastTokenizer::fit(&fast_chunks, geo.steps_per_chunk, 3, cfg.tokens.fast_scale, cfg.tokens.action_vocab)?;
+    progress("fit FAST", 1, 1);
+    let mut features = Vec::new();
+    for clip in clips {
+        for f in 0..clip.num_frames() {
+            features.extend(patch_features(clip.frame(f), h, w)?);
+        }
+    }
+    progress("fit VQ codebook", 0, 1);
+    let vq = VqCodebook::fit(&features, cfg.tokens.visual_codebook as usize, cfg.tokens.vq_kmeans_iters, cfg.job.seed)?;
+    progress("fit VQ codebook", 1, 1);
+    let words = WordTokenizer::fit(COMMAND_TEXTS.iter().copied());
+    if words.vocab_size() > cfg.tokens.language_vocab {
+        return Err(Error::config(
+            "tokens.language_vocab",
+            format!("the command texts need {} words, tokens.language_vocab is {}", words.vocab_size(), cfg.tokens.language_vocab),
+        ));
+    }
+
+    let codes_per_clip: Vec<Vec<Vec<u32>>> = clips
+        .iter()
+        .map(|c| (0..c.num_frames()).map(|f| patch_features(c.frame(f), h, w).map(|x| vq.quantize(&x))).collect())
+        .collect::<Result<_>>()?;
+    let mut index = DatasetIndex {
+        format: FORMAT.into(),
+        seq_len: cfg.data.seq_len,
+        latent_shape: cfg.data.latent_shape(),
+        vocab: layout,
+        history_steps: HISTORY_DELTAS,
+        future_steps: geo.future_steps,
+        num_samples: 0,
+        shards: Vec::new(),
+        tokenizer_file: TOKENIZER_FILE.into(),
+        vq_codebook_file: VQ_FILE.into(),
+        source: source.to_string(),
+    };
+    let mut pending = Vec::with_capacity(cfg.data.shard_samples);
+    for (n, &(ci, k)) in windows.iter().enumerate() {
+        let clip = &clips[ci];
+        let d = &deltas[ci];
+        let chunks: Vec<ChunkTokens> = (0..geo.chunks)
+            .map(|j| {
+                let s = geo.chunk_start(k, j);
+                let text = COMMAND_TEXTS[clip.commands[s] as usize];
+                Ok(ChunkTokens {
+                    language: words.encode(text),
+                    visual: codes_per_clip[ci][s].clone(),
+                    action: fast.encode(&chunk_actions(d, s, geo.steps_per_chunk, &normalizer))?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        let seq = build_pretrain_sequence(&layout, &chunks, geo.history_chunks, cfg.data.seq_len)?;
+        let future_frames: Vec<&[u8]> = (k + 1..=k + geo.latent_frames).map(|f| clip.frame(f)).collect();
+        let future = d[k..k + geo.future_steps].to_vec();
+        pending.push(Sample {
+            input_ids: seq.input_ids,
+            modality: seq.modality,
+            q_pos: seq.q_pos,
+            length: seq.length,
+            z2: encode_future_frames(&future_frames, h, w)?,
+            history: d[k - HISTORY_DELTAS..k].to_vec(),
+            future_poses: cumulate(&future),
+            future,
+            command: clip.commands[k],
+        });
+        if pending.len() == cfg.data.shard_samples || n + 1 == windows.len() {
+            let file = format!("shard-{:05}.safetensors", index.shards.len());
+            out.put(&file, write_shard(&pending, &index)?)?;
+            index.shards.push(ShardEntry { file, samples: pending.len() });
+            index.num_samples += pending.len();
+            pending.clear();
+        }
+        progress("tokenize samples", n + 1, windows.len());
+    }
+    let tokenizers = Tokenizers { format: TOKENIZER_FORMAT.into(), words, fast, normalizer };
+    out.put(TOKENIZER_FILE, serde_json::to_vec_pretty(&tokenizers).map_err(|e| Error::Invalid(e.to_string()))?)?;
+    out.put(VQ_FILE, vq.to_safetensors()?)?;
+    out.put(INDEX_FILE, serde_json::to_vec_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?)?;
+    Ok(index)
+}
+
+/// Read the tokenizers stored next to a dataset.
+pub fn read_tokenizers(dataset: &Storage) -> Result<(Tokenizers, VqCodebook)> {
+    let location = dataset.url_of(TOKENIZER_FILE);
+    let tokenizers: Tokenizers =
+        serde_json::from_slice(&dataset.get(TOKENIZER_FILE)?).map_err(|e| Error::format(&location, e.to_string()))?;
+    if tokenizers.format != TOKENIZER_FORMAT {
+        return Err(Error::format(&location, format!("format is `{}`, expected `{TOKENIZER_FORMAT}`", tokenizers.format)));
+    }
+    let vq_bytes = dataset.get(VQ_FILE)?;
+    let vq = VqCodebook::from_safetensors(&vq_bytes, &dataset.url_of(VQ_FILE))?;
+    Ok((tokenizers, vq))
+}
+
+/// Make sure the configured dataset exists: synthesize and tokenize it if it is missing and
+/// `data.synthesize_if_missing` allows. Returns the tokenized dataset's storage.
+pub fn ensure_dataset(cfg: &JobConfig, progress: Progress<'_>) -> Result<Storage> {
+    let tokens = Storage::open(&cfg.data.url)?;
+    if tokens.exists(INDEX_FILE)? {
+        return Ok(tokens);
+    }
+    if !cfg.data.synthesize_if_missing {
+        return Err(Error::config(
+            "data.url",
+            format!("{} has no {INDEX_FILE}; run `hyworld data tokenize` or set data.synthesize_if_missing", tokens.url()),
+        ));
+    }
+    let raw = Storage::open(&cfg.data.raw_url)?;
+    if !raw.exists(INDEX_FILE)? {
+        tracing::info!(raw = %raw.url(), clips = cfg.data.num_clips, "synthesizing driving clips");
+        synthesize(cfg, &raw, progress)?;
+    }
+    let clips = read_raw(&raw, progress)?;
+    tracing::info!(out = %tokens.url(), "tokenizing clips into shards");
+    tokenize(cfg, &clips, raw.url(), &tokens, progress)?;
+    Ok(tokens)
+}

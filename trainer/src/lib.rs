@@ -1,0 +1,18 @@
+//! hyworld's training library: config, data and tokenizers, the HyWorldVLA models, the training
+//! steps, the optimizer, checkpoints and storage. It knows nothing about gRPC; the coordinator and
+//! worker processes are thin layers around it.
+
+pub mod checkpoint;
+pub mod config;
+pub mod data;
+pub mod error;
+pub mod model;
+pub mod optim;
+pub mod rng;
+pub mod step;
+pub mod storage;
+pub mod tensorfile;
+pub mod tokenize;
+pub mod train;
+
+pub use error::{Error, Result};

@@ -1,0 +1,197 @@
+//! Building blocks of the Llama-style backbone: RMSNorm, rotate-half RoPE, grouped-query
+//! attention, the SwiGLU MLP and one decoder block.
+//!
+//! Field names are the HF Llama names so that parameter paths (`self_attn.q_proj.weight`, …)
+//! come out of a module walk exactly as HF checkpoints spell them.
+
+use burn::module::{Module, Param};
+use burn::nn::Linear;
+use burn::tensor::activation::{silu, softmax};
+use burn::tensor::backend::Backend;
+use burn::tensor::{Bool, Tensor, TensorData};
+
+use super::init::Initializer;
+
+/// Value written into masked attention logits before the softmax.
+const MASKED_LOGIT: f32 = -1.0e9;
+
+/// Root-mean-square norm: `x / sqrt(mean(x²) + eps) * weight`.
+#[derive(Module, Debug)]
+pub struct RmsNorm<B: Backend> {
+    pub weight: Param<Tensor<B, 1>>,
+    eps: f64,
+}
+
+impl<B: Backend> RmsNorm<B> {
+    pub fn new(dim: usize, eps: f64, device: &B::Device) -> Self {
+        RmsNorm { weight: Param::from_tensor(Tensor::ones([dim], device)), eps }
+    }
+
+    pub fn forward<const D: usize>(&self, x: Tensor<B, D>) -> Tensor<B, D> {
+        // x: [..., dim]
+        let rms = (x.clone().powi_scalar(2).mean_dim(D - 1) + self.eps).sqrt();
+        x / rms * self.weight.val().unsqueeze()
+    }
+}
+
+/// Rotary position embedding in the HF "rotate half" convention (what Llama/Emu3 weights
+/// expect): dims `i` and `i + head_dim/2` form a pair. burn's own RoPE pairs interleaved dims,
+/// which would silently scramble HF checkpoints, hence this implementation.
+#[derive(Clone, Debug)]
+pub struct RotaryHalf<B: Backend> {
+    cos: Tensor<B, 4>,
+    sin: Tensor<B, 4>,
+    half: usize,
+}
+
+impl<B: Backend> RotaryHalf<B> {
+    /// Tables for `positions` (one per sequence slot, shared by the batch).
+    pub fn new(positions: &[usize], head_dim: usize, theta: f64, device: &B::Device) -> Self {
+        let half = head_dim / 2;
+        let mut cos = Vec::with_capacity(positions.len() * head_dim);
+        let mut sin = Vec::with_capacity(positions.len() * head_dim);
+        for &p in positions {
+            // cos/sin repeat over the two halves: [f_0 … f_{half−1}, f_0 … f_{half−1}].
+            for _ in 0..2 {
+                for i in 0..half {
+                    let inv_freq = theta.powf(-(2.0 * i as f64) / head_dim as f64);
+                    let angle = p as f64 * inv_freq;
+                    cos.push(angle.cos() as f32);
+                    sin.push(angle.sin() as f32);
+                }
+            }
+        }
+        let shape = [1, 1, positions.len(), head_dim];
+        RotaryHalf {
+            cos: Tensor::from_data(TensorData::new(cos, shape), device),
+            sin: Tensor::from_data(TensorData::new(sin, shape), device),
+            half,
+        }
+    }
+
+    /// Tables for positions `0..len`.
+    pub fn sequential(len: usize, head_dim: usize, theta: f64, device: &B::Device) -> Self {
+        let positions: Vec<usize> = (0..len).collect();
+        Self::new(&positions, head_dim, theta, device)
+    }
+
+    /// x: [batch, heads, seq, head_dim]
+    pub fn apply(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
+        let [b, h, s, d] = x.dims();
+        let first = x.clone().slice([0..b, 0..h, 0..s, 0..self.half]);
+        let second = x.clone().slice([0..b, 0..h, 0..s, self.half..d]);
+        let rotated = Tensor::cat(vec![second.neg(), first], 3);
+        x * self.cos.clone() + rotated * self.sin.clone()
+    }
+}
+
+/// Causal mask for `len` positions: `true` where a query must not see a key (the future).
+pub fn causal_mask<B: Backend>(len: usize, device: &B::Device) -> Tensor<B, 2, Bool> {
+    // burn's tril_mask is true strictly above the diagonal, i.e. exactly the blocked entries.
+    Tensor::<B, 2, Bool>::tril_mask([len, len], 0, device)
+}
+
+/// Multi-head self-attention with grouped key/value heads.
+#[derive(Module, Debug)]
+pub struct Attention<B: Backend> {
+    pub q_proj: Linear<B>,
+    pub k_proj: Linear<B>,
+    pub v_proj: Linear<B>,
+    pub o_proj: Linear<B>,
+    num_heads: usize,
+    num_kv_heads: usize,
+    head_dim: usize,
+}
+
+impl<B: Backend> Attention<B> {
+    pub fn new(d: usize, heads: usize, kv_heads: usize, init: &mut Initializer, device: &B::Device) -> Self {
+        let hd = d / heads;
+        Attention {
+            q_proj: init.linear(d, heads * hd, false, device),
+            k_proj: init.linear(d, kv_heads * hd, false, device),
+            v_proj: init.linear(d, kv_heads * hd, false, device),
+            o_proj: init.linear(heads * hd, d, false, device),
+            num_heads: heads,
+            num_kv_heads: kv_heads,
+            head_dim: hd,
+        }
+    }
+
+    /// x: [batch, seq, d]; mask: [seq, seq], true = blocked.
+    pub fn forward(&self, x: Tensor<B, 3>, rope: &RotaryHalf<B>, mask: &Tensor<B, 2, Bool>) -> Tensor<B, 3> {
+        let [b, s, _] = x.dims();
+        let (h, kv, hd) = (self.num_heads, self.num_kv_heads, self.head_dim);
+        let q = self.q_proj.forward(x.clone()).reshape([b, s, h, hd]).swap_dims(1, 2);
+        let k = self.k_proj.forward(x.clone()).reshape([b, s, kv, hd]).swap_dims(1, 2);
+        let v = self.v_proj.forward(x).reshape([b, s, kv, hd]).swap_dims(1, 2);
+        let q = rope.apply(q); // [b, h, s, hd]
+        let k = repeat_kv(rope.apply(k), h / kv); // [b, h, s, hd]
+        let v = repeat_kv(v, h / kv);
+        let out = attend(q, k, v, mask); // [b, h, s, hd]
+        self.o_proj.forward(out.swap_dims(1, 2).reshape([b, s, h * hd]))
+    }
+}
+
+/// Scaled dot-product attention; q: [b, h, sq, hd], k/v: [b, h, sk, hd], mask: [sq, sk].
+///
+/// burn 0.21 has no fused attention backward, so this is the explicit form; masked logits are
+/// set to a large negative constant, so a masked key contributes exactly zero (changing a later
+/// token leaves earlier outputs bit-identical).
+pub fn attend<B: Backend>(q: Tensor<B, 4>, k: Tensor<B, 4>, v: Tensor<B, 4>, mask: &Tensor<B, 2, Bool>) -> Tensor<B, 4> {
+    let [b, h, sq, hd] = q.dims();
+    let sk = k.dims()[2];
+    let scale = 1.0 / (hd as f64).sqrt();
+    let scores = q.matmul(k.swap_dims(2, 3)) * scale; // [b, h, sq, sk]
+    let mask4 = mask.clone().unsqueeze::<4>().expand([b, h, sq, sk]);
+    let probs = softmax(scores.mask_fill(mask4, MASKED_LOGIT), 3);
+    probs.matmul(v)
+}
+
+/// Repeat each key/value head `groups` times: [b, kv, s, hd] → [b, kv·groups, s, hd].
+fn repeat_kv<B: Backend>(x: Tensor<B, 4>, groups: usize) -> Tensor<B, 4> {
+    if groups == 1 {
+        return x;
+    }
+    let [b, kv, s, hd] = x.dims();
+    x.unsqueeze_dim::<5>(2).expand([b, kv, groups, s, hd]).reshape([b, kv * groups, s, hd])
+}
+
+/// SwiGLU feed-forward: `down(silu(gate(x)) * up(x))`.
+#[derive(Module, Debug)]
+pub struct Mlp<B: Backend> {
+    pub gate_proj: Linear<B>,
+    pub up_proj: Linear<B>,
+    pub down_proj: Linear<B>,
+}
+
+impl<B: Backend> Mlp<B> {
+    pub fn new(d: usize, inner: usize, init: &mut Initializer, device: &B::Device) -> Self {
+        Mlp {
+            gate_proj: init.linear(d, inner, false, device),
+            up_proj: init.linear(d, inner, false, device),
+            down_proj: init.linear(inner, d, false, device),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<B, 3>) -> Tensor<B, 3> {
+        let gate = silu(self.gate_proj.forward(x.clone()));
+        self.down_proj.forward(gate * self.up_proj.forward(x))
+    }
+}
+
+/// One pre-norm decoder block.
+#[derive(Module, Debug)]
+pub struct DecoderLayer<B: Backend> {
+    pub self_attn: Attention<B>,
+    pub mlp: Mlp<B>,
+    pub input_layernorm: RmsNorm<B>,
+    pub post_attention_layernorm: RmsNorm<B>,
+}
+
+impl<B: Backend> DecoderLayer<B> {
+    pub fn forward(&self, x: Tensor<B, 3>, rope: &RotaryHalf<B>, mask: &Tensor<B, 2, Bool>) -> Tensor<B, 3> {
+        // x: [batch, seq, d]
+        let x = x.clone() + self.self_attn.forward(self.input_layernorm.forward(x), rope, mask);
+        x.clone() + self.mlp.forward(self.post_attention_layernorm.forward(x))
+    }
+}

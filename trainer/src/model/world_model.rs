@@ -1,0 +1,121 @@
+//! The HyWorldVLA world model: a Llama-style causal backbone over the shared L/V/A vocabulary,
+//! an untied LM head, the learnable latent query Q and the latent head that predicts ẑ2.
+//!
+//! Parameter paths equal HF Llama names (`model.layers.{i}.self_attn.q_proj.weight`, …) plus
+//! `latent_query` and `latent_head.fc{1,2}.{weight,bias}`.
+
+use burn::module::{Module, Param};
+use burn::nn::{Embedding, Linear};
+use burn::tensor::activation::gelu;
+use burn::tensor::backend::Backend;
+use burn::tensor::{Int, Tensor};
+
+use super::init::Initializer;
+use super::layers::{Attention, DecoderLayer, Mlp, RmsNorm, RotaryHalf, causal_mask};
+use crate::config::ModelConfig;
+
+/// Sizes the model is built from (the model config plus the data-derived dimensions).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WorldModelDims {
+    pub model: ModelConfig,
+    pub vocab_size: usize,
+    pub latent_dim: usize,
+}
+
+/// The decoder stack (HF's `model.` prefix).
+#[derive(Module, Debug)]
+pub struct LlamaModel<B: Backend> {
+    pub embed_tokens: Embedding<B>,
+    pub layers: Vec<DecoderLayer<B>>,
+    pub norm: RmsNorm<B>,
+}
+
+/// MLP d → hidden → dim(z2) with exact (erf) GELU.
+#[derive(Module, Debug)]
+pub struct LatentHead<B: Backend> {
+    pub fc1: Linear<B>,
+    pub fc2: Linear<B>,
+}
+
+impl<B: Backend> LatentHead<B> {
+    pub fn forward(&self, h: Tensor<B, 2>) -> Tensor<B, 2> {
+        self.fc2.forward(gelu(self.fc1.forward(h)))
+    }
+}
+
+/// Backbone + LM head + latent query + latent head.
+#[derive(Module, Debug)]
+pub struct WorldModel<B: Backend> {
+    pub model: LlamaModel<B>,
+    pub lm_head: Linear<B>,
+    pub latent_query: Param<Tensor<B, 1>>,
+    pub latent_head: LatentHead<B>,
+    rope_theta: f64,
+    head_dim: usize,
+}
+
+impl<B: Backend> WorldModel<B> {
+    /// A freshly initialised model; the same `seed` gives the same weights on every backend.
+    pub fn new(dims: &WorldModelDims, seed: u64, device: &B::Device) -> Self {
+        let c = &dims.model;
+        let d = c.hidden_size;
+        let mut init = Initializer::new(seed, c.initializer_range);
+        let embed_tokens = init.embedding(dims.vocab_size, d, device);
+        let layers = (0..c.num_hidden_layers)
+            .map(|_| DecoderLayer {
+                self_attn: Attention::new(d, c.num_attention_heads, c.num_key_value_heads, &mut init, device),
+                mlp: Mlp::new(d, c.intermediate_size, &mut init, device),
+                input_layernorm: RmsNorm::new(d, c.rms_norm_eps, device),
+                post_attention_layernorm: RmsNorm::new(d, c.rms_norm_eps, device),
+            })
+            .collect();
+        let norm = RmsNorm::new(d, c.rms_norm_eps, device);
+        let lm_head = init.linear(d, dims.vocab_size, false, device);
+        let latent_query = init.param([d], device);
+        let latent_head = LatentHead {
+            fc1: init.linear(d, c.latent_hidden_size, true, device),
+            fc2: init.linear(c.latent_hidden_size, dims.latent_dim, true, device),
+        };
+        WorldModel {
+            model: LlamaModel { embed_tokens, layers, norm },
+            lm_head,
+            latent_query,
+            latent_head,
+            rope_theta: c.rope_theta,
+            head_dim: c.head_dim(),
+        }
+    }
+
+    /// Final hidden states (after the last RMSNorm), causal attention.
+    ///
+    /// input_ids: [batch, seq]; query_mask: [batch, seq], 1.0 where the token is Q (its input
+    /// embedding is replaced by `latent_query`), else 0.0. Returns [batch, seq, d].
+    pub fn hidden_states(&self, input_ids: Tensor<B, 2, Int>, query_mask: Tensor<B, 2>) -> Tensor<B, 3> {
+        let [_, s] = input_ids.dims();
+        let device = input_ids.device();
+        let embedded = self.model.embed_tokens.forward(input_ids); // [b, s, d]
+        let qm = query_mask.unsqueeze_dim::<3>(2); // [b, s, 1]
+        let query = self.latent_query.val().unsqueeze::<3>(); // [1, 1, d]
+        let mut x = embedded * (qm.clone().neg() + 1.0) + qm * query;
+        let rope = RotaryHalf::sequential(s, self.head_dim, self.rope_theta, &device);
+        let mask = causal_mask::<B>(s, &device);
+        for layer in &self.model.layers {
+            x = layer.forward(x, &rope, &mask);
+        }
+        self.model.norm.forward(x)
+    }
+
+    /// Next-token logits: [batch, seq, d] → [batch, seq, vocab].
+    pub fn logits(&self, hidden: Tensor<B, 3>) -> Tensor<B, 3> {
+        self.lm_head.forward(hidden)
+    }
+
+    /// ẑ2 from the hidden state at Q. hidden: [batch, seq, d]; q_positions: [batch].
+    pub fn latent(&self, hidden: Tensor<B, 3>, q_positions: Tensor<B, 1, Int>) -> Tensor<B, 2> {
+        let [b, s, d] = hidden.dims();
+        let device = hidden.device();
+        let offsets = Tensor::<B, 1, Int>::arange(0..b as i64, &device) * s as i64;
+        let rows = hidden.reshape([b * s, d]).select(0, offsets + q_positions); // [b, d]
+        self.latent_head.forward(rows)
+    }
+}

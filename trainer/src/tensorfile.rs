@@ -1,0 +1,185 @@
+//! Reading and writing named host tensors as safetensors bytes (little-endian, row-major),
+//! with a string metadata map — the one file format of checkpoints, shards and debug batches.
+
+use std::collections::{BTreeMap, HashMap};
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::{Error, Result};
+
+/// Values of one tensor.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Values {
+    F32(Vec<f32>),
+    I32(Vec<i32>),
+    U8(Vec<u8>),
+}
+
+impl Values {
+    fn dtype(&self) -> Dtype {
+        match self {
+            Values::F32(_) => Dtype::F32,
+            Values::I32(_) => Dtype::I32,
+            Values::U8(_) => Dtype::U8,
+        }
+    }
+
+    fn bytes(&self) -> Vec<u8> {
+        match self {
+            Values::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Values::I32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Values::U8(v) => v.clone(),
+        }
+    }
+}
+
+/// A named tensor to write.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NamedTensor {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub values: Values,
+}
+
+impl NamedTensor {
+    pub fn f32(name: impl Into<String>, shape: Vec<usize>, v: Vec<f32>) -> Self {
+        NamedTensor { name: name.into(), shape, values: Values::F32(v) }
+    }
+    pub fn i32(name: impl Into<String>, shape: Vec<usize>, v: Vec<i32>) -> Self {
+        NamedTensor { name: name.into(), shape, values: Values::I32(v) }
+    }
+    pub fn u8(name: impl Into<String>, shape: Vec<usize>, v: Vec<u8>) -> Self {
+        NamedTensor { name: name.into(), shape, values: Values::U8(v) }
+    }
+}
+
+/// Serialise tensors and metadata to safetensors bytes.
+pub fn write_tensors(tensors: &[NamedTensor], metadata: &BTreeMap<String, String>) -> Result<Vec<u8>> {
+    let raw: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> =
+        tensors.iter().map(|t| (t.name.clone(), t.values.dtype(), t.shape.clone(), t.values.bytes())).collect();
+    let mut views = Vec::with_capacity(raw.len());
+    for (name, dtype, shape, bytes) in &raw {
+        let view = TensorView::new(*dtype, shape.clone(), bytes)
+            .map_err(|e| Error::format(name.as_str(), format!("tensor does not match its shape: {e}")))?;
+        views.push((name.clone(), view));
+    }
+    let meta: HashMap<String, String> = metadata.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    safetensors::serialize(views, Some(meta)).map_err(|e| Error::format("safetensors", e.to_string()))
+}
+
+/// A parsed safetensors file; `location` names it in every error.
+pub struct TensorFile<'a> {
+    location: String,
+    file: SafeTensors<'a>,
+    metadata: BTreeMap<String, String>,
+}
+
+impl<'a> TensorFile<'a> {
+    pub fn parse(bytes: &'a [u8], location: &str) -> Result<Self> {
+        let file = SafeTensors::deserialize(bytes)
+            .map_err(|e| Error::format(location, format!("not a safetensors file: {e}")))?;
+        let (_, meta) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| Error::format(location, format!("bad safetensors header: {e}")))?;
+        let metadata = meta.metadata().clone().unwrap_or_default().into_iter().collect();
+        Ok(TensorFile { location: location.to_string(), file, metadata })
+    }
+
+    pub fn metadata(&self) -> &BTreeMap<String, String> {
+        &self.metadata
+    }
+
+    /// A required metadata entry.
+    pub fn meta(&self, key: &str) -> Result<&str> {
+        self.metadata
+            .get(key)
+            .map(String::as_str)
+            .ok_or_else(|| Error::format(&self.location, format!("metadata has no `{key}` entry")))
+    }
+
+    pub fn names(&self) -> Vec<String> {
+        let mut n: Vec<String> = self.file.names().into_iter().map(str::to_string).collect();
+        n.sort();
+        n
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.file.tensor(name).is_ok()
+    }
+
+    fn view(&self, name: &str, dtype: Dtype) -> Result<TensorView<'a>> {
+        let view = self
+            .file
+            .tensor(name)
+            .map_err(|_| Error::format(&self.location, format!("missing tensor `{name}`")))?;
+        if view.dtype() != dtype {
+            return Err(Error::format(
+                &self.location,
+                format!("tensor `{name}` has dtype {:?}, expected {dtype:?}", view.dtype()),
+            ));
+        }
+        Ok(view)
+    }
+
+    /// An F32 tensor: (shape, values).
+    pub fn f32(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>)> {
+        let v = self.view(name, Dtype::F32)?;
+        let data = v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        Ok((v.shape().to_vec(), data))
+    }
+
+    /// An I32 tensor: (shape, values).
+    pub fn i32(&self, name: &str) -> Result<(Vec<usize>, Vec<i32>)> {
+        let v = self.view(name, Dtype::I32)?;
+        let data = v.data().chunks_exact(4).map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        Ok((v.shape().to_vec(), data))
+    }
+
+    /// A U8 tensor: (shape, values).
+    pub fn u8(&self, name: &str) -> Result<(Vec<usize>, Vec<u8>)> {
+        let v = self.view(name, Dtype::U8)?;
+        Ok((v.shape().to_vec(), v.data().to_vec()))
+    }
+
+    /// A tensor whose shape must be exactly `shape`.
+    pub fn f32_shaped(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let (s, v) = self.f32(name)?;
+        self.check_shape(name, &s, shape)?;
+        Ok(v)
+    }
+
+    pub fn check_shape(&self, name: &str, got: &[usize], want: &[usize]) -> Result<()> {
+        if got != want {
+            return Err(Error::format(&self.location, format!("tensor `{name}` has shape {got:?}, expected {want:?}")));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tensors_and_metadata_round_trip_and_errors_name_the_tensor() {
+        let meta = BTreeMap::from([("format".to_string(), "x".to_string())]);
+        let bytes = write_tensors(
+            &[
+                NamedTensor::f32("a", vec![2, 2], vec![1.0, 2.0, 3.0, -4.5]),
+                NamedTensor::i32("b", vec![3], vec![-1, 0, 7]),
+                NamedTensor::u8("c", vec![1], vec![9]),
+            ],
+            &meta,
+        )
+        .unwrap();
+        let f = TensorFile::parse(&bytes, "t.safetensors").unwrap();
+        assert_eq!(f.meta("format").unwrap(), "x");
+        assert_eq!(f.f32("a").unwrap(), (vec![2, 2], vec![1.0, 2.0, 3.0, -4.5]));
+        assert_eq!(f.i32("b").unwrap().1, vec![-1, 0, 7]);
+        assert_eq!(f.u8("c").unwrap().1, vec![9]);
+        let e = f.f32("b").unwrap_err().to_string();
+        assert!(e.contains("t.safetensors") && e.contains("`b`"), "{e}");
+        let e = f.f32("zzz").unwrap_err().to_string();
+        assert!(e.contains("zzz"), "{e}");
+        assert!(f.meta("nope").is_err());
+    }
+}

@@ -1,0 +1,9 @@
+//! Tokenizers: the shared vocabulary layout, words, FAST actions (DCT + BPE), the VQ image
+//! codebook, and the SE(2) action conventions they share.
+
+pub mod actions;
+pub mod bpe;
+pub mod fast;
+pub mod vocab;
+pub mod vq;
+pub mod words;

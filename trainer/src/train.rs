@@ -1,0 +1,345 @@
+//! The training loop, top to bottom: dataset → model → optimizer → (resume) → steps → checkpoints.
+//!
+//! One optimizer step: take the next global batch from the sampler, run forward/backward on each
+//! micro-batch with the loss normalised over the whole global batch (so gradients simply add),
+//! clip the summed gradient by its global norm, AdamW, log a metrics line, checkpoint when due.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use burn::optim::GradientsParams;
+use burn::tensor::Tensor;
+use burn::tensor::backend::AutodiffBackend;
+use serde::Serialize;
+
+use crate::checkpoint::weights::{HfModelConfig, KeyMap, match_weights};
+use crate::checkpoint::{self, CheckpointData, TrainerState};
+use crate::config::JobConfig;
+use crate::data::batch::PretrainBatch;
+use crate::data::pipeline::ensure_dataset;
+use crate::data::sampler::Sampler;
+use crate::data::shards::TokenDataset;
+use crate::model::params::{
+    ParamTable, assign_in_order, export_params, gradients_in_order, load_values, module_values, values_in_order,
+};
+use crate::model::world_model::{WorldModel, WorldModelDims};
+use crate::optim::{AdamW, clip_coefficient, global_norm, learning_rate};
+use crate::rng::Rng;
+use crate::step::{BatchTensors, LossNorm, LossSums, LossTerms, pretrain_loss};
+use crate::storage::Storage;
+use crate::tokenize::vocab::VocabLayout;
+use crate::{Error, Result};
+
+/// The CPU training backend (burn-ndarray with autodiff).
+pub type CpuBackend = burn::backend::Autodiff<burn::backend::NdArray<f32>>;
+
+/// Where to resume from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Resume {
+    /// The newest valid checkpoint of this job under `checkpoint.url`.
+    Latest,
+    /// A checkpoint directory URL or path.
+    At(String),
+}
+
+/// Options of one `train` invocation beyond the config.
+#[derive(Clone, Debug, Default)]
+pub struct TrainOptions {
+    pub resume: Option<Resume>,
+    /// Stop after this many steps in this invocation (the schedule still targets
+    /// `train.steps`); used to interrupt a run and resume it.
+    pub stop_after: Option<u64>,
+}
+
+/// What the loop tells its caller (the CLI draws a progress bar from it).
+pub trait TrainObserver {
+    /// Data preparation progress.
+    fn on_data_progress(&mut self, _stage: &str, _done: usize, _total: usize) {}
+    /// Training is about to start at `start_step` of `total_steps`.
+    fn on_start(&mut self, _info: &RunInfo) {}
+    fn on_step(&mut self, _report: &StepReport) {}
+    fn on_checkpoint(&mut self, _url: &str, _step: u64) {}
+}
+
+/// An observer that ignores everything.
+pub struct Silent;
+impl TrainObserver for Silent {}
+
+/// Facts about the run, once set up.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunInfo {
+    pub job: String,
+    pub start_step: u64,
+    pub total_steps: u64,
+    pub parameters: usize,
+    pub dataset_samples: usize,
+    pub global_batch: usize,
+    pub metrics_path: PathBuf,
+}
+
+/// One completed optimizer step (one metrics JSONL line).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct StepReport {
+    /// Steps completed, 1-based.
+    pub step: u64,
+    pub loss: f64,
+    pub ce: f64,
+    pub ce_language: f64,
+    pub ce_action: f64,
+    pub ce_vision: f64,
+    pub latent_mse: f64,
+    pub lr: f64,
+    pub grad_norm: f64,
+    pub tokens_per_s: f64,
+    pub step_ms: f64,
+    /// Samples consumed after this step.
+    pub samples_seen: u64,
+}
+
+impl StepReport {
+    pub fn terms(&self) -> LossTerms {
+        LossTerms {
+            total: self.loss,
+            ce: self.ce,
+            ce_language: self.ce_language,
+            ce_vision: self.ce_vision,
+            ce_action: self.ce_action,
+            latent_mse: self.latent_mse,
+        }
+    }
+}
+
+/// What a run did.
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    pub steps: Vec<StepReport>,
+    pub last_checkpoint: Option<String>,
+    pub metrics_path: PathBuf,
+}
+
+/// Train the pre-training stage in this process on `device`.
+pub fn train<B: AutodiffBackend>(
+    cfg: &JobConfig,
+    opts: &TrainOptions,
+    device: &B::Device,
+    observer: &mut dyn TrainObserver,
+) -> Result<TrainSummary> {
+    // Data.
+    let dataset_storage = ensure_dataset(cfg, &mut |s, d, t| observer.on_data_progress(s, d, t))?;
+    let dataset = TokenDataset::open(dataset_storage)?;
+    let layout = check_dataset(cfg, &dataset)?;
+
+    // Model and optimizer.
+    let dims = WorldModelDims { model: cfg.model.clone(), vocab_size: layout.vocab_size() as usize, latent_dim: dataset.index.latent_dim() };
+    let mut model = WorldModel::<B>::new(&dims, cfg.job.seed, device);
+    let table = ParamTable::of(&model);
+    let mut optim = AdamW::<B::InnerBackend>::new(&cfg.optim, &table, device);
+    let mut sampler = Sampler::new(dataset.len(), cfg.job.seed);
+    let mut rng = Rng::derive(cfg.job.seed, "train", 0);
+    let mut start_step = 0;
+
+    // Resume.
+    let ckpt_base = Storage::open(&cfg.checkpoint.url)?;
+    if let Some(resume) = &opts.resume {
+        let url = match resume {
+            Resume::At(url) => url.clone(),
+            Resume::Latest => checkpoint::latest(&ckpt_base, &cfg.job.name)?.ok_or_else(|| {
+                Error::Invalid(format!("--resume latest: no checkpoint of job {} under {}", cfg.job.name, ckpt_base.url()))
+            })?,
+        };
+        let data = checkpoint::load(&url)?;
+        let saved = HfModelConfig::from_json(&data.model_config_json, &url)?;
+        if saved != HfModelConfig::from_dims(&dims) {
+            return Err(Error::Invalid(format!("{url}: the checkpoint's model config differs from this job's")));
+        }
+        let (values, _) = match_weights(&table, &data.model, &KeyMap::identity(), false, &url)?;
+        model = load_values(model, values.into_iter().flatten().collect());
+        optim = AdamW::import(&cfg.optim, &table, &data.optimizer, data.optimizer_step, &url, device)?;
+        let state = data.states.first().ok_or_else(|| Error::format(&url, "no rank state"))?;
+        sampler = Sampler::at(dataset.len(), cfg.job.seed, state.sampler_position);
+        rng = Rng::from_state(state.rng);
+        start_step = state.step;
+        tracing::info!(checkpoint = %url, step = start_step, "resumed");
+    }
+
+    let metrics_path = PathBuf::from(&cfg.job.run_dir).join(&cfg.job.name).join("metrics.jsonl");
+    let mut metrics = MetricsWriter::open(&metrics_path, start_step)?;
+    observer.on_start(&RunInfo {
+        job: cfg.job.name.clone(),
+        start_step,
+        total_steps: cfg.train.steps,
+        parameters: table.numel(),
+        dataset_samples: dataset.len(),
+        global_batch: cfg.global_batch(),
+        metrics_path: metrics_path.clone(),
+    });
+
+    let mut reports = Vec::new();
+    let mut last_checkpoint = None;
+    let end_step = opts.stop_after.map_or(cfg.train.steps, |n| (start_step + n).min(cfg.train.steps));
+    for step in start_step..end_step {
+        let started = Instant::now();
+        let lr = learning_rate(&cfg.optim, step, cfg.train.steps);
+
+        // The global batch, as micro-batches.
+        let indices = sampler.next_indices(cfg.global_batch());
+        let samples = indices.iter().map(|&i| dataset.get(i)).collect::<Result<Vec<_>>>()?;
+        let batches: Vec<PretrainBatch> = samples
+            .chunks(cfg.train.micro_batch)
+            .map(|c| PretrainBatch::from_samples(&c.iter().collect::<Vec<_>>(), &layout, cfg.loss.lambda_vision))
+            .collect();
+        let norm = LossNorm::of(&batches.iter().collect::<Vec<_>>());
+
+        // Forward/backward per micro-batch; gradients add up.
+        let mut sums = LossSums::default();
+        let mut grads: Option<Vec<Tensor<B::InnerBackend, 1>>> = None;
+        for batch in &batches {
+            let tensors = BatchTensors::<B>::new(batch, device);
+            let out = pretrain_loss(&model, batch, &tensors, norm, cfg.loss.lambda_latent);
+            sums.add(&out.sums());
+            let micro = gradients_in_order::<B, _>(&model, &GradientsParams::from_grads(out.loss.backward(), &model));
+            grads = Some(match grads {
+                None => micro,
+                Some(acc) => acc.into_iter().zip(micro).map(|(a, g)| a + g).collect(),
+            });
+        }
+        let grads = grads.unwrap_or_default();
+
+        // Clip, update.
+        let grad_norm = global_norm(&grads);
+        let coef = clip_coefficient(grad_norm, cfg.optim.grad_clip);
+        let grads = if coef < 1.0 { grads.into_iter().map(|g| g * coef).collect() } else { grads };
+        let updated = optim.update(values_in_order::<B, _>(&model), grads, lr);
+        model = assign_in_order::<B, _>(model, updated);
+
+        // Report.
+        let secs = started.elapsed().as_secs_f64();
+        let tokens: usize = batches.iter().map(PretrainBatch::real_tokens).sum();
+        let terms = sums.terms(cfg.loss.lambda_latent);
+        let report = StepReport {
+            step: step + 1,
+            loss: terms.total,
+            ce: terms.ce,
+            ce_language: terms.ce_language,
+            ce_action: terms.ce_action,
+            ce_vision: terms.ce_vision,
+            latent_mse: terms.latent_mse,
+            lr,
+            grad_norm,
+            tokens_per_s: tokens as f64 / secs.max(1e-9),
+            step_ms: secs * 1e3,
+            samples_seen: sampler.position,
+        };
+        if !report.loss.is_finite() {
+            return Err(Error::Invalid(format!("loss became {} at step {}", report.loss, report.step)));
+        }
+        metrics.write(&report)?;
+        observer.on_step(&report);
+        reports.push(report);
+
+        // Checkpoint.
+        let done = step + 1;
+        let periodic = cfg.checkpoint.every_steps > 0 && done % cfg.checkpoint.every_steps == 0;
+        if periodic || done == end_step {
+            let state = TrainerState {
+                step: done,
+                sampler_position: sampler.position,
+                rng: rng.state(),
+                rank: 0,
+                world_size: 1,
+                last_loss: Some(terms),
+            };
+            let data = CheckpointData {
+                job: cfg.job.name.clone(),
+                model: export_params(&model, &table),
+                model_config_json: HfModelConfig::from_dims(&dims).to_json(),
+                optimizer: optim.export(&table),
+                optimizer_step: optim.step,
+                states: vec![state],
+                config_toml: cfg.to_toml(),
+                config_hash: cfg.hash(),
+            };
+            let url = checkpoint::save(&ckpt_base, done, &data)?;
+            tracing::info!(checkpoint = %url, step = done, "checkpoint committed");
+            observer.on_checkpoint(&url, done);
+            last_checkpoint = Some(url);
+        }
+    }
+    Ok(TrainSummary { steps: reports, last_checkpoint, metrics_path })
+}
+
+/// The dataset must match the config's sequence length, latent shape and vocabulary.
+fn check_dataset(cfg: &JobConfig, dataset: &TokenDataset) -> Result<VocabLayout> {
+    let index = &dataset.index;
+    let layout = VocabLayout::new(&cfg.tokens);
+    let url = dataset.storage().url();
+    if index.seq_len != cfg.data.seq_len {
+        return Err(Error::config("data.seq_len", format!("{url} holds sequences of {} tokens, the config says {}", index.seq_len, cfg.data.seq_len)));
+    }
+    if index.latent_shape != cfg.data.latent_shape() {
+        return Err(Error::config(
+            "data.latent_channels",
+            format!("{url} holds z2 of shape {:?}, the config implies {:?}", index.latent_shape, cfg.data.latent_shape()),
+        ));
+    }
+    if index.vocab != layout {
+        return Err(Error::config("tokens", format!("{url} was tokenized with vocabulary {:?}, the config says {layout:?}", index.vocab)));
+    }
+    Ok(layout)
+}
+
+/// Build the model a checkpoint holds (for evaluation and debugging).
+pub fn model_from_checkpoint<B: burn::tensor::backend::Backend>(url: &str, device: &B::Device) -> Result<(WorldModel<B>, WorldModelDims)> {
+    let data = checkpoint::load(url)?;
+    let dims = HfModelConfig::from_json(&data.model_config_json, url)?.dims();
+    let model = WorldModel::<B>::new(&dims, 0, device);
+    let table = ParamTable::of(&model);
+    let (values, _) = match_weights(&table, &data.model, &KeyMap::identity(), false, url)?;
+    let current = module_values(&model);
+    let values = values.into_iter().zip(current).map(|(v, c)| v.unwrap_or(c)).collect();
+    Ok((load_values(model, values), dims))
+}
+
+/// Appends one JSON object per step to `metrics.jsonl`.
+struct MetricsWriter {
+    file: std::io::BufWriter<std::fs::File>,
+    path: PathBuf,
+}
+
+impl MetricsWriter {
+    /// Open for a run starting at `start_step`: a fresh run truncates, a resumed run keeps the
+    /// lines up to `start_step` so the file stays one consistent curve.
+    fn open(path: &PathBuf, start_step: u64) -> Result<Self> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        }
+        let kept: Vec<String> = if start_step > 0 {
+            std::fs::read_to_string(path)
+                .unwrap_or_default()
+                .lines()
+                .filter(|l| {
+                    serde_json::from_str::<serde_json::Value>(l)
+                        .ok()
+                        .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
+                        .is_some_and(|s| s <= start_step)
+                })
+                .map(str::to_string)
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
+        let mut w = MetricsWriter { file: std::io::BufWriter::new(file), path: path.clone() };
+        for line in kept {
+            writeln!(w.file, "{line}").map_err(|e| Error::io(&w.path, e))?;
+        }
+        Ok(w)
+    }
+
+    fn write(&mut self, report: &StepReport) -> Result<()> {
+        let line = serde_json::to_string(report).map_err(|e| Error::Invalid(e.to_string()))?;
+        writeln!(self.file, "{line}").map_err(|e| Error::io(&self.path, e))?;
+        self.file.flush().map_err(|e| Error::io(&self.path, e))
+    }
+}
