@@ -190,7 +190,7 @@ impl Default for DataConfig {
             image_height: 32,
             image_width: 64,
             max_agents: 4,
-            seq_len: 320,
+            seq_len: 256,
             history_seconds: 1.0,
             future_seconds: 4.0,
             chunk_seconds: 1.0,
@@ -374,9 +374,8 @@ impl JobConfig {
         for item in overrides {
             apply_override(&mut doc, &known, item)?;
         }
-        let config: JobConfig = toml::Value::Table(doc)
-            .try_into()
-            .map_err(|e: toml::de::Error| Error::format(location, e.to_string()))?;
+        let config: JobConfig =
+            toml::Value::Table(doc).try_into().map_err(|e: toml::de::Error| Error::format(location, e.to_string()))?;
         config.validate()?;
         Ok(config)
     }
@@ -421,7 +420,7 @@ impl JobConfig {
         if m.head_dim() % 2 != 0 {
             return Err(Error::config(
                 "model.num_attention_heads",
-                format!("head dim hidden_size/num_attention_heads = {} must be even for RoPE", m.head_dim()),
+                format!("must give an even head dim for RoPE (hidden_size / num_attention_heads = {})", m.head_dim()),
             ));
         }
         positive_f("model.rope_theta", m.rope_theta)?;
@@ -473,7 +472,7 @@ impl JobConfig {
             ));
         }
         if d.steps_per_chunk() == 0 || ((d.chunk_seconds * d.hz) - d.steps_per_chunk() as f32).abs() > 1e-4 {
-            return Err(Error::config("data.chunk_seconds", "chunk_seconds × hz must be a positive integer"));
+            return Err(Error::config("data.chunk_seconds", "× data.hz must be a positive integer"));
         }
         if d.latent_frames == 0 || d.latent_frames % 4 != 0 {
             return Err(Error::config("data.latent_frames", "must be a positive multiple of 4"));
@@ -532,11 +531,7 @@ fn positive_f(field: &str, v: f64) -> Result<()> {
 }
 
 fn non_negative_f(field: &str, v: f64) -> Result<()> {
-    if v.is_finite() && v >= 0.0 {
-        Ok(())
-    } else {
-        Err(Error::config(field, format!("must be non-negative, got {v}")))
-    }
+    if v.is_finite() && v >= 0.0 { Ok(()) } else { Err(Error::config(field, format!("must be non-negative, got {v}"))) }
 }
 
 fn non_empty(field: &str, v: &str) -> Result<()> {
@@ -545,20 +540,18 @@ fn non_empty(field: &str, v: &str) -> Result<()> {
 
 /// Apply one `a.b.c=value` override to a TOML document, refusing keys the config does not have.
 fn apply_override(doc: &mut toml::Table, known: &toml::Table, item: &str) -> Result<()> {
-    let (key, raw) = item
-        .split_once('=')
-        .ok_or_else(|| Error::Invalid(format!("--set {item}: expected key=value")))?;
+    let (key, raw) = item.split_once('=').ok_or_else(|| Error::Invalid(format!("--set {item}: expected key=value")))?;
     let key = key.trim();
     let parts: Vec<&str> = key.split('.').collect();
     if parts.len() != 2 || parts.iter().any(|p| p.is_empty()) {
-        return Err(Error::config(key, "overrides take the form section.field=value"));
+        return Err(Error::config(key, "is not of the form section.field (overrides are section.field=value)"));
     }
     let known_section = known
         .get(parts[0])
         .and_then(|v| v.as_table())
-        .ok_or_else(|| Error::config(key, format!("unknown config section `{}`", parts[0])))?;
+        .ok_or_else(|| Error::config(key, format!("is not a config key: there is no section `{}`", parts[0])))?;
     if !known_section.contains_key(parts[1]) {
-        return Err(Error::config(key, "unknown config key"));
+        return Err(Error::config(key, "is not a config key"));
     }
     let raw = raw.trim();
     let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
@@ -569,7 +562,7 @@ fn apply_override(doc: &mut toml::Table, known: &toml::Table, item: &str) -> Res
         .entry(parts[0].to_string())
         .or_insert_with(|| toml::Value::Table(toml::Table::new()))
         .as_table_mut()
-        .ok_or_else(|| Error::config(parts[0], "is not a table"))?;
+        .ok_or_else(|| Error::config(parts[0], "must be a table"))?;
     section.insert(parts[1].to_string(), value);
     Ok(())
 }
@@ -610,19 +603,20 @@ mod tests {
         let c = JobConfig::from_toml_with_overrides(
             "",
             "t",
-            &["train.steps=7".into(), "job.name=abc".into(), "optim.lr=1e-4".into()],
+            &["train.steps=7".into(), "job.name=abc".into(), "optim.lr=1e-2".into()],
         )
         .unwrap();
         assert_eq!(c.train.steps, 7);
         assert_eq!(c.job.name, "abc");
-        assert_eq!(c.optim.lr, 1e-4);
+        assert_eq!(c.optim.lr, 1e-2);
     }
 
     #[test]
     fn chunk_count_must_match_horizon() {
         let err = JobConfig::from_toml_with_overrides("", "t", &["data.chunks=5".into()]).unwrap_err().to_string();
         assert!(err.starts_with("data.chunks"), "{err}");
-        let err = JobConfig::from_toml_with_overrides("", "t", &["data.image_width=60".into()]).unwrap_err().to_string();
+        let err =
+            JobConfig::from_toml_with_overrides("", "t", &["data.image_width=60".into()]).unwrap_err().to_string();
         assert!(err.starts_with("data.image_width"), "{err}");
     }
 

@@ -9,7 +9,7 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// A configuration value is out of range or inconsistent; `field` is its dotted TOML path.
-    #[error("{field}: {message}")]
+    #[error("{field} {message}")]
     Config { field: String, message: String },
 
     /// A file or object exists but its contents are not what the format says.

@@ -6,11 +6,11 @@
 //! (`exp_avg.<name>`, `exp_avg_sq.<name>`) so any process can resume it — unlike burn's
 //! records, which are keyed by in-process `ParamId`s.
 
+use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
-use burn::tensor::{Tensor, TensorData};
 
 use crate::config::OptimConfig;
-use crate::model::params::{HostTensor, ParamTable, from_disk_layout, tensor_to_vec, to_disk_layout};
+use crate::model::params::{HostTensor, ParamTable, float_tensor, from_disk_layout, tensor_to_vec, to_disk_layout};
 use crate::{Error, Result};
 
 /// Learning rate for optimizer step `step` (0-based) of `total`: linear warmup to `lr`, then
@@ -59,7 +59,10 @@ impl<B: Backend> AdamW<B> {
         let moments = table
             .specs
             .iter()
-            .map(|s| Moments { exp_avg: Tensor::zeros([s.numel()], device), exp_avg_sq: Tensor::zeros([s.numel()], device) })
+            .map(|s| Moments {
+                exp_avg: Tensor::zeros([s.numel()], device),
+                exp_avg_sq: Tensor::zeros([s.numel()], device),
+            })
             .collect();
         AdamW { cfg: cfg.clone(), step: 0, moments, decay: table.specs.iter().map(|s| s.decay).collect() }
     }
@@ -120,7 +123,7 @@ impl<B: Backend> AdamW<B> {
                 let mut renamed = (*t).clone();
                 renamed.name = spec.name.clone();
                 let values = from_disk_layout(spec, &renamed, location)?;
-                Ok(Tensor::from_data(TensorData::new(values, [spec.numel()]), device))
+                Ok(float_tensor(values, [spec.numel()], device))
             };
             moments.push(Moments { exp_avg: get("exp_avg")?, exp_avg_sq: get("exp_avg_sq")? });
         }

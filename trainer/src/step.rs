@@ -8,10 +8,10 @@
 
 use burn::tensor::activation::log_softmax;
 use burn::tensor::backend::Backend;
-use burn::tensor::{Int, Tensor, TensorData};
+use burn::tensor::{Int, Tensor};
 
 use crate::data::batch::PretrainBatch;
-use crate::model::params::tensor_to_vec;
+use crate::model::params::{float_tensor, int_tensor, tensor_to_vec};
 use crate::model::world_model::WorldModel;
 use crate::tokenize::vocab::Modality;
 
@@ -124,13 +124,16 @@ pub struct BatchTensors<B: Backend> {
 impl<B: Backend> BatchTensors<B> {
     pub fn new(batch: &PretrainBatch, device: &B::Device) -> Self {
         let (b, s) = (batch.batch, batch.seq_len);
-        let ints = |v: Vec<i64>, shape: [usize; 2]| Tensor::<B, 2, Int>::from_data(TensorData::new(v, shape), device);
-        let floats = |v: Vec<f32>| Tensor::<B, 2>::from_data(TensorData::new(v, [b, s]), device);
-        let mask_of = |m: Modality| {
-            floats(batch.target_modality.iter().map(|&x| if x == m as u8 { 1.0 } else { 0.0 }).collect())
-        };
+        let ints = |v: Vec<i64>, shape: [usize; 2]| int_tensor::<B, 2>(v, shape, device);
+        let floats = |v: Vec<f32>| float_tensor::<B, 2>(v, [b, s], device);
+        let mask_of =
+            |m: Modality| floats(batch.target_modality.iter().map(|&x| if x == m as u8 { 1.0 } else { 0.0 }).collect());
         let query_mask = floats(
-            batch.input_ids.iter().map(|&id| if id as u32 == crate::tokenize::vocab::QUERY { 1.0 } else { 0.0 }).collect(),
+            batch
+                .input_ids
+                .iter()
+                .map(|&id| if id as u32 == crate::tokenize::vocab::QUERY { 1.0 } else { 0.0 })
+                .collect(),
         );
         BatchTensors {
             input_ids: ints(batch.input_ids.iter().map(|&x| x as i64).collect(), [b, s]),
@@ -140,11 +143,8 @@ impl<B: Backend> BatchTensors<B> {
             language_mask: mask_of(Modality::Language),
             vision_mask: mask_of(Modality::Vision),
             action_mask: mask_of(Modality::Action),
-            q_positions: Tensor::from_data(
-                TensorData::new(batch.q_positions.iter().map(|&x| x as i64).collect(), [b]),
-                device,
-            ),
-            z2: Tensor::from_data(TensorData::new(batch.z2.clone(), [b, batch.latent_dim]), device),
+            q_positions: int_tensor(batch.q_positions.iter().map(|&x| x as i64).collect(), [b], device),
+            z2: float_tensor(batch.z2.clone(), [b, batch.latent_dim], device),
         }
     }
 }
@@ -173,6 +173,12 @@ impl<B: Backend> PretrainLoss<B> {
     }
 }
 
+/// −log softmax(logits)[target] at every position. logits: [b, s, vocab], targets: [b, s].
+pub fn token_cross_entropy<B: Backend>(logits: Tensor<B, 3>, targets: Tensor<B, 2, Int>) -> Tensor<B, 2> {
+    let [b, s, _] = logits.dims();
+    log_softmax(logits, 2).gather(2, targets.reshape([b, s, 1])).reshape([b, s]).neg()
+}
+
 /// The pre-training objective of one micro-batch.
 pub fn pretrain_loss<B: Backend>(
     model: &WorldModel<B>,
@@ -181,17 +187,14 @@ pub fn pretrain_loss<B: Backend>(
     norm: LossNorm,
     lambda_latent: f64,
 ) -> PretrainLoss<B> {
-    let [b, s] = batch.input_ids.dims();
     let hidden = model.hidden_states(batch.input_ids.clone(), batch.query_mask.clone()); // [b, s, d]
-    let logits = model.logits(hidden.clone()); // [b, s, vocab]
-    let log_probs = log_softmax(logits, 2);
-    let picked = log_probs.gather(2, batch.targets.clone().reshape([b, s, 1])).reshape([b, s]);
-    let ce = picked.neg(); // [b, s]
+    let ce = token_cross_entropy(model.logits(hidden.clone()), batch.targets.clone()); // [b, s]
     let z_hat = model.latent(hidden, batch.q_positions.clone()); // [b, Z]
     let sq = (z_hat - batch.z2.clone()).powi_scalar(2).sum();
 
     let weighted = (ce.clone() * batch.weights.clone()).sum();
-    let loss = weighted.clone() / norm.weight_sum.max(1e-12) + sq.clone() * (lambda_latent / norm.latent_count.max(1.0));
+    let loss =
+        weighted.clone() / norm.weight_sum.max(1e-12) + sq.clone() * (lambda_latent / norm.latent_count.max(1.0));
     let sums = Tensor::cat(
         vec![
             weighted,
@@ -215,7 +218,12 @@ pub fn pretrain_loss<B: Backend>(
 }
 
 /// Loss terms of one batch without gradients (evaluation, the debug contract).
-pub fn evaluate_batch<B: Backend>(model: &WorldModel<B>, batch: &PretrainBatch, lambda_latent: f64, device: &B::Device) -> LossTerms {
+pub fn evaluate_batch<B: Backend>(
+    model: &WorldModel<B>,
+    batch: &PretrainBatch,
+    lambda_latent: f64,
+    device: &B::Device,
+) -> LossTerms {
     let tensors = BatchTensors::<B>::new(batch, device);
     let norm = LossNorm::of(&[batch]);
     pretrain_loss(model, batch, &tensors, norm, lambda_latent).sums().terms(lambda_latent)

@@ -49,8 +49,8 @@ impl Storage {
             let dir = url.to_file_path().map_err(|_| Error::Invalid(format!("{location}: bad file URL")))?;
             std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
         }
-        let (store, root) = object_store::parse_url(&url)
-            .map_err(|source| Error::Storage { url: url.to_string(), source })?;
+        let (store, root) =
+            object_store::parse_url(&url).map_err(|source| Error::Storage { url: url.to_string(), source })?;
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
@@ -108,10 +108,8 @@ impl Storage {
     /// Read a whole object.
     pub fn get(&self, rel: &str) -> Result<Vec<u8>> {
         let path = self.path(rel);
-        let bytes = self
-            .runtime
-            .block_on(async { self.store.get(&path).await?.bytes().await })
-            .map_err(self.err(rel))?;
+        let bytes =
+            self.runtime.block_on(async { self.store.get(&path).await?.bytes().await }).map_err(self.err(rel))?;
         Ok(bytes.to_vec())
     }
 

@@ -107,10 +107,8 @@ impl<'a> TensorFile<'a> {
     }
 
     fn view(&self, name: &str, dtype: Dtype) -> Result<TensorView<'a>> {
-        let view = self
-            .file
-            .tensor(name)
-            .map_err(|_| Error::format(&self.location, format!("missing tensor `{name}`")))?;
+        let view =
+            self.file.tensor(name).map_err(|_| Error::format(&self.location, format!("missing tensor `{name}`")))?;
         if view.dtype() != dtype {
             return Err(Error::format(
                 &self.location,

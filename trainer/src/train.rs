@@ -131,7 +131,11 @@ pub fn train<B: AutodiffBackend>(
     let layout = check_dataset(cfg, &dataset)?;
 
     // Model and optimizer.
-    let dims = WorldModelDims { model: cfg.model.clone(), vocab_size: layout.vocab_size() as usize, latent_dim: dataset.index.latent_dim() };
+    let dims = WorldModelDims {
+        model: cfg.model.clone(),
+        vocab_size: layout.vocab_size() as usize,
+        latent_dim: dataset.index.latent_dim(),
+    };
     let mut model = WorldModel::<B>::new(&dims, cfg.job.seed, device);
     let table = ParamTable::of(&model);
     let mut optim = AdamW::<B::InnerBackend>::new(&cfg.optim, &table, device);
@@ -145,7 +149,11 @@ pub fn train<B: AutodiffBackend>(
         let url = match resume {
             Resume::At(url) => url.clone(),
             Resume::Latest => checkpoint::latest(&ckpt_base, &cfg.job.name)?.ok_or_else(|| {
-                Error::Invalid(format!("--resume latest: no checkpoint of job {} under {}", cfg.job.name, ckpt_base.url()))
+                Error::Invalid(format!(
+                    "--resume latest: no checkpoint of job {} under {}",
+                    cfg.job.name,
+                    ckpt_base.url()
+                ))
             })?,
         };
         let data = checkpoint::load(&url)?;
@@ -275,22 +283,35 @@ fn check_dataset(cfg: &JobConfig, dataset: &TokenDataset) -> Result<VocabLayout>
     let layout = VocabLayout::new(&cfg.tokens);
     let url = dataset.storage().url();
     if index.seq_len != cfg.data.seq_len {
-        return Err(Error::config("data.seq_len", format!("{url} holds sequences of {} tokens, the config says {}", index.seq_len, cfg.data.seq_len)));
+        return Err(Error::config(
+            "data.seq_len",
+            format!("is {}, but {url} holds sequences of {} tokens", cfg.data.seq_len, index.seq_len),
+        ));
     }
     if index.latent_shape != cfg.data.latent_shape() {
         return Err(Error::config(
             "data.latent_channels",
-            format!("{url} holds z2 of shape {:?}, the config implies {:?}", index.latent_shape, cfg.data.latent_shape()),
+            format!(
+                "and the image size give z2 shape {:?}, but {url} holds {:?}",
+                cfg.data.latent_shape(),
+                index.latent_shape
+            ),
         ));
     }
     if index.vocab != layout {
-        return Err(Error::config("tokens", format!("{url} was tokenized with vocabulary {:?}, the config says {layout:?}", index.vocab)));
+        return Err(Error::config(
+            "tokens",
+            format!("describe vocabulary {layout:?}, but {url} was tokenized with {:?}", index.vocab),
+        ));
     }
     Ok(layout)
 }
 
 /// Build the model a checkpoint holds (for evaluation and debugging).
-pub fn model_from_checkpoint<B: burn::tensor::backend::Backend>(url: &str, device: &B::Device) -> Result<(WorldModel<B>, WorldModelDims)> {
+pub fn model_from_checkpoint<B: burn::tensor::backend::Backend>(
+    url: &str,
+    device: &B::Device,
+) -> Result<(WorldModel<B>, WorldModelDims)> {
     let data = checkpoint::load(url)?;
     let dims = HfModelConfig::from_json(&data.model_config_json, url)?.dims();
     let model = WorldModel::<B>::new(&dims, 0, device);

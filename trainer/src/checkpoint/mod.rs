@@ -198,12 +198,12 @@ pub fn load(url: &str) -> Result<CheckpointData> {
     let mut states = Vec::with_capacity(manifest.world_size);
     for rank in 0..manifest.world_size {
         let name = state_file(rank);
-        let state: TrainerState = serde_json::from_slice(&dir.get(&name)?)
-            .map_err(|e| Error::format(dir.url_of(&name), e.to_string()))?;
+        let state: TrainerState =
+            serde_json::from_slice(&dir.get(&name)?).map_err(|e| Error::format(dir.url_of(&name), e.to_string()))?;
         states.push(state);
     }
-    let config_toml = String::from_utf8(dir.get(CONFIG_FILE)?)
-        .map_err(|_| Error::format(dir.url_of(CONFIG_FILE), "not UTF-8"))?;
+    let config_toml =
+        String::from_utf8(dir.get(CONFIG_FILE)?).map_err(|_| Error::format(dir.url_of(CONFIG_FILE), "not UTF-8"))?;
     Ok(CheckpointData {
         job: manifest.job,
         model,

@@ -150,14 +150,28 @@ impl PretrainBatch {
             return Err(Error::format(location, format!("z2 must be [batch, latent_dim], got {zs:?}")));
         }
         let vocab = layout.vocab_size() as i32;
-        if let Some(bad) = input_ids.iter().chain(labels.iter().filter(|&&l| l != IGNORE)).find(|&&x| x < 0 || x >= vocab) {
+        if let Some(bad) =
+            input_ids.iter().chain(labels.iter().filter(|&&l| l != IGNORE)).find(|&&x| x < 0 || x >= vocab)
+        {
             return Err(Error::format(location, format!("token id {bad} outside the vocabulary (size {vocab})")));
         }
         if let Some(bad) = q_positions.iter().find(|&&q| q < 0 || q as usize >= s) {
             return Err(Error::format(location, format!("q_positions entry {bad} outside the sequence")));
         }
-        let target_modality =
-            labels.iter().map(|&l| if l == IGNORE { Modality::None as u8 } else { layout.modality(l as u32) as u8 }).collect();
-        Ok(PretrainBatch { batch: b, seq_len: s, latent_dim: zs[1], input_ids, labels, loss_weights, target_modality, q_positions, z2 })
+        let target_modality = labels
+            .iter()
+            .map(|&l| if l == IGNORE { Modality::None as u8 } else { layout.modality(l as u32) as u8 })
+            .collect();
+        Ok(PretrainBatch {
+            batch: b,
+            seq_len: s,
+            latent_dim: zs[1],
+            input_ids,
+            labels,
+            loss_weights,
+            target_modality,
+            q_positions,
+            z2,
+        })
     }
 }

@@ -24,13 +24,7 @@ pub struct Camera {
 
 impl Default for Camera {
     fn default() -> Self {
-        Camera {
-            fov_deg: 90.0,
-            mount_height: 1.6,
-            forward_offset: 1.5,
-            pitch_deg: 5.0,
-            far: 80.0,
-        }
+        Camera { fov_deg: 90.0, mount_height: 1.6, forward_offset: 1.5, pitch_deg: 5.0, far: 80.0 }
     }
 }
 
@@ -83,11 +77,8 @@ pub fn render_front(
     }
     let (sin_yaw, cos_yaw) = ego[2].sin_cos();
     let (sin_pitch, cos_pitch) = camera.pitch_deg.to_radians().sin_cos();
-    let origin = [
-        ego[0] + camera.forward_offset * cos_yaw,
-        ego[1] + camera.forward_offset * sin_yaw,
-        camera.mount_height,
-    ];
+    let origin =
+        [ego[0] + camera.forward_offset * cos_yaw, ego[1] + camera.forward_offset * sin_yaw, camera.mount_height];
     let forward = [cos_yaw * cos_pitch, sin_yaw * cos_pitch, -sin_pitch];
     let right = [sin_yaw, -cos_yaw, 0.0];
     let up = [cos_yaw * sin_pitch, sin_yaw * sin_pitch, cos_pitch];
@@ -158,12 +149,7 @@ pub fn render_front(
 
 /// Centerline segments that can be within `far` of the camera, found from the segment nearest
 /// to it, so per-pixel projection scans ~100 segments instead of the whole road.
-fn road_window(
-    road: &Road,
-    stations: &[f32],
-    origin: [f32; 2],
-    far: f32,
-) -> std::ops::Range<usize> {
+fn road_window(road: &Road, stations: &[f32], origin: [f32; 2], far: f32) -> std::ops::Range<usize> {
     let Some(here) = road.project(stations, origin, 0..road.centerline.len()) else {
         return 0..0;
     };
@@ -184,19 +170,12 @@ fn fog(colour: [f32; 3], sky: [f32; 3], depth: f32) -> [f32; 3] {
 }
 
 fn lerp(a: [f32; 3], b: [f32; 3], k: f32) -> [f32; 3] {
-    [
-        a[0] + k * (b[0] - a[0]),
-        a[1] + k * (b[1] - a[1]),
-        a[2] + k * (b[2] - a[2]),
-    ]
+    [a[0] + k * (b[0] - a[0]), a[1] + k * (b[1] - a[1]), a[2] + k * (b[2] - a[2])]
 }
 
 /// Deterministic per-cell noise in [0, 1) so the ground has visible motion cues.
 fn cell_noise(x: f32, y: f32, cell: f32) -> f32 {
-    let (cx, cy) = (
-        (x / cell).floor() as i32 as u32,
-        (y / cell).floor() as i32 as u32,
-    );
+    let (cx, cy) = ((x / cell).floor() as i32 as u32, (y / cell).floor() as i32 as u32);
     let mut h = cx.wrapping_mul(0x9E37_79B1) ^ cy.wrapping_mul(0x85EB_CA77).rotate_left(13);
     h ^= h >> 15;
     h = h.wrapping_mul(0x2C1B_3C6D);
@@ -241,16 +220,8 @@ fn ground_colour(
 /// face hit, by slab test in the box's frame.
 fn hit_box(target: &BoxTarget, origin: [f32; 3], dir: [f32; 3]) -> Option<(f32, f32)> {
     let (ox, oy) = (origin[0] - target.centre[0], origin[1] - target.centre[1]);
-    let o = [
-        target.cos * ox + target.sin * oy,
-        -target.sin * ox + target.cos * oy,
-        origin[2],
-    ];
-    let d = [
-        target.cos * dir[0] + target.sin * dir[1],
-        -target.sin * dir[0] + target.cos * dir[1],
-        dir[2],
-    ];
+    let o = [target.cos * ox + target.sin * oy, -target.sin * ox + target.cos * oy, origin[2]];
+    let d = [target.cos * dir[0] + target.sin * dir[1], -target.sin * dir[0] + target.cos * dir[1], dir[2]];
     let lo = [-target.half_length, -target.half_width, 0.0];
     let hi = [target.half_length, target.half_width, VEHICLE_HEIGHT];
     let (mut t_near, mut t_far) = (f32::NEG_INFINITY, f32::INFINITY);
@@ -286,11 +257,7 @@ mod tests {
     const W: usize = 64;
 
     fn straight_road() -> Road {
-        Road {
-            centerline: (0..200).map(|i| [i as f32, 0.0]).collect(),
-            lane_width: 3.5,
-            num_lanes: 2,
-        }
+        Road { centerline: (0..200).map(|i| [i as f32, 0.0]).collect(), lane_width: 3.5, num_lanes: 2 }
     }
 
     fn pixel(image: &[u8], row: usize, col: usize) -> [u8; 3] {
@@ -305,26 +272,14 @@ mod tests {
         let image = render_front(&Camera::default(), &road, &[], ego, H, W);
         let [r, g, b] = pixel(&image, H - 1, W / 2);
         let grey = (r as i32 - g as i32).abs() < 12 && (g as i32 - b as i32).abs() < 12;
-        assert!(
-            grey && (60..140).contains(&r),
-            "bottom centre {:?} is not asphalt",
-            [r, g, b]
-        );
+        assert!(grey && (60..140).contains(&r), "bottom centre {:?} is not asphalt", [r, g, b]);
         for col in 0..W {
             let [r, g, b] = pixel(&image, 0, col);
-            assert!(
-                b > r && b > g,
-                "top row pixel {col} {:?} is not sky",
-                [r, g, b]
-            );
+            assert!(b > r && b > g, "top row pixel {col} {:?} is not sky", [r, g, b]);
         }
         // Off to the far right of a two-lane road driven in the right lane is grass.
         let [r, g, b] = pixel(&image, H - 1, W - 1);
-        assert!(
-            g > r + 20 && g > b + 20,
-            "bottom right {:?} is not grass",
-            [r, g, b]
-        );
+        assert!(g > r + 20 && g > b + 20, "bottom right {:?} is not grass", [r, g, b]);
     }
 
     #[test]
@@ -349,10 +304,7 @@ mod tests {
         let ego = [50.0, road.lane_offset(0), 0.0];
         let agent = [ego[0] - 15.0, ego[1], 0.0, 4.5, 1.9];
         let empty = render_front(&Camera::default(), &road, &[], ego, H, W);
-        assert_eq!(
-            empty,
-            render_front(&Camera::default(), &road, &[agent], ego, H, W)
-        );
+        assert_eq!(empty, render_front(&Camera::default(), &road, &[agent], ego, H, W));
     }
 
     #[test]
@@ -370,14 +322,7 @@ mod tests {
     fn lane_markings_appear_on_the_road() {
         // Some pixels in the lower half must be brighter than plain asphalt (edge lines).
         let road = straight_road();
-        let image = render_front(
-            &Camera::default(),
-            &road,
-            &[],
-            [20.0, road.lane_offset(0), 0.0],
-            H,
-            W,
-        );
+        let image = render_front(&Camera::default(), &road, &[], [20.0, road.lane_offset(0), 0.0], H, W);
         let bright = (H / 2..H)
             .flat_map(|r| (0..W).map(move |c| (r, c)))
             .filter(|&(r, c)| {

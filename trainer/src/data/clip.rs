@@ -76,12 +76,7 @@ impl Road {
     /// Nearest point on the centerline among `segments` (clamped to the polyline), using
     /// `stations` from [`Road::stations`]. Callers that project many nearby points pass a window
     /// so that the search stays cheap; `None` only for a polyline with fewer than two points.
-    pub fn project(
-        &self,
-        stations: &[f32],
-        point: [f32; 2],
-        segments: Range<usize>,
-    ) -> Option<RoadProjection> {
+    pub fn project(&self, stations: &[f32], point: [f32; 2], segments: Range<usize>) -> Option<RoadProjection> {
         let last = self.centerline.len().checked_sub(1)?;
         let end = segments.end.min(last);
         let start = segments.start.min(end);
@@ -92,11 +87,7 @@ impl Road {
             let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
             let (px, py) = (point[0] - a[0], point[1] - a[1]);
             let len2 = dx * dx + dy * dy;
-            let t = if len2 > 0.0 {
-                ((px * dx + py * dy) / len2).clamp(0.0, 1.0)
-            } else {
-                0.0
-            };
+            let t = if len2 > 0.0 { ((px * dx + py * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
             let (ex, ey) = (px - t * dx, py - t * dy);
             let d2 = ex * ex + ey * ey;
             if best.is_none_or(|(bd2, ..)| d2 < bd2) {
@@ -106,11 +97,7 @@ impl Road {
         let (d2, segment, t, cross) = best?;
         let seg_len = stations[segment + 1] - stations[segment];
         let sign = if cross >= 0.0 { 1.0 } else { -1.0 };
-        Some(RoadProjection {
-            segment,
-            station: stations[segment] + t * seg_len,
-            lateral: sign * d2.sqrt(),
-        })
+        Some(RoadProjection { segment, station: stations[segment] + t * seg_len, lateral: sign * d2.sqrt() })
     }
 }
 
@@ -167,10 +154,7 @@ impl Clip {
             return Err(bad("hz", format!("must be positive, got {}", self.hz)));
         }
         if self.height == 0 || self.width == 0 {
-            return Err(bad(
-                "frames",
-                format!("empty image {}x{}", self.height, self.width),
-            ));
+            return Err(bad("frames", format!("empty image {}x{}", self.height, self.width)));
         }
         let frame_bytes = frames * self.height * self.width * 3;
         if self.frames.len() != frame_bytes {
@@ -185,31 +169,18 @@ impl Clip {
             ));
         }
         if self.speeds.len() != frames {
-            return Err(bad(
-                "speeds",
-                format!("{} values for {frames} frames", self.speeds.len()),
-            ));
+            return Err(bad("speeds", format!("{} values for {frames} frames", self.speeds.len())));
         }
         if self.commands.len() != frames {
-            return Err(bad(
-                "commands",
-                format!("{} values for {frames} frames", self.commands.len()),
-            ));
+            return Err(bad("commands", format!("{} values for {frames} frames", self.commands.len())));
         }
         if let Some(c) = self.commands.iter().find(|&&c| c > COMMAND_UNKNOWN) {
-            return Err(bad(
-                "commands",
-                format!("unknown command {c} (must be 0..=3)"),
-            ));
+            return Err(bad("commands", format!("unknown command {c} (must be 0..=3)")));
         }
         if self.agents.len() != frames * self.num_agents {
             return Err(bad(
                 "agents",
-                format!(
-                    "{} boxes, expected {frames} frames x {} agents",
-                    self.agents.len(),
-                    self.num_agents
-                ),
+                format!("{} boxes, expected {frames} frames x {} agents", self.agents.len(), self.num_agents),
             ));
         }
         if self.poses.iter().flatten().any(|v| !v.is_finite()) {
@@ -229,10 +200,7 @@ impl Clip {
             return Err(bad("road_centerline", "non-finite value".into()));
         }
         if !(road.lane_width.is_finite() && road.lane_width > 0.0) {
-            return Err(bad(
-                "lane_width",
-                format!("must be positive, got {}", road.lane_width),
-            ));
+            return Err(bad("lane_width", format!("must be positive, got {}", road.lane_width)));
         }
         if road.num_lanes == 0 {
             return Err(bad("num_lanes", "must be at least 1".into()));
@@ -254,27 +222,12 @@ impl Clip {
                 .map_err(|e| Error::format(format!("clip {}: {name}", self.id), e.to_string()))
         };
         let tensors = vec![
-            view(
-                "frames",
-                Dtype::U8,
-                vec![frames, self.height, self.width, 3],
-                &self.frames,
-            )?,
+            view("frames", Dtype::U8, vec![frames, self.height, self.width, 3], &self.frames)?,
             view("poses", Dtype::F32, vec![frames, 3], &poses)?,
             view("speeds", Dtype::F32, vec![frames], &speeds)?,
             view("commands", Dtype::U8, vec![frames], &self.commands)?,
-            view(
-                "agents",
-                Dtype::F32,
-                vec![frames, self.num_agents, 5],
-                &agents,
-            )?,
-            view(
-                "road_centerline",
-                Dtype::F32,
-                vec![self.road.centerline.len(), 2],
-                &centerline,
-            )?,
+            view("agents", Dtype::F32, vec![frames, self.num_agents, 5], &agents)?,
+            view("road_centerline", Dtype::F32, vec![self.road.centerline.len(), 2], &centerline)?,
         ];
         let metadata: HashMap<String, String> = [
             ("format", RAW_CLIP_FORMAT.to_string()),
@@ -295,9 +248,8 @@ impl Clip {
     /// Parses and validates a "hyworld-raw-clip-v1" file; `location` (a path or URL) is named in
     /// every error together with the offending tensor or metadata key.
     pub fn from_safetensors(bytes: &[u8], location: &str) -> Result<Clip> {
-        let not_safetensors = |e: safetensors::SafeTensorError| {
-            Error::format(location, format!("not a safetensors file: {e}"))
-        };
+        let not_safetensors =
+            |e: safetensors::SafeTensorError| Error::format(location, format!("not a safetensors file: {e}"));
         let (_, header) = SafeTensors::read_metadata(bytes).map_err(not_safetensors)?;
         let file = SafeTensors::deserialize(bytes).map_err(not_safetensors)?;
         let empty = HashMap::new();
@@ -317,39 +269,27 @@ impl Clip {
         }
         let parse_meta = |key: &str| -> Result<f64> {
             let text = meta(key)?;
-            text.trim().parse::<f64>().map_err(|_| {
-                Error::format(
-                    location,
-                    format!("metadata `{key}` = {text:?} is not a number"),
-                )
-            })
+            text.trim()
+                .parse::<f64>()
+                .map_err(|_| Error::format(location, format!("metadata `{key}` = {text:?} is not a number")))
         };
         let seed_text = meta("seed")?;
-        let seed = seed_text.trim().parse::<u64>().map_err(|_| {
-            Error::format(
-                location,
-                format!("metadata `seed` = {seed_text:?} is not a u64"),
-            )
-        })?;
+        let seed = seed_text
+            .trim()
+            .parse::<u64>()
+            .map_err(|_| Error::format(location, format!("metadata `seed` = {seed_text:?} is not a u64")))?;
         let hz = parse_meta("hz")? as f32;
         let lane_width = parse_meta("lane_width")? as f32;
         let lanes_text = meta("num_lanes")?;
-        let num_lanes = lanes_text.trim().parse::<u32>().map_err(|_| {
-            Error::format(
-                location,
-                format!("metadata `num_lanes` = {lanes_text:?} is not a u32"),
-            )
-        })?;
+        let num_lanes = lanes_text
+            .trim()
+            .parse::<u32>()
+            .map_err(|_| Error::format(location, format!("metadata `num_lanes` = {lanes_text:?} is not a u32")))?;
 
         let frames_t = tensor(&file, location, "frames", Dtype::U8, 4)?;
         let (num_frames, height, width) = (frames_t.shape[0], frames_t.shape[1], frames_t.shape[2]);
         if frames_t.shape[3] != 3 {
-            return Err(shape_error(
-                location,
-                "frames",
-                &frames_t.shape,
-                "[F, H, W, 3]",
-            ));
+            return Err(shape_error(location, "frames", &frames_t.shape, "[F, H, W, 3]"));
         }
         let poses_t = tensor(&file, location, "poses", Dtype::F32, 2)?;
         if poses_t.shape != [num_frames, 3] {
@@ -365,22 +305,12 @@ impl Clip {
         }
         let agents_t = tensor(&file, location, "agents", Dtype::F32, 3)?;
         if agents_t.shape[0] != num_frames || agents_t.shape[2] != 5 {
-            return Err(shape_error(
-                location,
-                "agents",
-                &agents_t.shape,
-                "[F, A, 5]",
-            ));
+            return Err(shape_error(location, "agents", &agents_t.shape, "[F, A, 5]"));
         }
         let num_agents = agents_t.shape[1];
         let road_t = tensor(&file, location, "road_centerline", Dtype::F32, 2)?;
         if road_t.shape[1] != 2 {
-            return Err(shape_error(
-                location,
-                "road_centerline",
-                &road_t.shape,
-                "[P, 2]",
-            ));
+            return Err(shape_error(location, "road_centerline", &road_t.shape, "[P, 2]"));
         }
 
         let clip = Clip {
@@ -391,18 +321,11 @@ impl Clip {
             width,
             frames: frames_t.data.to_vec(),
             poses: f32_arrays(poses_t.data),
-            speeds: f32_arrays::<1>(speeds_t.data)
-                .into_iter()
-                .map(|[v]| v)
-                .collect(),
+            speeds: f32_arrays::<1>(speeds_t.data).into_iter().map(|[v]| v).collect(),
             commands: commands_t.data.to_vec(),
             agents: f32_arrays(agents_t.data),
             num_agents,
-            road: Road {
-                centerline: f32_arrays(road_t.data),
-                lane_width,
-                num_lanes,
-            },
+            road: Road { centerline: f32_arrays(road_t.data), lane_width, num_lanes },
             description: meta("description")?.to_string(),
         };
         clip.validate(location)?;
@@ -423,9 +346,7 @@ fn tensor<'a>(
     dtype: Dtype,
     rank: usize,
 ) -> Result<CheckedTensor<'a>> {
-    let view = file
-        .tensor(name)
-        .map_err(|_| Error::format(format!("{location}: {name}"), "tensor is missing"))?;
+    let view = file.tensor(name).map_err(|_| Error::format(format!("{location}: {name}"), "tensor is missing"))?;
     if view.dtype() != dtype {
         return Err(Error::format(
             format!("{location}: {name}"),
@@ -435,24 +356,14 @@ fn tensor<'a>(
     if view.shape().len() != rank {
         return Err(Error::format(
             format!("{location}: {name}"),
-            format!(
-                "shape {:?} has rank {}, expected {rank}",
-                view.shape(),
-                view.shape().len()
-            ),
+            format!("shape {:?} has rank {}, expected {rank}", view.shape(), view.shape().len()),
         ));
     }
-    Ok(CheckedTensor {
-        shape: view.shape().to_vec(),
-        data: view.data(),
-    })
+    Ok(CheckedTensor { shape: view.shape().to_vec(), data: view.data() })
 }
 
 fn shape_error(location: &str, name: &str, shape: &[usize], expected: &str) -> Error {
-    Error::format(
-        format!("{location}: {name}"),
-        format!("shape {shape:?}, expected {expected}"),
-    )
+    Error::format(format!("{location}: {name}"), format!("shape {shape:?}, expected {expected}"))
 }
 
 fn f32_bytes<'a>(values: impl Iterator<Item = &'a f32>) -> Vec<u8> {
@@ -491,11 +402,7 @@ mod tests {
             commands: vec![COMMAND_LEFT, COMMAND_STRAIGHT, COMMAND_UNKNOWN],
             agents: (0..f * a).map(|i| [i as f32, 1.0, 0.0, 4.5, 1.9]).collect(),
             num_agents: a,
-            road: Road {
-                centerline: (0..10).map(|i| [i as f32, 0.0]).collect(),
-                lane_width: 3.5,
-                num_lanes: 2,
-            },
+            road: Road { centerline: (0..10).map(|i| [i as f32, 0.0]).collect(), lane_width: 3.5, num_lanes: 2 },
             description: "two-lane road going straight, light traffic".into(),
         }
     }
@@ -548,79 +455,44 @@ mod tests {
     #[test]
     fn missing_tensor_is_rejected_by_name() {
         let bytes = rewrite(&small_clip(), None, Some("speeds"), None);
-        let err = Clip::from_safetensors(&bytes, "a.safetensors")
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("a.safetensors") && err.contains("speeds") && err.contains("missing"),
-            "{err}"
-        );
+        let err = Clip::from_safetensors(&bytes, "a.safetensors").unwrap_err().to_string();
+        assert!(err.contains("a.safetensors") && err.contains("speeds") && err.contains("missing"), "{err}");
     }
 
     #[test]
     fn wrong_dtype_is_rejected_by_name() {
         let clip = small_clip();
         let as_f16 = vec![0u8; clip.poses.len() * 3 * 2];
-        let bytes = rewrite(
-            &clip,
-            Some(("poses", Dtype::F16, vec![3, 3], as_f16)),
-            None,
-            None,
-        );
-        let err = Clip::from_safetensors(&bytes, "b.safetensors")
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("b.safetensors") && err.contains("poses") && err.contains("dtype"),
-            "{err}"
-        );
+        let bytes = rewrite(&clip, Some(("poses", Dtype::F16, vec![3, 3], as_f16)), None, None);
+        let err = Clip::from_safetensors(&bytes, "b.safetensors").unwrap_err().to_string();
+        assert!(err.contains("b.safetensors") && err.contains("poses") && err.contains("dtype"), "{err}");
     }
 
     #[test]
     fn wrong_shape_is_rejected_by_name() {
         let clip = small_clip();
-        let bytes = rewrite(
-            &clip,
-            Some(("commands", Dtype::U8, vec![2], vec![1, 1])),
-            None,
-            None,
-        );
+        let bytes = rewrite(&clip, Some(("commands", Dtype::U8, vec![2], vec![1, 1])), None, None);
         let err = Clip::from_safetensors(&bytes, "c").unwrap_err().to_string();
         assert!(err.contains("commands") && err.contains("shape"), "{err}");
     }
 
     #[test]
     fn wrong_format_tag_is_rejected() {
-        let bytes = rewrite(
-            &small_clip(),
-            None,
-            None,
-            Some(("format", "hyworld-raw-clip-v0")),
-        );
+        let bytes = rewrite(&small_clip(), None, None, Some(("format", "hyworld-raw-clip-v0")));
         let err = Clip::from_safetensors(&bytes, "d").unwrap_err().to_string();
-        assert!(
-            err.contains("format") && err.contains("hyworld-raw-clip-v0"),
-            "{err}"
-        );
+        assert!(err.contains("format") && err.contains("hyworld-raw-clip-v0"), "{err}");
     }
 
     #[test]
     fn out_of_range_command_is_rejected() {
-        let bytes = rewrite(
-            &small_clip(),
-            Some(("commands", Dtype::U8, vec![3], vec![0, 4, 1])),
-            None,
-            None,
-        );
+        let bytes = rewrite(&small_clip(), Some(("commands", Dtype::U8, vec![3], vec![0, 4, 1])), None, None);
         let err = Clip::from_safetensors(&bytes, "e").unwrap_err().to_string();
         assert!(err.contains("commands") && err.contains('4'), "{err}");
     }
 
     #[test]
     fn garbage_bytes_are_rejected_with_location() {
-        let err = Clip::from_safetensors(b"not a file", "f.bin")
-            .unwrap_err()
-            .to_string();
+        let err = Clip::from_safetensors(b"not a file", "f.bin").unwrap_err().to_string();
         assert!(err.contains("f.bin"), "{err}");
     }
 

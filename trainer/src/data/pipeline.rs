@@ -125,9 +125,8 @@ impl Geometry {
     /// Current-frame indices of every sample in a clip of `frames` frames.
     fn sample_frames(&self, frames: usize) -> Vec<usize> {
         let first = HISTORY_DELTAS.max(self.history_chunks * self.steps_per_chunk);
-        let after = ((self.chunks - self.history_chunks) * self.steps_per_chunk)
-            .max(self.future_steps)
-            .max(self.latent_frames);
+        let after =
+            ((self.chunks - self.history_chunks) * self.steps_per_chunk).max(self.future_steps).max(self.latent_frames);
         if frames <= first + after {
             return Vec::new();
         }
@@ -145,7 +144,13 @@ fn chunk_actions(deltas: &[[f32; 3]], start: usize, steps: usize, norm: &ActionN
 }
 
 /// Fit the tokenizers on `clips` and write shards, tokenizers and `index.json` (last) to `out`.
-pub fn tokenize(cfg: &JobConfig, clips: &[Clip], source: &str, out: &Storage, progress: Progress<'_>) -> Result<DatasetIndex> {
+pub fn tokenize(
+    cfg: &JobConfig,
+    clips: &[Clip],
+    source: &str,
+    out: &Storage,
+    progress: Progress<'_>,
+) -> Result<DatasetIndex> {
     let geo = Geometry::new(cfg);
     let layout = VocabLayout::new(&cfg.tokens);
     let (h, w) = (cfg.data.image_height, cfg.data.image_width);
@@ -153,7 +158,7 @@ pub fn tokenize(cfg: &JobConfig, clips: &[Clip], source: &str, out: &Storage, pr
         if clip.height != h || clip.width != w {
             return Err(Error::config(
                 "data.image_height",
-                format!("clip {i} ({}) is {}×{}, the config says {h}×{w}", clip.id, clip.height, clip.width),
+                format!("× data.image_width is {h}×{w}, but clip {i} ({}) is {}×{}", clip.id, clip.height, clip.width),
             ));
         }
     }
@@ -164,7 +169,7 @@ pub fn tokenize(cfg: &JobConfig, clips: &[Clip], source: &str, out: &Storage, pr
         .flat_map(|(ci, c)| geo.sample_frames(c.num_frames()).into_iter().map(move |k| (ci, k)))
         .collect();
     if windows.is_empty() {
-        return Err(Error::config("data.clip_seconds", "clips are too short to hold a single sample"));
+        return Err(Error::config("data.clip_seconds", "is too short: no clip holds a single sample"));
     }
 
     // Fit: action normaliser and FAST on every chunk, VQ on every frame, words on the commands.
@@ -177,7 +182,8 @@ pub fn tokenize(cfg: &JobConfig, clips: &[Clip], source: &str, out: &Storage, pr
         }
     }
     progress("fit FAST", 0, 1);
-    let fast = FastTokenizer::fit(&fast_chunks, geo.steps_per_chunk, 3, cfg.tokens.fast_scale, cfg.tokens.action_vocab)?;
+    let fast =
+        FastTokenizer::fit(&fast_chunks, geo.steps_per_chunk, 3, cfg.tokens.fast_scale, cfg.tokens.action_vocab)?;
     progress("fit FAST", 1, 1);
     let mut features = Vec::new();
     for clip in clips {
@@ -192,7 +198,7 @@ pub fn tokenize(cfg: &JobConfig, clips: &[Clip], source: &str, out: &Storage, pr
     if words.vocab_size() > cfg.tokens.language_vocab {
         return Err(Error::config(
             "tokens.language_vocab",
-            format!("the command texts need {} words, tokens.language_vocab is {}", words.vocab_size(), cfg.tokens.language_vocab),
+            format!("is {}, but the command texts need {} words", cfg.tokens.language_vocab, words.vocab_size()),
         ));
     }
 
@@ -264,7 +270,10 @@ pub fn read_tokenizers(dataset: &Storage) -> Result<(Tokenizers, VqCodebook)> {
     let tokenizers: Tokenizers =
         serde_json::from_slice(&dataset.get(TOKENIZER_FILE)?).map_err(|e| Error::format(&location, e.to_string()))?;
     if tokenizers.format != TOKENIZER_FORMAT {
-        return Err(Error::format(&location, format!("format is `{}`, expected `{TOKENIZER_FORMAT}`", tokenizers.format)));
+        return Err(Error::format(
+            &location,
+            format!("format is `{}`, expected `{TOKENIZER_FORMAT}`", tokenizers.format),
+        ));
     }
     let vq_bytes = dataset.get(VQ_FILE)?;
     let vq = VqCodebook::from_safetensors(&vq_bytes, &dataset.url_of(VQ_FILE))?;
@@ -281,7 +290,10 @@ pub fn ensure_dataset(cfg: &JobConfig, progress: Progress<'_>) -> Result<Storage
     if !cfg.data.synthesize_if_missing {
         return Err(Error::config(
             "data.url",
-            format!("{} has no {INDEX_FILE}; run `hyworld data tokenize` or set data.synthesize_if_missing", tokens.url()),
+            format!(
+                "{} has no {INDEX_FILE}; run `hyworld data tokenize` or set data.synthesize_if_missing",
+                tokens.url()
+            ),
         ));
     }
     let raw = Storage::open(&cfg.data.raw_url)?;

@@ -55,7 +55,7 @@ pub fn build_pretrain_sequence(
     if length > seq_len {
         return Err(Error::config(
             "data.seq_len",
-            format!("a sample needs {length} tokens but data.seq_len is {seq_len}; raise data.seq_len"),
+            format!("is {seq_len} but a sample needs {length} tokens; raise it"),
         ));
     }
     ids.resize(seq_len, vocab::PAD);

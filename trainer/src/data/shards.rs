@@ -88,21 +88,33 @@ pub fn write_shard(samples: &[Sample], index: &DatasetIndex) -> Result<Vec<u8>> 
     let (s, z) = (index.seq_len, index.latent_dim());
     let (h, f) = (index.history_steps, index.future_steps);
     for (i, x) in samples.iter().enumerate() {
-        if x.input_ids.len() != s || x.modality.len() != s || x.z2.len() != z || x.history.len() != h || x.future.len() != f
+        if x.input_ids.len() != s
+            || x.modality.len() != s
+            || x.z2.len() != z
+            || x.history.len() != h
+            || x.future.len() != f
             || x.future_poses.len() != f
         {
             return Err(Error::Invalid(format!("sample {i} does not match the index shape")));
         }
     }
     let tensors = vec![
-        NamedTensor::i32("input_ids", vec![n, s], samples.iter().flat_map(|x| x.input_ids.iter().map(|&v| v as i32)).collect()),
+        NamedTensor::i32(
+            "input_ids",
+            vec![n, s],
+            samples.iter().flat_map(|x| x.input_ids.iter().map(|&v| v as i32)).collect(),
+        ),
         NamedTensor::u8("modality", vec![n, s], samples.iter().flat_map(|x| x.modality.iter().copied()).collect()),
         NamedTensor::i32("q_pos", vec![n], samples.iter().map(|x| x.q_pos as i32).collect()),
         NamedTensor::i32("length", vec![n], samples.iter().map(|x| x.length as i32).collect()),
         NamedTensor::f32("z2", vec![n, z], samples.iter().flat_map(|x| x.z2.iter().copied()).collect()),
         NamedTensor::f32("history", vec![n, h, 3], samples.iter().flat_map(|x| triples(&x.history)).collect()),
         NamedTensor::f32("future", vec![n, f, 3], samples.iter().flat_map(|x| triples(&x.future)).collect()),
-        NamedTensor::f32("future_poses", vec![n, f, 3], samples.iter().flat_map(|x| triples(&x.future_poses)).collect()),
+        NamedTensor::f32(
+            "future_poses",
+            vec![n, f, 3],
+            samples.iter().flat_map(|x| triples(&x.future_poses)).collect(),
+        ),
         NamedTensor::u8("command", vec![n], samples.iter().map(|x| x.command).collect()),
     ];
     let meta = BTreeMap::from([("format".to_string(), FORMAT.to_string())]);
@@ -117,7 +129,10 @@ pub fn read_shard(bytes: &[u8], location: &str, index: &DatasetIndex) -> Result<
     }
     let (shape, ids) = file.i32("input_ids")?;
     if shape.len() != 2 || shape[1] != index.seq_len {
-        return Err(Error::format(location, format!("input_ids has shape {shape:?}, index says seq_len {}", index.seq_len)));
+        return Err(Error::format(
+            location,
+            format!("input_ids has shape {shape:?}, index says seq_len {}", index.seq_len),
+        ));
     }
     let n = shape[0];
     let (s, z) = (index.seq_len, index.latent_dim());
@@ -139,7 +154,10 @@ pub fn read_shard(bytes: &[u8], location: &str, index: &DatasetIndex) -> Result<
         .map(|i| {
             let row = &ids[i * s..(i + 1) * s];
             if let Some(bad) = row.iter().find(|&&x| x < 0 || x >= vocab) {
-                return Err(Error::format(location, format!("sample {i}: token id {bad} outside the vocabulary (size {vocab})")));
+                return Err(Error::format(
+                    location,
+                    format!("sample {i}: token id {bad} outside the vocabulary (size {vocab})"),
+                ));
             }
             let q = q_pos[i];
             if q < 0 || q as usize >= s {
@@ -191,7 +209,10 @@ impl TokenDataset {
             total += shard.samples;
         }
         if total != index.num_samples || total == 0 {
-            return Err(Error::format(&location, format!("shards hold {total} samples, num_samples says {}", index.num_samples)));
+            return Err(Error::format(
+                &location,
+                format!("shards hold {total} samples, num_samples says {}", index.num_samples),
+            ));
         }
         Ok(TokenDataset { storage, index, starts, cache: Mutex::new(HashMap::new()) })
     }
@@ -217,7 +238,10 @@ impl TokenDataset {
         let location = self.storage.url_of(&entry.file);
         let samples = read_shard(&self.storage.get(&entry.file)?, &location, &self.index)?;
         if samples.len() != entry.samples {
-            return Err(Error::format(&location, format!("holds {} samples, index says {}", samples.len(), entry.samples)));
+            return Err(Error::format(
+                &location,
+                format!("holds {} samples, index says {}", samples.len(), entry.samples),
+            ));
         }
         let samples = Arc::new(samples);
         self.cache.lock().map_err(|_| Error::Invalid("shard cache poisoned".into()))?.insert(s, samples.clone());

@@ -60,14 +60,7 @@ pub struct WorldConfig {
 
 impl Default for WorldConfig {
     fn default() -> Self {
-        WorldConfig {
-            height: 32,
-            width: 64,
-            seconds: 12.0,
-            hz: 2.0,
-            sim_hz: 10.0,
-            max_agents: 4,
-        }
+        WorldConfig { height: 32, width: 64, seconds: 12.0, hz: 2.0, sim_hz: 10.0, max_agents: 4 }
     }
 }
 
@@ -76,10 +69,7 @@ impl WorldConfig {
     pub fn validate(&self, prefix: &str) -> Result<()> {
         let field = |name: &str| format!("{prefix}.{name}");
         if self.height == 0 || self.width == 0 {
-            return Err(Error::config(
-                field("height"),
-                "image size must be non-zero",
-            ));
+            return Err(Error::config(field("height"), "must be non-zero"));
         }
         if !(self.seconds.is_finite() && self.seconds > 0.0 && self.seconds <= 600.0) {
             return Err(Error::config(field("seconds"), "must be in (0, 600]"));
@@ -89,10 +79,7 @@ impl WorldConfig {
         }
         let ratio = self.sim_hz / self.hz;
         if !(ratio.is_finite() && ratio >= 1.0 && (ratio - ratio.round()).abs() < 1e-3) {
-            return Err(Error::config(
-                field("sim_hz"),
-                "must be a whole multiple of hz",
-            ));
+            return Err(Error::config(field("sim_hz"), "must be a whole multiple of hz"));
         }
         Ok(())
     }
@@ -131,18 +118,12 @@ impl RoadGeometry {
         let num_lanes = 2 + rng.below(2) as u32;
         let start_heading = rng.range(-PI, PI);
         // The first piece is straight and covers the spawn area, so every clip starts calm.
-        let mut segments = vec![Segment {
-            length: START_STATION + rng.range(10.0, 40.0),
-            curvature: 0.0,
-        }];
+        let mut segments = vec![Segment { length: START_STATION + rng.range(10.0, 40.0), curvature: 0.0 }];
         let mut total = segments[0].length;
         let mut net_turn = 0.0;
         while total < min_length {
             let segment = if rng.uniform() < 0.4 {
-                Segment {
-                    length: rng.range(20.0, 60.0),
-                    curvature: 0.0,
-                }
+                Segment { length: rng.range(20.0, 60.0), curvature: 0.0 }
             } else {
                 let radius = rng.range(25.0, 80.0);
                 let angle = rng.range(30.0, 90.0).to_radians();
@@ -153,10 +134,7 @@ impl RoadGeometry {
                     sign = -sign;
                 }
                 net_turn += sign * angle;
-                Segment {
-                    length: radius * angle,
-                    curvature: sign / radius,
-                }
+                Segment { length: radius * angle, curvature: sign / radius }
             };
             total += segment.length;
             segments.push(segment);
@@ -197,14 +175,7 @@ impl RoadGeometry {
             num_lanes,
         };
         let stations = road.stations();
-        RoadGeometry {
-            points,
-            headings,
-            curvatures,
-            segments,
-            road,
-            stations,
-        }
+        RoadGeometry { points, headings, curvatures, segments, road, stations }
     }
 
     fn length(&self) -> f64 {
@@ -233,9 +204,7 @@ impl RoadGeometry {
     fn station_near(&self, p: [f64; 2], hint: f64) -> f64 {
         let hint_segment = hint.max(0.0) as usize;
         let window = hint_segment.saturating_sub(8)..hint_segment + 40;
-        self.road
-            .project(&self.stations, [p[0] as f32, p[1] as f32], window)
-            .map_or(hint, |proj| proj.station as f64)
+        self.road.project(&self.stations, [p[0] as f32, p[1] as f32], window).map_or(hint, |proj| proj.station as f64)
     }
 }
 
@@ -277,19 +246,9 @@ fn following_speed(gap: f64, leader_speed: f64) -> f64 {
 }
 
 /// Nearest vehicle ahead in `lane` from centre station `station`: (gap, speed).
-fn leader(
-    ego: &Ego,
-    agents: &[Agent],
-    lane: u32,
-    station: f64,
-    skip: Option<usize>,
-) -> Option<(f64, f64)> {
+fn leader(ego: &Ego, agents: &[Agent], lane: u32, station: f64, skip: Option<usize>) -> Option<(f64, f64)> {
     let ego_vehicle = (ego.lane, ego.centre_station(), ego.speed);
-    let others = agents
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| Some(*i) != skip)
-        .map(|(_, a)| (a.lane, a.station, a.speed));
+    let others = agents.iter().enumerate().filter(|(i, _)| Some(*i) != skip).map(|(_, a)| (a.lane, a.station, a.speed));
     let candidates = others.chain(skip.map(|_| ego_vehicle));
     candidates
         .filter(|&(l, s, _)| l == lane && s > station)
@@ -299,11 +258,7 @@ fn leader(
 
 fn wrap_angle(a: f64) -> f64 {
     let wrapped = (a + PI).rem_euclid(2.0 * PI) - PI;
-    if wrapped <= -PI {
-        wrapped + 2.0 * PI
-    } else {
-        wrapped
-    }
+    if wrapped <= -PI { wrapped + 2.0 * PI } else { wrapped }
 }
 
 /// Synthesises one clip. Same `cfg` and `seed` give a bit-identical clip; `cfg` should have
@@ -333,8 +288,7 @@ pub fn synth_clip(cfg: &WorldConfig, seed: u64, id: &str) -> Clip {
         x,
         y,
         yaw: heading + ego_rng.range(-0.04, 0.04),
-        speed: (cruise_speed + ego_rng.range(-1.0, 1.0))
-            .clamp(EGO_SPEED_RANGE.0, EGO_SPEED_RANGE.1),
+        speed: (cruise_speed + ego_rng.range(-1.0, 1.0)).clamp(EGO_SPEED_RANGE.0, EGO_SPEED_RANGE.1),
         lane,
         station: START_STATION,
         cruise_speed,
@@ -357,24 +311,11 @@ pub fn synth_clip(cfg: &WorldConfig, seed: u64, id: &str) -> Clip {
                 .iter()
                 .map(|a| {
                     let (p, h) = geometry.at(a.station, road.lane_offset(a.lane) as f64);
-                    [
-                        p[0] as f32,
-                        p[1] as f32,
-                        wrap_angle(h) as f32,
-                        VEHICLE_LENGTH as f32,
-                        VEHICLE_WIDTH as f32,
-                    ]
+                    [p[0] as f32, p[1] as f32, wrap_angle(h) as f32, VEHICLE_LENGTH as f32, VEHICLE_WIDTH as f32]
                 })
                 .collect();
             let pose = [ego.x as f32, ego.y as f32, wrap_angle(ego.yaw) as f32];
-            frames.extend(render_front(
-                &camera,
-                road,
-                &frame_agents,
-                pose,
-                cfg.height,
-                cfg.width,
-            ));
+            frames.extend(render_front(&camera, road, &frame_agents, pose, cfg.height, cfg.width));
             poses.push(pose);
             speeds.push(ego.speed as f32);
             agent_boxes.extend(frame_agents);
@@ -427,22 +368,13 @@ fn spawn_agents(rng: &mut Rng, max_agents: usize, num_lanes: u32, ego: &Ego) -> 
         // overtake in another lane.
         for _attempt in 0..8 {
             let ahead = rng.uniform() < 0.75;
-            let offset = if ahead {
-                rng.range(18.0, 70.0)
-            } else {
-                rng.range(-35.0, -15.0)
-            };
+            let offset = if ahead { rng.range(18.0, 70.0) } else { rng.range(-35.0, -15.0) };
             let station = ego_station + offset;
             let lane = rng.below(num_lanes as u64) as u32;
             let cruise_speed = rng.range(5.0, 13.0);
             let clear = |l: u32, s: f64| l != lane || (s - station).abs() >= 18.0;
             if clear(ego.lane, ego_station) && agents.iter().all(|a| clear(a.lane, a.station)) {
-                agents.push(Agent {
-                    lane,
-                    station,
-                    speed: cruise_speed,
-                    cruise_speed,
-                });
+                agents.push(Agent { lane, station, speed: cruise_speed, cruise_speed });
                 break;
             }
         }
@@ -450,14 +382,7 @@ fn spawn_agents(rng: &mut Rng, max_agents: usize, num_lanes: u32, ego: &Ego) -> 
     agents
 }
 
-fn step_ego(
-    ego: &mut Ego,
-    agents: &[Agent],
-    geometry: &RoadGeometry,
-    rng: &mut Rng,
-    time: f64,
-    dt: f64,
-) {
+fn step_ego(ego: &mut Ego, agents: &[Agent], geometry: &RoadGeometry, rng: &mut Rng, time: f64, dt: f64) {
     if time >= ego.next_cruise_change {
         ego.cruise_speed = rng.range(EGO_SPEED_RANGE.0, EGO_SPEED_RANGE.1);
         ego.next_cruise_change = time + rng.range(3.0, 6.0);
@@ -486,9 +411,7 @@ fn step_ego(
     let (dx, dy) = (target_point[0] - ego.x, target_point[1] - ego.y);
     let alpha = dy.atan2(dx) - ego.yaw;
     let distance = (dx * dx + dy * dy).sqrt().max(1.0);
-    let steer = (2.0 * WHEELBASE * alpha.sin() / distance)
-        .atan()
-        .clamp(-0.6, 0.6);
+    let steer = (2.0 * WHEELBASE * alpha.sin() / distance).atan().clamp(-0.6, 0.6);
 
     ego.x += ego.speed * ego.yaw.cos() * dt;
     ego.y += ego.speed * ego.yaw.sin() * dt;
@@ -498,12 +421,7 @@ fn step_ego(
 
 fn step_agents(agents: &mut [Agent], ego: &Ego, geometry: &RoadGeometry, dt: f64) {
     for i in 0..agents.len() {
-        let Agent {
-            lane,
-            station,
-            speed,
-            cruise_speed,
-        } = agents[i].clone();
+        let Agent { lane, station, speed, cruise_speed } = agents[i].clone();
         let mut target = cruise_speed;
         let lead = leader(ego, agents, lane, station, Some(i));
         if let Some((gap, leader_speed)) = lead {
@@ -534,11 +452,7 @@ fn describe(geometry: &RoadGeometry, start: f64, end: f64, num_agents: usize) ->
     for segment in &geometry.segments {
         let segment_end = segment_start + segment.length;
         if segment_end > start && segment_start < end && segment.curvature != 0.0 {
-            let turn = if segment.curvature > 0.0 {
-                "left"
-            } else {
-                "right"
-            };
+            let turn = if segment.curvature > 0.0 { "left" } else { "right" };
             if turns.last() != Some(&turn) {
                 turns.push(turn);
             }
@@ -594,34 +508,21 @@ mod tests {
             let road = &clip.road;
             let stations = road.stations();
             for (i, pose) in clip.poses.iter().enumerate() {
-                let proj = road
-                    .project(&stations, [pose[0], pose[1]], 0..usize::MAX)
-                    .unwrap();
+                let proj = road.project(&stations, [pose[0], pose[1]], 0..usize::MAX).unwrap();
                 assert!(
                     proj.lateral.abs() < road.half_width() - 0.5 * VEHICLE_WIDTH as f32,
                     "seed {seed} frame {i}: lateral {} off a road of half-width {}",
                     proj.lateral,
                     road.half_width()
                 );
-                let lane_error = (0..road.num_lanes)
-                    .map(|l| (proj.lateral - road.lane_offset(l)).abs())
-                    .fold(f32::MAX, f32::min);
-                assert!(
-                    lane_error < 0.8,
-                    "seed {seed} frame {i}: {lane_error} m off lane centre"
-                );
+                let lane_error =
+                    (0..road.num_lanes).map(|l| (proj.lateral - road.lane_offset(l)).abs()).fold(f32::MAX, f32::min);
+                assert!(lane_error < 0.8, "seed {seed} frame {i}: {lane_error} m off lane centre");
             }
             for pair in clip.speeds.windows(2) {
-                assert!(
-                    (0.0..=14.0 + 1e-4).contains(&pair[1]),
-                    "seed {seed}: speed {}",
-                    pair[1]
-                );
+                assert!((0.0..=14.0 + 1e-4).contains(&pair[1]), "seed {seed}: speed {}", pair[1]);
                 let accel = (pair[1] - pair[0]) * clip.hz;
-                assert!(
-                    accel.abs() <= MAX_ACCEL as f32 + 1e-3,
-                    "seed {seed}: accel {accel}"
-                );
+                assert!(accel.abs() <= MAX_ACCEL as f32 + 1e-3, "seed {seed}: accel {accel}");
             }
         }
     }
@@ -635,10 +536,7 @@ mod tests {
                 let (a, b) = (clip.poses[i - 1], clip.poses[i]);
                 let moved = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
                 let expected = 0.5 * (clip.speeds[i - 1] + clip.speeds[i]) * dt;
-                assert!(
-                    (moved - expected).abs() < 0.1,
-                    "seed {seed} frame {i}: moved {moved}, expected {expected}"
-                );
+                assert!((moved - expected).abs() < 0.1, "seed {seed} frame {i}: moved {moved}, expected {expected}");
             }
         }
     }
@@ -651,9 +549,8 @@ mod tests {
             let horizon = (COMMAND_HORIZON_S as f32 * clip.hz) as usize;
             for i in 0..clip.num_frames() - horizon {
                 // Logged yaws are wrapped, so sum wrapped per-frame differences.
-                let change: f64 = (i..i + horizon)
-                    .map(|j| wrap_angle((clip.poses[j + 1][2] - clip.poses[j][2]) as f64))
-                    .sum();
+                let change: f64 =
+                    (i..i + horizon).map(|j| wrap_angle((clip.poses[j + 1][2] - clip.poses[j][2]) as f64)).sum();
                 let expected = if change > TURN_THRESHOLD + 0.01 {
                     Some(COMMAND_LEFT)
                 } else if change < -TURN_THRESHOLD - 0.01 {
@@ -664,18 +561,12 @@ mod tests {
                     None
                 };
                 if let Some(expected) = expected {
-                    assert_eq!(
-                        clip.commands[i], expected,
-                        "seed {seed} frame {i}: change {change}"
-                    );
+                    assert_eq!(clip.commands[i], expected, "seed {seed} frame {i}: change {change}");
                 }
                 seen[clip.commands[i] as usize] += 1;
             }
         }
-        assert!(
-            seen.iter().all(|&n| n > 0),
-            "every command should occur: {seen:?}"
-        );
+        assert!(seen.iter().all(|&n| n > 0), "every command should occur: {seen:?}");
     }
 
     #[test]
@@ -687,17 +578,8 @@ mod tests {
             .find(|c| c.description.contains("curving left") && !c.description.contains("then"))
             .expect("some seed curves left");
         let first_left = clip.commands.iter().position(|&c| c == COMMAND_LEFT);
-        assert!(
-            first_left.is_some(),
-            "{}: {:?}",
-            clip.description,
-            clip.commands
-        );
-        assert!(
-            !clip.commands.contains(&COMMAND_RIGHT),
-            "{:?}",
-            clip.commands
-        );
+        assert!(first_left.is_some(), "{}: {:?}", clip.description, clip.commands);
+        assert!(!clip.commands.contains(&COMMAND_RIGHT), "{:?}", clip.commands);
     }
 
     #[test]
@@ -741,10 +623,7 @@ mod tests {
 
     #[test]
     fn config_validation_names_the_field() {
-        let bad = WorldConfig {
-            sim_hz: 3.0,
-            ..WorldConfig::default()
-        };
+        let bad = WorldConfig { sim_hz: 3.0, ..WorldConfig::default() };
         let err = bad.validate("data.world").unwrap_err().to_string();
         assert!(err.contains("data.world.sim_hz"), "{err}");
         WorldConfig::default().validate("data.world").unwrap();

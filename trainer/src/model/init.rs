@@ -5,8 +5,10 @@
 
 use burn::module::Param;
 use burn::nn::{Embedding, Linear};
+use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
-use burn::tensor::{Tensor, TensorData};
+
+use super::params::float_tensor;
 
 use crate::rng::Rng;
 
@@ -29,7 +31,7 @@ impl Initializer {
     /// A normal-initialised parameter of the given shape.
     pub fn param<B: Backend, const D: usize>(&mut self, shape: [usize; D], device: &B::Device) -> Param<Tensor<B, D>> {
         let n = shape.iter().product();
-        Param::from_tensor(Tensor::from_data(TensorData::new(self.normal(n), shape), device))
+        Param::from_tensor(float_tensor(self.normal(n), shape, device))
     }
 
     /// A linear layer; burn stores the weight as [d_in, d_out]; bias starts at zero.

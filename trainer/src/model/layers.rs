@@ -6,11 +6,12 @@
 
 use burn::module::{Module, Param};
 use burn::nn::Linear;
-use burn::tensor::activation::{silu, softmax};
+use burn::tensor::activation::softmax;
 use burn::tensor::backend::Backend;
-use burn::tensor::{Bool, Tensor, TensorData};
+use burn::tensor::{Bool, Tensor};
 
 use super::init::Initializer;
+use super::params::float_tensor;
 
 /// Value written into masked attention logits before the softmax.
 const MASKED_LOGIT: f32 = -1.0e9;
@@ -62,11 +63,7 @@ impl<B: Backend> RotaryHalf<B> {
             }
         }
         let shape = [1, 1, positions.len(), head_dim];
-        RotaryHalf {
-            cos: Tensor::from_data(TensorData::new(cos, shape), device),
-            sin: Tensor::from_data(TensorData::new(sin, shape), device),
-            half,
-        }
+        RotaryHalf { cos: float_tensor(cos, shape, device), sin: float_tensor(sin, shape, device), half }
     }
 
     /// Tables for positions `0..len`.
@@ -137,7 +134,12 @@ impl<B: Backend> Attention<B> {
 /// burn 0.21 has no fused attention backward, so this is the explicit form; masked logits are
 /// set to a large negative constant, so a masked key contributes exactly zero (changing a later
 /// token leaves earlier outputs bit-identical).
-pub fn attend<B: Backend>(q: Tensor<B, 4>, k: Tensor<B, 4>, v: Tensor<B, 4>, mask: &Tensor<B, 2, Bool>) -> Tensor<B, 4> {
+pub fn attend<B: Backend>(
+    q: Tensor<B, 4>,
+    k: Tensor<B, 4>,
+    v: Tensor<B, 4>,
+    mask: &Tensor<B, 2, Bool>,
+) -> Tensor<B, 4> {
     let [b, h, sq, hd] = q.dims();
     let sk = k.dims()[2];
     let scale = 1.0 / (hd as f64).sqrt();
@@ -154,6 +156,12 @@ fn repeat_kv<B: Backend>(x: Tensor<B, 4>, groups: usize) -> Tensor<B, 4> {
     }
     let [b, kv, s, hd] = x.dims();
     x.unsqueeze_dim::<5>(2).expand([b, kv, groups, s, hd]).reshape([b, kv * groups, s, hd])
+}
+
+/// SiLU x·σ(x), written as x / (1 + e^−x): burn 0.21's `silu` on ndarray evaluates the
+/// sigmoid in f32 even on an f64 backend, which breaks f64 finite-difference checks.
+fn silu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
+    x.clone() / (x.neg().exp() + 1.0)
 }
 
 /// SwiGLU feed-forward: `down(silu(gate(x)) * up(x))`.

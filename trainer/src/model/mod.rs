@@ -5,3 +5,6 @@ pub mod init;
 pub mod layers;
 pub mod params;
 pub mod world_model;
+
+#[cfg(test)]
+mod tests;

@@ -126,11 +126,7 @@ pub fn module_values<B: Backend, M: Module<B>>(module: &M) -> Vec<Vec<f32>> {
 
 /// Copy every parameter to the host in file layout (HF names and shapes).
 pub fn export_params<B: Backend, M: Module<B>>(module: &M, table: &ParamTable) -> Vec<HostTensor> {
-    module_values(module)
-        .into_iter()
-        .zip(&table.specs)
-        .map(|(data, spec)| to_disk_layout(spec, data))
-        .collect()
+    module_values(module).into_iter().zip(&table.specs).map(|(data, spec)| to_disk_layout(spec, data)).collect()
 }
 
 struct Exporter {
@@ -141,6 +137,25 @@ impl<B: Backend> ModuleVisitor<B> for Exporter {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
         self.values.push(tensor_to_vec(param.val()));
     }
+}
+
+/// A float tensor in the backend's own float type from f32 host values (a bare `from_data`
+/// would keep the data's f32 dtype even on an f64 or bf16 backend).
+pub fn float_tensor<B: Backend, const D: usize>(
+    values: Vec<f32>,
+    shape: [usize; D],
+    device: &B::Device,
+) -> Tensor<B, D> {
+    Tensor::from_data(TensorData::new(values, shape).convert::<B::FloatElem>(), device)
+}
+
+/// An int tensor in the backend's own int type.
+pub fn int_tensor<B: Backend, const D: usize>(
+    values: Vec<i64>,
+    shape: [usize; D],
+    device: &B::Device,
+) -> Tensor<B, D, burn::tensor::Int> {
+    Tensor::from_data(TensorData::new(values, shape).convert::<B::IntElem>(), device)
 }
 
 /// A tensor's values as f32 in row-major order.
@@ -201,7 +216,8 @@ impl<B: Backend> ModuleMapper<B> for ValueLoader {
         let shape = tensor.shape();
         let device = tensor.device();
         let require_grad = tensor.is_require_grad();
-        let mut fresh = Tensor::from_data(TensorData::new(values, shape), &device);
+        let dims: [usize; D] = shape.dims();
+        let mut fresh = float_tensor::<B, D>(values, dims, &device);
         if require_grad {
             fresh = fresh.require_grad();
         }

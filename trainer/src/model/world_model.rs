@@ -6,7 +6,6 @@
 
 use burn::module::{Module, Param};
 use burn::nn::{Embedding, Linear};
-use burn::tensor::activation::gelu;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Int, Tensor};
 
@@ -41,6 +40,12 @@ impl<B: Backend> LatentHead<B> {
     pub fn forward(&self, h: Tensor<B, 2>) -> Tensor<B, 2> {
         self.fc2.forward(gelu(self.fc1.forward(h)))
     }
+}
+
+/// Exact GELU, x·Φ(x) = x·(1 + erf(x/√2))/2, composed from `erf` so its backward is exact
+/// too (burn 0.21's fused `gelu` backward is off by ~1e-3 relative on an f64 backend).
+fn gelu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
+    x.clone() * ((x / std::f64::consts::SQRT_2).erf() + 1.0) * 0.5
 }
 
 /// Backbone + LM head + latent query + latent head.

@@ -106,7 +106,7 @@ impl Bpe {
         if vocab_size < alphabet {
             return Err(Error::config(
                 "vocab_size",
-                format!("{vocab_size} is smaller than the alphabet of {alphabet} base symbols"),
+                format!("({vocab_size}) must be at least the alphabet of {alphabet} base symbols"),
             ));
         }
         // Identical sequences behave identically, so train on unique ones weighted by count;

@@ -90,7 +90,7 @@ impl FastTokenizer {
             return Err(Error::Invalid(format!("fast tokenizer: chunk shape {time_steps}×{dims} must be non-empty")));
         }
         if !(scale.is_finite() && scale > 0.0) {
-            return Err(Error::config("tokens.fast_scale", format!("{scale} must be positive")));
+            return Err(Error::config("tokens.fast_scale", format!("({scale}) must be positive")));
         }
         if chunks.is_empty() {
             return Err(Error::Invalid("fast tokenizer: no training chunks to fit on".into()));
@@ -106,8 +106,8 @@ impl FastTokenizer {
             return Err(Error::config(
                 "tokens.action_vocab",
                 format!(
-                    "{vocab_size} is smaller than the {range} distinct quantised DCT coefficients \
-                     ({min_q}..={max_q} at scale {scale}); raise the vocabulary or lower the scale"
+                    "({vocab_size}) must hold the {range} distinct quantised DCT coefficients \
+                     ({min_q}..={max_q} at scale {scale}); raise it or lower tokens.fast_scale"
                 ),
             ));
         }

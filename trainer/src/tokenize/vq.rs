@@ -144,7 +144,7 @@ impl VqCodebook {
         if k == 0 || k > n {
             return Err(Error::config(
                 "tokens.visual_codebook",
-                format!("{k} codes needs between 1 and the {n} feature vectors available"),
+                format!("({k}) must be between 1 and the {n} feature vectors available"),
             ));
         }
         let point = |i: usize| &features[i * FEATURE_DIM..(i + 1) * FEATURE_DIM];

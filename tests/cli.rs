@@ -1,0 +1,637 @@
+//! End-to-end tests of the `hyworld` binary, run as a real process.
+//!
+//! Every test works in its own temp dir: `job.run_dir`, `checkpoint.url`, `data.url` and
+//! `data.raw_url` are all overridden, so tests never see each other's (or a developer's) runs and
+//! can run in parallel. Runs are kept tiny (8 clips, a handful of steps) because CI has 2 cores.
+//!
+//! `eval_loss_matches_the_independent_numpy_reference` needs a Python with numpy and safetensors
+//! (`tests/reference/requirements.txt`), found through `HYWORLD_PYTHON` (default
+//! `/var/tmp/hyworld-venv/bin/python`). It fails rather than skips when that is missing, so a CI
+//! without the venv cannot pass silently.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use safetensors::{Dtype, SafeTensors};
+use serde_json::{Map, Value};
+
+const BIN: &str = env!("CARGO_BIN_EXE_hyworld");
+const MANIFEST_DIR: &str = env!("CARGO_MANIFEST_DIR");
+const VENV: &str = "/var/tmp/hyworld-venv";
+const DEFAULT_PYTHON: &str = "/var/tmp/hyworld-venv/bin/python";
+
+/// Job name for every run: explicit so the tests do not depend on the embedded default.
+const JOB: &str = "it";
+
+/// Special token ids of the sequence layout (see the model description in the reference script).
+const EOI: i32 = 4;
+const BOA: i32 = 5;
+const Q_TOKEN: i32 = 7;
+const IGNORE: i32 = -100;
+
+/// Metrics keys that must be a pure function of (config, seed, data); wall-clock ones
+/// (`tokens_per_s`, `step_ms`) are left out.
+const DETERMINISTIC_KEYS: &[&str] =
+    &["step", "loss", "ce", "ce_language", "ce_action", "ce_vision", "latent_mse", "grad_norm", "lr", "samples_seen"];
+
+const CHECKPOINT_FILES: &[&str] =
+    &["model.safetensors", "optimizer.safetensors", "state-rank-00000.json", "config.toml", "MANIFEST.json"];
+
+// ---------------------------------------------------------------------------------------------
+// Helpers
+// ---------------------------------------------------------------------------------------------
+
+/// Runs the binary. Backtraces are turned off so error messages (which the tests match) stay
+/// readable in the panic output.
+fn hyworld<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Output {
+    Command::new(BIN)
+        .args(args)
+        .env("RUST_BACKTRACE", "0")
+        .env_remove("RUST_LIB_BACKTRACE")
+        .output()
+        .unwrap_or_else(|e| panic!("cannot start {BIN}: {e}"))
+}
+
+fn show(args: &[String]) -> String {
+    format!("hyworld {}", args.join(" "))
+}
+
+/// Last lines of a (possibly long, log-filled) stream, for panic messages.
+fn tail(bytes: &[u8]) -> String {
+    let text = String::from_utf8_lossy(bytes);
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(30)..].join("\n")
+}
+
+/// Runs and requires success; returns stdout.
+fn run(args: &[String]) -> String {
+    let out = hyworld(args);
+    if !out.status.success() {
+        panic!(
+            "`{}` failed ({}):\n--- stderr (tail) ---\n{}\n--- stdout ---\n{}",
+            show(args),
+            out.status,
+            tail(&out.stderr),
+            String::from_utf8_lossy(&out.stdout)
+        );
+    }
+    String::from_utf8(out.stdout).expect("stdout is UTF-8")
+}
+
+/// Runs and requires failure; returns stderr.
+fn run_fails(args: &[String]) -> String {
+    let out = hyworld(args);
+    if out.status.success() {
+        panic!("`{}` succeeded but should have failed; stdout:\n{}", show(args), String::from_utf8_lossy(&out.stdout));
+    }
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn strings(parts: &[&str]) -> Vec<String> {
+    parts.iter().map(|s| s.to_string()).collect()
+}
+
+/// One isolated job: its own run dir and checkpoint prefix, and a data dir that several jobs of
+/// one test may share (data is synthesized by the first run that finds it missing).
+struct Job {
+    root: PathBuf,
+    data: PathBuf,
+    overrides: Vec<String>,
+}
+
+impl Job {
+    fn new(root: &Path, data: &Path) -> Job {
+        Job { root: root.to_path_buf(), data: data.to_path_buf(), overrides: Vec::new() }
+    }
+
+    /// Adds a `--set key=value` for every command of this job.
+    fn with(mut self, kv: &str) -> Job {
+        self.overrides.push(kv.to_string());
+        self
+    }
+
+    fn sets(&self) -> Vec<String> {
+        let mut kvs = vec![
+            format!("job.name={JOB}"),
+            format!("job.run_dir={}", self.root.join("runs").display()),
+            format!("checkpoint.url={}", self.root.join("ckpt").display()),
+            format!("data.url={}", self.data.join("tokens").display()),
+            format!("data.raw_url={}", self.data.join("raw").display()),
+            "data.num_clips=8".to_string(),
+            "train.log_every=1".to_string(),
+        ];
+        kvs.extend(self.overrides.iter().cloned());
+        kvs.into_iter().flat_map(|kv| ["--set".to_string(), kv]).collect()
+    }
+
+    /// `hyworld <command> <this job's --set flags> <extra>`.
+    fn args(&self, command: &[&str], extra: &[&str]) -> Vec<String> {
+        let mut args = strings(command);
+        args.extend(self.sets());
+        args.extend(strings(extra));
+        args
+    }
+
+    fn run(&self, command: &[&str], extra: &[&str]) -> String {
+        run(&self.args(command, extra))
+    }
+
+    fn metrics_path(&self) -> PathBuf {
+        self.root.join("runs").join(JOB).join("metrics.jsonl")
+    }
+
+    fn checkpoint(&self, step: u64) -> PathBuf {
+        self.root.join("ckpt").join(JOB).join(format!("step-{step:09}"))
+    }
+
+    /// The effective config (`hyworld config print`) as `section.key -> raw value`.
+    fn config(&self) -> BTreeMap<String, String> {
+        parse_config_print(&self.run(&["config", "print"], &[]))
+    }
+}
+
+/// Flat view of `config print` output: `[section]` + `key = value` lines, plus the trailing
+/// `# derived: a = 1, b = 2` comment as `derived.a`, `derived.b`. Enough TOML for our scalars,
+/// without adding a toml dev-dependency.
+fn parse_config_print(text: &str) -> BTreeMap<String, String> {
+    let mut out = BTreeMap::new();
+    let mut section = String::new();
+    for line in text.lines().map(str::trim) {
+        if let Some(derived) = line.strip_prefix("# derived:") {
+            for item in derived.split(',') {
+                if let Some((k, v)) = item.split_once('=') {
+                    out.insert(format!("derived.{}", k.trim()), v.trim().to_string());
+                }
+            }
+        } else if line.starts_with('[') && line.ends_with(']') {
+            section = line[1..line.len() - 1].to_string();
+        } else if let Some((k, v)) = line.split_once('=') {
+            out.insert(format!("{section}.{}", k.trim()), v.trim().trim_matches('"').to_string());
+        }
+    }
+    out
+}
+
+fn config_value<T: std::str::FromStr>(config: &BTreeMap<String, String>, key: &str) -> T {
+    let raw = config.get(key).unwrap_or_else(|| panic!("`config print` has no {key}"));
+    raw.parse().unwrap_or_else(|_| panic!("{key} = {raw} does not parse"))
+}
+
+type Metrics = Vec<Map<String, Value>>;
+
+fn read_metrics(path: &Path) -> Metrics {
+    let text = fs::read_to_string(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    text.lines()
+        .enumerate()
+        .map(|(i, line)| match serde_json::from_str::<Value>(line) {
+            Ok(Value::Object(map)) => map,
+            other => panic!("{}:{}: not a JSON object: {other:?}", path.display(), i + 1),
+        })
+        .collect()
+}
+
+fn number(line: &Map<String, Value>, key: &str) -> f64 {
+    line.get(key).and_then(Value::as_f64).unwrap_or_else(|| panic!("metrics line has no number `{key}`: {line:?}"))
+}
+
+fn steps(metrics: &Metrics) -> Vec<u64> {
+    metrics.iter().map(|m| number(m, "step") as u64).collect()
+}
+
+/// Lines for steps `from..=to`, in order.
+fn step_range(metrics: &Metrics, from: u64, to: u64) -> Metrics {
+    metrics.iter().filter(|m| (from..=to).contains(&(number(m, "step") as u64))).cloned().collect()
+}
+
+/// Exact comparison of two curves: every deterministic key equal as f64 bits. serde_json parsing
+/// is a function of the text, so equal bits here means the trainer wrote the same numbers. The
+/// panic names the first differing step and key, with the relative gap, to tell "bit noise" from
+/// "different run".
+fn assert_same_curve(what: &str, a: &Metrics, b: &Metrics) {
+    assert_eq!(steps(a), steps(b), "{what}: the two curves cover different steps");
+    let mut mismatches = Vec::new();
+    for (la, lb) in a.iter().zip(b) {
+        for &key in DETERMINISTIC_KEYS {
+            let (x, y) = (number(la, key), number(lb, key));
+            if x.to_bits() != y.to_bits() {
+                let rel = (x - y).abs() / x.abs().max(y.abs()).max(f64::MIN_POSITIVE);
+                mismatches.push(format!("step {} {key}: {x:?} vs {y:?} (rel {rel:.1e})", number(la, "step")));
+            }
+        }
+    }
+    assert!(
+        mismatches.is_empty(),
+        "{what}: {} values differ; first ones:\n  {}",
+        mismatches.len(),
+        mismatches.iter().take(8).cloned().collect::<Vec<_>>().join("\n  ")
+    );
+}
+
+fn losses(metrics: &Metrics) -> Vec<f64> {
+    metrics.iter().map(|m| number(m, "loss")).collect()
+}
+
+/// The value of a `key: value` line of the train command's stdout.
+fn stdout_field<'a>(stdout: &'a str, key: &str) -> &'a str {
+    stdout
+        .lines()
+        .find_map(|l| l.strip_prefix(key).and_then(|r| r.strip_prefix(':')).map(str::trim))
+        .unwrap_or_else(|| panic!("train stdout has no `{key}:` line:\n{stdout}"))
+}
+
+fn read_safetensors(path: &Path) -> Vec<u8> {
+    fs::read(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()))
+}
+
+fn tensor<'a>(file: &'a SafeTensors<'a>, name: &str) -> safetensors::tensor::TensorView<'a> {
+    file.tensor(name).unwrap_or_else(|e| panic!("batch file has no tensor {name}: {e}"))
+}
+
+fn i32s(view: &safetensors::tensor::TensorView) -> Vec<i32> {
+    assert_eq!(view.dtype(), Dtype::I32);
+    view.data().chunks_exact(4).map(|b| i32::from_le_bytes(b.try_into().unwrap())).collect()
+}
+
+fn f32s(view: &safetensors::tensor::TensorView) -> Vec<f32> {
+    assert_eq!(view.dtype(), Dtype::F32);
+    view.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
+}
+
+fn read_json(path: &Path) -> Value {
+    let text = fs::read_to_string(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
+}
+
+fn tempdir() -> tempfile::TempDir {
+    tempfile::tempdir().expect("temp dir")
+}
+
+// ---------------------------------------------------------------------------------------------
+// Determinism and resume
+// ---------------------------------------------------------------------------------------------
+
+#[test]
+fn same_seed_gives_bit_identical_loss_curves() {
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let job = |name: &str, seed: u64| {
+        Job::new(&tmp.path().join(name), &data)
+            .with("train.steps=6")
+            .with("checkpoint.every_steps=1000")
+            .with(&format!("job.seed={seed}"))
+    };
+    // Same data dirs for all three, so only the trainer's own determinism is under test.
+    let (a, b, other) = (job("a", 42), job("b", 42), job("c", 7));
+    for j in [&a, &b, &other] {
+        j.run(&["train"], &[]);
+    }
+    let (ma, mb, mc) =
+        (read_metrics(&a.metrics_path()), read_metrics(&b.metrics_path()), read_metrics(&other.metrics_path()));
+    assert_eq!(steps(&ma), (1..=6).collect::<Vec<_>>(), "one metrics line per step");
+    assert_same_curve("two runs with job.seed=42", &ma, &mb);
+    // A different seed must change the run (initial weights and sample order), or the seed is
+    // not wired through and the check above proves nothing.
+    assert_ne!(losses(&ma), losses(&mc), "job.seed=7 gave the same loss curve as job.seed=42");
+}
+
+#[test]
+fn resume_continues_the_loss_curve_bit_for_bit() {
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let job =
+        |name: &str| Job::new(&tmp.path().join(name), &data).with("train.steps=6").with("checkpoint.every_steps=3");
+
+    // A: the reference, uninterrupted.
+    let a = job("a");
+    a.run(&["train"], &[]);
+    let ma = read_metrics(&a.metrics_path());
+    assert_eq!(steps(&ma), (1..=6).collect::<Vec<_>>());
+
+    // B: interrupted after 3 steps, then `--resume latest` in a new process.
+    let b = job("b");
+    let first = b.run(&["train"], &["--stop-after", "3"]);
+    assert!(first.contains("trained steps 1..3"), "stdout of the interrupted run:\n{first}");
+    let step3_url = stdout_field(&first, "checkpoint").to_string();
+    assert!(step3_url.ends_with("step-000000003"), "interrupted run should checkpoint step 3, printed {step3_url}");
+    assert_eq!(steps(&read_metrics(&b.metrics_path())), vec![1, 2, 3]);
+    assert_checkpoint_is_complete(&b.checkpoint(3), 3);
+
+    let second = b.run(&["train"], &["--resume", "latest"]);
+    assert!(second.contains("trained steps 4..6"), "stdout of the resumed run:\n{second}");
+    let mb = read_metrics(&b.metrics_path());
+    assert_same_curve("steps 1..3 before the interruption", &step_range(&ma, 1, 3), &step_range(&mb, 1, 3));
+    assert_same_curve("steps 4..6 after --resume latest", &step_range(&ma, 4, 6), &step_range(&mb, 4, 6));
+    assert_eq!(steps(&mb), (1..=6).collect::<Vec<_>>(), "resumed metrics file");
+    assert_checkpoint_is_complete(&b.checkpoint(6), 6);
+
+    // C: a fresh job resumed from B's step-3 checkpoint named explicitly (the URL that train
+    // printed), into its own checkpoint prefix. Its metrics start at step 4.
+    let c = job("c");
+    let third = c.run(&["train"], &["--resume", &step3_url]);
+    assert!(third.contains("trained steps 4..6"), "stdout of the explicit resume:\n{third}");
+    assert_same_curve(
+        "steps 4..6 after --resume <step-3 URL>",
+        &step_range(&ma, 4, 6),
+        &read_metrics(&c.metrics_path()),
+    );
+
+    // D: the same with a plain filesystem path.
+    let d = job("d");
+    d.run(&["train"], &["--resume", b.checkpoint(3).to_str().unwrap()]);
+    assert_same_curve(
+        "steps 4..6 after --resume <step-3 path>",
+        &step_range(&ma, 4, 6),
+        &read_metrics(&d.metrics_path()),
+    );
+}
+
+/// All five checkpoint files exist, and MANIFEST.json lists every other file with its real size.
+fn assert_checkpoint_is_complete(dir: &Path, step: u64) {
+    for name in CHECKPOINT_FILES {
+        assert!(dir.join(name).is_file(), "checkpoint {} lacks {name}", dir.display());
+    }
+    let manifest = read_json(&dir.join("MANIFEST.json"));
+    assert_eq!(manifest["step"].as_u64(), Some(step), "MANIFEST.json step: {manifest}");
+    let files = manifest["files"].as_array().unwrap_or_else(|| panic!("MANIFEST.json has no `files` list: {manifest}"));
+    let listed: BTreeMap<&str, u64> = files
+        .iter()
+        .map(|f| {
+            let name = f["name"].as_str().unwrap_or_else(|| panic!("manifest entry without name: {f}"));
+            let size = f["size"].as_u64().unwrap_or_else(|| panic!("manifest entry without size: {f}"));
+            (name, size)
+        })
+        .collect();
+    for name in CHECKPOINT_FILES.iter().filter(|n| **n != "MANIFEST.json") {
+        let actual = fs::metadata(dir.join(name)).unwrap().len();
+        assert_eq!(listed.get(name).copied(), Some(actual), "MANIFEST.json size of {name} in {}", dir.display());
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Training makes progress
+// ---------------------------------------------------------------------------------------------
+
+#[test]
+fn loss_falls_on_the_tiny_world() {
+    let tmp = tempdir();
+    let job = Job::new(&tmp.path().join("run"), &tmp.path().join("data"))
+        .with("train.steps=40")
+        .with("checkpoint.every_steps=1000");
+    let stdout = job.run(&["train"], &[]);
+    let loss = losses(&read_metrics(&job.metrics_path()));
+    assert_eq!(loss.len(), 40);
+    assert!(loss.iter().all(|l| l.is_finite()), "non-finite loss: {loss:?}");
+    let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len() as f64;
+    let (first, last) = (mean(&loss[..5]), mean(&loss[35..]));
+    // Generous bound: on this data 40 steps bring the loss to ~0.35× of its start.
+    assert!(last < 0.8 * first, "loss did not fall: first-5 mean {first:.4}, last-5 mean {last:.4}\n{stdout}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Config errors
+// ---------------------------------------------------------------------------------------------
+
+#[test]
+fn config_errors_name_the_field() {
+    let tmp = tempdir();
+
+    let err = run_fails(&strings(&["config", "validate", "--set", "model.num_key_value_heads=3"]));
+    assert!(
+        err.contains("model.num_key_value_heads") && err.contains("must divide model.num_attention_heads"),
+        "GQA error should name both fields:\n{err}"
+    );
+
+    let err = run_fails(&strings(&["config", "validate", "--set", "train.stepz=1"]));
+    assert!(err.contains("train.stepz"), "unknown override should name `train.stepz`:\n{err}");
+
+    let bad = tmp.path().join("bad.toml");
+    fs::write(&bad, "[train]\nsteps = 5\nstepz = 3\n").unwrap();
+    let err = run_fails(&strings(&["config", "validate", "--config", bad.to_str().unwrap()]));
+    assert!(err.contains("stepz"), "unknown TOML key should be named:\n{err}");
+    assert!(err.contains(bad.to_str().unwrap()), "unknown TOML key error should name the file:\n{err}");
+
+    // `train` refuses the same config before doing anything: no run dir, no data.
+    let job = Job::new(&tmp.path().join("run"), &tmp.path().join("data")).with("model.num_key_value_heads=3");
+    let err = run_fails(&job.args(&["train"], &[]));
+    assert!(err.contains("model.num_key_value_heads"), "train should report the bad field:\n{err}");
+    assert!(!tmp.path().join("run").exists() && !tmp.path().join("data").exists(), "a refused config wrote files");
+}
+
+#[test]
+fn paper_config_validates() {
+    let path = Path::new(MANIFEST_DIR).join("configs/pretrain-2x16.toml");
+    let stdout = run(&strings(&["config", "validate", "--config", path.to_str().unwrap()]));
+    assert!(stdout.contains("ok"), "validate output: {stdout}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Debug contract: batch dump and loss cross-check
+// ---------------------------------------------------------------------------------------------
+
+fn python() -> String {
+    std::env::var("HYWORLD_PYTHON").unwrap_or_else(|_| DEFAULT_PYTHON.to_string())
+}
+
+/// Fails (not skips) when the reference interpreter is unusable, saying how to set it up.
+fn require_python(python: &str) {
+    let setup = format!(
+        "the numpy reference needs a Python with numpy and safetensors. Set HYWORLD_PYTHON, or run:\n  \
+         python3 -m venv {VENV} && {VENV}/bin/pip install -r {MANIFEST_DIR}/tests/reference/requirements.txt"
+    );
+    match Command::new(python).args(["-c", "import numpy, safetensors"]).output() {
+        Ok(out) if out.status.success() => {}
+        Ok(out) => panic!("`{python}` cannot import numpy/safetensors:\n{}\n{setup}", tail(&out.stderr)),
+        Err(e) => panic!("cannot run `{python}` (HYWORLD_PYTHON): {e}\n{setup}"),
+    }
+}
+
+fn parse_loss_json(text: &str, source: &str) -> BTreeMap<String, f64> {
+    let line = text.lines().rev().find(|l| l.trim_start().starts_with('{')).unwrap_or_else(|| {
+        panic!("{source} printed no JSON line:\n{text}");
+    });
+    let value: Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("{source}: bad JSON {line}: {e}"));
+    let map = value.as_object().unwrap_or_else(|| panic!("{source}: not an object: {line}"));
+    map.iter()
+        .map(|(k, v)| (k.clone(), v.as_f64().unwrap_or_else(|| panic!("{source}: {k} is not a number"))))
+        .collect()
+}
+
+#[test]
+fn eval_loss_matches_the_independent_numpy_reference() {
+    let py = python();
+    require_python(&py);
+    let tmp = tempdir();
+    // A wide init makes every part of the forward pass matter at 1e-4: at the default 0.02 the
+    // logits are near-uniform and, e.g., dropping RoPE moves the loss by less than the tolerance.
+    // A non-default λ2 checks that `loss.lambda_latent` is honoured by both sides.
+    let job = Job::new(&tmp.path().join("run"), &tmp.path().join("data"))
+        .with("train.steps=3")
+        .with("checkpoint.every_steps=1000")
+        .with("model.initializer_range=0.3")
+        .with("loss.lambda_latent=0.25");
+    job.run(&["train"], &[]);
+    let checkpoint = job.checkpoint(3);
+    let batch = tmp.path().join("batch.safetensors");
+    job.run(&["debug", "dump-batch"], &["--out", batch.to_str().unwrap()]);
+    let ours = parse_loss_json(
+        &job.run(
+            &["debug", "eval-loss"],
+            &["--checkpoint", checkpoint.to_str().unwrap(), "--batch", batch.to_str().unwrap()],
+        ),
+        "hyworld debug eval-loss",
+    );
+
+    let config = job.config();
+    let script = Path::new(MANIFEST_DIR).join("tests/reference/world_model_numpy.py");
+    let model = checkpoint.join("model.safetensors");
+    let mut args: Vec<String> = vec![
+        script.display().to_string(),
+        "--model".into(),
+        model.display().to_string(),
+        "--batch".into(),
+        batch.display().to_string(),
+    ];
+    for (flag, key) in [
+        ("--specials", "tokens.specials"),
+        ("--language", "tokens.language_vocab"),
+        ("--visual", "tokens.visual_codebook"),
+        ("--action", "tokens.action_vocab"),
+        ("--lambda-latent", "loss.lambda_latent"),
+    ] {
+        args.push(flag.into());
+        args.push(config.get(key).unwrap_or_else(|| panic!("`config print` has no {key}")).clone());
+    }
+    let out = Command::new(&py).args(&args).output().unwrap_or_else(|e| panic!("cannot run {py}: {e}"));
+    assert!(out.status.success(), "numpy reference failed:\n{}", tail(&out.stderr));
+    let reference = parse_loss_json(&String::from_utf8_lossy(&out.stdout), "world_model_numpy.py");
+
+    let keys = ["ce", "ce_language", "ce_action", "ce_vision", "latent_mse", "total"];
+    let mut problems = Vec::new();
+    for key in keys {
+        match (ours.get(key), reference.get(key)) {
+            (Some(&a), Some(&b)) => {
+                let rel = (a - b).abs() / a.abs().max(b.abs()).max(1e-12);
+                if !(rel <= 1e-4) {
+                    problems.push(format!("{key}: hyworld {a} vs numpy {b} (rel {rel:.2e})"));
+                }
+            }
+            (a, b) => problems.push(format!("{key}: hyworld {a:?}, numpy {b:?}")),
+        }
+    }
+    assert!(problems.is_empty(), "eval-loss disagrees with the numpy reference:\n  {}", problems.join("\n  "));
+}
+
+#[test]
+fn dump_batch_follows_the_debug_contract() {
+    let tmp = tempdir();
+    let job = Job::new(&tmp.path().join("run"), &tmp.path().join("data"));
+    let config = job.config();
+    let (b, s): (usize, usize) = (config_value(&config, "derived.global_batch"), config_value(&config, "data.seq_len"));
+    let z: usize = config_value(&config, "derived.latent_dim");
+    let lambda_vision: f32 = config_value(&config, "loss.lambda_vision");
+    let visual_lo: i32 =
+        config_value::<i32>(&config, "tokens.specials") + config_value::<i32>(&config, "tokens.language_vocab");
+    let visual_hi = visual_lo + config_value::<i32>(&config, "tokens.visual_codebook");
+
+    let path = tmp.path().join("batch.safetensors");
+    job.run(&["debug", "dump-batch"], &["--out", path.to_str().unwrap()]);
+    let bytes = read_safetensors(&path);
+    let file =
+        SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{} is not safetensors: {e}", path.display()));
+
+    for (name, dtype, shape) in [
+        ("input_ids", Dtype::I32, vec![b, s]),
+        ("labels", Dtype::I32, vec![b, s]),
+        ("loss_weights", Dtype::F32, vec![b, s]),
+        ("q_positions", Dtype::I32, vec![b]),
+        ("z2", Dtype::F32, vec![b, z]),
+    ] {
+        let t = tensor(&file, name);
+        assert_eq!((t.dtype(), t.shape().to_vec()), (dtype, shape), "dtype/shape of {name}");
+    }
+    let ids = i32s(&tensor(&file, "input_ids"));
+    let labels = i32s(&tensor(&file, "labels"));
+    let weights = f32s(&tensor(&file, "loss_weights"));
+    let q_positions = i32s(&tensor(&file, "q_positions"));
+    assert!(f32s(&tensor(&file, "z2")).iter().all(|v| v.is_finite()), "z2 has non-finite values");
+
+    for row in 0..b {
+        let at = |t: &[i32], i: usize| t[row * s + i];
+        let q = usize::try_from(q_positions[row]).expect("q_position >= 0");
+        assert!(q >= 1 && q + 1 < s, "row {row}: q_position {q} out of range");
+        let qs: Vec<usize> = (0..s).filter(|&i| at(&ids, i) == Q_TOKEN).collect();
+        assert_eq!(qs, vec![q], "row {row}: Q token positions vs q_positions");
+        assert_eq!(at(&ids, q - 1), EOI, "row {row}: token before Q should be eoi");
+        assert_eq!(at(&labels, q), BOA, "row {row}: label at Q should be boa");
+        for i in 0..s {
+            let (label, w) = (at(&labels, i), weights[row * s + i]);
+            assert!(w == 0.0 || w == 1.0 || w == lambda_vision, "row {row} pos {i}: weight {w} not in {{0, 1, λ1}}");
+            assert_eq!(label == IGNORE, w == 0.0, "row {row} pos {i}: label {label} with weight {w}");
+            if label != IGNORE {
+                // Labels are the next input token, and λ1 weights exactly the visual targets.
+                assert!(i + 1 < s && label == at(&ids, i + 1), "row {row} pos {i}: label {label} is not the next id");
+                let visual = (visual_lo..visual_hi).contains(&label);
+                assert_eq!(w == lambda_vision, visual, "row {row} pos {i}: label {label} has weight {w}");
+            }
+        }
+    }
+
+    // The dump is a function of the config: a second one holds the same tensors.
+    let again = tmp.path().join("again.safetensors");
+    job.run(&["debug", "dump-batch"], &["--out", again.to_str().unwrap()]);
+    let bytes2 = read_safetensors(&again);
+    let file2 = SafeTensors::deserialize(&bytes2).unwrap();
+    for name in ["input_ids", "labels", "loss_weights", "q_positions", "z2"] {
+        assert!(tensor(&file, name).data() == tensor(&file2, name).data(), "second dump differs in {name}");
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Data commands
+// ---------------------------------------------------------------------------------------------
+
+#[test]
+fn data_commands_write_readable_shards() {
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    // Small shards so the index has several entries to sum over.
+    let job = Job::new(&tmp.path().join("run"), &data).with("data.shard_samples=32").with("train.steps=1");
+    job.run(&["data", "synth"], &[]);
+    let raw = read_json(&data.join("raw/index.json"));
+    let clips = raw["clips"].as_array().unwrap_or_else(|| panic!("raw index has no clips: {raw}"));
+    assert_eq!(clips.len(), 8, "data.num_clips=8");
+    for clip in clips {
+        let path = data.join("raw").join(clip.as_str().unwrap());
+        SafeTensors::deserialize(&read_safetensors(&path)).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    }
+
+    job.run(&["data", "tokenize"], &[]);
+    let tokens = data.join("tokens");
+    for name in ["index.json", "tokenizer.json", "vq_codebook.safetensors"] {
+        assert!(tokens.join(name).is_file(), "tokenize did not write {name}");
+    }
+    let index = read_json(&tokens.join("index.json"));
+    let shards = index["shards"].as_array().unwrap_or_else(|| panic!("index has no shards: {index}"));
+    assert!(shards.len() > 1, "expected several shards of 32 samples: {index}");
+    let mut total = 0;
+    for shard in shards {
+        let (file, samples) = (shard["file"].as_str().unwrap(), shard["samples"].as_u64().unwrap() as usize);
+        let bytes = read_safetensors(&tokens.join(file));
+        let st = SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{file}: {e}"));
+        // Every per-sample tensor of the shard has one row per sample the index claims.
+        for (name, view) in st.tensors() {
+            assert_eq!(view.shape().first().copied(), Some(samples), "{file}: {name} has shape {:?}", view.shape());
+        }
+        total += samples;
+    }
+    assert_eq!(index["num_samples"].as_u64(), Some(total as u64), "num_samples vs sum of shard samples");
+
+    // A truncated shard must stop training with its name, not train on a partial dataset.
+    let victim = shards[1]["file"].as_str().unwrap();
+    let bytes = read_safetensors(&tokens.join(victim));
+    fs::write(tokens.join(victim), &bytes[..bytes.len() / 2]).unwrap();
+    let err = run_fails(&job.args(&["train"], &[]));
+    assert!(err.contains(victim), "error should name the corrupted shard {victim}:\n{}", tail(err.as_bytes()));
+}
