@@ -1,7 +1,7 @@
 //! Reading and writing named host tensors as safetensors bytes (little-endian, row-major),
 //! with a string metadata map — the one file format of checkpoints, shards and debug batches.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
@@ -54,17 +54,68 @@ impl NamedTensor {
 }
 
 /// Serialise tensors and metadata to safetensors bytes.
+///
+/// Written by hand rather than with `safetensors::serialize`, whose metadata is a `HashMap` and so
+/// comes out in a different order in every process: checkpoint bytes (and their checksums) must
+/// be a function of their contents alone. The layout is the safetensors one — u64 LE header
+/// length, a JSON header (`__metadata__`, then tensors in name order with dtype, shape and
+/// data_offsets), space-padded to 8 bytes, then the concatenated little-endian data.
 pub fn write_tensors(tensors: &[NamedTensor], metadata: &BTreeMap<String, String>) -> Result<Vec<u8>> {
-    let raw: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> =
-        tensors.iter().map(|t| (t.name.clone(), t.values.dtype(), t.shape.clone(), t.values.bytes())).collect();
-    let mut views = Vec::with_capacity(raw.len());
-    for (name, dtype, shape, bytes) in &raw {
-        let view = TensorView::new(*dtype, shape.clone(), bytes)
-            .map_err(|e| Error::format(name.as_str(), format!("tensor does not match its shape: {e}")))?;
-        views.push((name.clone(), view));
+    let mut sorted: Vec<&NamedTensor> = tensors.iter().collect();
+    sorted.sort_by(|a, b| a.name.cmp(&b.name));
+    let mut header = serde_json::Map::new();
+    if !metadata.is_empty() {
+        let meta: serde_json::Map<String, serde_json::Value> =
+            metadata.iter().map(|(k, v)| (k.clone(), serde_json::Value::String(v.clone()))).collect();
+        header.insert("__metadata__".to_string(), serde_json::Value::Object(meta));
     }
-    let meta: HashMap<String, String> = metadata.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-    safetensors::serialize(views, Some(meta)).map_err(|e| Error::format("safetensors", e.to_string()))
+    let mut data = Vec::new();
+    for t in sorted {
+        let bytes = t.values.bytes();
+        let numel: usize = t.shape.iter().product();
+        let elem = match t.values.dtype() {
+            Dtype::F32 | Dtype::I32 => 4,
+            _ => 1,
+        };
+        if bytes.len() != numel * elem {
+            return Err(Error::format(&t.name, format!("{} bytes do not match shape {:?}", bytes.len(), t.shape)));
+        }
+        if header.contains_key(&t.name) {
+            return Err(Error::format(&t.name, "duplicate tensor name"));
+        }
+        let dtype = match t.values.dtype() {
+            Dtype::F32 => "F32",
+            Dtype::I32 => "I32",
+            _ => "U8",
+        };
+        header.insert(
+            t.name.clone(),
+            serde_json::json!({ "dtype": dtype, "shape": t.shape, "data_offsets": [data.len(), data.len() + bytes.len()] }),
+        );
+        data.extend_from_slice(&bytes);
+    }
+    // serde_json's Map keeps keys sorted unless `preserve_order` is on; put __metadata__ first
+    // explicitly either way by writing it by hand.
+    let mut text = String::from("{");
+    let mut first = true;
+    for (key, value) in header.iter().filter(|(k, _)| *k == "__metadata__").chain(header.iter().filter(|(k, _)| *k != "__metadata__")) {
+        if !first {
+            text.push(',');
+        }
+        first = false;
+        text.push_str(&serde_json::to_string(key).map_err(|e| Error::Invalid(e.to_string()))?);
+        text.push(':');
+        text.push_str(&serde_json::to_string(value).map_err(|e| Error::Invalid(e.to_string()))?);
+    }
+    text.push('}');
+    while text.len() % 8 != 0 {
+        text.push(' ');
+    }
+    let mut out = Vec::with_capacity(8 + text.len() + data.len());
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(text.as_bytes());
+    out.extend_from_slice(&data);
+    Ok(out)
 }
 
 /// A parsed safetensors file; `location` names it in every error.
@@ -156,6 +207,19 @@ impl<'a> TensorFile<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bytes_depend_only_on_contents() {
+        let meta = BTreeMap::from([("b".to_string(), "2".to_string()), ("a".to_string(), "1".to_string())]);
+        let t = [NamedTensor::f32("y", vec![1], vec![1.0]), NamedTensor::f32("x", vec![2], vec![2.0, 3.0])];
+        let one = write_tensors(&t, &meta).unwrap();
+        let two = write_tensors(&[t[1].clone(), t[0].clone()], &meta).unwrap();
+        assert_eq!(one, two);
+        // And the reference reader accepts it.
+        let f = TensorFile::parse(&one, "mem").unwrap();
+        assert_eq!(f.meta("a").unwrap(), "1");
+        assert_eq!(f.f32("x").unwrap().1, vec![2.0, 3.0]);
+    }
 
     #[test]
     fn tensors_and_metadata_round_trip_and_errors_name_the_tensor() {

@@ -171,6 +171,20 @@ pub fn train<B: AutodiffBackend>(
         tracing::info!(checkpoint = %url, step = start_step, "resumed");
     }
 
+    // Refuse up front what would fail at the first save: checkpoints of this job beyond the
+    // start step belong to another (or a diverged) run and are never overwritten.
+    let job_dir = ckpt_base.child(&cfg.job.name);
+    if let Some(ahead) = job_dir.list_dirs("")?.into_iter().filter(|d| d.starts_with("step-")).find(|d| {
+        d.trim_start_matches("step-").parse::<u64>().is_ok_and(|s| s > start_step) && job_dir.child(d).exists(checkpoint::MANIFEST).unwrap_or(false)
+    }) {
+        return Err(Error::Invalid(format!(
+            "job {} already has checkpoint {ahead} under {} beyond the start step {start_step}; \
+             resume from it (--resume latest), delete it, or choose another job.name",
+            cfg.job.name,
+            ckpt_base.url()
+        )));
+    }
+
     let metrics_path = PathBuf::from(&cfg.job.run_dir).join(&cfg.job.name).join("metrics.jsonl");
     let mut metrics = MetricsWriter::open(&metrics_path, start_step)?;
     observer.on_start(&RunInfo {

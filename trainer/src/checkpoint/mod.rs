@@ -12,8 +12,8 @@ pub mod weights;
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
-use sha2::Digest;
 
+use crate::data::shards::sha256_hex;
 use crate::model::params::HostTensor;
 use crate::step::LossTerms;
 use crate::storage::Storage;
@@ -86,10 +86,6 @@ pub struct CheckpointData {
     pub states: Vec<TrainerState>,
     pub config_toml: String,
     pub config_hash: String,
-}
-
-fn sha256_hex(bytes: &[u8]) -> String {
-    hex::encode(sha2::Sha256::digest(bytes))
 }
 
 fn tensors_file(tensors: &[HostTensor], meta: BTreeMap<String, String>) -> Result<Vec<u8>> {

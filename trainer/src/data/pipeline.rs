@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::clip::{COMMAND_TEXTS, Clip};
 use super::latent::encode_future_frames;
 use super::sequence::{ChunkTokens, build_pretrain_sequence};
-use super::shards::{DatasetIndex, FORMAT, INDEX_FILE, Sample, ShardEntry, write_shard};
+use super::shards::{DatasetIndex, FORMAT, INDEX_FILE, Sample, ShardEntry, sha256_hex, write_shard};
 use super::world::{WorldConfig, synth_clip};
 use crate::config::JobConfig;
 use crate::storage::Storage;
@@ -250,8 +250,10 @@ pub fn tokenize(
         });
         if pending.len() == cfg.data.shard_samples || n + 1 == windows.len() {
             let file = format!("shard-{:05}.safetensors", index.shards.len());
-            out.put(&file, write_shard(&pending, &index)?)?;
-            index.shards.push(ShardEntry { file, samples: pending.len() });
+            let bytes = write_shard(&pending, &index)?;
+            let sha256 = sha256_hex(&bytes);
+            out.put(&file, bytes)?;
+            index.shards.push(ShardEntry { file, samples: pending.len(), sha256 });
             index.num_samples += pending.len();
             pending.clear();
         }

@@ -21,6 +21,8 @@ pub const FORMAT: &str = "hyworld-tokens-v1";
 pub struct ShardEntry {
     pub file: String,
     pub samples: usize,
+    /// Hex SHA-256 of the file, checked on every read.
+    pub sha256: String,
 }
 
 /// `index.json`: what every shard holds and how it was made.
@@ -80,6 +82,12 @@ fn triples(v: &[[f32; 3]]) -> Vec<f32> {
 
 fn untriples(v: &[f32]) -> Vec<[f32; 3]> {
     v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+}
+
+/// Hex SHA-256 of a byte string.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    hex::encode(sha2::Sha256::digest(bytes))
 }
 
 /// Serialise samples (all of the index's shape) as one shard.
@@ -236,7 +244,11 @@ impl TokenDataset {
         }
         let entry = &self.index.shards[s];
         let location = self.storage.url_of(&entry.file);
-        let samples = read_shard(&self.storage.get(&entry.file)?, &location, &self.index)?;
+        let bytes = self.storage.get(&entry.file)?;
+        if sha256_hex(&bytes) != entry.sha256 {
+            return Err(Error::format(&location, "checksum differs from index.json (corrupted or replaced shard)"));
+        }
+        let samples = read_shard(&bytes, &location, &self.index)?;
         if samples.len() != entry.samples {
             return Err(Error::format(
                 &location,

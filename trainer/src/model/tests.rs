@@ -304,3 +304,169 @@ fn same_seed_same_weights_and_loss_is_finite() {
     // Near-uniform logits at init: CE ≈ ln(vocab).
     assert!((t.ce - (layout().vocab_size() as f64).ln()).abs() < 0.1, "{t:?}");
 }
+
+#[test]
+fn debug_grad_hash() {
+    let device = Default::default();
+    let big = WorldModelDims { model: crate::config::ModelConfig::default(), vocab_size: 368, latent_dim: 256 };
+    let model = WorldModel::<Autodiff<Cpu>>::new(&big, 11, &device);
+    let l = VocabLayout { specials: 16, language: 32, visual: 64, action: 256 };
+    let (b, s) = (8, 256);
+    let mut r = crate::rng::Rng::new(3);
+    let mut ids: Vec<i32> = (0..b * s).map(|_| 16 + r.below(352) as i32).collect();
+    for row in 0..b { ids[row * s + 40] = 7; }
+    let z2: Vec<f32> = (0..b * 256).map(|_| r.normal() as f32).collect();
+    let host = PretrainBatch::from_parts(b, s, 256, ids, vec![40; b], z2, &l, 0.5);
+    let tensors = BatchTensors::<Autodiff<Cpu>>::new(&host, &device);
+    let norm = LossNorm::of(&[&host]);
+    let out = pretrain_loss(&model, &host, &tensors, norm, 0.1);
+    let lossv = tensor_to_vec(out.loss.clone());
+    let grads = gradients_in_order::<Autodiff<Cpu>, _>(&model, &GradientsParams::from_grads(out.loss.backward(), &model));
+    let table = ParamTable::of(&model);
+    for (g, s) in grads.iter().zip(&table.specs) {
+        let v = tensor_to_vec(g.clone());
+        let h: u64 = v.iter().fold(0u64, |h, x| h.wrapping_mul(31).wrapping_add(x.to_bits() as u64));
+        let n2 = tensor_to_vec(g.clone().powi_scalar(2).sum())[0];
+        eprintln!("G {} {h:x} {:x}", s.name, n2.to_bits());
+    }
+    eprintln!("G loss {:x}", lossv[0].to_bits());
+}
+
+#[test]
+fn debug_parts() {
+    type A = Autodiff<Cpu>;
+    let device = Default::default();
+    let mut r = crate::rng::Rng::new(3);
+    let mut rand = |n: usize| -> Vec<f32> { (0..n).map(|_| r.normal() as f32).collect() };
+    let (b, s, d, v) = (8, 256, 64, 368);
+    let hash = |t: Tensor<Cpu, 2>| -> u64 { tensor_to_vec(t).iter().fold(0u64, |h, x| h.wrapping_mul(31).wrapping_add(x.to_bits() as u64)) };
+    let x = Tensor::<A, 3>::from_data(TensorData::new(rand(b * s * d), [b, s, d]), &device).require_grad();
+    let w = Tensor::<A, 2>::from_data(TensorData::new(rand(d * v), [d, v]), &device).require_grad();
+    // 1: matmul only
+    let y = x.clone().matmul(w.clone().unsqueeze::<3>()).sum();
+    let g = y.backward();
+    eprintln!("D matmul3d {:x} {:x}", hash(w.grad(&g).unwrap()), hash(x.grad(&g).unwrap().reshape([b * s, d])));
+    // 2: matmul on 2D
+    let x2 = x.clone().reshape([b * s, d]);
+    let y = x2.matmul(w.clone()).powi_scalar(2).sum();
+    let g = y.backward();
+    eprintln!("D matmul2d {:x}", hash(w.grad(&g).unwrap()));
+    // 3: log_softmax + gather
+    let logits = x.clone().matmul(w.clone().unsqueeze::<3>());
+    let t = Tensor::<A, 3, Int>::from_data(TensorData::new((0..b * s).map(|i| (i * 7 % v) as i64).collect::<Vec<_>>(), [b, s, 1]), &device);
+    let y = burn::tensor::activation::log_softmax(logits, 2).gather(2, t).sum();
+    let g = y.backward();
+    eprintln!("D logsoftmax {:x}", hash(w.grad(&g).unwrap()));
+    // 4: softmax
+    let y = burn::tensor::activation::softmax(x.clone(), 2).powi_scalar(2).sum();
+    let g = y.backward();
+    eprintln!("D softmax {:x}", hash(x.grad(&g).unwrap().reshape([b * s, d])));
+    // 5: rms-like
+    let y = (x.clone() / (x.clone().powi_scalar(2).mean_dim(2) + 1e-5).sqrt()).powi_scalar(3).sum();
+    let g = y.backward();
+    eprintln!("D rms {:x}", hash(x.grad(&g).unwrap().reshape([b * s, d])));
+    // 6: expand + reshape (repeat_kv)
+    let x4 = x.clone().reshape([b, s, 4, 16]).swap_dims(1, 2);
+    let y = x4.unsqueeze_dim::<5>(2).expand([b, 4, 2, s, 16]).reshape([b, 8, s, 16]).powi_scalar(2).sum();
+    let g = y.backward();
+    eprintln!("D expand {:x}", hash(x.grad(&g).unwrap().reshape([b * s, d])));
+    // 7: slice + cat
+    let first = x.clone().slice([0..b, 0..s, 0..32]);
+    let second = x.clone().slice([0..b, 0..s, 32..64]);
+    let y = (Tensor::cat(vec![second.neg(), first], 2) * x.clone()).sum();
+    let g = y.backward();
+    eprintln!("D slicecat {:x}", hash(x.grad(&g).unwrap().reshape([b * s, d])));
+    // 8: mask_fill + 4d matmul
+    let q = x.clone().reshape([b, s, 4, 16]).swap_dims(1, 2);
+    let sc = q.clone().matmul(q.clone().swap_dims(2, 3));
+    let mask = Tensor::<A, 2, burn::tensor::Bool>::tril_mask([s, s], 0, &device).unsqueeze::<4>().expand([b, 4, s, s]);
+    let y = burn::tensor::activation::softmax(sc.mask_fill(mask, -1e9), 3).matmul(q).powi_scalar(2).sum();
+    let g = y.backward();
+    eprintln!("D attn {:x}", hash(x.grad(&g).unwrap().reshape([b * s, d])));
+    // 9: embedding
+    let emb = Tensor::<A, 2>::from_data(TensorData::new(rand(v * d), [v, d]), &device).require_grad();
+    let ids = Tensor::<A, 2, Int>::from_data(TensorData::new((0..b * s).map(|i| (i * 13 % v) as i64).collect::<Vec<_>>(), [b, s]), &device);
+    let e = burn::tensor::module::embedding(emb.clone(), ids);
+    let y = e.powi_scalar(2).sum();
+    let g = y.backward();
+    eprintln!("D embedding {:x}", hash(emb.grad(&g).unwrap()));
+    // 10: select rows
+    let flat = x.clone().reshape([b * s, d]);
+    let idx = Tensor::<A, 1, Int>::from_data(TensorData::new((0..b).map(|i| (i * s + 40) as i64).collect::<Vec<_>>(), [b]), &device);
+    let y = flat.select(0, idx).powi_scalar(2).sum();
+    let g = y.backward();
+    eprintln!("D select {:x}", hash(x.grad(&g).unwrap().reshape([b * s, d])));
+}
+
+#[test]
+fn debug_model_parts() {
+    type A = Autodiff<Cpu>;
+    let device = Default::default();
+    let big = WorldModelDims { model: crate::config::ModelConfig::default(), vocab_size: 368, latent_dim: 256 };
+    let model = WorldModel::<A>::new(&big, 11, &device);
+    let table = ParamTable::of(&model);
+    let (b, s) = (8, 256);
+    let mut r = crate::rng::Rng::new(3);
+    let ids: Vec<i64> = (0..b * s).map(|_| 16 + r.below(352) as i64).collect();
+    let input = Tensor::<A, 2, Int>::from_data(TensorData::new(ids, [b, s]), &device);
+    let hash = |g: &GradientsParams, m: &WorldModel<A>| -> String {
+        gradients_in_order::<A, _>(m, g).iter().zip(&table.specs).map(|(t, sp)| {
+            let h = tensor_to_vec(t.clone()).iter().fold(0u64, |h, x| h.wrapping_mul(31).wrapping_add(x.to_bits() as u64));
+            format!("{}={:x}", &sp.name[sp.name.len().saturating_sub(12)..], h & 0xffff)
+        }).collect::<Vec<_>>().join(" ")
+    };
+    let qm = Tensor::<A, 2>::zeros([b, s], &device);
+    let y = model.hidden_states(input.clone(), qm.clone()).powi_scalar(2).sum();
+    eprintln!("M hidden {}", hash(&GradientsParams::from_grads(y.backward(), &model), &model));
+    let y = model.logits(model.hidden_states(input.clone(), qm.clone())).powi_scalar(2).sum();
+    eprintln!("M logits {}", hash(&GradientsParams::from_grads(y.backward(), &model), &model));
+    let h = model.hidden_states(input.clone(), qm.clone());
+    let t = Tensor::<A, 2, Int>::from_data(TensorData::new((0..b * s).map(|i| (i * 7 % 368) as i64).collect::<Vec<_>>(), [b, s]), &device);
+    let y = token_cross_entropy(model.logits(h), t.clone()).sum();
+    eprintln!("M ce {}", hash(&GradientsParams::from_grads(y.backward(), &model), &model));
+    let h = model.hidden_states(input.clone(), qm.clone());
+    let lg = model.logits(h);
+    let m = lg.clone().detach().max_dim(2);
+    let lse = (lg.clone() - m.clone()).exp().sum_dim(2).log() + m;
+    let y = (lse - lg.gather(2, t.clone().reshape([b, s, 1]))).sum();
+    eprintln!("M ce2 {}", hash(&GradientsParams::from_grads(y.backward(), &model), &model));
+    let h = model.hidden_states(input.clone(), qm.clone());
+    let lg = model.logits(h);
+    let y = burn::tensor::activation::log_softmax(lg, 2).sum();
+    eprintln!("M lsm {}", hash(&GradientsParams::from_grads(y.backward(), &model), &model));
+    let h = model.hidden_states(input.clone(), qm.clone());
+    let lg = model.logits(h);
+    let y = lg.gather(2, t.clone().reshape([b, s, 1])).sum();
+    eprintln!("M gather {}", hash(&GradientsParams::from_grads(y.backward(), &model), &model));
+    // embedding + one layer
+    let x = model.model.embed_tokens.forward(input.clone());
+    let rope = RotaryHalf::sequential(s, 16, 10000.0, &device);
+    let mask = causal_mask::<A>(s, &device);
+    let y = model.model.layers[0].forward(x.clone(), &rope, &mask).powi_scalar(2).sum();
+    eprintln!("M layer0 {}", hash(&GradientsParams::from_grads(y.backward(), &model), &model));
+    let y = model.model.layers[0].self_attn.forward(x.clone(), &rope, &mask).powi_scalar(2).sum();
+    eprintln!("M attn0 {}", hash(&GradientsParams::from_grads(y.backward(), &model), &model));
+    let y = model.model.layers[0].mlp.forward(x.clone()).powi_scalar(2).sum();
+    eprintln!("M mlp0 {}", hash(&GradientsParams::from_grads(y.backward(), &model), &model));
+    let y = model.model.layers[0].input_layernorm.forward(x.clone()).powi_scalar(2).sum();
+    eprintln!("M norm0 {}", hash(&GradientsParams::from_grads(y.backward(), &model), &model));
+}
+
+#[test]
+fn debug_sum_alignment() {
+    let device = Default::default();
+    let mut r = crate::rng::Rng::new(3);
+    let v: Vec<f32> = (0..100_003).map(|_| r.normal() as f32).collect();
+    for k in 0..8 {
+        let a = Tensor::<Cpu, 1>::from_data(TensorData::new(v[k..k + 100_000].to_vec(), [100_000]), &device);
+        let mut padded = vec![0.0f32; 3];
+        padded.extend_from_slice(&v[k..k + 100_000]);
+        let b = Tensor::<Cpu, 1>::from_data(TensorData::new(padded, [100_003]), &device).slice([3..100_003]);
+        let sa = tensor_to_vec(a.clone().sum())[0];
+        let sb = tensor_to_vec(b.clone().sum())[0];
+        let m = Tensor::<Cpu, 2>::from_data(TensorData::new(v[k..k + 100_000].to_vec(), [1000, 100]), &device);
+        let sd1 = tensor_to_vec(m.clone().sum_dim(0));
+        let sd2 = tensor_to_vec(m.clone().sum_dim(0));
+        eprintln!("S {k} sum {:x} sliced {:x} eq_dim {}", sa.to_bits(), sb.to_bits(), sd1 == sd2);
+    }
+}
