@@ -43,7 +43,9 @@ pub fn assign_ranks(workers: &[WorkerSlot], nodes: usize, workers_per_node: usiz
         *per_node.entry(&w.node_id).or_default() += 1;
     }
     if per_node.len() != nodes || per_node.values().any(|&n| n != workers_per_node) {
-        return Err(Error::World(format!("workers per node {per_node:?}, expected {nodes} nodes × {workers_per_node}")));
+        return Err(Error::World(format!(
+            "workers per node {per_node:?}, expected {nodes} nodes × {workers_per_node}"
+        )));
     }
     let mut rank_of = vec![0; workers.len()];
     for (rank, &i) in order.iter().enumerate() {
@@ -67,8 +69,7 @@ mod tests {
         assert_eq!(a.ring, vec![3, 1, 2, 0]);
         assert_eq!(a.rank_of, vec![3, 1, 2, 0]);
         // Only two ring edges cross nodes: a→b and b→a (wrap-around).
-        let crossings =
-            (0..4).filter(|&r| workers[a.ring[r]].node_id != workers[a.ring[(r + 1) % 4]].node_id).count();
+        let crossings = (0..4).filter(|&r| workers[a.ring[r]].node_id != workers[a.ring[(r + 1) % 4]].node_id).count();
         assert_eq!(crossings, 2);
     }
 

@@ -10,7 +10,9 @@ use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
 
 use crate::config::OptimConfig;
-use crate::model::params::{HostTensor, ParamTable, float_tensor, from_disk_layout, tensor_to_vec, to_disk_layout};
+use crate::model::params::{
+    HostTensor, ParamTable, float_tensor, float_zeros, from_disk_layout, tensor_to_vec, to_disk_layout,
+};
 use crate::{Error, Result};
 
 /// Learning rate for optimizer step `step` (0-based) of `total`: linear warmup to `lr`, then
@@ -60,8 +62,8 @@ impl<B: Backend> AdamW<B> {
             .specs
             .iter()
             .map(|s| Moments {
-                exp_avg: Tensor::zeros([s.numel()], device),
-                exp_avg_sq: Tensor::zeros([s.numel()], device),
+                exp_avg: float_zeros([s.numel()], device),
+                exp_avg_sq: float_zeros([s.numel()], device),
             })
             .collect();
         AdamW { cfg: cfg.clone(), step: 0, moments, decay: table.specs.iter().map(|s| s.decay).collect() }

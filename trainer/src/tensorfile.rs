@@ -98,7 +98,9 @@ pub fn write_tensors(tensors: &[NamedTensor], metadata: &BTreeMap<String, String
     // explicitly either way by writing it by hand.
     let mut text = String::from("{");
     let mut first = true;
-    for (key, value) in header.iter().filter(|(k, _)| *k == "__metadata__").chain(header.iter().filter(|(k, _)| *k != "__metadata__")) {
+    for (key, value) in
+        header.iter().filter(|(k, _)| *k == "__metadata__").chain(header.iter().filter(|(k, _)| *k != "__metadata__"))
+    {
         if !first {
             text.push(',');
         }

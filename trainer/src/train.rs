@@ -175,7 +175,8 @@ pub fn train<B: AutodiffBackend>(
     // start step belong to another (or a diverged) run and are never overwritten.
     let job_dir = ckpt_base.child(&cfg.job.name);
     if let Some(ahead) = job_dir.list_dirs("")?.into_iter().filter(|d| d.starts_with("step-")).find(|d| {
-        d.trim_start_matches("step-").parse::<u64>().is_ok_and(|s| s > start_step) && job_dir.child(d).exists(checkpoint::MANIFEST).unwrap_or(false)
+        d.trim_start_matches("step-").parse::<u64>().is_ok_and(|s| s > start_step)
+            && job_dir.child(d).exists(checkpoint::MANIFEST).unwrap_or(false)
     }) {
         return Err(Error::Invalid(format!(
             "job {} already has checkpoint {ahead} under {} beyond the start step {start_step}; \

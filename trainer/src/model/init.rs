@@ -8,7 +8,7 @@ use burn::nn::{Embedding, Linear};
 use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
 
-use super::params::float_tensor;
+use super::params::{float_tensor, float_zeros};
 
 use crate::rng::Rng;
 
@@ -38,7 +38,7 @@ impl Initializer {
     pub fn linear<B: Backend>(&mut self, d_in: usize, d_out: usize, bias: bool, device: &B::Device) -> Linear<B> {
         Linear {
             weight: self.param([d_in, d_out], device),
-            bias: bias.then(|| Param::from_tensor(Tensor::zeros([d_out], device))),
+            bias: bias.then(|| Param::from_tensor(float_zeros([d_out], device))),
         }
     }
 

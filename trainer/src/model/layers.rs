@@ -11,7 +11,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Bool, Tensor};
 
 use super::init::Initializer;
-use super::params::float_tensor;
+use super::params::{float_tensor, float_zeros};
 
 /// Value written into masked attention logits before the softmax.
 const MASKED_LOGIT: f32 = -1.0e9;
@@ -25,7 +25,7 @@ pub struct RmsNorm<B: Backend> {
 
 impl<B: Backend> RmsNorm<B> {
     pub fn new(dim: usize, eps: f64, device: &B::Device) -> Self {
-        RmsNorm { weight: Param::from_tensor(Tensor::ones([dim], device)), eps }
+        RmsNorm { weight: Param::from_tensor(float_zeros::<B, 1>([dim], device) + 1.0), eps }
     }
 
     pub fn forward<const D: usize>(&self, x: Tensor<B, D>) -> Tensor<B, D> {

@@ -7,7 +7,7 @@
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::tensor::backend::{AutodiffBackend, Backend};
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{Int, Tensor, TensorData};
 
 use crate::{Error, Result};
 
@@ -139,14 +139,27 @@ impl<B: Backend> ModuleVisitor<B> for Exporter {
     }
 }
 
-/// A float tensor in the backend's own float type from f32 host values (a bare `from_data`
-/// would keep the data's f32 dtype even on an f64 or bf16 backend).
+/// A float tensor in the backend's own float type from f32 host values.
+///
+/// The dtype is passed explicitly: otherwise burn takes the *device's* default dtype, which is
+/// process-global and set by whichever backend touched the device first (an f32 test running
+/// next to an f64 one silently turns the f64 model into f32).
 pub fn float_tensor<B: Backend, const D: usize>(
     values: Vec<f32>,
     shape: [usize; D],
     device: &B::Device,
 ) -> Tensor<B, D> {
-    Tensor::from_data(TensorData::new(values, shape).convert::<B::FloatElem>(), device)
+    Tensor::from_data(TensorData::new(values, shape).convert::<B::FloatElem>(), (device, float_dtype::<B>()))
+}
+
+/// The backend's own float dtype.
+pub fn float_dtype<B: Backend>() -> burn::tensor::DType {
+    <B::FloatElem as burn::tensor::Element>::dtype()
+}
+
+/// Zeros in the backend's own float type.
+pub fn float_zeros<B: Backend, const D: usize>(shape: [usize; D], device: &B::Device) -> Tensor<B, D> {
+    Tensor::zeros(shape, (device, float_dtype::<B>()))
 }
 
 /// An int tensor in the backend's own int type.
@@ -154,8 +167,9 @@ pub fn int_tensor<B: Backend, const D: usize>(
     values: Vec<i64>,
     shape: [usize; D],
     device: &B::Device,
-) -> Tensor<B, D, burn::tensor::Int> {
-    Tensor::from_data(TensorData::new(values, shape).convert::<B::IntElem>(), device)
+) -> Tensor<B, D, Int> {
+    let dtype = <B::IntElem as burn::tensor::Element>::dtype();
+    Tensor::from_data(TensorData::new(values, shape).convert::<B::IntElem>(), (device, dtype))
 }
 
 /// A tensor's values as f32 in row-major order.
@@ -246,7 +260,7 @@ impl<B: AutodiffBackend> ModuleVisitor<B> for GradCollector<'_, B> {
         let n = param.lazy_shape().num_elements();
         let g = match self.grads.get::<B::InnerBackend, D>(param.id) {
             Some(g) => g.reshape([n]),
-            None => Tensor::zeros([n], &param.lazy_device()),
+            None => float_zeros([n], &param.lazy_device()),
         };
         self.out.push(g);
     }
