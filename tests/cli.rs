@@ -635,3 +635,30 @@ fn data_commands_write_readable_shards() {
     let err = run_fails(&job.args(&["train"], &[]));
     assert!(err.contains(victim), "error should name the corrupted shard {victim}:\n{}", tail(err.as_bytes()));
 }
+
+#[test]
+fn gradient_accumulation_matches_the_whole_batch() {
+    // The loss is normalised over the whole global batch, so 2 × 4 or 4 × 2 micro-batches must
+    // follow the 1 × 8 curve up to float summation order.
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let job = |name: &str, micro: usize, accum: usize| {
+        Job::new(&tmp.path().join(name), &data)
+            .with("train.steps=5")
+            .with("checkpoint.every_steps=1000")
+            .with(&format!("train.micro_batch={micro}"))
+            .with(&format!("train.grad_accum={accum}"))
+    };
+    let whole = job("whole", 8, 1);
+    whole.run(&["train"], &[]);
+    let reference = losses(&read_metrics(&whole.metrics_path()));
+    for (micro, accum) in [(4, 2), (2, 4)] {
+        let j = job(&format!("m{micro}"), micro, accum);
+        j.run(&["train"], &[]);
+        let got = losses(&read_metrics(&j.metrics_path()));
+        assert_eq!(got.len(), reference.len());
+        for (step, (g, r)) in got.iter().zip(&reference).enumerate() {
+            assert!((g - r).abs() <= 1e-5 * r.abs(), "micro {micro} × accum {accum}, step {}: {g} vs {r}", step + 1);
+        }
+    }
+}

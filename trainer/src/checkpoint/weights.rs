@@ -169,3 +169,74 @@ mod tests {
         assert_eq!(k.map("model.norm.weight"), "model.norm.weight");
     }
 }
+
+#[cfg(test)]
+mod load_tests {
+    use super::*;
+    use crate::model::params::{ParamTable, export_params, load_values, module_values};
+    use crate::model::world_model::WorldModel;
+
+    type B = burn::backend::NdArray<f32>;
+
+    fn dims() -> WorldModelDims {
+        WorldModelDims {
+            model: ModelConfig {
+                hidden_size: 8,
+                num_hidden_layers: 1,
+                intermediate_size: 12,
+                ..ModelConfig::default()
+            },
+            vocab_size: 20,
+            latent_dim: 3,
+        }
+    }
+
+    #[test]
+    fn an_emu3_style_file_loads_backbone_weights_and_keeps_the_latent_head() {
+        // A wrapped Emu3/Llama checkpoint: `module.`-prefixed HF names, no latent parameters,
+        // plus a tensor we do not have (rotary inv_freq buffers are common in such files).
+        let device = Default::default();
+        let source = WorldModel::<B>::new(&dims(), 1, &device);
+        let table = ParamTable::of(&source);
+        let mut file: Vec<HostTensor> = export_params(&source, &table)
+            .into_iter()
+            .filter(|t| !t.name.starts_with("latent"))
+            .map(|mut t| {
+                t.name = format!("module.{}", t.name);
+                t
+            })
+            .collect();
+        file.push(HostTensor { name: "module.model.rotary_emb.inv_freq".into(), shape: vec![1], data: vec![1.0] });
+
+        let target = WorldModel::<B>::new(&dims(), 2, &device);
+        assert!(match_weights(&table, &file, &KeyMap::emu3(), false, "emu3.safetensors").is_err());
+        let (values, report) = match_weights(&table, &file, &KeyMap::emu3(), true, "emu3.safetensors").unwrap();
+        assert_eq!(report.missing.len(), 5, "{:?}", report.missing);
+        assert!(report.missing.iter().all(|n| n.starts_with("latent")));
+        assert_eq!(report.unused, vec!["model.rotary_emb.inv_freq".to_string()]);
+        let before = module_values(&target);
+        let merged: Vec<Vec<f32>> = values.into_iter().zip(before.clone()).map(|(v, b)| v.unwrap_or(b)).collect();
+        let loaded = module_values(&load_values(target, merged));
+        let src = module_values(&source);
+        for (i, spec) in table.specs.iter().enumerate() {
+            let expect = if spec.name.starts_with("latent") { &before[i] } else { &src[i] };
+            assert_eq!(&loaded[i], expect, "{}", spec.name);
+        }
+    }
+
+    #[test]
+    fn a_wrongly_shaped_tensor_is_refused_by_name() {
+        let device = Default::default();
+        let model = WorldModel::<B>::new(&dims(), 1, &device);
+        let table = ParamTable::of(&model);
+        let mut file = export_params(&model, &table);
+        // k_proj is [kv·head_dim, d] = [4, 8]: the transposed layout must not pass.
+        let k = table.index_of("model.layers.0.self_attn.k_proj.weight").unwrap();
+        file[k].shape = vec![file[k].shape[1], file[k].shape[0]];
+        let err = match match_weights(&table, &file, &KeyMap::identity(), false, "x.safetensors") {
+            Ok(_) => panic!("a [8, 4] k_proj was accepted"),
+            Err(e) => e.to_string(),
+        };
+        assert!(err.contains("x.safetensors") && err.contains(&table.specs[k].name), "{err}");
+    }
+}
