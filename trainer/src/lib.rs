@@ -3,6 +3,7 @@
 //! worker processes are thin layers around it.
 
 pub mod checkpoint;
+pub mod collective;
 pub mod config;
 pub mod data;
 pub mod error;

@@ -1,0 +1,90 @@
+//! Collectives between data-parallel ranks: the ring all-reduce over the flat gradient (in
+//! buckets), plus barrier and broadcast for start-up.
+//!
+//! One algorithm ([`ring`]) runs over a [`RingLink`] — the successor to send to and the
+//! predecessor to receive from — so the `local` (threads) and `tcp` (processes) backends reduce
+//! in exactly the same order and give bit-identical results.
+
+pub mod local;
+pub mod recorder;
+pub mod ring;
+pub mod tcp;
+
+pub use recorder::{FlightRecorder, OpRecord};
+
+use crate::Result;
+
+/// Collective operations of one rank of a group.
+pub trait Collective: Send {
+    fn rank(&self) -> usize;
+    fn world_size(&self) -> usize;
+
+    /// Element-wise sum over all ranks, in place; every rank ends with identical bytes.
+    fn all_reduce_sum(&mut self, data: &mut [f32]) -> Result<()>;
+
+    /// Element-wise mean over all ranks, in place.
+    fn all_reduce_mean(&mut self, data: &mut [f32]) -> Result<()> {
+        self.all_reduce_sum(data)?;
+        let scale = 1.0 / self.world_size() as f32;
+        data.iter_mut().for_each(|x| *x *= scale);
+        Ok(())
+    }
+
+    /// Returns once every rank has entered.
+    fn barrier(&mut self) -> Result<()> {
+        let mut token = [1.0f32];
+        self.all_reduce_sum(&mut token)
+    }
+
+    /// Make every rank's `data` equal to rank `root`'s.
+    fn broadcast(&mut self, data: &mut [f32], root: usize) -> Result<()>;
+
+    /// The recent operations, for diagnosing a failure.
+    fn recorder(&self) -> &FlightRecorder;
+
+    /// Seconds spent waiting in collectives since the last call (then reset).
+    fn take_wait_seconds(&mut self) -> f64 {
+        0.0
+    }
+}
+
+/// The group of one: every collective is the identity.
+#[derive(Default)]
+pub struct Solo {
+    recorder: FlightRecorder,
+}
+
+impl Collective for Solo {
+    fn rank(&self) -> usize {
+        0
+    }
+    fn world_size(&self) -> usize {
+        1
+    }
+    fn all_reduce_sum(&mut self, _data: &mut [f32]) -> Result<()> {
+        Ok(())
+    }
+    fn broadcast(&mut self, _data: &mut [f32], _root: usize) -> Result<()> {
+        Ok(())
+    }
+    fn recorder(&self) -> &FlightRecorder {
+        &self.recorder
+    }
+}
+
+/// All-reduce (sum) a long buffer in buckets of at most `bucket_elems` elements, in order.
+pub fn all_reduce_sum_bucketed(c: &mut dyn Collective, data: &mut [f32], bucket_elems: usize) -> Result<()> {
+    for bucket in data.chunks_mut(bucket_elems.max(1)) {
+        c.all_reduce_sum(bucket)?;
+    }
+    Ok(())
+}
+
+/// Where segment `i` of `n` of a buffer of `len` elements lies (lengths not divisible by `n`,
+/// and `len < n`, give some empty or shorter segments).
+pub fn segment(len: usize, n: usize, i: usize) -> std::ops::Range<usize> {
+    (i * len / n)..((i + 1) * len / n)
+}
+
+#[cfg(test)]
+mod tests;

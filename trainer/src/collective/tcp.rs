@@ -1,0 +1,385 @@
+//! The `tcp` backend: one process per rank on any hosts. Each rank connects to its ring
+//! successor and accepts its predecessor, after a handshake (job token, generation, rank, world)
+//! that refuses strangers and stale generations. A writer thread sends while the caller receives
+//! and adds, and every read and write has a timeout, so a dead peer is an error naming its rank
+//! and address, never a hang.
+
+use std::io::{ErrorKind, Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use super::ring::{self, RingLink};
+use super::{Collective, FlightRecorder, OpRecord};
+use crate::{Error, Result};
+
+const MAGIC: &[u8; 4] = b"HYWR";
+const VERSION: u32 = 1;
+
+/// How to join a TCP group.
+#[derive(Clone, Debug)]
+pub struct TcpGroupConfig {
+    pub rank: usize,
+    /// Ring listen address of every rank, in rank order.
+    pub peers: Vec<String>,
+    /// Shared job token; peers presenting another are refused.
+    pub token: String,
+    /// Job generation; a peer from another generation is refused.
+    pub generation: u64,
+    /// Connect deadline and per-read/write timeout.
+    pub timeout: Duration,
+}
+
+/// Why an acceptor refused a connection.
+#[repr(u8)]
+enum Verdict {
+    Accepted = 0,
+    Refused = 1,
+}
+
+fn io_err(what: String) -> impl Fn(std::io::Error) -> Error {
+    move |e| Error::Invalid(format!("{what}: {e}"))
+}
+
+fn write_hello(s: &mut TcpStream, cfg: &TcpGroupConfig) -> std::io::Result<()> {
+    let mut msg = Vec::with_capacity(32 + cfg.token.len());
+    msg.extend_from_slice(MAGIC);
+    msg.extend_from_slice(&VERSION.to_le_bytes());
+    msg.extend_from_slice(&(cfg.rank as u32).to_le_bytes());
+    msg.extend_from_slice(&(cfg.peers.len() as u32).to_le_bytes());
+    msg.extend_from_slice(&cfg.generation.to_le_bytes());
+    msg.extend_from_slice(&(cfg.token.len() as u32).to_le_bytes());
+    msg.extend_from_slice(cfg.token.as_bytes());
+    s.write_all(&msg)
+}
+
+struct Hello {
+    rank: usize,
+    world: usize,
+    generation: u64,
+    token: String,
+}
+
+fn read_u32(s: &mut TcpStream) -> std::io::Result<u32> {
+    let mut b = [0u8; 4];
+    s.read_exact(&mut b)?;
+    Ok(u32::from_le_bytes(b))
+}
+
+fn read_hello(s: &mut TcpStream) -> std::io::Result<std::result::Result<Hello, String>> {
+    let mut magic = [0u8; 4];
+    s.read_exact(&mut magic)?;
+    if &magic != MAGIC {
+        return Ok(Err("not a hyworld ring peer (bad magic)".into()));
+    }
+    let version = read_u32(s)?;
+    if version != VERSION {
+        return Ok(Err(format!("protocol version {version}, expected {VERSION}")));
+    }
+    let rank = read_u32(s)? as usize;
+    let world = read_u32(s)? as usize;
+    let mut g = [0u8; 8];
+    s.read_exact(&mut g)?;
+    let len = read_u32(s)? as usize;
+    if len > 4096 {
+        return Ok(Err("token too long".into()));
+    }
+    let mut token = vec![0u8; len];
+    s.read_exact(&mut token)?;
+    Ok(Ok(Hello { rank, world, generation: u64::from_le_bytes(g), token: String::from_utf8_lossy(&token).into() }))
+}
+
+fn write_verdict(s: &mut TcpStream, verdict: Verdict, reason: &str) -> std::io::Result<()> {
+    let mut msg = vec![verdict as u8];
+    msg.extend_from_slice(&(reason.len() as u32).to_le_bytes());
+    msg.extend_from_slice(reason.as_bytes());
+    s.write_all(&msg)
+}
+
+/// Accept connections until the right predecessor arrives (refusing and logging others).
+fn accept_predecessor(listener: TcpListener, cfg: &TcpGroupConfig, deadline: Instant) -> Result<TcpStream> {
+    let world = cfg.peers.len();
+    let prev = (cfg.rank + world - 1) % world;
+    listener.set_nonblocking(true).map_err(io_err("collective: listener".into()))?;
+    loop {
+        match listener.accept() {
+            Ok((mut s, from)) => {
+                s.set_nonblocking(false).map_err(io_err(format!("collective: connection from {from}")))?;
+                s.set_read_timeout(Some(cfg.timeout)).ok();
+                s.set_write_timeout(Some(cfg.timeout)).ok();
+                let hello = match read_hello(&mut s) {
+                    Ok(h) => h,
+                    Err(e) => {
+                        tracing::warn!(%from, error = %e, "ring handshake: unreadable hello, refused");
+                        continue;
+                    }
+                };
+                let refusal = match &hello {
+                    Err(why) => Some(why.clone()),
+                    Ok(h) if h.token != cfg.token => Some("wrong job token".to_string()),
+                    Ok(h) if h.generation != cfg.generation => {
+                        Some(format!("generation {} is not the current generation {}", h.generation, cfg.generation))
+                    }
+                    Ok(h) if h.world != world => Some(format!("world size {} differs from {world}", h.world)),
+                    Ok(h) if h.rank != prev => Some(format!("rank {} is not my predecessor {prev}", h.rank)),
+                    Ok(_) => None,
+                };
+                match refusal {
+                    Some(why) => {
+                        tracing::warn!(%from, rank = cfg.rank, reason = %why, "ring handshake refused");
+                        let _ = write_verdict(&mut s, Verdict::Refused, &why);
+                    }
+                    None => {
+                        write_verdict(&mut s, Verdict::Accepted, "")
+                            .map_err(io_err(format!("collective: rank {prev} at {from}")))?;
+                        s.set_nodelay(true).ok();
+                        return Ok(s);
+                    }
+                }
+            }
+            Err(e) if e.kind() == ErrorKind::WouldBlock => {
+                if Instant::now() > deadline {
+                    return Err(Error::Invalid(format!(
+                        "collective: rank {prev} ({}) did not connect within {:?}",
+                        cfg.peers[prev], cfg.timeout
+                    )));
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            Err(e) => return Err(Error::Invalid(format!("collective: accept on {}: {e}", cfg.peers[cfg.rank]))),
+        }
+    }
+}
+
+/// Connect to the successor and pass its handshake.
+fn connect_successor(cfg: &TcpGroupConfig, deadline: Instant) -> Result<TcpStream> {
+    let world = cfg.peers.len();
+    let next = (cfg.rank + 1) % world;
+    let addr_text = &cfg.peers[next];
+    let addr: SocketAddr = addr_text
+        .to_socket_addrs()
+        .ok()
+        .and_then(|mut a| a.next())
+        .ok_or_else(|| Error::Invalid(format!("collective: rank {next} address {addr_text} does not resolve")))?;
+    loop {
+        match TcpStream::connect_timeout(&addr, Duration::from_millis(500)) {
+            Ok(mut s) => {
+                let peer = format!("collective: rank {next} ({addr_text})");
+                s.set_read_timeout(Some(cfg.timeout)).ok();
+                s.set_write_timeout(Some(cfg.timeout)).ok();
+                write_hello(&mut s, cfg).map_err(io_err(peer.clone()))?;
+                let mut verdict = [0u8; 1];
+                s.read_exact(&mut verdict).map_err(io_err(peer.clone()))?;
+                let len = read_u32(&mut s).map_err(io_err(peer.clone()))? as usize;
+                let mut reason = vec![0u8; len.min(4096)];
+                s.read_exact(&mut reason).map_err(io_err(peer.clone()))?;
+                if verdict[0] != Verdict::Accepted as u8 {
+                    return Err(Error::Invalid(format!(
+                        "{peer} refused the connection: {}",
+                        String::from_utf8_lossy(&reason)
+                    )));
+                }
+                s.set_nodelay(true).ok();
+                return Ok(s);
+            }
+            Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => {
+                return Err(Error::Invalid(format!(
+                    "collective: cannot reach rank {next} at {addr_text} within {:?}: {e}",
+                    cfg.timeout
+                )));
+            }
+        }
+    }
+}
+
+enum ToWriter {
+    Data(Vec<f32>),
+    Flush(Sender<()>),
+}
+
+/// Stream from the predecessor plus a writer thread for the successor.
+struct TcpLink {
+    reader: TcpStream,
+    prev: String,
+    next: String,
+    to_writer: Sender<ToWriter>,
+    writer_error: Arc<Mutex<Option<String>>>,
+    timeout: Duration,
+}
+
+fn as_bytes(v: &[f32]) -> &[u8] {
+    // f32 has no invalid bit patterns and the wire format is little-endian (checked below).
+    unsafe { std::slice::from_raw_parts(v.as_ptr() as *const u8, std::mem::size_of_val(v)) }
+}
+
+fn as_bytes_mut(v: &mut [f32]) -> &mut [u8] {
+    unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr() as *mut u8, std::mem::size_of_val(v)) }
+}
+
+#[cfg(not(target_endian = "little"))]
+compile_error!("the ring wire format is little-endian f32");
+
+fn writer_loop(mut stream: TcpStream, rx: Receiver<ToWriter>, error: Arc<Mutex<Option<String>>>, next: String) {
+    while let Ok(msg) = rx.recv() {
+        match msg {
+            ToWriter::Data(chunk) => {
+                if let Err(e) = stream.write_all(as_bytes(&chunk)) {
+                    if let Ok(mut slot) = error.lock() {
+                        *slot = Some(format!("collective: sending to {next}: {e}"));
+                    }
+                    return;
+                }
+            }
+            ToWriter::Flush(done) => {
+                let _ = done.send(());
+            }
+        }
+    }
+}
+
+impl TcpLink {
+    fn writer_failure(&self) -> Error {
+        let msg = self.writer_error.lock().ok().and_then(|m| m.clone());
+        Error::Invalid(msg.unwrap_or_else(|| format!("collective: the sender to {} stopped", self.next)))
+    }
+}
+
+impl RingLink for TcpLink {
+    fn send(&mut self, chunk: &[f32]) -> Result<()> {
+        self.to_writer.send(ToWriter::Data(chunk.to_vec())).map_err(|_| self.writer_failure())
+    }
+
+    fn recv(&mut self, out: &mut [f32]) -> Result<()> {
+        self.reader.read_exact(as_bytes_mut(out)).map_err(|e| {
+            let what = match e.kind() {
+                ErrorKind::WouldBlock | ErrorKind::TimedOut => format!("no data within {:?}", self.timeout),
+                ErrorKind::UnexpectedEof => "closed the connection".to_string(),
+                _ => e.to_string(),
+            };
+            Error::Invalid(format!("collective: receiving from {}: {what}", self.prev))
+        })
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        let (tx, rx) = channel();
+        self.to_writer.send(ToWriter::Flush(tx)).map_err(|_| self.writer_failure())?;
+        rx.recv_timeout(self.timeout).map_err(|_| self.writer_failure())
+    }
+}
+
+/// One rank of a TCP ring.
+pub struct TcpCollective {
+    rank: usize,
+    world: usize,
+    link: Option<TcpLink>,
+    recorder: FlightRecorder,
+    waited: f64,
+}
+
+impl TcpCollective {
+    /// Join the group: bind this rank's address, connect and accept, handshake.
+    pub fn connect(cfg: &TcpGroupConfig) -> Result<Self> {
+        let listener = TcpListener::bind(&cfg.peers[cfg.rank])
+            .map_err(io_err(format!("collective: cannot listen on {}", cfg.peers[cfg.rank])))?;
+        Self::connect_with(cfg, listener)
+    }
+
+    /// Join the group on an already-bound listener.
+    pub fn connect_with(cfg: &TcpGroupConfig, listener: TcpListener) -> Result<Self> {
+        let world = cfg.peers.len();
+        if cfg.rank >= world {
+            return Err(Error::Invalid(format!("collective: rank {} outside a world of {world}", cfg.rank)));
+        }
+        if world == 1 {
+            return Ok(TcpCollective {
+                rank: 0,
+                world: 1,
+                link: None,
+                recorder: FlightRecorder::default(),
+                waited: 0.0,
+            });
+        }
+        let deadline = Instant::now() + cfg.timeout;
+        let accept_cfg = cfg.clone();
+        let acceptor = std::thread::spawn(move || accept_predecessor(listener, &accept_cfg, deadline));
+        let writer_stream = connect_successor(cfg, deadline);
+        let reader = acceptor.join().map_err(|_| Error::Invalid("collective: accept thread panicked".into()))?;
+        let (writer_stream, reader) = (writer_stream?, reader?);
+        let prev_rank = (cfg.rank + world - 1) % world;
+        let next_rank = (cfg.rank + 1) % world;
+        let next = format!("rank {next_rank} ({})", cfg.peers[next_rank]);
+        let (tx, rx) = channel();
+        let writer_error = Arc::new(Mutex::new(None));
+        let (err2, next2) = (writer_error.clone(), next.clone());
+        std::thread::Builder::new()
+            .name(format!("ring-send-{}", cfg.rank))
+            .spawn(move || writer_loop(writer_stream, rx, err2, next2))
+            .map_err(|e| Error::Invalid(format!("collective: cannot start the sender thread: {e}")))?;
+        tracing::info!(rank = cfg.rank, world, generation = cfg.generation, "ring connected");
+        Ok(TcpCollective {
+            rank: cfg.rank,
+            world,
+            link: Some(TcpLink {
+                reader,
+                prev: format!("rank {prev_rank} ({})", cfg.peers[prev_rank]),
+                next,
+                to_writer: tx,
+                writer_error,
+                timeout: cfg.timeout,
+            }),
+            recorder: FlightRecorder::default(),
+            waited: 0.0,
+        })
+    }
+
+    fn run(
+        &mut self,
+        op: &'static str,
+        bytes: usize,
+        f: impl FnOnce(&mut TcpLink, usize, usize) -> Result<f64>,
+    ) -> Result<()> {
+        let Some(link) = self.link.as_mut() else { return Ok(()) };
+        let seq = self.recorder.begin();
+        let started = Instant::now();
+        let result = f(link, self.rank, self.world);
+        let wait_s = *result.as_ref().unwrap_or(&0.0);
+        self.waited += wait_s;
+        let ok = result.is_ok();
+        self.recorder.push(OpRecord {
+            seq,
+            op,
+            bucket: 0,
+            bytes,
+            wait_s,
+            total_s: started.elapsed().as_secs_f64(),
+            ok,
+        });
+        if let Err(e) = &result {
+            tracing::error!(rank = self.rank, error = %e, recent = %self.recorder.dump(), "collective failed");
+        }
+        result.map(|_| ())
+    }
+}
+
+impl Collective for TcpCollective {
+    fn rank(&self) -> usize {
+        self.rank
+    }
+    fn world_size(&self) -> usize {
+        self.world
+    }
+    fn all_reduce_sum(&mut self, data: &mut [f32]) -> Result<()> {
+        self.run("all_reduce", data.len() * 4, |link, rank, world| ring::all_reduce_sum(link, rank, world, data))
+    }
+    fn broadcast(&mut self, data: &mut [f32], root: usize) -> Result<()> {
+        self.run("broadcast", data.len() * 4, |link, rank, world| ring::broadcast(link, rank, world, data, root))
+    }
+    fn recorder(&self) -> &FlightRecorder {
+        &self.recorder
+    }
+    fn take_wait_seconds(&mut self) -> f64 {
+        std::mem::take(&mut self.waited)
+    }
+}
