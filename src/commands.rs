@@ -3,6 +3,8 @@
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
+use trainer::collective::tcp::{TcpCollective, TcpGroupConfig};
+use trainer::config::CollectiveBackend;
 use trainer::config::JobConfig;
 use trainer::data::batch::PretrainBatch;
 use trainer::data::pipeline;
@@ -10,10 +12,10 @@ use trainer::data::sampler::Sampler;
 use trainer::data::shards::TokenDataset;
 use trainer::storage::Storage;
 use trainer::tokenize::vocab::VocabLayout;
-use trainer::train::{CpuBackend, Resume, TrainOptions};
+use trainer::train::{CpuBackend, Resume, Silent, TrainOptions};
 
-use crate::ConfigArgs;
 use crate::progress::{BarObserver, DataBar};
+use crate::{ConfigArgs, RingArgs};
 
 /// The effective config: file (or embedded defaults) + overrides, validated.
 pub fn load_config(args: &ConfigArgs) -> Result<JobConfig> {
@@ -27,23 +29,55 @@ pub fn load_config(args: &ConfigArgs) -> Result<JobConfig> {
     Ok(JobConfig::from_toml_with_overrides(&text, &location, &args.overrides)?)
 }
 
-pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>) -> Result<()> {
+pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>, ring: &RingArgs) -> Result<()> {
     let cfg = load_config(args)?;
-    if cfg.cluster.world_size() != 1 {
-        bail!(
-            "cluster: this config describes {} workers; `hyworld train` runs one process (use --set cluster.nodes=1 --set cluster.workers_per_node=1)",
-            cfg.cluster.world_size()
-        );
-    }
     if cfg.cluster.backend != trainer::config::Backend::Ndarray {
         bail!("cluster.backend: this build trains on the ndarray (CPU) backend only");
     }
     let resume = resume.map(|r| if r == "latest" { Resume::Latest } else { Resume::At(r) });
     let opts = TrainOptions { resume, stop_after };
     let started = std::time::Instant::now();
+    let world = cfg.cluster.world_size();
     let mut observer = BarObserver::new(cfg.train.log_every);
-    let summary = trainer::train::train::<CpuBackend>(&cfg, &opts, &Default::default(), &mut observer)?;
+    let summary = match (world, cfg.cluster.collective, ring.rank) {
+        (1, _, None) => trainer::train::train::<CpuBackend>(
+            &cfg,
+            &opts,
+            &Default::default(),
+            &mut trainer::collective::Solo::default(),
+            &mut observer,
+        )?,
+        (_, CollectiveBackend::Local, None) => trainer::train::train_local_group(&cfg, &opts, &mut observer)?,
+        (_, CollectiveBackend::Tcp, Some(rank)) => {
+            if ring.peers.len() != world {
+                bail!("--peers lists {} addresses but the config's world size is {world}", ring.peers.len());
+            }
+            let mut tcp = TcpCollective::connect(&TcpGroupConfig {
+                rank,
+                peers: ring.peers.clone(),
+                token: ring.token.clone(),
+                generation: 0,
+                timeout: cfg.cluster.collective_timeout(),
+            })?;
+            if rank == 0 {
+                trainer::train::train::<CpuBackend>(&cfg, &opts, &Default::default(), &mut tcp, &mut observer)?
+            } else {
+                trainer::train::train::<CpuBackend>(&cfg, &opts, &Default::default(), &mut tcp, &mut Silent)?
+            }
+        }
+        (_, CollectiveBackend::Tcp, None) => {
+            bail!(
+                "cluster.collective = \"tcp\": start one process per rank with --rank R --peers host:port,… (or use \"local\")"
+            )
+        }
+        (_, CollectiveBackend::Local, Some(_)) => {
+            bail!("--rank is for cluster.collective = \"tcp\"; the local collective runs all ranks in this process")
+        }
+    };
     observer.finish();
+    if ring.rank.unwrap_or(0) != 0 {
+        return Ok(());
+    }
     if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last()) {
         println!(
             "trained steps {}..{} in {:.1}s: loss {:.4} -> {:.4} (ce_language {:.3}, ce_action {:.3}, ce_vision {:.3}, latent_mse {:.4})",

@@ -1,6 +1,7 @@
 //! `hyworld`: the one command users type. Subcommands map to the rooms of the workspace;
 //! everything real lives in the `trainer` library.
 
+mod bench;
 mod commands;
 mod progress;
 
@@ -40,6 +41,13 @@ enum Command {
         /// Stop after this many steps of this invocation (the schedule still targets train.steps).
         #[arg(long)]
         stop_after: Option<u64>,
+        #[command(flatten)]
+        ring: RingArgs,
+    },
+    /// Benchmarks that print JSON figures.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
     },
     /// Dataset commands.
     Data {
@@ -56,6 +64,30 @@ enum Command {
         #[command(subcommand)]
         command: DebugCommand,
     },
+}
+
+/// A static TCP ring (`cluster.collective = "tcp"`): this process is one rank of it.
+#[derive(Args, Debug, Clone, Default)]
+pub struct RingArgs {
+    /// This process's rank.
+    #[arg(long)]
+    pub rank: Option<usize>,
+    /// Ring listen addresses of all ranks in rank order, comma-separated (host:port,…).
+    #[arg(long, value_delimiter = ',')]
+    pub peers: Vec<String>,
+    /// Job token every rank presents in the ring handshake.
+    #[arg(long, env = "HYWORLD_TOKEN", default_value = "")]
+    pub token: String,
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCommand {
+    /// Ring all-reduce bandwidth (median time, algbw, busbw) against raw loopback TCP and,
+    /// with --reference, torch.distributed's Gloo in the same run.
+    Allreduce(bench::AllreduceArgs),
+    /// One rank of `bench allreduce` (started by it).
+    #[command(hide = true)]
+    AllreduceRank(bench::RankArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -124,7 +156,9 @@ fn run() -> Result<()> {
         .init();
     let cli = Cli::parse();
     match cli.command {
-        Command::Train { config, resume, stop_after } => commands::train(&config, resume, stop_after),
+        Command::Train { config, resume, stop_after, ring } => commands::train(&config, resume, stop_after, &ring),
+        Command::Bench { command: BenchCommand::Allreduce(args) } => bench::allreduce(&args),
+        Command::Bench { command: BenchCommand::AllreduceRank(args) } => bench::allreduce_rank(&args),
         Command::Data { command: DataCommand::Synth { config } } => commands::data_synth(&config),
         Command::Data { command: DataCommand::Tokenize { config } } => commands::data_tokenize(&config),
         Command::Config { command: ConfigCommand::Print { config } } => commands::config_print(&config),

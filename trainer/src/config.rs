@@ -326,6 +326,17 @@ pub enum Backend {
     Cuda,
 }
 
+/// How data-parallel ranks exchange gradients.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CollectiveBackend {
+    /// Ranks are threads of one process (single-process multi-worker mode).
+    #[default]
+    Local,
+    /// Ranks are processes joined by a TCP ring.
+    Tcp,
+}
+
 /// The shape of the data-parallel job.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -336,11 +347,24 @@ pub struct ClusterConfig {
     pub nodes: usize,
     /// Worker processes (one per accelerator) on each node.
     pub workers_per_node: usize,
+    /// Gradient exchange between ranks.
+    pub collective: CollectiveBackend,
+    /// All-reduce bucket size in MiB (gradients are packed in parameter walk order).
+    pub bucket_mib: f64,
+    /// Connect deadline and per-read/write timeout of the collective, in seconds.
+    pub collective_timeout_s: f64,
 }
 
 impl Default for ClusterConfig {
     fn default() -> Self {
-        ClusterConfig { backend: Backend::Ndarray, nodes: 1, workers_per_node: 1 }
+        ClusterConfig {
+            backend: Backend::Ndarray,
+            nodes: 1,
+            workers_per_node: 1,
+            collective: CollectiveBackend::Local,
+            bucket_mib: 25.0,
+            collective_timeout_s: 60.0,
+        }
     }
 }
 
@@ -348,6 +372,15 @@ impl ClusterConfig {
     /// Total number of data-parallel workers.
     pub fn world_size(&self) -> usize {
         self.nodes * self.workers_per_node
+    }
+
+    /// Elements of f32 per all-reduce bucket.
+    pub fn bucket_elems(&self) -> usize {
+        ((self.bucket_mib * 1024.0 * 1024.0 / 4.0) as usize).max(1)
+    }
+
+    pub fn collective_timeout(&self) -> std::time::Duration {
+        std::time::Duration::from_secs_f64(self.collective_timeout_s)
     }
 }
 
@@ -518,6 +551,8 @@ impl JobConfig {
         }
         positive("cluster.nodes", self.cluster.nodes)?;
         positive("cluster.workers_per_node", self.cluster.workers_per_node)?;
+        positive_f("cluster.bucket_mib", self.cluster.bucket_mib)?;
+        positive_f("cluster.collective_timeout_s", self.cluster.collective_timeout_s)?;
         Ok(())
     }
 }

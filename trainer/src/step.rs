@@ -63,7 +63,24 @@ impl LossSums {
         self.latent_count += o.latent_count;
     }
 
-    /// As a flat vector (for exchanging between ranks) and back.
+    /// From [`LossSums::to_vec`]'s layout.
+    pub fn from_vec(v: &[f64]) -> Self {
+        let at = |i: usize| v.get(i).copied().unwrap_or(0.0);
+        LossSums {
+            weighted_ce: at(0),
+            weight: at(1),
+            ce_language: at(2),
+            n_language: at(3),
+            ce_vision: at(4),
+            n_vision: at(5),
+            ce_action: at(6),
+            n_action: at(7),
+            latent_sq: at(8),
+            latent_count: at(9),
+        }
+    }
+
+    /// As a flat vector (for exchanging between ranks).
     pub fn to_vec(&self) -> Vec<f64> {
         vec![
             self.weighted_ce,

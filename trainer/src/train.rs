@@ -15,13 +15,15 @@ use serde::Serialize;
 
 use crate::checkpoint::weights::{HfModelConfig, KeyMap, match_weights};
 use crate::checkpoint::{self, CheckpointData, TrainerState};
+use crate::collective::{Collective, all_reduce_sum_bucketed};
 use crate::config::JobConfig;
 use crate::data::batch::PretrainBatch;
 use crate::data::pipeline::ensure_dataset;
 use crate::data::sampler::Sampler;
 use crate::data::shards::TokenDataset;
 use crate::model::params::{
-    ParamTable, assign_in_order, export_params, gradients_in_order, load_values, module_values, values_in_order,
+    ParamTable, assign_in_order, export_params, float_tensor, gradients_in_order, load_values, module_values,
+    tensor_to_vec, values_in_order,
 };
 use crate::model::world_model::{WorldModel, WorldModelDims};
 use crate::optim::{AdamW, clip_coefficient, global_norm, learning_rate};
@@ -93,6 +95,10 @@ pub struct StepReport {
     pub grad_norm: f64,
     pub tokens_per_s: f64,
     pub step_ms: f64,
+    /// Part of the step spent computing (everything but waiting in collectives).
+    pub compute_ms: f64,
+    /// Part of the step spent waiting for other ranks in collectives.
+    pub collective_ms: f64,
     /// Samples consumed after this step.
     pub samples_seen: u64,
 }
@@ -118,15 +124,30 @@ pub struct TrainSummary {
     pub metrics_path: PathBuf,
 }
 
-/// Train the pre-training stage in this process on `device`.
+/// Train the pre-training stage on `device` as rank `collective.rank()` of a data-parallel
+/// group (a [`crate::collective::Solo`] for single-process training). Rank 0 writes metrics and
+/// checkpoints.
 pub fn train<B: AutodiffBackend>(
     cfg: &JobConfig,
     opts: &TrainOptions,
     device: &B::Device,
+    collective: &mut dyn Collective,
     observer: &mut dyn TrainObserver,
 ) -> Result<TrainSummary> {
-    // Data.
-    let dataset_storage = ensure_dataset(cfg, &mut |s, d, t| observer.on_data_progress(s, d, t))?;
+    let (rank, world) = (collective.rank(), collective.world_size());
+    if world != cfg.cluster.world_size() {
+        return Err(Error::config(
+            "cluster.workers_per_node",
+            format!("× cluster.nodes = {} but the collective has {world} ranks", cfg.cluster.world_size()),
+        ));
+    }
+    // Data: rank 0 prepares it (synthesizing if allowed) while the others wait at the barrier.
+    let dataset_storage = if rank == 0 {
+        ensure_dataset(cfg, &mut |s, d, t| observer.on_data_progress(s, d, t))?
+    } else {
+        Storage::open(&cfg.data.url)?
+    };
+    collective.barrier()?;
     let dataset = TokenDataset::open(dataset_storage)?;
     let layout = check_dataset(cfg, &dataset)?;
 
@@ -187,7 +208,7 @@ pub fn train<B: AutodiffBackend>(
     }
 
     let metrics_path = PathBuf::from(&cfg.job.run_dir).join(&cfg.job.name).join("metrics.jsonl");
-    let mut metrics = MetricsWriter::open(&metrics_path, start_step)?;
+    let mut metrics = if rank == 0 { Some(MetricsWriter::open(&metrics_path, start_step)?) } else { None };
     observer.on_start(&RunInfo {
         job: cfg.job.name.clone(),
         start_step,
@@ -205,14 +226,22 @@ pub fn train<B: AutodiffBackend>(
         let started = Instant::now();
         let lr = learning_rate(&cfg.optim, step, cfg.train.steps);
 
-        // The global batch, as micro-batches.
+        // The global batch; this rank takes its contiguous share, as micro-batches.
         let indices = sampler.next_indices(cfg.global_batch());
-        let samples = indices.iter().map(|&i| dataset.get(i)).collect::<Result<Vec<_>>>()?;
+        let share = cfg.train.micro_batch * cfg.train.grad_accum;
+        let mine = &indices[rank * share..(rank + 1) * share];
+        let samples = mine.iter().map(|&i| dataset.get(i)).collect::<Result<Vec<_>>>()?;
         let batches: Vec<PretrainBatch> = samples
             .chunks(cfg.train.micro_batch)
             .map(|c| PretrainBatch::from_samples(&c.iter().collect::<Vec<_>>(), &layout, cfg.loss.lambda_vision))
             .collect();
-        let norm = LossNorm::of(&batches.iter().collect::<Vec<_>>());
+        let mut norm = LossNorm::of(&batches.iter().collect::<Vec<_>>());
+        if world > 1 {
+            // Weight sums are multiples of λ1-steps far below 2^24: exact in f32.
+            let mut totals = [norm.weight_sum as f32, norm.latent_count as f32];
+            collective.all_reduce_sum(&mut totals)?;
+            norm = LossNorm { weight_sum: totals[0] as f64, latent_count: totals[1] as f64 };
+        }
 
         // Forward/backward per micro-batch; gradients add up.
         let mut sums = LossSums::default();
@@ -227,7 +256,17 @@ pub fn train<B: AutodiffBackend>(
                 Some(acc) => acc.into_iter().zip(micro).map(|(a, g)| a + g).collect(),
             });
         }
-        let grads = grads.unwrap_or_default();
+        let mut grads = grads.unwrap_or_default();
+
+        // Every rank's loss is normalised by the global totals, so the summed gradient is the
+        // gradient of the whole global batch.
+        if world > 1 {
+            grads = all_reduce_gradients::<B::InnerBackend>(collective, grads, cfg.cluster.bucket_elems(), device)?;
+            let mut flat: Vec<f32> = sums.to_vec().iter().map(|&x| x as f32).collect();
+            collective.all_reduce_sum(&mut flat)?;
+            sums = LossSums::from_vec(&flat.iter().map(|&x| x as f64).collect::<Vec<_>>());
+        }
+        let collective_s = collective.take_wait_seconds();
 
         // Clip, update.
         let grad_norm = global_norm(&grads);
@@ -250,27 +289,31 @@ pub fn train<B: AutodiffBackend>(
             latent_mse: terms.latent_mse,
             lr,
             grad_norm,
-            tokens_per_s: tokens as f64 / secs.max(1e-9),
+            tokens_per_s: (tokens * world) as f64 / secs.max(1e-9),
             step_ms: secs * 1e3,
+            compute_ms: (secs - collective_s).max(0.0) * 1e3,
+            collective_ms: collective_s * 1e3,
             samples_seen: sampler.position,
         };
         if !report.loss.is_finite() {
             return Err(Error::Invalid(format!("loss became {} at step {}", report.loss, report.step)));
         }
-        metrics.write(&report)?;
+        if let Some(m) = metrics.as_mut() {
+            m.write(&report)?;
+        }
         observer.on_step(&report);
         reports.push(report);
 
         // Checkpoint.
         let done = step + 1;
         let periodic = cfg.checkpoint.every_steps > 0 && done % cfg.checkpoint.every_steps == 0;
-        if periodic || done == end_step {
+        if rank == 0 && (periodic || done == end_step) {
             let state = TrainerState {
                 step: done,
                 sampler_position: sampler.position,
                 rng: rng.state(),
                 rank: 0,
-                world_size: 1,
+                world_size: world,
                 last_loss: Some(terms),
             };
             let data = CheckpointData {
@@ -290,6 +333,29 @@ pub fn train<B: AutodiffBackend>(
         }
     }
     Ok(TrainSummary { steps: reports, last_checkpoint, metrics_path })
+}
+
+/// Sum gradients over the group in buckets, in parameter walk order (the same layout on every
+/// rank), and write them back as per-parameter tensors.
+fn all_reduce_gradients<B: burn::tensor::backend::Backend>(
+    collective: &mut dyn Collective,
+    grads: Vec<Tensor<B, 1>>,
+    bucket_elems: usize,
+    device: &B::Device,
+) -> Result<Vec<Tensor<B, 1>>> {
+    let sizes: Vec<usize> = grads.iter().map(|g| g.dims()[0]).collect();
+    let mut flat = Vec::with_capacity(sizes.iter().sum());
+    for g in grads {
+        flat.extend(tensor_to_vec(g));
+    }
+    all_reduce_sum_bucketed(collective, &mut flat, bucket_elems)?;
+    let mut out = Vec::with_capacity(sizes.len());
+    let mut offset = 0;
+    for n in sizes {
+        out.push(float_tensor(flat[offset..offset + n].to_vec(), [n], device));
+        offset += n;
+    }
+    Ok(out)
 }
 
 /// The dataset must match the config's sequence length, latent shape and vocabulary.
@@ -378,4 +444,40 @@ impl MetricsWriter {
         writeln!(self.file, "{line}").map_err(|e| Error::io(&self.path, e))?;
         self.file.flush().map_err(|e| Error::io(&self.path, e))
     }
+}
+
+/// Single-process multi-worker mode: `cluster.world_size()` ranks as threads on the CPU backend,
+/// joined by the `local` collective. Rank 0 runs on the calling thread and reports to `observer`.
+pub fn train_local_group(
+    cfg: &JobConfig,
+    opts: &TrainOptions,
+    observer: &mut dyn TrainObserver,
+) -> Result<TrainSummary> {
+    let world = cfg.cluster.world_size();
+    let mut group =
+        crate::collective::local::LocalCollective::group(world, cfg.cluster.collective_timeout()).into_iter();
+    let Some(mut first) = group.next() else {
+        return Err(Error::config("cluster.workers_per_node", "must be positive"));
+    };
+    std::thread::scope(|scope| {
+        let others: Vec<_> = group
+            .map(|mut c| scope.spawn(move || train::<CpuBackend>(cfg, opts, &Default::default(), &mut c, &mut Silent)))
+            .collect();
+        let summary = train::<CpuBackend>(cfg, opts, &Default::default(), &mut first, observer);
+        // A failed rank makes its neighbours fail too; report rank 0's error first if it has one.
+        drop(first);
+        let mut failure = None;
+        for (i, h) in others.into_iter().enumerate() {
+            match h.join() {
+                Ok(Ok(_)) => {}
+                Ok(Err(e)) => failure = failure.or(Some(Error::Invalid(format!("rank {}: {e}", i + 1)))),
+                Err(_) => failure = failure.or(Some(Error::Invalid(format!("rank {} panicked", i + 1)))),
+            }
+        }
+        match (summary, failure) {
+            (Ok(s), None) => Ok(s),
+            (Err(e), _) => Err(e),
+            (Ok(_), Some(e)) => Err(e),
+        }
+    })
 }

@@ -1,0 +1,232 @@
+//! `hyworld bench allreduce`: the ring all-reduce measured the way nccl-tests and
+//! `shared/bench/torch_allreduce_ref.py` measure it (median over iterations of a SUM of a
+//! `--mib` f32 buffer filled with rank+1; busbw = algbw · 2(n−1)/n), next to raw loopback TCP
+//! throughput and, with `--reference`, torch.distributed's Gloo in the same command.
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, ValueEnum};
+use serde_json::{Value, json};
+use trainer::collective::Collective;
+use trainer::collective::local::LocalCollective;
+use trainer::collective::tcp::{TcpCollective, TcpGroupConfig};
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
+pub enum BenchBackend {
+    /// One process per rank on 127.0.0.1.
+    Tcp,
+    /// Threads in this process.
+    Local,
+}
+
+#[derive(Args, Debug)]
+pub struct AllreduceArgs {
+    #[arg(long, value_enum, default_value = "tcp")]
+    pub backend: BenchBackend,
+    #[arg(long, default_value_t = 4)]
+    pub ranks: usize,
+    /// Buffer size in MiB.
+    #[arg(long, default_value_t = 64)]
+    pub mib: usize,
+    #[arg(long, default_value_t = 10)]
+    pub iters: usize,
+    #[arg(long, default_value_t = 2)]
+    pub warmup: usize,
+    /// torch_allreduce_ref.py to run with `--backend gloo` in the same command.
+    #[arg(long)]
+    pub reference: Option<String>,
+    /// Python interpreter for --reference.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+}
+
+#[derive(Args, Debug)]
+pub struct RankArgs {
+    #[arg(long)]
+    pub rank: usize,
+    #[arg(long, value_delimiter = ',')]
+    pub peers: Vec<String>,
+    #[arg(long)]
+    pub mib: usize,
+    #[arg(long)]
+    pub iters: usize,
+    #[arg(long)]
+    pub warmup: usize,
+}
+
+/// Time `iters` all-reduces after `warmup`; returns (sorted seconds, all results correct).
+fn measure(c: &mut dyn Collective, mib: usize, iters: usize, warmup: usize) -> Result<(Vec<f64>, bool)> {
+    let n = mib * (1 << 20) / 4;
+    let value = (c.rank() + 1) as f32;
+    let want = (c.world_size() * (c.world_size() + 1) / 2) as f32;
+    let mut data = vec![0.0f32; n];
+    let mut times = Vec::with_capacity(iters);
+    let mut correct = true;
+    for i in 0..warmup + iters {
+        data.iter_mut().for_each(|x| *x = value);
+        c.barrier()?;
+        let t = Instant::now();
+        c.all_reduce_sum(&mut data)?;
+        let dt = t.elapsed().as_secs_f64();
+        if i >= warmup {
+            times.push(dt);
+            correct &= data.iter().all(|&x| x == want);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    Ok((times, correct))
+}
+
+fn figures(times: &[f64], ranks: usize, mib: usize, correct: bool) -> Value {
+    let median = times[times.len() / 2];
+    let bytes = (mib * (1 << 20)) as f64;
+    let algbw = bytes / median / 1e9;
+    json!({
+        "median_ms": (median * 1e5).round() / 100.0,
+        "min_ms": (times[0] * 1e5).round() / 100.0,
+        "algbw_gbps": (algbw * 1e3).round() / 1e3,
+        "busbw_gbps": (algbw * 2.0 * (ranks as f64 - 1.0) / ranks as f64 * 1e3).round() / 1e3,
+        "correct": correct,
+    })
+}
+
+/// One rank of the tcp benchmark: prints its figures as JSON (rank 0's are the result).
+pub fn allreduce_rank(args: &RankArgs) -> Result<()> {
+    let cfg = TcpGroupConfig {
+        rank: args.rank,
+        peers: args.peers.clone(),
+        token: "bench".into(),
+        generation: 0,
+        timeout: Duration::from_secs(120),
+    };
+    let mut c = TcpCollective::connect(&cfg)?;
+    let (times, correct) = measure(&mut c, args.mib, args.iters, args.warmup)?;
+    println!("{}", figures(&times, args.peers.len(), args.mib, correct));
+    Ok(())
+}
+
+/// Single-stream loopback TCP throughput in GB/s (the ceiling for one ring link).
+fn loopback_gbps(mib: usize) -> Result<f64> {
+    let listener = TcpListener::bind("127.0.0.1:0")?;
+    let addr = listener.local_addr()?;
+    let total = (mib.max(64) * 4) << 20;
+    let reader = std::thread::spawn(move || -> std::io::Result<usize> {
+        let (mut s, _) = listener.accept()?;
+        let mut buf = vec![0u8; 1 << 20];
+        let mut got = 0;
+        while got < total {
+            let n = s.read(&mut buf)?;
+            if n == 0 {
+                break;
+            }
+            got += n;
+        }
+        s.write_all(&[1])?;
+        Ok(got)
+    });
+    let mut s = TcpStream::connect(addr)?;
+    s.set_nodelay(true)?;
+    let chunk = vec![7u8; 1 << 20];
+    let t = Instant::now();
+    for _ in 0..total >> 20 {
+        s.write_all(&chunk)?;
+    }
+    let mut ack = [0u8; 1];
+    s.read_exact(&mut ack)?;
+    let secs = t.elapsed().as_secs_f64();
+    let got = reader.join().map_err(|_| anyhow::anyhow!("loopback reader panicked"))??;
+    Ok(got as f64 / secs / 1e9)
+}
+
+fn free_ports(n: usize) -> Result<Vec<String>> {
+    // Bind all at once so the ports are distinct, then release them for the ranks.
+    let listeners: Vec<TcpListener> = (0..n).map(|_| TcpListener::bind("127.0.0.1:0")).collect::<Result<_, _>>()?;
+    Ok(listeners.iter().map(|l| l.local_addr().map(|a| a.to_string())).collect::<Result<_, _>>()?)
+}
+
+fn run_tcp(args: &AllreduceArgs) -> Result<Value> {
+    let peers = free_ports(args.ranks)?.join(",");
+    let exe = std::env::current_exe().context("locating the hyworld binary")?;
+    let children: Vec<_> = (0..args.ranks)
+        .map(|rank| {
+            Command::new(&exe)
+                .args(["bench", "allreduce-rank", "--rank", &rank.to_string(), "--peers", &peers])
+                .args(["--mib", &args.mib.to_string(), "--iters", &args.iters.to_string()])
+                .args(["--warmup", &args.warmup.to_string()])
+                .stdout(Stdio::piped())
+                .spawn()
+                .with_context(|| format!("starting rank {rank}"))
+        })
+        .collect::<Result<_>>()?;
+    let mut outputs = Vec::new();
+    for (rank, child) in children.into_iter().enumerate() {
+        let out = child.wait_with_output()?;
+        if !out.status.success() {
+            bail!("rank {rank} failed ({})", out.status);
+        }
+        outputs.push(String::from_utf8_lossy(&out.stdout).to_string());
+    }
+    let first = outputs.first().map(String::as_str).unwrap_or("");
+    serde_json::from_str(first.trim()).with_context(|| format!("rank 0 printed {first:?}"))
+}
+
+fn run_local(args: &AllreduceArgs) -> Result<Value> {
+    let group = LocalCollective::group(args.ranks, Duration::from_secs(120));
+    let (mib, iters, warmup) = (args.mib, args.iters, args.warmup);
+    let handles: Vec<_> =
+        group.into_iter().map(|mut c| std::thread::spawn(move || measure(&mut c, mib, iters, warmup))).collect();
+    let mut results = Vec::new();
+    for h in handles {
+        results.push(h.join().map_err(|_| anyhow::anyhow!("a rank panicked"))??);
+    }
+    let correct = results.iter().all(|(_, ok)| *ok);
+    Ok(figures(&results[0].0, args.ranks, args.mib, correct))
+}
+
+fn run_reference(args: &AllreduceArgs, script: &str) -> Result<Value> {
+    let out = Command::new(&args.python)
+        .args([script, "--backend", "gloo", "--ranks", &args.ranks.to_string(), "--mib", &args.mib.to_string()])
+        .args(["--iters", &args.iters.to_string(), "--warmup", &args.warmup.to_string()])
+        .output()
+        .with_context(|| format!("running {} {script}", args.python))?;
+    if !out.status.success() {
+        bail!("{script} failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text.lines().rev().find(|l| l.trim_start().starts_with('{')).unwrap_or("");
+    serde_json::from_str(line).with_context(|| format!("{script} printed {text:?}"))
+}
+
+pub fn allreduce(args: &AllreduceArgs) -> Result<()> {
+    if args.ranks == 0 || args.iters == 0 || args.mib == 0 {
+        bail!("--ranks, --iters and --mib must be positive");
+    }
+    let mut result = match args.backend {
+        BenchBackend::Tcp => run_tcp(args)?,
+        BenchBackend::Local => run_local(args)?,
+    };
+    let busbw = result["busbw_gbps"].as_f64().unwrap_or(0.0);
+    let loopback = loopback_gbps(args.mib)?;
+    result["impl"] = json!("hyworld");
+    result["backend"] = json!(format!("{:?}", args.backend).to_lowercase());
+    result["ranks"] = json!(args.ranks);
+    result["mib"] = json!(args.mib);
+    result["loopback_tcp_gbps"] = json!((loopback * 1e3).round() / 1e3);
+    result["busbw_vs_loopback"] = json!((busbw / loopback * 1e3).round() / 1e3);
+    if let Some(script) = &args.reference {
+        let gloo = run_reference(args, script)?;
+        let gloo_busbw = gloo["busbw_gbps"].as_f64().unwrap_or(0.0);
+        result["gloo_busbw_gbps"] = json!(gloo_busbw);
+        result["busbw_vs_gloo"] = json!(if gloo_busbw > 0.0 { (busbw / gloo_busbw * 1e3).round() / 1e3 } else { 0.0 });
+        result["gloo"] = gloo;
+    }
+    println!("{result}");
+    if result["correct"] != json!(true) {
+        bail!("the all-reduce produced wrong sums");
+    }
+    Ok(())
+}
