@@ -662,3 +662,74 @@ fn gradient_accumulation_matches_the_whole_batch() {
         }
     }
 }
+
+/// Free 127.0.0.1 ports for a TCP ring.
+fn ring_peers(n: usize) -> String {
+    let listeners: Vec<std::net::TcpListener> =
+        (0..n).map(|_| std::net::TcpListener::bind("127.0.0.1:0").unwrap()).collect();
+    listeners.iter().map(|l| l.local_addr().unwrap().to_string()).collect::<Vec<_>>().join(",")
+}
+
+#[test]
+fn data_parallel_workers_follow_the_single_worker_curve() {
+    // 4 ranks × micro-batch 2 see the same 8 samples per step as 1 rank × 8; the loss is
+    // normalised over the global batch, so the curves agree up to float summation order — and
+    // local threads and TCP processes run the same ring, so those two agree bit for bit.
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let job =
+        |name: &str| Job::new(&tmp.path().join(name), &data).with("train.steps=20").with("checkpoint.every_steps=1000");
+    let single = job("single");
+    single.run(&["train"], &[]);
+    let reference = read_metrics(&single.metrics_path());
+
+    let local = job("local").with("cluster.workers_per_node=4").with("train.micro_batch=2");
+    local.run(&["train"], &[]);
+    let local_metrics = read_metrics(&local.metrics_path());
+
+    let tcp = job("tcp").with("cluster.workers_per_node=4").with("train.micro_batch=2").with("cluster.collective=tcp");
+    let peers = ring_peers(4);
+    let children: Vec<_> = (0..4)
+        .map(|rank| {
+            Command::new(env!("CARGO_BIN_EXE_hyworld"))
+                .args(tcp.args(&["train"], &["--rank", &rank.to_string(), "--peers", &peers, "--token", "t0k"]))
+                .env("RUST_BACKTRACE", "0")
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for (rank, child) in children.into_iter().enumerate() {
+        let out = child.wait_with_output().unwrap();
+        assert!(out.status.success(), "tcp rank {rank} failed:\n{}", tail(&out.stderr));
+    }
+    let tcp_metrics = read_metrics(&tcp.metrics_path());
+
+    let (r, l, t) = (losses(&reference), losses(&local_metrics), losses(&tcp_metrics));
+    assert_eq!((l.len(), t.len()), (20, 20));
+    for step in 0..20 {
+        assert!(
+            (l[step] - r[step]).abs() <= 1e-4 * r[step],
+            "step {}: 4 local ranks {} vs 1 rank {}",
+            step + 1,
+            l[step],
+            r[step]
+        );
+    }
+    assert_same_curve("4 local ranks vs 4 tcp ranks", &local_metrics, &tcp_metrics);
+    assert!(number(&local_metrics[5], "collective_ms") >= 0.0 && number(&local_metrics[5], "compute_ms") > 0.0);
+}
+
+#[test]
+fn bench_allreduce_reports_correct_sums_and_bandwidth() {
+    let out = run(&strings(&["bench", "allreduce", "--backend", "tcp", "--ranks", "3", "--mib", "4", "--iters", "3"]));
+    let line = out.lines().rev().find(|l| l.starts_with('{')).expect("a JSON line");
+    let v: Value = serde_json::from_str(line).unwrap();
+    assert_eq!(v["correct"], Value::Bool(true), "{v}");
+    for key in ["median_ms", "algbw_gbps", "busbw_gbps", "loopback_tcp_gbps", "busbw_vs_loopback"] {
+        assert!(v[key].as_f64().is_some_and(|x| x > 0.0), "{key} missing in {v}");
+    }
+    let (alg, bus) = (v["algbw_gbps"].as_f64().unwrap(), v["busbw_gbps"].as_f64().unwrap());
+    assert!((bus / alg - 4.0 / 3.0).abs() < 0.01, "busbw = algbw·2(n−1)/n: {v}");
+}
