@@ -17,6 +17,12 @@ pub const CHUNK_ELEMS: usize = 256 * 1024;
 /// The two neighbours of a rank in the ring.
 pub trait RingLink: Send {
     /// Queue `chunk` for the successor; may return before it is on the wire.
+    ///
+    /// Contract (relied on by the TCP link, which sends without copying): the chunk's memory
+    /// stays valid and unchanged until the next [`RingLink::flush`] returns. The algorithms
+    /// below keep it: a chunk sent is never written again within the call — a segment is
+    /// next overwritten only by all-gather data that causally required it to have arrived —
+    /// and they flush before returning.
     fn send(&mut self, chunk: &[f32]) -> Result<()>;
     /// Receive the next chunk from the predecessor; its length must be `out.len()`.
     fn recv(&mut self, out: &mut [f32]) -> Result<()>;

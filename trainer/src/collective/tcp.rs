@@ -195,18 +195,43 @@ fn connect_successor(cfg: &TcpGroupConfig, deadline: Instant) -> Result<TcpStrea
 }
 
 enum ToWriter {
-    Data(Vec<f32>),
+    /// A chunk of the caller's buffer (see the `RingLink::send` contract): pointer and length.
+    Borrowed(*const f32, usize),
     Flush(Sender<()>),
 }
+
+// The pointer is only dereferenced while the ring call that queued it waits in `flush`.
+unsafe impl Send for ToWriter {}
 
 /// Stream from the predecessor plus a writer thread for the successor.
 struct TcpLink {
     reader: TcpStream,
     prev: String,
     next: String,
-    to_writer: Sender<ToWriter>,
+    to_writer: Option<Sender<ToWriter>>,
     writer_error: Arc<Mutex<Option<String>>>,
+    /// A handle on the writer's socket, to unblock it when the link is torn down.
+    writer_socket: TcpStream,
+    writer_thread: Option<std::thread::JoinHandle<()>>,
     timeout: Duration,
+}
+
+impl TcpLink {
+    /// Stop the writer and wait for it, so that no borrowed chunk outlives a failed call.
+    fn shut_down(&mut self) {
+        self.to_writer = None;
+        let _ = self.writer_socket.shutdown(std::net::Shutdown::Both);
+        let _ = self.reader.shutdown(std::net::Shutdown::Both);
+        if let Some(t) = self.writer_thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for TcpLink {
+    fn drop(&mut self) {
+        self.shut_down();
+    }
 }
 
 fn as_bytes(v: &[f32]) -> &[u8] {
@@ -224,8 +249,11 @@ compile_error!("the ring wire format is little-endian f32");
 fn writer_loop(mut stream: TcpStream, rx: Receiver<ToWriter>, error: Arc<Mutex<Option<String>>>, next: String) {
     while let Ok(msg) = rx.recv() {
         match msg {
-            ToWriter::Data(chunk) => {
-                if let Err(e) = stream.write_all(as_bytes(&chunk)) {
+            ToWriter::Borrowed(ptr, len) => {
+                // Safety: `RingLink::send`'s contract keeps the memory alive and unchanged
+                // until the flush that follows it, which waits for this write.
+                let chunk = unsafe { std::slice::from_raw_parts(ptr, len) };
+                if let Err(e) = stream.write_all(as_bytes(chunk)) {
                     if let Ok(mut slot) = error.lock() {
                         *slot = Some(format!("collective: sending to {next}: {e}"));
                     }
@@ -248,7 +276,8 @@ impl TcpLink {
 
 impl RingLink for TcpLink {
     fn send(&mut self, chunk: &[f32]) -> Result<()> {
-        self.to_writer.send(ToWriter::Data(chunk.to_vec())).map_err(|_| self.writer_failure())
+        let tx = self.to_writer.as_ref().ok_or_else(|| self.writer_failure())?;
+        tx.send(ToWriter::Borrowed(chunk.as_ptr(), chunk.len())).map_err(|_| self.writer_failure())
     }
 
     fn recv(&mut self, out: &mut [f32]) -> Result<()> {
@@ -264,7 +293,8 @@ impl RingLink for TcpLink {
 
     fn flush(&mut self) -> Result<()> {
         let (tx, rx) = channel();
-        self.to_writer.send(ToWriter::Flush(tx)).map_err(|_| self.writer_failure())?;
+        let to_writer = self.to_writer.as_ref().ok_or_else(|| self.writer_failure())?;
+        to_writer.send(ToWriter::Flush(tx)).map_err(|_| self.writer_failure())?;
         rx.recv_timeout(self.timeout).map_err(|_| self.writer_failure())
     }
 }
@@ -313,7 +343,10 @@ impl TcpCollective {
         let (tx, rx) = channel();
         let writer_error = Arc::new(Mutex::new(None));
         let (err2, next2) = (writer_error.clone(), next.clone());
-        std::thread::Builder::new()
+        let writer_socket = writer_stream
+            .try_clone()
+            .map_err(|e| Error::Invalid(format!("collective: cannot clone the socket to {next}: {e}")))?;
+        let writer_thread = std::thread::Builder::new()
             .name(format!("ring-send-{}", cfg.rank))
             .spawn(move || writer_loop(writer_stream, rx, err2, next2))
             .map_err(|e| Error::Invalid(format!("collective: cannot start the sender thread: {e}")))?;
@@ -325,8 +358,10 @@ impl TcpCollective {
                 reader,
                 prev: format!("rank {prev_rank} ({})", cfg.peers[prev_rank]),
                 next,
-                to_writer: tx,
+                to_writer: Some(tx),
                 writer_error,
+                writer_socket,
+                writer_thread: Some(writer_thread),
                 timeout: cfg.timeout,
             }),
             recorder: FlightRecorder::default(),
@@ -340,7 +375,15 @@ impl TcpCollective {
         bytes: usize,
         f: impl FnOnce(&mut TcpLink, usize, usize) -> Result<f64>,
     ) -> Result<()> {
-        let Some(link) = self.link.as_mut() else { return Ok(()) };
+        if self.world == 1 {
+            return Ok(());
+        }
+        let Some(link) = self.link.as_mut() else {
+            return Err(Error::Invalid(format!(
+                "collective: rank {}'s ring is down after an earlier failure",
+                self.rank
+            )));
+        };
         let seq = self.recorder.begin();
         let started = Instant::now();
         let result = f(link, self.rank, self.world);
@@ -358,6 +401,10 @@ impl TcpCollective {
         });
         if let Err(e) = &result {
             tracing::error!(rank = self.rank, error = %e, recent = %self.recorder.dump(), "collective failed");
+            // The writer may still hold chunks of the caller's buffer: stop it before returning.
+            if let Some(mut link) = self.link.take() {
+                link.shut_down();
+            }
         }
         result.map(|_| ())
     }
