@@ -27,6 +27,24 @@ impl RingLink for ChannelLink {
     }
 
     fn recv(&mut self, out: &mut [f32]) -> Result<()> {
+        let chunk = self.next_chunk(out.len())?;
+        out.copy_from_slice(&chunk);
+        Ok(())
+    }
+
+    fn recv_add(&mut self, acc: &mut [f32]) -> Result<()> {
+        let chunk = self.next_chunk(acc.len())?;
+        ring::add_into(acc, &chunk);
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        Ok(())
+    }
+}
+
+impl ChannelLink {
+    fn next_chunk(&mut self, expected: usize) -> Result<Vec<f32>> {
         let prev = (self.rank + self.world - 1) % self.world;
         let chunk = match self.from_prev.recv_timeout(self.timeout) {
             Ok(c) => c,
@@ -40,19 +58,13 @@ impl RingLink for ChannelLink {
                 return Err(Error::Invalid(format!("collective: local rank {prev} has gone (its channel is closed)")));
             }
         };
-        if chunk.len() != out.len() {
+        if chunk.len() != expected {
             return Err(Error::Invalid(format!(
-                "collective: local rank {prev} sent {} values where {} were expected (ranks disagree on the buffer)",
-                chunk.len(),
-                out.len()
+                "collective: local rank {prev} sent {} values where {expected} were expected (ranks disagree on the buffer)",
+                chunk.len()
             )));
         }
-        out.copy_from_slice(&chunk);
-        Ok(())
-    }
-
-    fn flush(&mut self) -> Result<()> {
-        Ok(())
+        Ok(chunk)
     }
 }
 

@@ -14,6 +14,14 @@ use crate::Result;
 /// Elements per pipelined chunk (1 MiB of f32).
 pub const CHUNK_ELEMS: usize = 256 * 1024;
 
+/// `acc[i] += incoming[i]`, the one place the ring adds (local value first, so every backend
+/// rounds identically).
+pub fn add_into(acc: &mut [f32], incoming: &[f32]) {
+    for (x, y) in acc.iter_mut().zip(incoming) {
+        *x += *y;
+    }
+}
+
 /// The two neighbours of a rank in the ring.
 pub trait RingLink: Send {
     /// Queue `chunk` for the successor; may return before it is on the wire.
@@ -26,6 +34,8 @@ pub trait RingLink: Send {
     fn send(&mut self, chunk: &[f32]) -> Result<()>;
     /// Receive the next chunk from the predecessor; its length must be `out.len()`.
     fn recv(&mut self, out: &mut [f32]) -> Result<()>;
+    /// Receive the next chunk and add it element-wise into `acc` (`acc[i] += chunk[i]`).
+    fn recv_add(&mut self, acc: &mut [f32]) -> Result<()>;
     /// Wait until everything queued has been handed to the transport.
     fn flush(&mut self) -> Result<()>;
 }
@@ -40,7 +50,6 @@ pub fn all_reduce_sum(link: &mut dyn RingLink, rank: usize, n: usize, data: &mut
         return Ok(0.0);
     }
     let len = data.len();
-    let mut scratch = vec![0.0f32; CHUNK_ELEMS.min(len)];
     let mut waited = 0.0;
     // Reduce-scatter, step 0: our own segment goes first.
     for c in chunks(segment(len, n, rank)) {
@@ -49,13 +58,9 @@ pub fn all_reduce_sum(link: &mut dyn RingLink, rank: usize, n: usize, data: &mut
     for s in 0..n - 1 {
         let seg = (rank + 2 * n - s - 1) % n;
         for c in chunks(segment(len, n, seg)) {
-            let incoming = &mut scratch[..c.len()];
             let t = Instant::now();
-            link.recv(incoming)?;
+            link.recv_add(&mut data[c.clone()])?;
             waited += t.elapsed().as_secs_f64();
-            for (x, y) in data[c.clone()].iter_mut().zip(incoming.iter()) {
-                *x += *y;
-            }
             // Forward: the next reduce-scatter step sends this segment, and after the last
             // step it is fully reduced and is what the all-gather sends first.
             link.send(&data[c])?;

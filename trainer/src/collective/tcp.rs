@@ -205,7 +205,11 @@ unsafe impl Send for ToWriter {}
 
 /// Stream from the predecessor plus a writer thread for the successor.
 struct TcpLink {
+    /// A handle on the predecessor's socket, to unblock the reader thread on teardown.
     reader: TcpStream,
+    frames: Receiver<std::result::Result<Vec<f32>, String>>,
+    recycle: Sender<Vec<f32>>,
+    reader_thread: Option<std::thread::JoinHandle<()>>,
     prev: String,
     next: String,
     to_writer: Option<Sender<ToWriter>>,
@@ -223,6 +227,9 @@ impl TcpLink {
         let _ = self.writer_socket.shutdown(std::net::Shutdown::Both);
         let _ = self.reader.shutdown(std::net::Shutdown::Both);
         if let Some(t) = self.writer_thread.take() {
+            let _ = t.join();
+        }
+        if let Some(t) = self.reader_thread.take() {
             let _ = t.join();
         }
     }
@@ -253,7 +260,8 @@ fn writer_loop(mut stream: TcpStream, rx: Receiver<ToWriter>, error: Arc<Mutex<O
                 // Safety: `RingLink::send`'s contract keeps the memory alive and unchanged
                 // until the flush that follows it, which waits for this write.
                 let chunk = unsafe { std::slice::from_raw_parts(ptr, len) };
-                if let Err(e) = stream.write_all(as_bytes(chunk)) {
+                let header = (len as u32).to_le_bytes();
+                if let Err(e) = stream.write_all(&header).and_then(|_| stream.write_all(as_bytes(chunk))) {
                     if let Ok(mut slot) = error.lock() {
                         *slot = Some(format!("collective: sending to {next}: {e}"));
                     }
@@ -267,7 +275,61 @@ fn writer_loop(mut stream: TcpStream, rx: Receiver<ToWriter>, error: Arc<Mutex<O
     }
 }
 
+/// Frames from the predecessor, read ahead on their own thread so that receiving overlaps the
+/// adding and forwarding done by the caller. Buffers come back through `recycle`.
+fn reader_loop(
+    mut stream: TcpStream,
+    frames: Sender<std::result::Result<Vec<f32>, String>>,
+    recycle: Receiver<Vec<f32>>,
+    prev: String,
+) {
+    loop {
+        let mut header = [0u8; 4];
+        let read = stream.read_exact(&mut header).and_then(|_| {
+            let len = u32::from_le_bytes(header) as usize;
+            let mut buf = recycle.try_recv().unwrap_or_default();
+            buf.resize(len, 0.0);
+            stream.read_exact(as_bytes_mut(&mut buf)).map(|_| buf)
+        });
+        let msg = read.map_err(|e| {
+            let what = match e.kind() {
+                ErrorKind::UnexpectedEof => "closed the connection".to_string(),
+                _ => e.to_string(),
+            };
+            format!("collective: receiving from {prev}: {what}")
+        });
+        let failed = msg.is_err();
+        if frames.send(msg).is_err() || failed {
+            return;
+        }
+    }
+}
+
 impl TcpLink {
+    fn next_frame(&mut self, expected: usize) -> Result<Vec<f32>> {
+        let frame = match self.frames.recv_timeout(self.timeout) {
+            Ok(Ok(f)) => f,
+            Ok(Err(msg)) => return Err(Error::Invalid(msg)),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                return Err(Error::Invalid(format!(
+                    "collective: receiving from {}: no data within {:?}",
+                    self.prev, self.timeout
+                )));
+            }
+            Err(_) => {
+                return Err(Error::Invalid(format!("collective: receiving from {}: the reader stopped", self.prev)));
+            }
+        };
+        if frame.len() != expected {
+            return Err(Error::Invalid(format!(
+                "collective: {} sent {} values where {expected} were expected (ranks disagree on the buffer)",
+                self.prev,
+                frame.len()
+            )));
+        }
+        Ok(frame)
+    }
+
     fn writer_failure(&self) -> Error {
         let msg = self.writer_error.lock().ok().and_then(|m| m.clone());
         Error::Invalid(msg.unwrap_or_else(|| format!("collective: the sender to {} stopped", self.next)))
@@ -281,14 +343,17 @@ impl RingLink for TcpLink {
     }
 
     fn recv(&mut self, out: &mut [f32]) -> Result<()> {
-        self.reader.read_exact(as_bytes_mut(out)).map_err(|e| {
-            let what = match e.kind() {
-                ErrorKind::WouldBlock | ErrorKind::TimedOut => format!("no data within {:?}", self.timeout),
-                ErrorKind::UnexpectedEof => "closed the connection".to_string(),
-                _ => e.to_string(),
-            };
-            Error::Invalid(format!("collective: receiving from {}: {what}", self.prev))
-        })
+        let frame = self.next_frame(out.len())?;
+        out.copy_from_slice(&frame);
+        let _ = self.recycle.send(frame);
+        Ok(())
+    }
+
+    fn recv_add(&mut self, acc: &mut [f32]) -> Result<()> {
+        let frame = self.next_frame(acc.len())?;
+        ring::add_into(acc, &frame);
+        let _ = self.recycle.send(frame);
+        Ok(())
     }
 
     fn flush(&mut self) -> Result<()> {
@@ -350,13 +415,30 @@ impl TcpCollective {
             .name(format!("ring-send-{}", cfg.rank))
             .spawn(move || writer_loop(writer_stream, rx, err2, next2))
             .map_err(|e| Error::Invalid(format!("collective: cannot start the sender thread: {e}")))?;
+        // The reader thread blocks without a timeout (idle time between steps is not a
+        // failure); the caller's wait for a frame carries the timeout instead.
+        reader.set_read_timeout(None).ok();
+        let reader_stream = reader
+            .try_clone()
+            .map_err(|e| Error::Invalid(format!("collective: cannot clone the socket from rank {prev_rank}: {e}")))?;
+        let (frame_tx, frames) = channel();
+        let (recycle, recycled) = channel();
+        let prev = format!("rank {prev_rank} ({})", cfg.peers[prev_rank]);
+        let prev2 = prev.clone();
+        let reader_thread = std::thread::Builder::new()
+            .name(format!("ring-recv-{}", cfg.rank))
+            .spawn(move || reader_loop(reader_stream, frame_tx, recycled, prev2))
+            .map_err(|e| Error::Invalid(format!("collective: cannot start the receiver thread: {e}")))?;
         tracing::info!(rank = cfg.rank, world, generation = cfg.generation, "ring connected");
         Ok(TcpCollective {
             rank: cfg.rank,
             world,
             link: Some(TcpLink {
                 reader,
-                prev: format!("rank {prev_rank} ({})", cfg.peers[prev_rank]),
+                frames,
+                recycle,
+                reader_thread: Some(reader_thread),
+                prev,
                 next,
                 to_writer: Some(tx),
                 writer_error,
