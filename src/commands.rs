@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
+use trainer::checkpoint;
 use trainer::collective::tcp::{TcpCollective, TcpGroupConfig};
 use trainer::config::CollectiveBackend;
 use trainer::config::JobConfig;
@@ -185,5 +186,64 @@ pub fn eval_loss(args: &ConfigArgs, checkpoint: &str, batch_path: &Path) -> Resu
             "total": terms.total,
         })
     );
+    Ok(())
+}
+
+pub fn ckpt_list(job_url: &str) -> Result<()> {
+    let job = Storage::open(job_url)?;
+    let steps: Vec<String> = job.list_dirs("")?.into_iter().filter(|d| d.starts_with("step-")).collect();
+    if steps.is_empty() {
+        println!("no checkpoints under {}", job.url());
+        return Ok(());
+    }
+    println!("{:<16} {:>10} {:>12}  {:<16} status", "checkpoint", "step", "bytes", "config");
+    for name in steps {
+        let dir = job.child(&name);
+        match checkpoint::verify(&dir) {
+            Ok(m) => {
+                let bytes: u64 = m.files.iter().map(|f| f.size).sum();
+                let hash = m.config_hash.get(..12).unwrap_or(&m.config_hash);
+                println!("{name:<16} {:>10} {bytes:>12}  {hash:<16} complete", m.step);
+            }
+            Err(e) => println!("{name:<16} {:>10} {:>12}  {:<16} INCOMPLETE: {e}", "-", "-", "-"),
+        }
+    }
+    Ok(())
+}
+
+pub fn ckpt_verify(url: &str) -> Result<()> {
+    let dir = Storage::open(url)?;
+    let m = checkpoint::verify(&dir)?;
+    println!(
+        "ok: {} step {} ({} files, {} bytes)",
+        dir.url(),
+        m.step,
+        m.files.len(),
+        m.files.iter().map(|f| f.size).sum::<u64>()
+    );
+    Ok(())
+}
+
+pub fn ckpt_inspect(url: &str) -> Result<()> {
+    let data = checkpoint::load(url)?;
+    let dir = Storage::open(url)?;
+    let manifest = checkpoint::verify(&dir)?;
+    println!("checkpoint {}", dir.url());
+    println!(
+        "job {} step {} world_size {} config_hash {}",
+        manifest.job, manifest.step, manifest.world_size, manifest.config_hash
+    );
+    for f in &manifest.files {
+        println!("  file {:<24} {:>12} bytes  sha256 {}", f.name, f.size, f.sha256);
+    }
+    for s in &data.states {
+        println!("  rank {} state: step {} sampler_position {} rng {:?}", s.rank, s.step, s.sampler_position, s.rng);
+    }
+    println!("model config: {}", data.model_config_json);
+    println!("model tensors ({}):", data.model.len());
+    for t in &data.model {
+        println!("  {:<52} {:?}", t.name, t.shape);
+    }
+    println!("optimizer: step {}, {} tensors", data.optimizer_step, data.optimizer.len());
     Ok(())
 }

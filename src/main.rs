@@ -44,6 +44,11 @@ enum Command {
         #[command(flatten)]
         ring: RingArgs,
     },
+    /// Inspect checkpoints in any store.
+    Ckpt {
+        #[command(subcommand)]
+        command: CkptCommand,
+    },
     /// Benchmarks that print JSON figures.
     Bench {
         #[command(subcommand)]
@@ -78,6 +83,16 @@ pub struct RingArgs {
     /// Job token every rank presents in the ring handshake.
     #[arg(long, env = "HYWORLD_TOKEN", default_value = "")]
     pub token: String,
+}
+
+#[derive(Subcommand, Debug)]
+enum CkptCommand {
+    /// Every checkpoint of a job (`<checkpoint.url>/<job>`): step, complete or why not, size.
+    List { job_url: String },
+    /// Check one checkpoint's manifest and every file's size and checksum.
+    Verify { url: String },
+    /// One checkpoint's manifest, training state and tensors.
+    Inspect { url: String },
 }
 
 #[derive(Subcommand, Debug)]
@@ -157,6 +172,9 @@ fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Train { config, resume, stop_after, ring } => commands::train(&config, resume, stop_after, &ring),
+        Command::Ckpt { command: CkptCommand::List { job_url } } => commands::ckpt_list(&job_url),
+        Command::Ckpt { command: CkptCommand::Verify { url } } => commands::ckpt_verify(&url),
+        Command::Ckpt { command: CkptCommand::Inspect { url } } => commands::ckpt_inspect(&url),
         Command::Bench { command: BenchCommand::Allreduce(args) } => bench::allreduce(&args),
         Command::Bench { command: BenchCommand::AllreduceRank(args) } => bench::allreduce_rank(&args),
         Command::Data { command: DataCommand::Synth { config } } => commands::data_synth(&config),

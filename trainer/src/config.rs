@@ -307,11 +307,34 @@ pub struct CheckpointConfig {
     pub url: String,
     /// Save every this many steps (0: only at the end).
     pub every_steps: u64,
+    /// Committed checkpoints kept per job (older ones are deleted after each commit); 0 keeps all.
+    pub keep_last: usize,
+    /// Upload in the background: training pauses only for the copy to host memory.
+    #[serde(rename = "async")]
+    pub async_save: bool,
+    /// Bound on each storage request including its retries, in seconds.
+    pub upload_timeout_s: f64,
 }
 
 impl Default for CheckpointConfig {
     fn default() -> Self {
-        CheckpointConfig { url: "runs/checkpoints".into(), every_steps: 100 }
+        CheckpointConfig {
+            url: "runs/checkpoints".into(),
+            every_steps: 100,
+            keep_last: 3,
+            async_save: true,
+            upload_timeout_s: 120.0,
+        }
+    }
+}
+
+impl CheckpointConfig {
+    /// Request bounds for the checkpoint store.
+    pub fn storage_options(&self) -> crate::storage::StorageOptions {
+        crate::storage::StorageOptions {
+            timeout: std::time::Duration::from_secs_f64(self.upload_timeout_s),
+            ..Default::default()
+        }
     }
 }
 
@@ -545,6 +568,7 @@ impl JobConfig {
         positive("train.log_every", tr.log_every as usize)?;
 
         non_empty("checkpoint.url", &self.checkpoint.url)?;
+        positive_f("checkpoint.upload_timeout_s", self.checkpoint.upload_timeout_s)?;
         non_empty("job.name", &self.job.name)?;
         if self.job.name.contains('/') || self.job.name.contains("..") {
             return Err(Error::config("job.name", "must not contain '/' or '..'"));

@@ -41,16 +41,85 @@ pub fn resolve_url(location: &str) -> Result<url::Url> {
         .map_err(|_| Error::Invalid(format!("{location}: cannot be made into a file:// URL")))
 }
 
+/// Bounds on requests to remote stores.
+#[derive(Clone, Copy, Debug)]
+pub struct StorageOptions {
+    /// Per-request timeout, and the bound on all retries of one request (with backoff).
+    pub timeout: std::time::Duration,
+    /// Retries of a transient failure.
+    pub max_retries: usize,
+}
+
+impl Default for StorageOptions {
+    fn default() -> Self {
+        StorageOptions { timeout: std::time::Duration::from_secs(120), max_retries: 5 }
+    }
+}
+
+/// Multipart part size for large objects.
+pub const PART_BYTES: usize = 8 << 20;
+/// Parts of one object in flight at once.
+pub const PARTS_IN_FLIGHT: usize = 4;
+
+/// The store for a URL: cloud schemes take credentials and endpoints from the usual
+/// environment variables (`AWS_*`, `GOOGLE_*`, `AZURE_*`); a plain-HTTP S3 endpoint (a local
+/// server) is allowed when `AWS_ALLOW_HTTP=true` or the endpoint is `http://`.
+fn build_store(
+    url: &url::Url,
+    opts: &StorageOptions,
+) -> std::result::Result<(Box<dyn ObjectStore>, Path), object_store::Error> {
+    use object_store::{BackoffConfig, ClientOptions, RetryConfig};
+    let retry =
+        RetryConfig { backoff: BackoffConfig::default(), max_retries: opts.max_retries, retry_timeout: opts.timeout };
+    let path = || Path::from_url_path(url.path());
+    match url.scheme() {
+        "s3" | "s3a" => {
+            let endpoint =
+                std::env::var("AWS_ENDPOINT").or_else(|_| std::env::var("AWS_ENDPOINT_URL")).unwrap_or_default();
+            let allow_http = endpoint.starts_with("http://")
+                || std::env::var("AWS_ALLOW_HTTP").is_ok_and(|v| v.eq_ignore_ascii_case("true"));
+            let mut b = object_store::aws::AmazonS3Builder::from_env()
+                .with_url(url.as_str())
+                .with_retry(retry)
+                .with_client_options(ClientOptions::new().with_timeout(opts.timeout).with_allow_http(allow_http));
+            if !endpoint.is_empty() {
+                b = b.with_endpoint(endpoint);
+            }
+            Ok((Box::new(b.build()?), path()?))
+        }
+        "gs" => {
+            let b = object_store::gcp::GoogleCloudStorageBuilder::from_env()
+                .with_url(url.as_str())
+                .with_retry(retry)
+                .with_client_options(ClientOptions::new().with_timeout(opts.timeout));
+            Ok((Box::new(b.build()?), path()?))
+        }
+        "az" | "abfs" | "abfss" | "azure" | "adl" => {
+            let b = object_store::azure::MicrosoftAzureBuilder::from_env()
+                .with_url(url.as_str())
+                .with_retry(retry)
+                .with_client_options(ClientOptions::new().with_timeout(opts.timeout));
+            Ok((Box::new(b.build()?), path()?))
+        }
+        _ => object_store::parse_url(url),
+    }
+}
+
 impl Storage {
-    /// Open the store at `location` (URL or path). Local directories are created.
+    /// Open the store at `location` (URL or path) with default bounds. Local directories are created.
     pub fn open(location: &str) -> Result<Self> {
+        Self::open_with(location, &StorageOptions::default())
+    }
+
+    /// Open the store at `location` with explicit request bounds.
+    pub fn open_with(location: &str, opts: &StorageOptions) -> Result<Self> {
         let url = resolve_url(location)?;
         if url.scheme() == "file" {
             let dir = url.to_file_path().map_err(|_| Error::Invalid(format!("{location}: bad file URL")))?;
             std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
         }
         let (store, root) =
-            object_store::parse_url(&url).map_err(|source| Error::Storage { url: url.to_string(), source })?;
+            build_store(&url, opts).map_err(|source| Error::Storage { url: url.to_string(), source })?;
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
@@ -92,6 +161,30 @@ impl Storage {
         let path = self.path(rel);
         self.runtime.block_on(self.store.put(&path, PutPayload::from(bytes))).map_err(self.err(rel))?;
         Ok(())
+    }
+
+    /// Write a possibly large object: multipart upload in `PART_BYTES` parts with
+    /// `PARTS_IN_FLIGHT` in flight (small objects go in one put). Aborted on failure, so no
+    /// partial object becomes visible.
+    pub fn put_large(&self, rel: &str, bytes: Vec<u8>) -> Result<()> {
+        if bytes.len() <= PART_BYTES {
+            return self.put(rel, bytes);
+        }
+        let path = self.path(rel);
+        self.runtime
+            .block_on(async {
+                let upload = self.store.put_multipart(&path).await?;
+                let mut writer = object_store::WriteMultipart::new_with_chunk_size(upload, PART_BYTES);
+                for part in bytes.chunks(PART_BYTES) {
+                    if let Err(e) = writer.wait_for_capacity(PARTS_IN_FLIGHT).await {
+                        let _ = writer.abort().await;
+                        return Err(e);
+                    }
+                    writer.write(part);
+                }
+                writer.finish().await.map(|_| ())
+            })
+            .map_err(self.err(rel))
     }
 
     /// Write an object only if it does not exist yet; `Ok(false)` if it already did.
@@ -138,6 +231,15 @@ impl Storage {
         Ok(names)
     }
 
+    /// Delete one object (absent is fine).
+    pub fn delete(&self, rel: &str) -> Result<()> {
+        let path = self.path(rel);
+        match self.runtime.block_on(self.store.delete(&path)) {
+            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+            Err(e) => Err(self.err(rel)(e)),
+        }
+    }
+
     /// Delete every object under `rel`.
     pub fn delete_prefix(&self, rel: &str) -> Result<()> {
         use futures::TryStreamExt;
@@ -150,7 +252,16 @@ impl Storage {
                 }
                 Ok::<_, object_store::Error>(())
             })
-            .map_err(self.err(rel))
+            .map_err(self.err(rel))?;
+        // A local store keeps empty directories, which would still be listed as "dirs".
+        if let Ok(url) = url::Url::parse(&self.url_of(rel))
+            && url.scheme() == "file"
+            && let Ok(dir) = url.to_file_path()
+            && dir.is_dir()
+        {
+            std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        }
+        Ok(())
     }
 }
 

@@ -101,6 +101,8 @@ pub struct StepReport {
     pub collective_ms: f64,
     /// Samples consumed after this step.
     pub samples_seen: u64,
+    /// Training pause for a checkpoint at this step (copy to host), 0 when none.
+    pub checkpoint_pause_ms: f64,
 }
 
 impl StepReport {
@@ -165,7 +167,7 @@ pub fn train<B: AutodiffBackend>(
     let mut start_step = 0;
 
     // Resume.
-    let ckpt_base = Storage::open(&cfg.checkpoint.url)?;
+    let ckpt_base = Storage::open_with(&cfg.checkpoint.url, &cfg.checkpoint.storage_options())?;
     if let Some(resume) = &opts.resume {
         let url = match resume {
             Resume::At(url) => url.clone(),
@@ -221,6 +223,7 @@ pub fn train<B: AutodiffBackend>(
 
     let mut reports = Vec::new();
     let mut last_checkpoint = None;
+    let mut saver = checkpoint::AsyncCheckpointer::new(ckpt_base.clone(), cfg.checkpoint.keep_last);
     let end_step = opts.stop_after.map_or(cfg.train.steps, |n| (start_step + n).min(cfg.train.steps));
     for step in start_step..end_step {
         let started = Instant::now();
@@ -294,20 +297,17 @@ pub fn train<B: AutodiffBackend>(
             compute_ms: (secs - collective_s).max(0.0) * 1e3,
             collective_ms: collective_s * 1e3,
             samples_seen: sampler.position,
+            checkpoint_pause_ms: 0.0,
         };
         if !report.loss.is_finite() {
             return Err(Error::Invalid(format!("loss became {} at step {}", report.loss, report.step)));
         }
-        if let Some(m) = metrics.as_mut() {
-            m.write(&report)?;
-        }
-        observer.on_step(&report);
-        reports.push(report);
-
-        // Checkpoint.
+        // Checkpoint: the pause is the copy to host memory; the upload goes on in the background.
         let done = step + 1;
         let periodic = cfg.checkpoint.every_steps > 0 && done % cfg.checkpoint.every_steps == 0;
+        let mut report = report;
         if rank == 0 && (periodic || done == end_step) {
+            let pause = Instant::now();
             let state = TrainerState {
                 step: done,
                 sampler_position: sampler.position,
@@ -326,13 +326,48 @@ pub fn train<B: AutodiffBackend>(
                 config_toml: cfg.to_toml(),
                 config_hash: cfg.hash(),
             };
-            let url = checkpoint::save(&ckpt_base, done, &data)?;
-            tracing::info!(checkpoint = %url, step = done, "checkpoint committed");
-            observer.on_checkpoint(&url, done);
-            last_checkpoint = Some(url);
+            report.checkpoint_pause_ms = pause.elapsed().as_secs_f64() * 1e3;
+            let finished = if cfg.checkpoint.async_save {
+                saver.submit(done, data)
+            } else {
+                Some(checkpoint::save_and_retain(&ckpt_base, done, &data, cfg.checkpoint.keep_last))
+            };
+            if let Some(outcome) = finished {
+                last_checkpoint = checkpoint_done(outcome, observer).or(last_checkpoint);
+            }
         }
+        if let Some(m) = metrics.as_mut() {
+            m.write(&report)?;
+        }
+        observer.on_step(&report);
+        reports.push(report);
+    }
+    if let Some(outcome) = saver.wait() {
+        last_checkpoint = checkpoint_done(outcome, observer).or(last_checkpoint);
     }
     Ok(TrainSummary { steps: reports, last_checkpoint, metrics_path })
+}
+
+/// Log a finished save; a failed upload fails that checkpoint, not the job.
+fn checkpoint_done(outcome: Result<checkpoint::SaveReport>, observer: &mut dyn TrainObserver) -> Option<String> {
+    match outcome {
+        Ok(r) => {
+            tracing::info!(
+                checkpoint = %r.url,
+                step = r.step,
+                upload_s = r.upload_s,
+                mb_per_s = r.mb_per_s(),
+                deleted = r.deleted.len(),
+                "checkpoint committed"
+            );
+            observer.on_checkpoint(&r.url, r.step);
+            Some(r.url)
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "checkpoint failed (training goes on; the previous checkpoint stays the latest)");
+            None
+        }
+    }
 }
 
 /// Sum gradients over the group in buckets, in parameter walk order (the same layout on every

@@ -127,7 +127,7 @@ pub fn save(base: &Storage, step: u64, data: &CheckpointData) -> Result<String> 
     let mut entries = Vec::with_capacity(files.len());
     for (name, bytes) in files {
         entries.push(FileEntry { name: name.clone(), size: bytes.len() as u64, sha256: sha256_hex(&bytes) });
-        dir.put(&name, bytes)?;
+        dir.put_large(&name, bytes)?;
     }
     let manifest = CheckpointManifest {
         format_version: FORMAT_VERSION,
@@ -212,6 +212,96 @@ pub fn load(url: &str) -> Result<CheckpointData> {
     })
 }
 
+/// Delete committed checkpoints of `job` beyond the newest `keep_last` (0 keeps all), and
+/// uncommitted leftovers older than the oldest one kept. Runs only after a commit; the newest
+/// committed checkpoint is never deleted. Returns the directories deleted.
+pub fn retain(base: &Storage, job: &str, keep_last: usize) -> Result<Vec<String>> {
+    if keep_last == 0 {
+        return Ok(Vec::new());
+    }
+    let job_dir = base.child(job);
+    let steps: Vec<String> = job_dir.list_dirs("")?.into_iter().filter(|d| d.starts_with("step-")).collect();
+    let mut committed = Vec::new();
+    for d in &steps {
+        if job_dir.child(d).exists(MANIFEST)? {
+            committed.push(d.clone());
+        }
+    }
+    if committed.len() <= keep_last {
+        return Ok(Vec::new());
+    }
+    let oldest_kept = committed[committed.len() - keep_last].clone();
+    let mut deleted = Vec::new();
+    for d in steps.iter().filter(|d| **d < oldest_kept) {
+        // The manifest goes first: a checkpoint stops existing before its files do.
+        let dir = job_dir.child(d);
+        dir.delete(MANIFEST)?;
+        job_dir.delete_prefix(d)?;
+        deleted.push(dir.url().to_string());
+    }
+    Ok(deleted)
+}
+
+/// What one save did.
+#[derive(Clone, Debug)]
+pub struct SaveReport {
+    pub step: u64,
+    pub url: String,
+    pub bytes: u64,
+    pub upload_s: f64,
+    pub deleted: Vec<String>,
+}
+
+impl SaveReport {
+    pub fn mb_per_s(&self) -> f64 {
+        self.bytes as f64 / 1e6 / self.upload_s.max(1e-9)
+    }
+}
+
+/// Save, then apply retention; measures the upload.
+pub fn save_and_retain(base: &Storage, step: u64, data: &CheckpointData, keep_last: usize) -> Result<SaveReport> {
+    let started = std::time::Instant::now();
+    let url = save(base, step, data)?;
+    let upload_s = started.elapsed().as_secs_f64();
+    let bytes = data.model.iter().chain(&data.optimizer).map(|t| 4 * t.data.len() as u64).sum();
+    let deleted = retain(base, &data.job, keep_last)?;
+    Ok(SaveReport { step, url, bytes, upload_s, deleted })
+}
+
+/// Checkpoints written in the background: the training loop hands over a host copy of the
+/// state and goes on; the next checkpoint first waits for the previous one.
+pub struct AsyncCheckpointer {
+    base: Storage,
+    keep_last: usize,
+    pending: Option<(u64, std::thread::JoinHandle<Result<SaveReport>>)>,
+}
+
+impl AsyncCheckpointer {
+    pub fn new(base: Storage, keep_last: usize) -> Self {
+        AsyncCheckpointer { base, keep_last, pending: None }
+    }
+
+    /// Wait for the checkpoint in flight, if any.
+    pub fn wait(&mut self) -> Option<Result<SaveReport>> {
+        let (step, handle) = self.pending.take()?;
+        Some(
+            handle
+                .join()
+                .unwrap_or_else(|_| Err(Error::Invalid(format!("checkpoint {step}: the upload thread panicked")))),
+        )
+    }
+
+    /// Start saving `data` at `step` (after the previous save finished); returns the previous
+    /// save's outcome.
+    pub fn submit(&mut self, step: u64, data: CheckpointData) -> Option<Result<SaveReport>> {
+        let previous = self.wait();
+        let (base, keep_last) = (self.base.clone(), self.keep_last);
+        let handle = std::thread::spawn(move || save_and_retain(&base, step, &data, keep_last));
+        self.pending = Some((step, handle));
+        previous
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -248,6 +338,23 @@ mod tests {
         base.put("j/step-000000009/model.safetensors", vec![1, 2, 3]).unwrap();
         assert_eq!(latest(&base, "j").unwrap(), Some(url.clone()));
         assert!(save(&base, 3, &data).is_err());
+    }
+
+    #[test]
+    fn retention_keeps_the_newest_k_committed_and_background_saves_commit() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = Storage::open(dir.path().to_str().unwrap()).unwrap();
+        let mut saver = AsyncCheckpointer::new(base.clone(), 2);
+        for step in [2, 4, 6, 8] {
+            if let Some(previous) = saver.submit(step, sample("r")) {
+                previous.unwrap();
+            }
+        }
+        let last = saver.wait().unwrap().unwrap();
+        assert!(last.url.ends_with("step-000000008") && last.bytes == 16);
+        assert_eq!(base.child("r").list_dirs("").unwrap(), vec!["step-000000006".to_string(), "step-000000008".into()]);
+        assert_eq!(latest(&base, "r").unwrap(), Some(last.url));
+        assert!(retain(&base, "r", 0).unwrap().is_empty());
     }
 
     #[test]
