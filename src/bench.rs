@@ -230,3 +230,98 @@ pub fn allreduce(args: &AllreduceArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[derive(Args, Debug)]
+pub struct CheckpointArgs {
+    /// Approximate state size in MiB (parameters and both AdamW moments, f32).
+    #[arg(long, default_value_t = 100)]
+    pub mib: usize,
+    /// Where to write (path or object-store URL); a fresh prefix is used under it.
+    #[arg(long, default_value = "runs/bench-checkpoint")]
+    pub url: String,
+}
+
+/// Time checkpointing a model whose state is about `--mib` MiB.
+pub fn checkpoint(args: &CheckpointArgs) -> Result<()> {
+    use trainer::checkpoint::{self as ckpt, CheckpointData, TrainerState};
+    use trainer::model::params::{ParamTable, export_params};
+    use trainer::model::world_model::{WorldModel, WorldModelDims};
+    use trainer::optim::AdamW;
+    type B = burn::backend::NdArray<f32>;
+
+    // A d=512 backbone whose depth sets the size: params ≈ 12·d²·layers + 2·vocab·d.
+    let (d, vocab) = (512usize, 4096usize);
+    let params_wanted = args.mib * (1 << 20) / 12; // 3 copies × 4 bytes
+    let layers = ((params_wanted.saturating_sub(2 * vocab * d)) / (12 * d * d)).max(1);
+    let dims = WorldModelDims {
+        model: trainer::config::ModelConfig {
+            hidden_size: d,
+            num_hidden_layers: layers,
+            num_attention_heads: 8,
+            num_key_value_heads: 8,
+            intermediate_size: 4 * d,
+            ..Default::default()
+        },
+        vocab_size: vocab,
+        latent_dim: 256,
+    };
+    let device = Default::default();
+    let model = WorldModel::<B>::new(&dims, 1, &device);
+    let table = ParamTable::of(&model);
+    let optim = AdamW::<B>::new(&trainer::config::OptimConfig::default(), &table, &device);
+
+    // The pause: what the training loop does before handing the state to the uploader.
+    let t = Instant::now();
+    let data = CheckpointData {
+        job: format!("bench-{}", std::process::id()),
+        model: export_params(&model, &table),
+        model_config_json: trainer::checkpoint::weights::HfModelConfig::from_dims(&dims).to_json(),
+        optimizer: optim.export(&table),
+        optimizer_step: 0,
+        states: vec![TrainerState {
+            step: 1,
+            sampler_position: 0,
+            rng: [0; 4],
+            rank: 0,
+            world_size: 1,
+            last_loss: None,
+        }],
+        config_toml: String::new(),
+        config_hash: String::new(),
+    };
+    let pause = t.elapsed().as_secs_f64();
+    let bytes: usize = data.model.iter().chain(&data.optimizer).map(|t| 4 * t.data.len()).sum();
+    // The floor: one plain copy of the same bytes in host memory.
+    let flat: Vec<f32> = data.model.iter().chain(&data.optimizer).flat_map(|t| t.data.iter().copied()).collect();
+    let t = Instant::now();
+    let copy = std::hint::black_box(flat.clone());
+    let copy_s = t.elapsed().as_secs_f64();
+    drop(copy);
+
+    let base = trainer::storage::Storage::open(&args.url)?;
+    let report = ckpt::save_and_retain(&base, 1, &data, 0)?;
+    // Raw multipart put of the same number of bytes.
+    let raw: Vec<u8> = flat.iter().flat_map(|x| x.to_le_bytes()).collect();
+    let t = Instant::now();
+    base.put_large(&format!("{}-raw/blob.bin", data.job), raw)?;
+    let raw_s = t.elapsed().as_secs_f64();
+    base.delete_prefix(&data.job)?;
+    base.delete_prefix(&format!("{}-raw", data.job))?;
+    let mb = bytes as f64 / 1e6;
+    println!(
+        "{}",
+        json!({
+            "state_mb": (mb * 10.0).round() / 10.0,
+            "parameters": table.numel(),
+            "pause_ms": (pause * 1e5).round() / 100.0,
+            "host_copy_ms": (copy_s * 1e5).round() / 100.0,
+            "pause_vs_copy": (pause / copy_s.max(1e-9) * 100.0).round() / 100.0,
+            "upload_s": (report.upload_s * 1e3).round() / 1e3,
+            "upload_mb_per_s": (mb / report.upload_s * 10.0).round() / 10.0,
+            "raw_put_mb_per_s": (mb / raw_s * 10.0).round() / 10.0,
+            "upload_vs_raw": (raw_s / report.upload_s * 100.0).round() / 100.0,
+            "store": base.url(),
+        })
+    );
+    Ok(())
+}

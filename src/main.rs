@@ -100,6 +100,10 @@ enum BenchCommand {
     /// Ring all-reduce bandwidth (median time, algbw, busbw) against raw loopback TCP and,
     /// with --reference, torch.distributed's Gloo in the same run.
     Allreduce(bench::AllreduceArgs),
+    /// Checkpoint cost for a model of about --mib MiB of state (weights + AdamW moments): the
+    /// training pause (copy to host) vs a plain copy of the same bytes, and the upload rate vs a
+    /// raw multipart put of the same bytes to the same store.
+    Checkpoint(bench::CheckpointArgs),
     /// One rank of `bench allreduce` (started by it).
     #[command(hide = true)]
     AllreduceRank(bench::RankArgs),
@@ -177,6 +181,7 @@ fn run() -> Result<()> {
         Command::Ckpt { command: CkptCommand::Inspect { url } } => commands::ckpt_inspect(&url),
         Command::Bench { command: BenchCommand::Allreduce(args) } => bench::allreduce(&args),
         Command::Bench { command: BenchCommand::AllreduceRank(args) } => bench::allreduce_rank(&args),
+        Command::Bench { command: BenchCommand::Checkpoint(args) } => bench::checkpoint(&args),
         Command::Data { command: DataCommand::Synth { config } } => commands::data_synth(&config),
         Command::Data { command: DataCommand::Tokenize { config } } => commands::data_tokenize(&config),
         Command::Config { command: ConfigCommand::Print { config } } => commands::config_print(&config),

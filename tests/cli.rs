@@ -733,3 +733,32 @@ fn bench_allreduce_reports_correct_sums_and_bandwidth() {
     let (alg, bus) = (v["algbw_gbps"].as_f64().unwrap(), v["busbw_gbps"].as_f64().unwrap());
     assert!((bus / alg - 4.0 / 3.0).abs() < 0.01, "busbw = algbw·2(n−1)/n: {v}");
 }
+
+#[test]
+fn resume_on_a_smaller_world_continues_the_data_order() {
+    // 4 ranks for 3 steps, then 2 ranks (same global batch of 8) from that checkpoint: the
+    // sampler position is global, so steps 4..6 see the same samples as an uninterrupted
+    // 1-rank run and follow its curve up to float summation order.
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let single = Job::new(&tmp.path().join("single"), &data).with("train.steps=6").with("checkpoint.every_steps=1000");
+    single.run(&["train"], &[]);
+    let reference = read_metrics(&single.metrics_path());
+
+    let base = |ranks: usize| {
+        Job::new(&tmp.path().join("resized"), &data)
+            .with("train.steps=6")
+            .with("checkpoint.every_steps=3")
+            .with(&format!("cluster.workers_per_node={ranks}"))
+            .with(&format!("train.micro_batch={}", 8 / ranks))
+    };
+    base(4).run(&["train"], &["--stop-after", "3"]);
+    base(2).run(&["train"], &["--resume", "latest"]);
+    let resized = read_metrics(&base(2).metrics_path());
+    assert_eq!(steps(&resized), (1..=6).collect::<Vec<_>>());
+    for (a, b) in resized.iter().zip(&reference) {
+        assert_eq!(number(a, "samples_seen"), number(b, "samples_seen"));
+        let (x, y) = (number(a, "loss"), number(b, "loss"));
+        assert!((x - y).abs() <= 1e-4 * y, "step {}: {x} (4 then 2 ranks) vs {y} (1 rank)", number(a, "step"));
+    }
+}
