@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The project's test command: installs what the tests need (a Python venv with numpy and
-# safetensors for the independent reference), then runs every test of the workspace on the CPU
+# safetensors for the independent reference, SeaweedFS as a real S3 server), then runs every test of the workspace on the CPU
 # backend in release mode (debug-mode burn is too slow for the training tests).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,5 +15,13 @@ fi
 export HYWORLD_PYTHON="$VENV/bin/python"
 # Ordinary user errors must not print backtraces in the tests' captured output.
 export RUST_BACKTRACE=0
+
+# A real S3 server for tests/s3.rs: SeaweedFS on free 127.0.0.1 ports with its data in a temp
+# dir, stopped (and the dir removed) however this script ends. (Not `eval "$(… start …)"`: eval
+# of empty output succeeds, so a failed start would go unseen under `set -e`.)
+S3_DIR=$(mktemp -d "${TMPDIR:-/tmp}/hyworld-s3.XXXXXX")
+trap 'ops/s3/seaweedfs.sh stop "$S3_DIR" || true; rm -rf "$S3_DIR"' EXIT
+S3_ENV=$(ops/s3/seaweedfs.sh start "$S3_DIR")
+eval "$S3_ENV"
 
 cargo test --release --workspace "$@"

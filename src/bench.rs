@@ -244,7 +244,7 @@ pub struct CheckpointArgs {
 /// Time checkpointing a model whose state is about `--mib` MiB.
 pub fn checkpoint(args: &CheckpointArgs) -> Result<()> {
     use trainer::checkpoint::{self as ckpt, CheckpointData, TrainerState};
-    use trainer::model::params::{ParamTable, export_params};
+    use trainer::model::params::ParamTable;
     use trainer::model::world_model::{WorldModel, WorldModelDims};
     use trainer::optim::AdamW;
     type B = burn::backend::NdArray<f32>;
@@ -270,13 +270,20 @@ pub fn checkpoint(args: &CheckpointArgs) -> Result<()> {
     let table = ParamTable::of(&model);
     let optim = AdamW::<B>::new(&trainer::config::OptimConfig::default(), &table, &device);
 
-    // The pause: what the training loop does before handing the state to the uploader.
+    // The pause: what the training loop does before handing the state to the uploader
+    // (device → host copies only; naming and file layout happen on the upload thread).
     let t = Instant::now();
+    let (model_raw, moments_raw) = (trainer::model::params::module_values(&model), optim.export_raw());
+    let pause = t.elapsed().as_secs_f64();
     let data = CheckpointData {
         job: format!("bench-{}", std::process::id()),
-        model: export_params(&model, &table),
+        model: model_raw
+            .into_iter()
+            .zip(&table.specs)
+            .map(|(v, s)| trainer::model::params::to_disk_layout(s, v))
+            .collect(),
         model_config_json: trainer::checkpoint::weights::HfModelConfig::from_dims(&dims).to_json(),
-        optimizer: optim.export(&table),
+        optimizer: trainer::optim::moments_to_disk(&table, moments_raw),
         optimizer_step: 0,
         states: vec![TrainerState {
             step: 1,
@@ -289,7 +296,6 @@ pub fn checkpoint(args: &CheckpointArgs) -> Result<()> {
         config_toml: String::new(),
         config_hash: String::new(),
     };
-    let pause = t.elapsed().as_secs_f64();
     let bytes: usize = data.model.iter().chain(&data.optimizer).map(|t| 4 * t.data.len()).sum();
     // The floor: one plain copy of the same bytes in host memory.
     let flat: Vec<f32> = data.model.iter().chain(&data.optimizer).flat_map(|t| t.data.iter().copied()).collect();

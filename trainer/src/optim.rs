@@ -93,15 +93,13 @@ impl<B: Backend> AdamW<B> {
 
     /// The state as named host tensors in file layout (`exp_avg.<name>`, `exp_avg_sq.<name>`).
     pub fn export(&self, table: &ParamTable) -> Vec<HostTensor> {
-        let mut out = Vec::with_capacity(2 * self.moments.len());
-        for (spec, mom) in table.specs.iter().zip(&self.moments) {
-            for (prefix, t) in [("exp_avg", &mom.exp_avg), ("exp_avg_sq", &mom.exp_avg_sq)] {
-                let mut host = to_disk_layout(spec, tensor_to_vec(t.clone()));
-                host.name = format!("{prefix}.{}", spec.name);
-                out.push(host);
-            }
-        }
-        out
+        moments_to_disk(table, self.export_raw())
+    }
+
+    /// The moments copied to the host as they are (burn layout, walk order): the only part of
+    /// a checkpoint that must happen while training waits.
+    pub fn export_raw(&self) -> Vec<(Vec<f32>, Vec<f32>)> {
+        self.moments.iter().map(|m| (tensor_to_vec(m.exp_avg.clone()), tensor_to_vec(m.exp_avg_sq.clone()))).collect()
     }
 
     /// Restore state saved by [`AdamW::export`]; every parameter must be present.
@@ -131,6 +129,19 @@ impl<B: Backend> AdamW<B> {
         }
         Ok(AdamW { cfg: cfg.clone(), step, moments, decay: table.specs.iter().map(|s| s.decay).collect() })
     }
+}
+
+/// Named file-layout tensors from [`AdamW::export_raw`]'s output.
+pub fn moments_to_disk(table: &ParamTable, raw: Vec<(Vec<f32>, Vec<f32>)>) -> Vec<HostTensor> {
+    let mut out = Vec::with_capacity(2 * raw.len());
+    for (spec, (m, v)) in table.specs.iter().zip(raw) {
+        for (prefix, values) in [("exp_avg", m), ("exp_avg_sq", v)] {
+            let mut host = to_disk_layout(spec, values);
+            host.name = format!("{prefix}.{}", spec.name);
+            out.push(host);
+        }
+    }
+    out
 }
 
 #[cfg(test)]

@@ -216,7 +216,7 @@ impl Storage {
         }
     }
 
-    /// Names of the immediate "directories" under `rel`, sorted.
+    /// Names of the immediate "directories" under `rel` that hold objects, sorted.
     pub fn list_dirs(&self, rel: &str) -> Result<Vec<String>> {
         let path = self.path(rel);
         let listing = self.runtime.block_on(self.store.list_with_delimiter(Some(&path)));
@@ -225,8 +225,19 @@ impl Storage {
             Err(object_store::Error::NotFound { .. }) => return Ok(Vec::new()),
             Err(e) => return Err(self.err(rel)(e)),
         };
-        let mut names: Vec<String> =
-            listing.common_prefixes.iter().filter_map(|p| p.filename().map(str::to_string)).collect();
+        // Only prefixes that still hold objects: some S3 servers (SeaweedFS) keep listing a
+        // "directory" after everything in it was deleted.
+        let mut names = Vec::new();
+        for prefix in &listing.common_prefixes {
+            use futures::StreamExt;
+            let holds_objects = self
+                .runtime
+                .block_on(async { self.store.list(Some(prefix)).next().await })
+                .is_some_and(|first| first.is_ok());
+            if holds_objects && let Some(name) = prefix.filename() {
+                names.push(name.to_string());
+            }
+        }
         names.sort();
         Ok(names)
     }

@@ -22,11 +22,11 @@ use crate::data::pipeline::ensure_dataset;
 use crate::data::sampler::Sampler;
 use crate::data::shards::TokenDataset;
 use crate::model::params::{
-    ParamTable, assign_in_order, export_params, float_tensor, gradients_in_order, load_values, module_values,
-    tensor_to_vec, values_in_order,
+    ParamTable, assign_in_order, float_tensor, gradients_in_order, load_values, module_values, tensor_to_vec,
+    to_disk_layout, values_in_order,
 };
 use crate::model::world_model::{WorldModel, WorldModelDims};
-use crate::optim::{AdamW, clip_coefficient, global_norm, learning_rate};
+use crate::optim::{AdamW, clip_coefficient, global_norm, learning_rate, moments_to_disk};
 use crate::rng::Rng;
 use crate::step::{BatchTensors, LossNorm, LossSums, LossTerms, pretrain_loss};
 use crate::storage::Storage;
@@ -316,21 +316,27 @@ pub fn train<B: AutodiffBackend>(
                 world_size: world,
                 last_loss: Some(terms),
             };
-            let data = CheckpointData {
-                job: cfg.job.name.clone(),
-                model: export_params(&model, &table),
-                model_config_json: HfModelConfig::from_dims(&dims).to_json(),
-                optimizer: optim.export(&table),
-                optimizer_step: optim.step,
+            // Only the device → host copies happen here; names and file layout are done by
+            // the upload thread.
+            let (model_raw, moments_raw) = (module_values(&model), optim.export_raw());
+            let (table, job, optimizer_step) = (table.clone(), cfg.job.name.clone(), optim.step);
+            let (model_config_json, config_toml, config_hash) =
+                (HfModelConfig::from_dims(&dims).to_json(), cfg.to_toml(), cfg.hash());
+            let build = move || CheckpointData {
+                job,
+                model: model_raw.into_iter().zip(&table.specs).map(|(v, s)| to_disk_layout(s, v)).collect(),
+                model_config_json,
+                optimizer: moments_to_disk(&table, moments_raw),
+                optimizer_step,
                 states: vec![state],
-                config_toml: cfg.to_toml(),
-                config_hash: cfg.hash(),
+                config_toml,
+                config_hash,
             };
             report.checkpoint_pause_ms = pause.elapsed().as_secs_f64() * 1e3;
             let finished = if cfg.checkpoint.async_save {
-                saver.submit(done, data)
+                saver.submit_with(done, build)
             } else {
-                Some(checkpoint::save_and_retain(&ckpt_base, done, &data, cfg.checkpoint.keep_last))
+                Some(checkpoint::save_and_retain(&ckpt_base, done, &build(), cfg.checkpoint.keep_last))
             };
             if let Some(outcome) = finished {
                 last_checkpoint = checkpoint_done(outcome, observer).or(last_checkpoint);

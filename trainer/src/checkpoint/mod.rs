@@ -294,9 +294,19 @@ impl AsyncCheckpointer {
     /// Start saving `data` at `step` (after the previous save finished); returns the previous
     /// save's outcome.
     pub fn submit(&mut self, step: u64, data: CheckpointData) -> Option<Result<SaveReport>> {
+        self.submit_with(step, move || data)
+    }
+
+    /// Like [`AsyncCheckpointer::submit`], but the checkpoint is assembled on the upload thread
+    /// (layout changes, naming), so the caller pauses only for what `build` captured.
+    pub fn submit_with(
+        &mut self,
+        step: u64,
+        build: impl FnOnce() -> CheckpointData + Send + 'static,
+    ) -> Option<Result<SaveReport>> {
         let previous = self.wait();
         let (base, keep_last) = (self.base.clone(), self.keep_last);
-        let handle = std::thread::spawn(move || save_and_retain(&base, step, &data, keep_last));
+        let handle = std::thread::spawn(move || save_and_retain(&base, step, &build(), keep_last));
         self.pending = Some((step, handle));
         previous
     }
@@ -362,9 +372,13 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let base = Storage::open(dir.path().to_str().unwrap()).unwrap();
         let url = save(&base, 1, &sample("k")).unwrap();
-        base.put("k/step-000000001/config.toml", b"y = 2\n".to_vec()).unwrap();
+        // One flipped byte in the middle of a tensor file, same length.
+        let mut bytes = base.get("k/step-000000001/optimizer.safetensors").unwrap();
+        let mid = bytes.len() - 3;
+        bytes[mid] ^= 0x40;
+        base.put("k/step-000000001/optimizer.safetensors", bytes).unwrap();
         let err = load(&url).unwrap_err().to_string();
-        assert!(err.contains("config.toml"), "{err}");
+        assert!(err.contains("optimizer.safetensors") && err.contains("checksum"), "{err}");
         assert_eq!(latest(&base, "k").unwrap(), None);
     }
 }
