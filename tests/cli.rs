@@ -9,13 +9,16 @@
 //! `/var/tmp/hyworld-venv/bin/python`). It fails rather than skips when that is missing, so a CI
 //! without the venv cannot pass silently.
 
+mod common;
+use common::*;
+
 use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use safetensors::{Dtype, SafeTensors};
-use serde_json::{Map, Value};
+use serde_json::Value;
 
 const BIN: &str = env!("CARGO_BIN_EXE_hyworld");
 const MANIFEST_DIR: &str = env!("CARGO_MANIFEST_DIR");
@@ -30,14 +33,6 @@ const EOI: i32 = 4;
 const BOA: i32 = 5;
 const Q_TOKEN: i32 = 7;
 const IGNORE: i32 = -100;
-
-/// Metrics keys that must be a pure function of (config, seed, data); wall-clock ones
-/// (`tokens_per_s`, `step_ms`) are left out.
-const DETERMINISTIC_KEYS: &[&str] =
-    &["step", "loss", "ce", "ce_language", "ce_action", "ce_vision", "latent_mse", "grad_norm", "lr", "samples_seen"];
-
-const CHECKPOINT_FILES: &[&str] =
-    &["model.safetensors", "optimizer.safetensors", "state-rank-00000.json", "config.toml", "MANIFEST.json"];
 
 // ---------------------------------------------------------------------------------------------
 // Helpers
@@ -87,10 +82,6 @@ fn run_fails(args: &[String]) -> String {
         panic!("`{}` succeeded but should have failed; stdout:\n{}", show(args), String::from_utf8_lossy(&out.stdout));
     }
     String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn strings(parts: &[&str]) -> Vec<String> {
-    parts.iter().map(|s| s.to_string()).collect()
 }
 
 /// One isolated job: its own run dir and checkpoint prefix, and a data dir that several jobs of
@@ -179,66 +170,8 @@ fn config_value<T: std::str::FromStr>(config: &BTreeMap<String, String>, key: &s
     raw.parse().unwrap_or_else(|_| panic!("{key} = {raw} does not parse"))
 }
 
-type Metrics = Vec<Map<String, Value>>;
-
-fn read_metrics(path: &Path) -> Metrics {
-    let text = fs::read_to_string(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
-    text.lines()
-        .enumerate()
-        .map(|(i, line)| match serde_json::from_str::<Value>(line) {
-            Ok(Value::Object(map)) => map,
-            other => panic!("{}:{}: not a JSON object: {other:?}", path.display(), i + 1),
-        })
-        .collect()
-}
-
-fn number(line: &Map<String, Value>, key: &str) -> f64 {
-    line.get(key).and_then(Value::as_f64).unwrap_or_else(|| panic!("metrics line has no number `{key}`: {line:?}"))
-}
-
-fn steps(metrics: &Metrics) -> Vec<u64> {
-    metrics.iter().map(|m| number(m, "step") as u64).collect()
-}
-
-/// Lines for steps `from..=to`, in order.
-fn step_range(metrics: &Metrics, from: u64, to: u64) -> Metrics {
-    metrics.iter().filter(|m| (from..=to).contains(&(number(m, "step") as u64))).cloned().collect()
-}
-
-/// Exact comparison of two curves: every deterministic key equal as f64 bits. serde_json parsing
-/// is a function of the text, so equal bits here means the trainer wrote the same numbers. The
-/// panic names the first differing step and key, with the relative gap, to tell "bit noise" from
-/// "different run".
-fn assert_same_curve(what: &str, a: &Metrics, b: &Metrics) {
-    assert_eq!(steps(a), steps(b), "{what}: the two curves cover different steps");
-    let mut mismatches = Vec::new();
-    for (la, lb) in a.iter().zip(b) {
-        for &key in DETERMINISTIC_KEYS {
-            let (x, y) = (number(la, key), number(lb, key));
-            if x.to_bits() != y.to_bits() {
-                let rel = (x - y).abs() / x.abs().max(y.abs()).max(f64::MIN_POSITIVE);
-                mismatches.push(format!("step {} {key}: {x:?} vs {y:?} (rel {rel:.1e})", number(la, "step")));
-            }
-        }
-    }
-    assert!(
-        mismatches.is_empty(),
-        "{what}: {} values differ; first ones:\n  {}",
-        mismatches.len(),
-        mismatches.iter().take(8).cloned().collect::<Vec<_>>().join("\n  ")
-    );
-}
-
 fn losses(metrics: &Metrics) -> Vec<f64> {
     metrics.iter().map(|m| number(m, "loss")).collect()
-}
-
-/// The value of a `key: value` line of the train command's stdout.
-fn stdout_field<'a>(stdout: &'a str, key: &str) -> &'a str {
-    stdout
-        .lines()
-        .find_map(|l| l.strip_prefix(key).and_then(|r| r.strip_prefix(':')).map(str::trim))
-        .unwrap_or_else(|| panic!("train stdout has no `{key}:` line:\n{stdout}"))
 }
 
 fn read_safetensors(path: &Path) -> Vec<u8> {
@@ -262,10 +195,6 @@ fn f32s(view: &safetensors::tensor::TensorView) -> Vec<f32> {
 fn read_json(path: &Path) -> Value {
     let text = fs::read_to_string(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
-}
-
-fn tempdir() -> tempfile::TempDir {
-    tempfile::tempdir().expect("temp dir")
 }
 
 // ---------------------------------------------------------------------------------------------

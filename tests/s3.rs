@@ -16,6 +16,9 @@
 //! writes under its own prefix `s3://<bucket>/<test>-<pid>-<nanos>`, so tests can run in parallel
 //! and again against the same server. Runs are tiny (8 clips, at most 8 steps): CI has 2 cores.
 
+mod common;
+use common::*;
+
 use std::collections::BTreeSet;
 use std::fs;
 use std::io::Read;
@@ -23,20 +26,11 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use serde_json::{Map, Value};
 
 const BIN: &str = env!("CARGO_BIN_EXE_hyworld");
 
 /// Job name for every run: explicit so the tests do not depend on the embedded default.
 const JOB: &str = "it";
-
-/// Metrics keys that must be a pure function of (config, seed, data); wall-clock ones
-/// (`tokens_per_s`, `step_ms`) are left out.
-const DETERMINISTIC_KEYS: &[&str] =
-    &["step", "loss", "ce", "ce_language", "ce_action", "ce_vision", "latent_mse", "grad_norm", "lr", "samples_seen"];
-
-const CHECKPOINT_FILES: &[&str] =
-    &["model.safetensors", "optimizer.safetensors", "state-rank-00000.json", "config.toml", "MANIFEST.json"];
 
 /// Bound on any one command, so a hung S3 request fails the test instead of hanging CI.
 const COMMAND_DEADLINE: Duration = Duration::from_secs(300);
@@ -157,10 +151,6 @@ fn run(args: &[String]) -> String {
     out.stdout
 }
 
-fn strings(parts: &[&str]) -> Vec<String> {
-    parts.iter().map(|s| s.to_string()).collect()
-}
-
 /// One isolated job: its own local run dir and S3 checkpoint prefix, and a local data dir that
 /// several jobs of one test may share (data is synthesized by the first run that finds it missing).
 struct Job {
@@ -226,73 +216,9 @@ impl Job {
     }
 }
 
-fn tempdir() -> tempfile::TempDir {
-    tempfile::tempdir().expect("temp dir")
-}
-
 // ---------------------------------------------------------------------------------------------
 // Metrics
 // ---------------------------------------------------------------------------------------------
-
-type Metrics = Vec<Map<String, Value>>;
-
-fn parse_metrics(text: &str, source: &str) -> Metrics {
-    text.lines()
-        .enumerate()
-        .map(|(i, line)| match serde_json::from_str::<Value>(line) {
-            Ok(Value::Object(map)) => map,
-            other => panic!("{source}:{}: not a JSON object: {other:?}", i + 1),
-        })
-        .collect()
-}
-
-fn read_metrics(path: &Path) -> Metrics {
-    let text = fs::read_to_string(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
-    parse_metrics(&text, &path.display().to_string())
-}
-
-fn number(line: &Map<String, Value>, key: &str) -> f64 {
-    line.get(key).and_then(Value::as_f64).unwrap_or_else(|| panic!("metrics line has no number `{key}`: {line:?}"))
-}
-
-fn steps(metrics: &Metrics) -> Vec<u64> {
-    metrics.iter().map(|m| number(m, "step") as u64).collect()
-}
-
-/// Lines for steps `from..=to`, in order.
-fn step_range(metrics: &Metrics, from: u64, to: u64) -> Metrics {
-    metrics.iter().filter(|m| (from..=to).contains(&(number(m, "step") as u64))).cloned().collect()
-}
-
-/// Exact comparison of two curves: every deterministic key equal as f64 bits. serde_json parsing
-/// is a function of the text, so equal bits here means the trainer wrote the same numbers.
-fn assert_same_curve(what: &str, a: &Metrics, b: &Metrics) {
-    assert_eq!(steps(a), steps(b), "{what}: the two curves cover different steps");
-    let mut mismatches = Vec::new();
-    for (la, lb) in a.iter().zip(b) {
-        for &key in DETERMINISTIC_KEYS {
-            let (x, y) = (number(la, key), number(lb, key));
-            if x.to_bits() != y.to_bits() {
-                let rel = (x - y).abs() / x.abs().max(y.abs()).max(f64::MIN_POSITIVE);
-                mismatches.push(format!("step {} {key}: {x:?} vs {y:?} (rel {rel:.1e})", number(la, "step")));
-            }
-        }
-    }
-    assert!(
-        mismatches.is_empty(),
-        "{what}: {} values differ; first ones:\n  {}",
-        mismatches.len(),
-        mismatches.iter().take(8).cloned().collect::<Vec<_>>().join("\n  ")
-    );
-}
-
-/// The value of a `key: value` line of the train command's stdout.
-fn stdout_field<'a>(stdout: &'a str, key: &str) -> &'a str {
-    stdout
-        .lines()
-        .find_map(|l| l.strip_prefix(key).and_then(|r| r.strip_prefix(':')).map(str::trim))
-        .unwrap_or_else(|| panic!("train stdout has no `{key}:` line:\n{stdout}"))
-}
 
 /// `(first, last)` of the train command's `trained steps A..B` line.
 fn trained_steps(stdout: &str) -> (u64, u64) {

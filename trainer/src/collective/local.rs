@@ -2,10 +2,10 @@
 //! Same ring algorithm as `tcp`, so the two give bit-identical results.
 
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use super::ring::{self, RingLink};
-use super::{Collective, FlightRecorder, OpRecord};
+use super::{Collective, FlightRecorder};
 use crate::{Error, Result};
 
 /// Channels to the successor and from the predecessor. Unbounded: in the first reduce-scatter
@@ -101,25 +101,8 @@ impl LocalCollective {
         bytes: usize,
         f: impl FnOnce(&mut ChannelLink) -> Result<f64>,
     ) -> Result<()> {
-        let seq = self.recorder.begin();
-        let started = Instant::now();
-        let result = f(&mut self.link);
-        let wait_s = *result.as_ref().unwrap_or(&0.0);
-        self.waited += wait_s;
-        let ok = result.is_ok();
-        self.recorder.push(OpRecord {
-            seq,
-            op,
-            bucket: 0,
-            bytes,
-            wait_s,
-            total_s: started.elapsed().as_secs_f64(),
-            ok,
-        });
-        if let Err(e) = &result {
-            tracing::error!(rank = self.link.rank, error = %e, recent = %self.recorder.dump(), "collective failed");
-        }
-        result.map(|_| ())
+        let link = &mut self.link;
+        self.recorder.record(link.rank, op, bytes, &mut self.waited, || f(link))
     }
 }
 

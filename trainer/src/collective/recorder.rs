@@ -44,6 +44,29 @@ impl FlightRecorder {
         self.ops.push_back(record);
     }
 
+    /// Run one operation `f` (which returns the seconds it spent waiting), record it, add its
+    /// wait to `waited`, and on failure log the recent operations.
+    pub fn record(
+        &mut self,
+        rank: usize,
+        op: &'static str,
+        bytes: usize,
+        waited: &mut f64,
+        f: impl FnOnce() -> crate::Result<f64>,
+    ) -> crate::Result<()> {
+        let seq = self.begin();
+        let started = std::time::Instant::now();
+        let result = f();
+        let wait_s = *result.as_ref().unwrap_or(&0.0);
+        *waited += wait_s;
+        let ok = result.is_ok();
+        self.push(OpRecord { seq, op, bucket: 0, bytes, wait_s, total_s: started.elapsed().as_secs_f64(), ok });
+        if let Err(e) = &result {
+            tracing::error!(rank, error = %e, recent = %self.dump(), "collective failed");
+        }
+        result.map(|_| ())
+    }
+
     pub fn ops(&self) -> impl Iterator<Item = &OpRecord> {
         self.ops.iter()
     }

@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use super::ring::{self, RingLink};
-use super::{Collective, FlightRecorder, OpRecord};
+use super::{Collective, FlightRecorder};
 use crate::{Error, Result};
 
 const MAGIC: &[u8; 4] = b"HYWR";
@@ -466,29 +466,15 @@ impl TcpCollective {
                 self.rank
             )));
         };
-        let seq = self.recorder.begin();
-        let started = Instant::now();
-        let result = f(link, self.rank, self.world);
-        let wait_s = *result.as_ref().unwrap_or(&0.0);
-        self.waited += wait_s;
-        let ok = result.is_ok();
-        self.recorder.push(OpRecord {
-            seq,
-            op,
-            bucket: 0,
-            bytes,
-            wait_s,
-            total_s: started.elapsed().as_secs_f64(),
-            ok,
-        });
-        if let Err(e) = &result {
-            tracing::error!(rank = self.rank, error = %e, recent = %self.recorder.dump(), "collective failed");
+        let (rank, world) = (self.rank, self.world);
+        let result = self.recorder.record(rank, op, bytes, &mut self.waited, || f(link, rank, world));
+        if result.is_err() {
             // The writer may still hold chunks of the caller's buffer: stop it before returning.
             if let Some(mut link) = self.link.take() {
                 link.shut_down();
             }
         }
-        result.map(|_| ())
+        result
     }
 }
 
