@@ -32,8 +32,8 @@ pub fn load_config(args: &ConfigArgs) -> Result<JobConfig> {
 
 pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>, ring: &RingArgs) -> Result<()> {
     let cfg = load_config(args)?;
-    if cfg.cluster.backend != trainer::config::Backend::Ndarray {
-        bail!("cluster.backend: this build trains on the ndarray (CPU) backend only");
+    if cfg.cluster.backend == trainer::config::Backend::Cuda {
+        return train_cuda(&cfg, resume, stop_after);
     }
     let resume = resume.map(|r| if r == "latest" { Resume::Latest } else { Resume::At(r) });
     let opts = TrainOptions { resume, stop_after };
@@ -157,14 +157,36 @@ pub fn dump_batch(args: &ConfigArgs, out: &Path) -> Result<()> {
     Ok(())
 }
 
-pub fn eval_loss(args: &ConfigArgs, checkpoint: &str, batch_path: &Path) -> Result<()> {
-    type B = burn::backend::NdArray<f32>;
+pub fn eval_loss(args: &ConfigArgs, checkpoint: &str, batch_path: &Path, device: &str) -> Result<()> {
+    match device {
+        "cpu" => eval_loss_on::<burn::backend::NdArray<f32>>(args, checkpoint, batch_path, &Default::default()),
+        #[cfg(feature = "cuda")]
+        "cuda" => {
+            let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+            eval_loss_on::<burn::backend::Cuda>(
+                args,
+                checkpoint,
+                batch_path,
+                &burn::backend::cuda::CudaDevice::new(local_rank),
+            )
+        }
+        other => {
+            bail!("--device {other}: this build knows `cpu`{}", if cfg!(feature = "cuda") { " and `cuda`" } else { "" })
+        }
+    }
+}
+
+fn eval_loss_on<B: burn::tensor::backend::Backend>(
+    args: &ConfigArgs,
+    checkpoint: &str,
+    batch_path: &Path,
+    device: &B::Device,
+) -> Result<()> {
     let cfg = load_config(args)?;
     let layout = VocabLayout::new(&cfg.tokens);
     let bytes = std::fs::read(batch_path).with_context(|| format!("reading {}", batch_path.display()))?;
     let batch = PretrainBatch::from_safetensors(&bytes, &batch_path.display().to_string(), &layout)?;
-    let device = Default::default();
-    let (model, dims) = trainer::train::model_from_checkpoint::<B>(checkpoint, &device)?;
+    let (model, dims) = trainer::train::model_from_checkpoint::<B>(checkpoint, device)?;
     if dims.vocab_size != layout.vocab_size() as usize || dims.latent_dim != batch.latent_dim {
         bail!(
             "{checkpoint}: model has vocab {} and latent_dim {}, the batch/config need {} and {}",
@@ -174,7 +196,7 @@ pub fn eval_loss(args: &ConfigArgs, checkpoint: &str, batch_path: &Path) -> Resu
             batch.latent_dim
         );
     }
-    let terms = trainer::step::evaluate_batch(&model, &batch, cfg.loss.lambda_latent, &device);
+    let terms = trainer::step::evaluate_batch(&model, &batch, cfg.loss.lambda_latent, device);
     println!(
         "{}",
         serde_json::json!({
@@ -246,4 +268,34 @@ pub fn ckpt_inspect(url: &str) -> Result<()> {
     }
     println!("optimizer: step {}, {} tensors", data.optimizer_step, data.optimizer.len());
     Ok(())
+}
+
+/// One process on one GPU (`LOCAL_RANK` picks it), single rank for now.
+#[cfg(feature = "cuda")]
+fn train_cuda(cfg: &JobConfig, resume: Option<String>, stop_after: Option<u64>) -> Result<()> {
+    type Gpu = burn::backend::Autodiff<burn::backend::Cuda>;
+    if cfg.cluster.world_size() != 1 {
+        bail!("cluster.backend = \"cuda\" runs one GPU per process; multi-GPU jobs come with the NCCL collective");
+    }
+    let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+    let device = burn::backend::cuda::CudaDevice::new(local_rank);
+    let resume = resume.map(|r| if r == "latest" { Resume::Latest } else { Resume::At(r) });
+    let opts = TrainOptions { resume, stop_after };
+    let mut observer = BarObserver::new(cfg.train.log_every);
+    let summary =
+        trainer::train::train::<Gpu>(cfg, &opts, &device, &mut trainer::collective::Solo::default(), &mut observer)?;
+    observer.finish();
+    if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last()) {
+        println!(
+            "trained steps {}..{} on cuda:{local_rank}: loss {:.4} -> {:.4}, last step {:.1} ms, {:.0} tok/s",
+            first.step, last.step, first.loss, last.loss, last.step_ms, last.tokens_per_s
+        );
+    }
+    println!("metrics: {}", summary.metrics_path.display());
+    Ok(())
+}
+
+#[cfg(not(feature = "cuda"))]
+fn train_cuda(_: &JobConfig, _: Option<String>, _: Option<u64>) -> Result<()> {
+    bail!("cluster.backend = \"cuda\" needs a binary built with `cargo build --release --features cuda`")
 }

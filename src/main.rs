@@ -156,6 +156,9 @@ enum DebugCommand {
         checkpoint: String,
         #[arg(long)]
         batch: PathBuf,
+        /// Evaluate on `cpu` (ndarray) or `cuda` (a `--features cuda` build; LOCAL_RANK picks the GPU).
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
 }
 
@@ -187,8 +190,8 @@ fn run() -> Result<()> {
         Command::Config { command: ConfigCommand::Print { config } } => commands::config_print(&config),
         Command::Config { command: ConfigCommand::Validate { config } } => commands::config_validate(&config),
         Command::Debug { command: DebugCommand::DumpBatch { config, out } } => commands::dump_batch(&config, &out),
-        Command::Debug { command: DebugCommand::EvalLoss { config, checkpoint, batch } } => {
-            commands::eval_loss(&config, &checkpoint, &batch)
+        Command::Debug { command: DebugCommand::EvalLoss { config, checkpoint, batch, device } } => {
+            commands::eval_loss(&config, &checkpoint, &batch, &device)
         }
     }
 }

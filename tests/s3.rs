@@ -26,7 +26,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-
 const BIN: &str = env!("CARGO_BIN_EXE_hyworld");
 
 /// Job name for every run: explicit so the tests do not depend on the embedded default.
