@@ -455,3 +455,58 @@ fn wrong_credentials_fail_with_a_clear_error() {
         tail(&out.stderr)
     );
 }
+
+#[test]
+fn a_store_that_goes_away_fails_checkpoints_not_the_job() {
+    // A second server of our own, stopped mid-run: the checkpoints after that fail after a
+    // bounded retry with an error naming the object, and training runs to the end.
+    s3();
+    let tmp = tempdir();
+    let server_dir = tmp.path().join("server");
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/ops/s3/seaweedfs.sh");
+    let started = Command::new(script).args(["start", server_dir.to_str().unwrap()]).output().unwrap();
+    assert!(started.status.success(), "second server: {}", String::from_utf8_lossy(&started.stderr));
+    let exports = String::from_utf8_lossy(&started.stdout).to_string();
+    let endpoint = exports
+        .lines()
+        .find_map(|l| l.strip_prefix("export AWS_ENDPOINT="))
+        .map(|v| v.trim_matches(|c| c == '\'' || c == '"').to_string())
+        .expect("AWS_ENDPOINT in the exports");
+    let stop = || {
+        let _ = Command::new(script).args(["stop", server_dir.to_str().unwrap()]).output();
+    };
+
+    let data = tmp.path().join("data");
+    let job = Job::new(&tmp.path().join("run"), &data, "s3://ckpt/goes-away")
+        .with("train.steps=40")
+        .with("checkpoint.every_steps=5")
+        .with("checkpoint.upload_timeout_s=3");
+    let stderr_path = tmp.path().join("run.stderr");
+    let mut child = command(&job.args(&["train"], &[]))
+        .env("AWS_ENDPOINT", &endpoint)
+        .stdout(Stdio::null())
+        .stderr(fs::File::create(&stderr_path).unwrap())
+        .spawn()
+        .unwrap();
+    // Stop the server once the first checkpoint is committed.
+    let t = Instant::now();
+    while !fs::read_to_string(&stderr_path).unwrap_or_default().contains("checkpoint committed") {
+        assert!(t.elapsed() < COMMAND_DEADLINE, "no checkpoint was ever committed");
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    stop();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t.elapsed() < COMMAND_DEADLINE, "training hung after its store went away");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let stderr = fs::read_to_string(&stderr_path).unwrap_or_default();
+    assert!(status.success(), "the job must survive failed checkpoints:\n{}", tail(&stderr));
+    assert!(stderr.contains("checkpoint failed") && stderr.contains("s3://ckpt/goes-away"), "{}", tail(&stderr));
+    assert_eq!(steps(&read_metrics(&job.metrics_path())), (1..=40).collect::<Vec<_>>());
+}
