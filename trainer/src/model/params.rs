@@ -173,8 +173,12 @@ pub fn int_tensor<B: Backend, const D: usize>(
 }
 
 /// A tensor's values as f32 in row-major order.
+///
+/// The `* 1.0` (exact for every value, signed zeros included) gives a uniquely owned buffer:
+/// burn-ndarray's `into_data` of a tensor still shared with a module falls back to a per-element
+/// iterator, 10–20× slower than a copy — it made a 100 MB checkpoint pause take ~0.9 s.
 pub fn tensor_to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().to_vec::<f32>().unwrap_or_default()
+    (t * 1.0).into_data().convert::<f32>().into_vec::<f32>().unwrap_or_default()
 }
 
 /// Rearrange burn-layout values into file layout.
