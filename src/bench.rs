@@ -331,3 +331,141 @@ pub fn checkpoint(args: &CheckpointArgs) -> Result<()> {
     );
     Ok(())
 }
+
+#[derive(Args, Debug)]
+pub struct StepArgs {
+    #[command(flatten)]
+    pub config: crate::ConfigArgs,
+    /// `cpu` (ndarray) or `cuda` (a `--features cuda` build; LOCAL_RANK picks the GPU).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    #[arg(long, default_value_t = 20)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 3)]
+    pub warmup: usize,
+    /// Dense peak TFLOP/s for MFU (H100 SXM bf16 datasheet: 989).
+    #[arg(long, default_value_t = 989.0)]
+    pub peak_tflops: f64,
+}
+
+pub fn step(args: &StepArgs) -> Result<()> {
+    let cfg = crate::commands::load_config(&args.config)?;
+    match args.device.as_str() {
+        "cpu" => step_on::<burn::backend::Autodiff<burn::backend::NdArray<f32>>>(&cfg, args, &Default::default()),
+        #[cfg(feature = "cuda")]
+        "cuda" => {
+            let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+            step_on::<burn::backend::Autodiff<burn::backend::Cuda>>(
+                &cfg,
+                args,
+                &burn::backend::cuda::CudaDevice::new(local_rank),
+            )
+        }
+        other => {
+            bail!("--device {other}: this build knows `cpu`{}", if cfg!(feature = "cuda") { " and `cuda`" } else { "" })
+        }
+    }
+}
+
+/// The synthetic batch of the torch reference: random ids, targets = ids rolled by one,
+/// weights 1 / λ1 / 1 over the first 10% / next 75% / last 15% of positions, Q at the middle.
+fn synthetic_batch(cfg: &trainer::config::JobConfig) -> trainer::data::batch::PretrainBatch {
+    use trainer::tokenize::vocab::{Modality, VocabLayout};
+    let layout = VocabLayout::new(&cfg.tokens);
+    let (b, s, z) = (cfg.train.micro_batch, cfg.data.seq_len, cfg.data.latent_dim());
+    let mut rng = trainer::rng::Rng::new(0);
+    let vocab = layout.vocab_size() as u64;
+    let input_ids: Vec<i32> = (0..b * s).map(|_| rng.below(vocab) as i32).collect();
+    let mut labels = vec![0i32; b * s];
+    let mut loss_weights = vec![0f32; b * s];
+    let mut target_modality = vec![0u8; b * s];
+    for row in 0..b {
+        for i in 0..s {
+            labels[row * s + i] = input_ids[row * s + (i + 1) % s];
+            let (w, m) = if i < s / 10 {
+                (1.0, Modality::Language)
+            } else if i < s * 85 / 100 {
+                (cfg.loss.lambda_vision as f32, Modality::Vision)
+            } else {
+                (1.0, Modality::Action)
+            };
+            loss_weights[row * s + i] = w;
+            target_modality[row * s + i] = m as u8;
+        }
+    }
+    trainer::data::batch::PretrainBatch {
+        batch: b,
+        seq_len: s,
+        latent_dim: z,
+        input_ids,
+        labels,
+        loss_weights,
+        target_modality,
+        q_positions: vec![(s / 2) as i32; b],
+        z2: (0..b * z).map(|_| rng.normal() as f32).collect(),
+    }
+}
+
+fn step_on<B: burn::tensor::backend::AutodiffBackend>(
+    cfg: &trainer::config::JobConfig,
+    args: &StepArgs,
+    device: &B::Device,
+) -> Result<()> {
+    use burn::optim::GradientsParams;
+    use trainer::model::params::{ParamTable, assign_in_order, gradients_in_order, values_in_order};
+    use trainer::model::world_model::{WorldModel, WorldModelDims};
+    use trainer::optim::{AdamW, clip_coefficient, global_norm};
+    use trainer::step::{BatchTensors, LossNorm, pretrain_loss};
+
+    let dims = WorldModelDims {
+        model: cfg.model.clone(),
+        vocab_size: cfg.tokens.vocab_size() as usize,
+        latent_dim: cfg.data.latent_dim(),
+    };
+    let mut model = WorldModel::<B>::new(&dims, cfg.job.seed, device);
+    let table = ParamTable::of(&model);
+    let mut optim = AdamW::<B::InnerBackend>::new(&cfg.optim, &table, device);
+    let batch = synthetic_batch(cfg);
+    let norm = LossNorm::of(&[&batch]);
+    let mut times = Vec::with_capacity(args.steps);
+    let mut loss = 0.0;
+    for i in 0..args.warmup + args.steps {
+        let t = Instant::now();
+        let tensors = BatchTensors::<B>::new(&batch, device);
+        let out = pretrain_loss(&model, &batch, &tensors, norm, cfg.loss.lambda_latent);
+        let grads = gradients_in_order::<B, _>(&model, &GradientsParams::from_grads(out.loss.backward(), &model));
+        let coef = clip_coefficient(global_norm(&grads), cfg.optim.grad_clip); // reads back: syncs
+        let grads = if coef < 1.0 { grads.into_iter().map(|g| g * coef).collect() } else { grads };
+        let updated = optim.update(values_in_order::<B, _>(&model), grads, cfg.optim.lr);
+        model = assign_in_order::<B, _>(model, updated);
+        loss = out.sums().terms(cfg.loss.lambda_latent).total; // device → host: the step is done
+        if i >= args.warmup {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    let median = times[times.len() / 2];
+    let tokens = (batch.batch * batch.seq_len) as f64;
+    let embed = dims.vocab_size * dims.model.hidden_size;
+    let n = (table.numel() - embed) as f64;
+    let flops_per_token =
+        6.0 * n + 6.0 * (dims.model.num_hidden_layers * batch.seq_len * dims.model.hidden_size) as f64;
+    let tflops = flops_per_token * tokens / median / 1e12;
+    println!(
+        "{}",
+        json!({
+            "impl": "hyworld",
+            "device": args.device,
+            "params_m": (table.numel() as f64 / 1e5).round() / 10.0,
+            "tokens_per_step": tokens,
+            "step_ms_median": (median * 1e5).round() / 100.0,
+            "step_ms_min": (times[0] * 1e5).round() / 100.0,
+            "tokens_per_s": (tokens / median).round(),
+            "model_tflops": (tflops * 10.0).round() / 10.0,
+            "mfu_vs_peak": (tflops / args.peak_tflops * 1e3).round() / 1e3,
+            "precision": "f32 params/activations (tf32 matmuls where cubecl picks them)",
+            "final_loss": (loss * 1e4).round() / 1e4,
+        })
+    );
+    Ok(())
+}

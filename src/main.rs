@@ -104,6 +104,10 @@ enum BenchCommand {
     /// training pause (copy to host) vs a plain copy of the same bytes, and the upload rate vs a
     /// raw multipart put of the same bytes to the same store.
     Checkpoint(bench::CheckpointArgs),
+    /// One pre-training step (forward, backward, clip, AdamW) at the config's model and batch
+    /// shape on synthetic tokens, timed like `shared/bench/torch_pretrain_ref.py`: one JSON line
+    /// with step ms (median), tokens/s, model TFLOP/s and MFU.
+    Step(bench::StepArgs),
     /// One rank of `bench allreduce` (started by it).
     #[command(hide = true)]
     AllreduceRank(bench::RankArgs),
@@ -185,6 +189,7 @@ fn run() -> Result<()> {
         Command::Bench { command: BenchCommand::Allreduce(args) } => bench::allreduce(&args),
         Command::Bench { command: BenchCommand::AllreduceRank(args) } => bench::allreduce_rank(&args),
         Command::Bench { command: BenchCommand::Checkpoint(args) } => bench::checkpoint(&args),
+        Command::Bench { command: BenchCommand::Step(args) } => bench::step(&args),
         Command::Data { command: DataCommand::Synth { config } } => commands::data_synth(&config),
         Command::Data { command: DataCommand::Tokenize { config } } => commands::data_tokenize(&config),
         Command::Config { command: ConfigCommand::Print { config } } => commands::config_print(&config),
