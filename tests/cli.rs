@@ -691,3 +691,14 @@ fn resume_on_a_smaller_world_continues_the_data_order() {
         assert!((x - y).abs() <= 1e-4 * y, "step {}: {x} (4 then 2 ranks) vs {y} (1 rank)", number(a, "step"));
     }
 }
+
+#[test]
+fn bench_step_reports_a_timed_training_step() {
+    let out = run(&strings(&["bench", "step", "--steps", "2", "--warmup", "1", "--set", "train.micro_batch=2"]));
+    let line = out.lines().rev().find(|l| l.starts_with('{')).expect("a JSON line");
+    let v: Value = serde_json::from_str(line).unwrap();
+    for key in ["step_ms_median", "tokens_per_s", "params_m", "final_loss"] {
+        assert!(v[key].as_f64().is_some_and(|x| x > 0.0), "{key} missing in {v}");
+    }
+    assert_eq!(v["tokens_per_step"].as_f64(), Some(2.0 * 256.0), "{v}");
+}

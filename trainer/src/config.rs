@@ -690,5 +690,11 @@ mod tests {
         assert_eq!(paper.cluster.world_size(), 32);
         assert_eq!(paper.global_batch(), 128);
         assert_eq!(paper.data.latent_dim(), 5832);
+        let bench = JobConfig::from_file(&root.join("bench-h100.toml")).unwrap();
+        assert_eq!(
+            (bench.model.hidden_size, bench.model.num_hidden_layers, bench.tokens.vocab_size(), bench.data.seq_len),
+            (1024, 16, 43008, 2048)
+        );
+        assert_eq!(bench.data.latent_dim(), 5832);
     }
 }
