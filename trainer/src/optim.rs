@@ -11,7 +11,8 @@ use burn::tensor::backend::Backend;
 
 use crate::config::OptimConfig;
 use crate::model::params::{
-    HostTensor, ParamTable, float_tensor, float_zeros, from_disk_layout, tensor_to_vec, to_disk_layout,
+    HostTensor, ParamTable, float_tensor, float_zeros, from_disk_layout, shared_tensor_to_vec, tensor_to_vec,
+    to_disk_layout,
 };
 use crate::{Error, Result};
 
@@ -99,7 +100,10 @@ impl<B: Backend> AdamW<B> {
     /// The moments copied to the host as they are (burn layout, walk order): the only part of
     /// a checkpoint that must happen while training waits.
     pub fn export_raw(&self) -> Vec<(Vec<f32>, Vec<f32>)> {
-        self.moments.iter().map(|m| (tensor_to_vec(m.exp_avg.clone()), tensor_to_vec(m.exp_avg_sq.clone()))).collect()
+        self.moments
+            .iter()
+            .map(|m| (shared_tensor_to_vec(m.exp_avg.clone()), shared_tensor_to_vec(m.exp_avg_sq.clone())))
+            .collect()
     }
 
     /// Restore state saved by [`AdamW::export`]; every parameter must be present.

@@ -185,12 +185,12 @@ pub fn tokenize(
     let fast =
         FastTokenizer::fit(&fast_chunks, geo.steps_per_chunk, 3, cfg.tokens.fast_scale, cfg.tokens.action_vocab)?;
     progress("fit FAST", 1, 1);
-    let mut features = Vec::new();
-    for clip in clips {
-        for f in 0..clip.num_frames() {
-            features.extend(patch_features(clip.frame(f), h, w)?);
-        }
-    }
+    // Patch features of every frame, computed once: they fit the codebook and are then quantized.
+    let frame_features: Vec<Vec<Vec<f32>>> = clips
+        .iter()
+        .map(|c| (0..c.num_frames()).map(|f| patch_features(c.frame(f), h, w)).collect())
+        .collect::<Result<_>>()?;
+    let features: Vec<f32> = frame_features.iter().flatten().flatten().copied().collect();
     progress("fit VQ codebook", 0, 1);
     let vq = VqCodebook::fit(&features, cfg.tokens.visual_codebook as usize, cfg.tokens.vq_kmeans_iters, cfg.job.seed)?;
     progress("fit VQ codebook", 1, 1);
@@ -202,10 +202,8 @@ pub fn tokenize(
         ));
     }
 
-    let codes_per_clip: Vec<Vec<Vec<u32>>> = clips
-        .iter()
-        .map(|c| (0..c.num_frames()).map(|f| patch_features(c.frame(f), h, w).map(|x| vq.quantize(&x))).collect())
-        .collect::<Result<_>>()?;
+    let codes_per_clip: Vec<Vec<Vec<u32>>> =
+        frame_features.iter().map(|frames| frames.iter().map(|x| vq.quantize(x)).collect()).collect();
     let mut index = DatasetIndex {
         format: FORMAT.into(),
         seq_len: cfg.data.seq_len,

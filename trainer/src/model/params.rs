@@ -135,7 +135,7 @@ struct Exporter {
 
 impl<B: Backend> ModuleVisitor<B> for Exporter {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
-        self.values.push(tensor_to_vec(param.val()));
+        self.values.push(shared_tensor_to_vec(param.val()));
     }
 }
 
@@ -173,12 +173,18 @@ pub fn int_tensor<B: Backend, const D: usize>(
 }
 
 /// A tensor's values as f32 in row-major order.
+pub fn tensor_to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().into_vec::<f32>().unwrap_or_default()
+}
+
+/// [`tensor_to_vec`] for a tensor that something else (a module, the optimizer) still holds.
 ///
 /// The `* 1.0` (exact for every value, signed zeros included) gives a uniquely owned buffer:
-/// burn-ndarray's `into_data` of a tensor still shared with a module falls back to a per-element
-/// iterator, 10–20× slower than a copy — it made a 100 MB checkpoint pause take ~0.9 s.
-pub fn tensor_to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
-    (t * 1.0).into_data().convert::<f32>().into_vec::<f32>().unwrap_or_default()
+/// burn-ndarray's `into_data` of a shared tensor falls back to a per-element iterator, 10–20×
+/// slower than a copy — it made a 100 MB checkpoint pause take ~0.9 s. Fresh results (gradients,
+/// loss sums) need no such pass, so the training step keeps using `tensor_to_vec`.
+pub fn shared_tensor_to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
+    tensor_to_vec(t * 1.0)
 }
 
 /// Rearrange burn-layout values into file layout.
