@@ -102,6 +102,7 @@ pub fn allreduce_rank(args: &RankArgs) -> Result<()> {
         token: "bench".into(),
         generation: 0,
         timeout: Duration::from_secs(120),
+        cancel: None,
     };
     let mut c = TcpCollective::connect(&cfg)?;
     let (times, correct) = measure(&mut c, args.mib, args.iters, args.warmup)?;

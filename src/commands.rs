@@ -36,7 +36,7 @@ pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>,
         return train_cuda(&cfg, resume, stop_after);
     }
     let resume = resume.map(|r| if r == "latest" { Resume::Latest } else { Resume::At(r) });
-    let opts = TrainOptions { resume, stop_after };
+    let opts = TrainOptions { resume, stop_after, ..Default::default() };
     let started = std::time::Instant::now();
     let world = cfg.cluster.world_size();
     let mut observer = BarObserver::new(cfg.train.log_every);
@@ -59,6 +59,7 @@ pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>,
                 token: ring.token.clone(),
                 generation: 0,
                 timeout: cfg.cluster.collective_timeout(),
+                cancel: None,
             })?;
             if rank == 0 {
                 trainer::train::train::<CpuBackend>(&cfg, &opts, &Default::default(), &mut tcp, &mut observer)?
@@ -280,7 +281,7 @@ fn train_cuda(cfg: &JobConfig, resume: Option<String>, stop_after: Option<u64>) 
     let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
     let device = burn::backend::cuda::CudaDevice::new(local_rank);
     let resume = resume.map(|r| if r == "latest" { Resume::Latest } else { Resume::At(r) });
-    let opts = TrainOptions { resume, stop_after };
+    let opts = TrainOptions { resume, stop_after, ..Default::default() };
     let mut observer = BarObserver::new(cfg.train.log_every);
     let summary =
         trainer::train::train::<Gpu>(cfg, &opts, &device, &mut trainer::collective::Solo::default(), &mut observer)?;

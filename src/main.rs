@@ -2,6 +2,7 @@
 //! everything real lives in the `trainer` library.
 
 mod bench;
+mod cluster;
 mod commands;
 mod progress;
 
@@ -43,6 +44,80 @@ enum Command {
         stop_after: Option<u64>,
         #[command(flatten)]
         ring: RingArgs,
+    },
+    /// Run a multi-process job on this machine: a coordinator and one worker process per
+    /// (node, device) of the config, restarting any worker that dies.
+    Launch {
+        /// Job config (TOML) with cluster.collective = "tcp".
+        config: PathBuf,
+        /// Override a config value, e.g. `--set train.steps=50` (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        /// Resume from `latest` or a checkpoint URL/path.
+        #[arg(long)]
+        resume: Option<String>,
+        /// Where the Prometheus endpoint listens.
+        #[arg(long, default_value = "127.0.0.1:0")]
+        metrics_listen: String,
+    },
+    /// Serve one job: admit workers, assign ranks, watch heartbeats, restart from checkpoints.
+    Coordinator {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// gRPC listen address.
+        #[arg(long, default_value = "0.0.0.0:29400")]
+        listen: String,
+        /// Prometheus endpoint listen address.
+        #[arg(long, default_value = "0.0.0.0:29401")]
+        metrics_listen: String,
+        /// Job token workers must present.
+        #[arg(long, env = "HYWORLD_TOKEN", hide_env_values = true, default_value = "")]
+        token: String,
+        /// Resume the first generation from `latest` or a checkpoint URL/path.
+        #[arg(long)]
+        resume: Option<String>,
+    },
+    /// Join a job as one data-parallel worker (flags default from MASTER_ADDR/MASTER_PORT,
+    /// LOCAL_RANK, SLURM_* and JOB_COMPLETION_INDEX).
+    Worker {
+        /// Coordinator `host:port` or URL (default: MASTER_ADDR:MASTER_PORT).
+        #[arg(long)]
+        coordinator: Option<String>,
+        #[arg(long, env = "HYWORLD_TOKEN", hide_env_values = true, default_value = "")]
+        token: String,
+        /// Node id (default: `node-<NODE_RANK|SLURM_NODEID|JOB_COMPLETION_INDEX>`, else the host name).
+        #[arg(long)]
+        node_id: Option<String>,
+        /// Device index on the node (default: LOCAL_RANK / SLURM_LOCALID, else 0).
+        #[arg(long)]
+        device: Option<u32>,
+        /// Host name or address other workers reach this one at (default: the host name).
+        #[arg(long)]
+        ring_host: Option<String>,
+        /// Seconds to keep trying to reach the coordinator at start.
+        #[arg(long, default_value_t = 120.0)]
+        connect_timeout_s: f64,
+    },
+    /// Show a job's state: generation, step, per-rank heartbeats, throughput, last checkpoint.
+    Status {
+        /// Coordinator `host:port` or URL.
+        #[arg(long)]
+        coordinator: String,
+        /// One JSON object instead of the table.
+        #[arg(long)]
+        json: bool,
+        /// Redraw every second until the job ends.
+        #[arg(long)]
+        watch: bool,
+    },
+    /// Ask a running job to stop (after a final checkpoint) or to checkpoint now.
+    Job {
+        #[arg(value_parser = ["stop", "checkpoint"])]
+        action: String,
+        #[arg(long)]
+        coordinator: String,
+        #[arg(long, env = "HYWORLD_TOKEN", hide_env_values = true, default_value = "")]
+        token: String,
     },
     /// Inspect checkpoints in any store.
     Ckpt {
@@ -183,6 +258,22 @@ fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Train { config, resume, stop_after, ring } => commands::train(&config, resume, stop_after, &ring),
+        Command::Launch { config, overrides, resume, metrics_listen } => cluster::launch(
+            &ConfigArgs { config: Some(config), overrides },
+            &cluster::LaunchArgs { resume, metrics_addr: metrics_listen },
+        ),
+        Command::Coordinator { config, listen, metrics_listen, token, resume } => {
+            cluster::coordinator(&config, &cluster::CoordinatorArgs { listen, metrics_listen, token, resume })
+        }
+        Command::Worker { coordinator, token, node_id, device, ring_host, connect_timeout_s } => {
+            cluster::worker(&cluster::WorkerArgs { coordinator, token, node_id, device, ring_host, connect_timeout_s })
+        }
+        Command::Status { coordinator, json, watch } => cluster::status(&coordinator, json, watch),
+        Command::Job { action, coordinator, token } => {
+            let action =
+                if action == "stop" { coordinator::pb::Action::Stop } else { coordinator::pb::Action::Checkpoint };
+            cluster::command(&coordinator, &token, action)
+        }
         Command::Ckpt { command: CkptCommand::List { job_url } } => commands::ckpt_list(&job_url),
         Command::Ckpt { command: CkptCommand::Verify { url } } => commands::ckpt_verify(&url),
         Command::Ckpt { command: CkptCommand::Inspect { url } } => commands::ckpt_inspect(&url),

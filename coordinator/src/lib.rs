@@ -1,11 +1,25 @@
-//! The job coordinator: admits workers, assigns ranks and the ring order, watches heartbeats and
-//! restarts the job from the last committed checkpoint. This crate holds no model code.
+//! The job coordinator: admits workers, assigns ranks and the ring order, watches heartbeats,
+//! ends a generation when a worker is lost and starts the next one from the last committed
+//! checkpoint, reports status and Prometheus metrics. This crate holds no model code.
 //!
-//! For now it holds the rank assignment; the gRPC service comes with the coordinator issue.
+//! - [`job`]: the state and its rules (pure, unit-tested with time passed in);
+//! - [`service`]: that state behind the gRPC service of `proto/coordinator.proto`;
+//! - [`metrics`]: the Prometheus text endpoint;
+//! - [`ranks`]: rank assignment with a node's workers adjacent in the ring.
 
+pub mod job;
+pub mod metrics;
 pub mod ranks;
+pub mod service;
 
+pub use job::{Job, JobSpec, Phase};
 pub use ranks::{RankAssignment, WorkerSlot, assign_ranks};
+pub use service::{CoordinatorHandle, ResumeFrom, serve};
+
+/// The generated protocol types and gRPC client/server.
+pub mod pb {
+    tonic::include_proto!("hyworld.coordinator.v1");
+}
 
 /// Errors of the coordinator.
 #[derive(Debug, thiserror::Error)]
@@ -13,4 +27,10 @@ pub enum Error {
     /// The registered workers do not form the configured world.
     #[error("world: {0}")]
     World(String),
+    /// The gRPC server could not be started or failed.
+    #[error("coordinator server: {0}")]
+    Server(String),
+    /// Reading the checkpoint store failed.
+    #[error(transparent)]
+    Trainer(#[from] trainer::Error),
 }

@@ -376,6 +376,15 @@ pub struct ClusterConfig {
     pub bucket_mib: f64,
     /// Connect deadline and per-read/write timeout of the collective, in seconds.
     pub collective_timeout_s: f64,
+    /// Workers send a heartbeat to the coordinator this often, in seconds.
+    pub heartbeat_interval_s: f64,
+    /// A worker silent this long is lost (and a worker that cannot reach the coordinator this
+    /// long stops), in seconds.
+    pub heartbeat_timeout_s: f64,
+    /// How long the coordinator waits for the whole world to register, in seconds.
+    pub rendezvous_timeout_s: f64,
+    /// Generations after the first (each loss of a worker starts one) before the job fails.
+    pub max_restarts: u32,
 }
 
 impl Default for ClusterConfig {
@@ -387,6 +396,10 @@ impl Default for ClusterConfig {
             collective: CollectiveBackend::Local,
             bucket_mib: 25.0,
             collective_timeout_s: 60.0,
+            heartbeat_interval_s: 1.0,
+            heartbeat_timeout_s: 5.0,
+            rendezvous_timeout_s: 120.0,
+            max_restarts: 3,
         }
     }
 }
@@ -577,6 +590,17 @@ impl JobConfig {
         positive("cluster.workers_per_node", self.cluster.workers_per_node)?;
         positive_f("cluster.bucket_mib", self.cluster.bucket_mib)?;
         positive_f("cluster.collective_timeout_s", self.cluster.collective_timeout_s)?;
+        positive_f("cluster.heartbeat_interval_s", self.cluster.heartbeat_interval_s)?;
+        positive_f("cluster.rendezvous_timeout_s", self.cluster.rendezvous_timeout_s)?;
+        if self.cluster.heartbeat_timeout_s <= self.cluster.heartbeat_interval_s {
+            return Err(Error::config(
+                "cluster.heartbeat_timeout_s",
+                format!(
+                    "({}) must be longer than cluster.heartbeat_interval_s ({})",
+                    self.cluster.heartbeat_timeout_s, self.cluster.heartbeat_interval_s
+                ),
+            ));
+        }
         Ok(())
     }
 }

@@ -32,6 +32,10 @@ pub enum Error {
         source: object_store::Error,
     },
 
+    /// The run was stopped from outside (the coordinator ended the generation).
+    #[error("aborted: {0}")]
+    Aborted(String),
+
     /// A request that cannot be carried out as asked (bad argument, missing prerequisite).
     #[error("{0}")]
     Invalid(String),

@@ -5,6 +5,7 @@
 pub mod checkpoint;
 pub mod collective;
 pub mod config;
+pub mod control;
 pub mod data;
 pub mod error;
 pub mod model;

@@ -17,7 +17,28 @@ pub struct Storage {
     store: Arc<dyn ObjectStore>,
     root: Path,
     url: String,
-    runtime: Arc<tokio::runtime::Runtime>,
+    runtime: Arc<IoRuntime>,
+}
+
+/// The facade's own runtime. Dropped without waiting, so a `Storage` may be dropped anywhere,
+/// including inside another runtime's task (the coordinator's).
+struct IoRuntime(Option<tokio::runtime::Runtime>);
+
+impl IoRuntime {
+    fn block_on<F: std::future::Future>(&self, f: F) -> F::Output {
+        match &self.0 {
+            Some(rt) => rt.block_on(f),
+            None => unreachable!("the runtime lives until drop"),
+        }
+    }
+}
+
+impl Drop for IoRuntime {
+    fn drop(&mut self) {
+        if let Some(rt) = self.0.take() {
+            rt.shutdown_background();
+        }
+    }
 }
 
 impl std::fmt::Debug for Storage {
@@ -128,7 +149,7 @@ impl Storage {
             store: Arc::from(store),
             root,
             url: url.to_string().trim_end_matches('/').to_string(),
-            runtime: Arc::new(runtime),
+            runtime: Arc::new(IoRuntime(Some(runtime))),
         })
     }
 

@@ -6,6 +6,7 @@
 
 use std::io::Write;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 use burn::optim::GradientsParams;
@@ -17,6 +18,7 @@ use crate::checkpoint::weights::{HfModelConfig, KeyMap, match_weights};
 use crate::checkpoint::{self, CheckpointData, TrainerState};
 use crate::collective::{Collective, all_reduce_sum_bucketed};
 use crate::config::JobConfig;
+use crate::control::RunControl;
 use crate::data::batch::PretrainBatch;
 use crate::data::pipeline::ensure_dataset;
 use crate::data::sampler::Sampler;
@@ -52,6 +54,8 @@ pub struct TrainOptions {
     /// Stop after this many steps in this invocation (the schedule still targets
     /// `train.steps`); used to interrupt a run and resume it.
     pub stop_after: Option<u64>,
+    /// Stop, checkpoint or abort from outside (the worker's heartbeat thread).
+    pub control: Option<Arc<RunControl>>,
 }
 
 /// What the loop tells its caller (the CLI draws a progress bar from it).
@@ -225,7 +229,11 @@ pub fn train<B: AutodiffBackend>(
     let mut last_checkpoint = None;
     let mut saver = checkpoint::AsyncCheckpointer::new(ckpt_base.clone(), cfg.checkpoint.keep_last);
     let end_step = opts.stop_after.map_or(cfg.train.steps, |n| (start_step + n).min(cfg.train.steps));
+    let control = opts.control.clone().unwrap_or_default();
     for step in start_step..end_step {
+        if let Some(reason) = control.aborted() {
+            return Err(Error::Aborted(reason));
+        }
         let started = Instant::now();
         let lr = learning_rate(&cfg.optim, step, cfg.train.steps);
 
@@ -239,12 +247,16 @@ pub fn train<B: AutodiffBackend>(
             .map(|c| PretrainBatch::from_samples(&c.iter().collect::<Vec<_>>(), &layout, cfg.loss.lambda_vision))
             .collect();
         let mut norm = LossNorm::of(&batches.iter().collect::<Vec<_>>());
+        // Rank 0's stop/checkpoint requests ride along, so every rank acts on them at this step.
+        let [mut stop_here, mut checkpoint_here] = control.take_flags(rank);
         if world > 1 {
             // Weight sums are multiples of λ1-steps far below 2^24: exact in f32.
-            let mut totals = [norm.weight_sum as f32, norm.latent_count as f32];
+            let mut totals = [norm.weight_sum as f32, norm.latent_count as f32, stop_here, checkpoint_here];
             collective.all_reduce_sum(&mut totals)?;
             norm = LossNorm { weight_sum: totals[0] as f64, latent_count: totals[1] as f64 };
+            [stop_here, checkpoint_here] = [totals[2], totals[3]];
         }
+        let (stop_here, checkpoint_here) = (stop_here > 0.0, checkpoint_here > 0.0);
 
         // Forward/backward per micro-batch; gradients add up.
         let mut sums = LossSums::default();
@@ -306,7 +318,7 @@ pub fn train<B: AutodiffBackend>(
         let done = step + 1;
         let periodic = cfg.checkpoint.every_steps > 0 && done % cfg.checkpoint.every_steps == 0;
         let mut report = report;
-        if rank == 0 && (periodic || done == end_step) {
+        if rank == 0 && (periodic || checkpoint_here || stop_here || done == end_step) {
             let pause = Instant::now();
             let state = TrainerState {
                 step: done,
@@ -347,6 +359,10 @@ pub fn train<B: AutodiffBackend>(
         }
         observer.on_step(&report);
         reports.push(report);
+        if stop_here {
+            tracing::info!(step = done, "stopped on request");
+            break;
+        }
     }
     if let Some(outcome) = saver.wait() {
         last_checkpoint = checkpoint_done(outcome, observer).or(last_checkpoint);

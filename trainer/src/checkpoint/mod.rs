@@ -276,12 +276,25 @@ pub struct AsyncCheckpointer {
     pending: Option<(u64, std::thread::JoinHandle<Result<SaveReport>>)>,
 }
 
+impl Drop for AsyncCheckpointer {
+    fn drop(&mut self) {
+        match self.wait() {
+            Some(Ok(r)) => tracing::info!(checkpoint = %r.url, step = r.step, "checkpoint committed"),
+            Some(Err(e)) => tracing::error!(error = %e, "checkpoint failed"),
+            None => {}
+        }
+    }
+}
+
 impl AsyncCheckpointer {
     pub fn new(base: Storage, keep_last: usize) -> Self {
         AsyncCheckpointer { base, keep_last, pending: None }
     }
 
     /// Wait for the checkpoint in flight, if any.
+    ///
+    /// Also runs on drop, so a loop that fails mid-run still finishes (or fails) its upload
+    /// before anyone looks for the latest checkpoint.
     pub fn wait(&mut self) -> Option<Result<SaveReport>> {
         let (step, handle) = self.pending.take()?;
         Some(

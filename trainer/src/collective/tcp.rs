@@ -6,6 +6,7 @@
 
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -29,6 +30,19 @@ pub struct TcpGroupConfig {
     pub generation: u64,
     /// Connect deadline and per-read/write timeout.
     pub timeout: Duration,
+    /// Set from another thread to give up connecting (the generation ended meanwhile).
+    pub cancel: Option<Arc<AtomicBool>>,
+}
+
+impl TcpGroupConfig {
+    fn cancelled(&self) -> Result<()> {
+        match &self.cancel {
+            Some(flag) if flag.load(Ordering::SeqCst) => {
+                Err(Error::Aborted(format!("rank {}: joining the ring was cancelled", self.rank)))
+            }
+            _ => Ok(()),
+        }
+    }
 }
 
 /// Why an acceptor refused a connection.
@@ -139,6 +153,7 @@ fn accept_predecessor(listener: TcpListener, cfg: &TcpGroupConfig, deadline: Ins
                 }
             }
             Err(e) if e.kind() == ErrorKind::WouldBlock => {
+                cfg.cancelled()?;
                 if Instant::now() > deadline {
                     return Err(Error::Invalid(format!(
                         "collective: rank {prev} ({}) did not connect within {:?}",
@@ -183,7 +198,10 @@ fn connect_successor(cfg: &TcpGroupConfig, deadline: Instant) -> Result<TcpStrea
                 s.set_nodelay(true).ok();
                 return Ok(s);
             }
-            Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+            Err(_) if Instant::now() < deadline => {
+                cfg.cancelled()?;
+                std::thread::sleep(Duration::from_millis(20));
+            }
             Err(e) => {
                 return Err(Error::Invalid(format!(
                     "collective: cannot reach rank {next} at {addr_text} within {:?}: {e}",
@@ -475,6 +493,33 @@ impl TcpCollective {
             }
         }
         result
+    }
+}
+
+/// Breaks a TCP ring from another thread: shutting its sockets down makes any send or receive in
+/// flight fail at once (on this rank, and by EOF on its neighbours).
+pub struct AbortHandle {
+    sockets: Vec<TcpStream>,
+}
+
+impl AbortHandle {
+    pub fn abort(&self) {
+        for s in &self.sockets {
+            let _ = s.shutdown(std::net::Shutdown::Both);
+        }
+    }
+}
+
+impl TcpCollective {
+    /// A handle that can break this rank's ring from another thread.
+    pub fn abort_handle(&self) -> AbortHandle {
+        let sockets = self
+            .link
+            .iter()
+            .flat_map(|l| [l.reader.try_clone().ok(), l.writer_socket.try_clone().ok()])
+            .flatten()
+            .collect();
+        AbortHandle { sockets }
     }
 }
 

@@ -4,7 +4,7 @@ use std::net::TcpListener;
 use std::time::{Duration, Instant};
 
 use super::local::LocalCollective;
-use super::tcp::{TcpCollective, TcpGroupConfig};
+use super::tcp::{AbortHandle, TcpCollective, TcpGroupConfig};
 use super::*;
 use crate::rng::Rng;
 
@@ -39,7 +39,17 @@ fn tcp_configs(world: usize, token: &str, timeout: Duration) -> Vec<(TcpGroupCon
         .into_iter()
         .enumerate()
         .map(|(rank, l)| {
-            (TcpGroupConfig { rank, peers: peers.clone(), token: token.into(), generation: 3, timeout }, l)
+            (
+                TcpGroupConfig {
+                    rank,
+                    peers: peers.clone(),
+                    token: token.into(),
+                    generation: 3,
+                    timeout,
+                    cancel: None,
+                },
+                l,
+            )
         })
         .collect()
 }
@@ -160,4 +170,39 @@ fn a_wrong_token_or_a_stale_generation_is_refused() {
         assert!(err.contains("refused") && err.contains(expect), "{err}");
         assert!(results[0].is_err(), "rank 0 never got a valid predecessor");
     }
+}
+
+#[test]
+fn an_abort_breaks_a_collective_waiting_on_a_hung_peer() {
+    // Rank 2 connects and then never takes part (hung, sockets open): without the abort, ranks 0
+    // and 1 would wait for the whole 60 s timeout.
+    let cfgs = tcp_configs(3, "secret", Duration::from_secs(60));
+    let (handle_tx, handle_rx) = std::sync::mpsc::channel();
+    let handles: Vec<_> = cfgs
+        .into_iter()
+        .map(|(cfg, l)| {
+            let handle_tx = handle_tx.clone();
+            std::thread::spawn(move || {
+                let mut c = TcpCollective::connect_with(&cfg, l).unwrap();
+                if cfg.rank == 2 {
+                    // Returned alive: its sockets stay open, like a stopped process's.
+                    return Ok((Duration::ZERO, c));
+                }
+                handle_tx.send(c.abort_handle()).unwrap();
+                let started = Instant::now();
+                let mut data = vec![1.0f32; 100_000];
+                c.all_reduce_sum(&mut data).map(|_| (started.elapsed(), c))
+            })
+        })
+        .collect();
+    let aborters: Vec<_> = (0..2).map(|_| handle_rx.recv().unwrap()).collect();
+    std::thread::sleep(Duration::from_millis(300));
+    let aborted_at = Instant::now();
+    aborters.iter().for_each(AbortHandle::abort);
+    let mut results: Vec<_> = handles.into_iter().map(|h| h.join().unwrap()).collect();
+    let _hung = results.pop();
+    for (rank, r) in results.iter().enumerate() {
+        assert!(r.is_err(), "rank {rank} must fail after the abort");
+    }
+    assert!(aborted_at.elapsed() < Duration::from_secs(10), "the abort took {:?}", aborted_at.elapsed());
 }

@@ -1,0 +1,258 @@
+//! The coordinator's gRPC service: [`Job`] behind a mutex, a watch channel that wakes waiting
+//! registrations whenever the job changes, and a watchdog that ticks the job's clock.
+//!
+//! If the coordinator process dies, nothing is lost that matters: its state is derived from the
+//! config and the checkpoint store. Workers notice within the heartbeat timeout and exit with an
+//! error naming the coordinator; restarted (by hand, Slurm or Kubernetes) against a restarted
+//! coordinator, they register again and the job resumes from the last committed checkpoint.
+
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use tokio::sync::watch;
+use tonic::{Request, Response, Status};
+use trainer::checkpoint;
+use trainer::storage::Storage;
+
+use crate::job::{Job, JobSpec, Refusal};
+use crate::pb::coordinator_server::{Coordinator, CoordinatorServer};
+use crate::{Error, pb};
+
+/// Where the first generation starts; later generations start from the newest committed
+/// checkpoint (or this, if none has been committed since).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub enum ResumeFrom {
+    /// Step 0.
+    #[default]
+    Fresh,
+    /// The newest committed checkpoint of the job.
+    Latest,
+    /// This checkpoint URL.
+    At(String),
+}
+
+#[derive(Clone)]
+struct Shared {
+    job: Arc<Mutex<Job>>,
+    changed: Arc<watch::Sender<u64>>,
+    checkpoints: Storage,
+    first: ResumeFrom,
+}
+
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, Job> {
+        self.job.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn notify(&self) {
+        self.changed.send_modify(|v| *v += 1);
+    }
+
+    fn check_token(&self, token: &str) -> Result<(), Status> {
+        if token != self.lock().spec().token {
+            return Err(Status::unauthenticated("wrong job token"));
+        }
+        Ok(())
+    }
+
+    /// The resume point of a generation about to start (blocking I/O on the checkpoint store).
+    fn resume_point(&self, generation: u64) -> Result<Option<String>, Error> {
+        let job = self.lock().spec().job.clone();
+        let latest = || checkpoint::latest(&self.checkpoints, &job);
+        Ok(match (&self.first, generation) {
+            (ResumeFrom::Fresh, 0) => None,
+            (ResumeFrom::At(url), 0) => Some(url.clone()),
+            (ResumeFrom::Latest, 0) => Some(latest()?.ok_or_else(|| {
+                Error::Server(format!("--resume latest: no checkpoint of job {job} under {}", self.checkpoints.url()))
+            })?),
+            (ResumeFrom::At(url), _) => Some(latest()?.unwrap_or_else(|| url.clone())),
+            (_, _) => latest()?,
+        })
+    }
+
+    /// Form the generation whose world just completed.
+    async fn form(&self) {
+        let generation = self.lock().generation();
+        // A plain thread: the storage facade runs its own runtime, which cannot be entered
+        // from a thread of this one.
+        let me = self.clone();
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        std::thread::spawn(move || {
+            let _ = tx.send(me.resume_point(generation));
+        });
+        let resume = rx.await.unwrap_or_else(|_| Err(Error::Server("the resume-point thread panicked".into())));
+        {
+            let mut job = self.lock();
+            if job.generation() == generation {
+                let formed = resume.map_err(|e| e.to_string()).and_then(|r| job.form_generation(r, Instant::now()));
+                if let Err(message) = formed {
+                    job.fail_with(message, Instant::now());
+                }
+            }
+        }
+        self.notify();
+    }
+}
+
+fn refusal(r: Refusal) -> Status {
+    match r {
+        Refusal::Ended(m) => Status::failed_precondition(m),
+        Refusal::Full(m) => Status::resource_exhausted(m),
+        Refusal::Superseded => {
+            Status::aborted("another process registered for the same node and device; this registration is void")
+        }
+        Refusal::TimedOut(m) => Status::deadline_exceeded(m),
+    }
+}
+
+#[tonic::async_trait]
+impl Coordinator for Shared {
+    async fn register(&self, request: Request<pb::RegisterRequest>) -> Result<Response<pb::Assignment>, Status> {
+        let req = request.into_inner();
+        self.check_token(&req.token)?;
+        let mut changed = self.changed.subscribe();
+        let (worker_id, complete) = self.lock().register(&req, Instant::now()).map_err(refusal)?;
+        tracing::info!(
+            worker_id,
+            node = %req.node_id,
+            device = req.device_index,
+            pid = req.pid,
+            reason = %req.reason,
+            "worker registered"
+        );
+        self.notify();
+        if complete {
+            self.form().await;
+        }
+        loop {
+            if let Some(outcome) = self.lock().assignment_for(worker_id) {
+                return outcome.map(Response::new).map_err(refusal);
+            }
+            // The sender lives as long as `self`.
+            let _ = changed.changed().await;
+        }
+    }
+
+    async fn heartbeat(&self, request: Request<pb::HeartbeatRequest>) -> Result<Response<pb::HeartbeatReply>, Status> {
+        let beat = request.into_inner();
+        self.check_token(&beat.token)?;
+        let (reply, moved) = {
+            let mut job = self.lock();
+            let before = (job.generation(), job.phase());
+            let reply = job.heartbeat(&beat, Instant::now());
+            (reply, before != (job.generation(), job.phase()))
+        };
+        if moved {
+            self.notify();
+        }
+        Ok(Response::new(reply))
+    }
+
+    async fn command(&self, request: Request<pb::CommandRequest>) -> Result<Response<pb::CommandReply>, Status> {
+        let req = request.into_inner();
+        self.check_token(&req.token)?;
+        let action = pb::Action::try_from(req.action).unwrap_or(pb::Action::Unspecified);
+        let message = self.lock().command(action).map_err(Status::failed_precondition)?;
+        Ok(Response::new(pb::CommandReply { message }))
+    }
+
+    async fn status(&self, _request: Request<pb::StatusRequest>) -> Result<Response<pb::JobStatus>, Status> {
+        Ok(Response::new(self.lock().status(Instant::now())))
+    }
+}
+
+/// A running coordinator.
+pub struct CoordinatorHandle {
+    pub addr: SocketAddr,
+    shared: Shared,
+    shutdown: Option<tokio::sync::oneshot::Sender<()>>,
+    server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+}
+
+impl CoordinatorHandle {
+    /// `http://addr`, for clients.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// The job right now.
+    pub fn status(&self) -> pb::JobStatus {
+        self.shared.lock().status(Instant::now())
+    }
+
+    /// Wait until the job has succeeded or failed.
+    pub async fn finished(&self) -> pb::JobStatus {
+        let mut changed = self.shared.changed.subscribe();
+        loop {
+            let status = self.status();
+            if self.shared.lock().phase().is_terminal() {
+                return status;
+            }
+            let _ = changed.changed().await;
+        }
+    }
+
+    /// Stop serving, after letting workers collect their final replies for `grace`.
+    pub async fn shut_down(mut self, grace: Duration) -> Result<(), Error> {
+        tokio::time::sleep(grace).await;
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        match (&mut self.server).await {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(e)) => Err(Error::Server(e.to_string())),
+            Err(e) => Err(Error::Server(e.to_string())),
+        }
+    }
+}
+
+/// Serve the job on `listener` until shut down. Must be called inside a tokio runtime.
+pub fn serve(
+    spec: JobSpec,
+    checkpoints: Storage,
+    first: ResumeFrom,
+    listener: tokio::net::TcpListener,
+) -> Result<CoordinatorHandle, Error> {
+    let addr = listener.local_addr().map_err(|e| Error::Server(e.to_string()))?;
+    let job = Arc::new(Mutex::new(Job::new(spec, Instant::now())));
+    let (changed, _) = watch::channel(0u64);
+    let shared = Shared { job, changed: Arc::new(changed), checkpoints, first };
+
+    // The watchdog: the job's clock, 10 ticks a second.
+    let ticker = shared.clone();
+    tokio::spawn(async move {
+        let mut interval = tokio::time::interval(Duration::from_millis(100));
+        loop {
+            interval.tick().await;
+            let (lost, ended) = {
+                let mut job = ticker.lock();
+                let before = job.phase();
+                let lost = job.tick(Instant::now());
+                (lost, before != job.phase())
+            };
+            if !lost.is_empty() || ended {
+                ticker.notify();
+            }
+        }
+    });
+
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let service = CoordinatorServer::new(shared.clone());
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let server = tokio::spawn(tonic::transport::Server::builder().add_service(service).serve_with_incoming_shutdown(
+        incoming,
+        async {
+            let _ = rx.await;
+        },
+    ));
+    tracing::info!(%addr, "coordinator listening");
+    Ok(CoordinatorHandle { addr, shared, shutdown: Some(tx), server })
+}
+
+impl CoordinatorHandle {
+    /// The shared job, for the Prometheus endpoint and an in-process launcher.
+    pub fn job(&self) -> Arc<Mutex<Job>> {
+        self.shared.job.clone()
+    }
+}
