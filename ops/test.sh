@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # The project's test command: installs what the tests need (a Python venv with numpy and
-# safetensors for the independent reference, SeaweedFS as a real S3 server), then runs every test of the workspace on the CPU
-# backend in release mode (debug-mode burn is too slow for the training tests).
+# safetensors for the independent reference and the manifest validator, SeaweedFS as a real S3
+# server, a two-node Slurm cluster on this machine), then runs every test of the workspace on the
+# CPU backend in release mode (debug-mode burn is too slow for the training tests).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-/var/tmp/hyworld-target}"
 VENV="${HYWORLD_VENV:-/var/tmp/hyworld-venv}"
-if ! "$VENV/bin/python" -c 'import numpy, safetensors' 2>/dev/null; then
+if ! "$VENV/bin/python" -c 'import numpy, safetensors, yaml, kubernetes_validate' 2>/dev/null; then
   echo "ops/test.sh: setting up $VENV" >&2
   python3 -m venv "$VENV"
   "$VENV/bin/pip" install --quiet --disable-pip-version-check -r tests/reference/requirements.txt
@@ -20,8 +21,11 @@ export RUST_BACKTRACE=0
 # dir, stopped (and the dir removed) however this script ends. (Not `eval "$(… start …)"`: eval
 # of empty output succeeds, so a failed start would go unseen under `set -e`.)
 S3_DIR=$(mktemp -d "${TMPDIR:-/tmp}/hyworld-s3.XXXXXX")
-trap 'ops/s3/seaweedfs.sh stop "$S3_DIR" || true; rm -rf "$S3_DIR"' EXIT
+trap 'ops/s3/seaweedfs.sh stop "$S3_DIR" || true; rm -rf "$S3_DIR"; ops/slurm/local-cluster.sh stop || true' EXIT
 S3_ENV=$(ops/s3/seaweedfs.sh start "$S3_DIR")
 eval "$S3_ENV"
+
+# Slurm for tests/launchers.rs (Debian's slurm 22.05, two slurmd on 127.0.0.1).
+ops/slurm/local-cluster.sh start
 
 cargo test --release --workspace "$@"

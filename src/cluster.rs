@@ -323,11 +323,10 @@ pub fn worker(w: &WorkerArgs) -> Result<()> {
         device_index: device,
         ring_host: w.ring_host.clone().unwrap_or_else(worker::hostname),
         connect_timeout: Duration::from_secs_f64(w.connect_timeout_s),
+        launcher_world: env.world_size,
+        launcher_rank: env.rank,
     };
     let summary = worker::run(&opts)?;
-    if let Some(world) = env.world_size {
-        tracing::debug!(world, "launcher world size");
-    }
     if let Some(last) = summary.steps.last() {
         tracing::info!(step = last.step, loss = last.loss, "worker done");
     }

@@ -92,7 +92,7 @@ enum Command {
         #[arg(long)]
         device: Option<u32>,
         /// Host name or address other workers reach this one at (default: the host name).
-        #[arg(long)]
+        #[arg(long, env = "HYWORLD_RING_HOST")]
         ring_host: Option<String>,
         /// Seconds to keep trying to reach the coordinator at start.
         #[arg(long, default_value_t = 120.0)]
@@ -246,7 +246,10 @@ fn main() {
         // The whole cause chain on one line; no backtrace for user errors even when
         // RUST_BACKTRACE is set in the environment.
         eprintln!("error: {e:#}");
-        std::process::exit(1);
+        // 3 tells a restart loop around `hyworld worker` that restarting cannot help.
+        let final_for_worker =
+            matches!(e.downcast_ref::<worker::Error>(), Some(worker::Error::JobEnded(_) | worker::Error::Refused(_)));
+        std::process::exit(if final_for_worker { 3 } else { 1 });
     }
 }
 

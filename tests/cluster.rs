@@ -247,3 +247,63 @@ fn workers_stop_loudly_when_the_coordinator_dies_and_a_stop_command_ends_a_job_c
     assert!(err.contains("lost the coordinator"), "{err}");
     assert!(killed_at.elapsed() < Duration::from_secs(20), "the worker took {:?} to stop", killed_at.elapsed());
 }
+
+/// `GET /metrics` from the coordinator's Prometheus endpoint.
+fn scrape(url: &str) -> String {
+    use std::io::{Read, Write};
+    let addr = url.trim_start_matches("http://").split('/').next().unwrap();
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    write!(s, "GET /metrics HTTP/1.1\r\nHost: {addr}\r\n\r\n").unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+    text
+}
+
+#[test]
+fn a_hung_worker_is_found_by_its_silence_killed_and_replaced() {
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let root = tmp.path().join("hung");
+    let extra = [
+        "train.steps=30",
+        "checkpoint.every_steps=5",
+        "cluster.heartbeat_interval_s=0.5",
+        "cluster.heartbeat_timeout_s=2",
+    ];
+    let launch =
+        command(&launch_args(&root, &data, &extra)).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let url = launched_coordinator(&root, deadline);
+    let pid = loop {
+        if let Some(s) = status(&url)
+            && s["step"].as_u64().unwrap_or(0) >= 8
+        {
+            break s["ranks"][1]["pid"].as_u64().unwrap();
+        }
+        assert!(Instant::now() < deadline, "the job never reached step 8");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let metrics_url: Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("runs/tiny-cpu-4w/launch.json")).unwrap()).unwrap();
+    let text = scrape(metrics_url["metrics"].as_str().unwrap());
+    assert!(text.contains("hyworld_phase{job=\"tiny-cpu-4w\",phase=\"RUNNING\"} 1"), "{text}");
+    assert_eq!(text.matches("hyworld_heartbeat_age_seconds{").count(), 4, "{text}");
+
+    // SIGSTOP: the process and its sockets stay, only its heartbeats stop.
+    let stopped_at = Instant::now();
+    assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
+    let detected = loop {
+        if let Some(s) = status(&url)
+            && s["generation"].as_u64().unwrap_or(0) > 0
+        {
+            break stopped_at.elapsed();
+        }
+        assert!(stopped_at.elapsed() < Duration::from_secs(10), "the hung worker was not detected");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(detected >= Duration::from_millis(1500), "detected after {detected:?}, before the 2 s timeout could pass");
+    let stdout = wait_ok(launch, "the launch with a hung worker");
+    assert!(stdout.contains(&format!("pid {pid}")) && stdout.contains("no heartbeat"), "{stdout}");
+    assert_eq!(steps(&metrics_of(&root, "tiny-cpu-4w")), (1..=30).collect::<Vec<_>>());
+}

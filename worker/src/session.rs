@@ -34,6 +34,10 @@ pub struct WorkerOptions {
     pub ring_host: String,
     /// How long to keep trying to reach the coordinator at start.
     pub connect_timeout: Duration,
+    /// WORLD_SIZE as the launcher set it: must match the job's world.
+    pub launcher_world: Option<usize>,
+    /// RANK as the launcher set it: only a hint (the coordinator orders ranks by node and device).
+    pub launcher_rank: Option<usize>,
 }
 
 /// How a generation ended, as the heartbeat task saw it.
@@ -169,6 +173,24 @@ pub fn run(opts: &WorkerOptions) -> Result<TrainSummary, Error> {
             resume = %assignment.resume_from,
             "joined"
         );
+        if let Some(world) = opts.launcher_world
+            && world != assignment.world_size as usize
+        {
+            return Err(Error::Refused(format!(
+                "the launcher says WORLD_SIZE={world} but the coordinator's job has {} workers \
+                 (cluster.nodes × cluster.workers_per_node)",
+                assignment.world_size
+            )));
+        }
+        if let Some(rank) = opts.launcher_rank
+            && rank != assignment.rank as usize
+        {
+            tracing::info!(
+                launcher_rank = rank,
+                rank = assignment.rank,
+                "the coordinator's rank differs from the launcher's"
+            );
+        }
         let progress = Arc::new(Mutex::new(Progress {
             state: pb::WorkerState::Starting,
             last: None,
