@@ -31,6 +31,8 @@ fn job_spec(cfg: &JobConfig, token: &str) -> JobSpec {
         heartbeat_timeout: Duration::from_secs_f64(cfg.cluster.heartbeat_timeout_s),
         rendezvous_timeout: Duration::from_secs_f64(cfg.cluster.rendezvous_timeout_s),
         max_restarts: cfg.cluster.max_restarts,
+        config_hash: cfg.hash(),
+        keep_last: cfg.checkpoint.keep_last,
     }
 }
 

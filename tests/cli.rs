@@ -682,6 +682,14 @@ fn resume_on_a_smaller_world_continues_the_data_order() {
             .with(&format!("train.micro_batch={}", 8 / ranks))
     };
     base(4).run(&["train"], &["--stop-after", "3"]);
+    // Each of the 4 ranks saved its share; rank 0 committed the whole.
+    let shards = base(4).checkpoint(3);
+    for rank in 0..4 {
+        for name in [format!("model-{:05}-of-00004.safetensors", rank + 1), format!("state-rank-{rank:05}.json")] {
+            assert!(shards.join(&name).exists(), "{} has no {name}", shards.display());
+        }
+    }
+    assert_eq!(read_json(&shards.join("MANIFEST.json"))["world_size"], 4);
     base(2).run(&["train"], &["--resume", "latest"]);
     let resized = read_metrics(&base(2).metrics_path());
     assert_eq!(steps(&resized), (1..=6).collect::<Vec<_>>());

@@ -510,3 +510,30 @@ fn a_store_that_goes_away_fails_checkpoints_not_the_job() {
     assert!(stderr.contains("checkpoint failed") && stderr.contains("s3://ckpt/goes-away"), "{}", tail(&stderr));
     assert_eq!(steps(&read_metrics(&job.metrics_path())), (1..=40).collect::<Vec<_>>());
 }
+
+#[test]
+fn four_launched_workers_checkpoint_their_shares_to_s3_and_resume_from_them() {
+    // Every rank uploads its share; the coordinator writes the manifest (a conditional create on
+    // the real server). A second launch resumes from that checkpoint and replays the rest of the
+    // curve bit for bit.
+    let s3 = s3();
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let prefix = s3.unique_prefix("launch");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny-cpu-4w.toml");
+    let job = |root: &str| {
+        Job::new(&tmp.path().join(root), &data, &format!("{prefix}/{root}"))
+            .with("train.steps=8")
+            .with("checkpoint.every_steps=4")
+    };
+    let whole = job("whole");
+    whole.run(&["launch", config], &[]);
+    let four = whole.step_url(4);
+    let verified = run(&strings(&["ckpt", "verify", &four]));
+    assert!(verified.contains("13 files"), "4 model + 4 optimizer shards, 4 states, the config: {verified}");
+
+    let resumed = job("resumed");
+    resumed.run(&["launch", config], &["--resume", &four]);
+    let all = read_metrics(&whole.metrics_path());
+    assert_same_curve("steps 5..8 resumed from S3", &read_metrics(&resumed.metrics_path()), &step_range(&all, 5, 8));
+}

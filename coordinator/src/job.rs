@@ -30,6 +30,10 @@ pub struct JobSpec {
     pub heartbeat_timeout: Duration,
     pub rendezvous_timeout: Duration,
     pub max_restarts: u32,
+    /// Written into checkpoint manifests.
+    pub config_hash: String,
+    /// Committed checkpoints kept after each commit (0 keeps all).
+    pub keep_last: usize,
 }
 
 impl JobSpec {
@@ -75,6 +79,25 @@ pub enum Refusal {
     TimedOut(String),
 }
 
+/// A checkpoint being committed.
+enum Commit {
+    /// Reports so far, by rank, from one generation.
+    Collecting { generation: u64, files: Vec<Option<Vec<pb::FileEntry>>> },
+    /// Every rank reported; the manifest is being written.
+    Writing,
+    /// Committed (URL, deleted) or failed.
+    Done(Result<(String, Vec<String>), String>),
+}
+
+/// What a checkpoint report leads to.
+#[derive(Debug, PartialEq)]
+pub enum ReportOutcome {
+    /// Other ranks have not reported yet.
+    Waiting,
+    /// This was the last report: write the manifest over these files (rank order).
+    Commit(Vec<pb::FileEntry>),
+}
+
 struct Registration {
     worker_id: u64,
     slot: WorkerSlot,
@@ -112,6 +135,7 @@ pub struct Job {
     generation_started: Vec<f64>,
     /// A STOP or CHECKPOINT for rank 0, delivered with its next heartbeat reply.
     command_for_rank0: Option<pb::Action>,
+    commits: std::collections::BTreeMap<u64, Commit>,
 }
 
 impl Job {
@@ -133,6 +157,7 @@ impl Job {
             lost: Vec::new(),
             generation_started: Vec::new(),
             command_for_rank0: None,
+            commits: Default::default(),
         }
     }
 
@@ -329,6 +354,66 @@ impl Job {
         reply(pb::Action::Continue, self.generation, String::new())
     }
 
+    /// Take one rank's checkpoint files.
+    pub fn report_checkpoint(&mut self, r: &pb::CheckpointReport) -> Result<ReportOutcome, String> {
+        if r.generation != self.generation || self.phase != Phase::Running {
+            return Err(format!("generation {} has ended", r.generation));
+        }
+        let world = self.spec.world_size();
+        let Some(member) = self.members.iter().find(|m| m.worker_id == r.worker_id) else {
+            return Err("unknown worker".into());
+        };
+        if member.rank != r.rank {
+            return Err(format!("worker {} is rank {}, not {}", r.worker_id, member.rank, r.rank));
+        }
+        let entry = self
+            .commits
+            .entry(r.step)
+            .or_insert_with(|| Commit::Collecting { generation: r.generation, files: vec![None; world] });
+        if let Commit::Done(Err(_)) = entry {
+            *entry = Commit::Collecting { generation: r.generation, files: vec![None; world] };
+        }
+        if let Commit::Collecting { generation, .. } = entry
+            && *generation != r.generation
+        {
+            *entry = Commit::Collecting { generation: r.generation, files: vec![None; world] };
+        }
+        match entry {
+            Commit::Collecting { files, .. } => {
+                files[r.rank as usize] = Some(r.files.clone());
+                if files.iter().all(Option::is_some) {
+                    let all = files.iter_mut().flat_map(|f| f.take().unwrap_or_default()).collect();
+                    *entry = Commit::Writing;
+                    return Ok(ReportOutcome::Commit(all));
+                }
+                Ok(ReportOutcome::Waiting)
+            }
+            Commit::Writing | Commit::Done(_) => Ok(ReportOutcome::Waiting),
+        }
+    }
+
+    /// The manifest of the checkpoint at `step` was written (or not).
+    pub fn checkpoint_committed(&mut self, step: u64, result: Result<(String, Vec<String>), String>) {
+        if let Ok((url, _)) = &result
+            && step >= self.last_checkpoint.1
+        {
+            self.last_checkpoint = (url.clone(), step);
+        }
+        self.commits.insert(step, Commit::Done(result));
+        // Old outcomes are only needed by late reporters of the same step.
+        while self.commits.len() > 16 {
+            self.commits.pop_first();
+        }
+    }
+
+    /// The outcome of the commit at `step`, once known.
+    pub fn commit_outcome(&self, step: u64) -> Option<Result<(String, Vec<String>), String>> {
+        match self.commits.get(&step) {
+            Some(Commit::Done(r)) => Some(r.clone()),
+            _ => None,
+        }
+    }
+
     /// Queue STOP or CHECKPOINT for rank 0, which makes every rank follow at the same step.
     pub fn command(&mut self, action: pb::Action) -> Result<String, String> {
         if self.phase.is_terminal() {
@@ -515,6 +600,8 @@ mod tests {
             heartbeat_timeout: Duration::from_secs(5),
             rendezvous_timeout: Duration::from_secs(30),
             max_restarts,
+            config_hash: "h".into(),
+            keep_last: 0,
         }
     }
 
@@ -641,6 +728,33 @@ mod tests {
         }
         assert_eq!(job.phase(), Phase::Succeeded);
         assert!(job.tick(t + Duration::from_secs(60)).is_empty(), "finished workers are not lost");
+    }
+
+    #[test]
+    fn a_checkpoint_commits_once_every_rank_reported_in_rank_order() {
+        let t = Instant::now();
+        let mut job = Job::new(spec(3), t);
+        let a = start(&mut job, t);
+        let report = |x: &pb::Assignment, generation: u64| pb::CheckpointReport {
+            worker_id: x.worker_id,
+            generation,
+            step: 5,
+            rank: x.rank,
+            files: vec![pb::FileEntry { name: format!("f{}", x.rank), size: 1, sha256: "s".into() }],
+            ..Default::default()
+        };
+        assert!(job.report_checkpoint(&report(&a[0], 1)).is_err(), "a stale generation is refused");
+        for x in [&a[2], &a[0], &a[3]] {
+            assert_eq!(job.report_checkpoint(&report(x, 0)), Ok(ReportOutcome::Waiting));
+        }
+        let ReportOutcome::Commit(files) = job.report_checkpoint(&report(&a[1], 0)).unwrap() else {
+            panic!("the last report commits")
+        };
+        assert_eq!(files.iter().map(|f| f.name.as_str()).collect::<Vec<_>>(), ["f0", "f1", "f2", "f3"]);
+        assert_eq!(job.commit_outcome(5), None);
+        job.checkpoint_committed(5, Ok(("url5".into(), vec![])));
+        assert_eq!(job.commit_outcome(5), Some(Ok(("url5".into(), vec![]))));
+        assert_eq!(job.last_checkpoint(), ("url5", 5));
     }
 
     #[test]

@@ -15,7 +15,7 @@ use tonic::{Request, Response, Status};
 use trainer::checkpoint;
 use trainer::storage::Storage;
 
-use crate::job::{Job, JobSpec, Refusal};
+use crate::job::{Job, JobSpec, Refusal, ReportOutcome};
 use crate::pb::coordinator_server::{Coordinator, CoordinatorServer};
 use crate::{Error, pb};
 
@@ -147,6 +147,64 @@ impl Coordinator for Shared {
             self.notify();
         }
         Ok(Response::new(reply))
+    }
+
+    async fn report_checkpoint(
+        &self,
+        request: Request<pb::CheckpointReport>,
+    ) -> Result<Response<pb::CheckpointCommitted>, Status> {
+        let report = request.into_inner();
+        self.check_token(&report.token)?;
+        let mut changed = self.changed.subscribe();
+        let outcome = self.lock().report_checkpoint(&report).map_err(Status::aborted)?;
+        if let ReportOutcome::Commit(files) = outcome {
+            // The manifest write is blocking I/O on the storage facade's own runtime: a plain thread.
+            let me = self.clone();
+            let step = report.step;
+            std::thread::spawn(move || {
+                let (info, keep_last) = {
+                    let job = me.lock();
+                    let spec = job.spec();
+                    let info = checkpoint::CommitInfo {
+                        job: spec.job.clone(),
+                        step,
+                        world_size: spec.world_size(),
+                        config_hash: spec.config_hash.clone(),
+                    };
+                    (info, spec.keep_last)
+                };
+                let files = files
+                    .into_iter()
+                    .map(|f| checkpoint::FileEntry { name: f.name, size: f.size, sha256: f.sha256 })
+                    .collect();
+                let result = checkpoint::commit(&me.checkpoints, &info, files)
+                    .and_then(|url| Ok((url, checkpoint::retain(&me.checkpoints, &info.job, keep_last)?)))
+                    .map_err(|e| e.to_string());
+                match &result {
+                    Ok((url, deleted)) => tracing::info!(step, %url, deleted = deleted.len(), "checkpoint committed"),
+                    Err(e) => tracing::error!(step, error = %e, "checkpoint commit failed"),
+                }
+                me.lock().checkpoint_committed(step, result);
+                me.notify();
+            });
+        }
+        loop {
+            {
+                let job = self.lock();
+                if let Some(result) = job.commit_outcome(report.step) {
+                    return result
+                        .map(|(url, deleted)| Response::new(pb::CheckpointCommitted { url, deleted }))
+                        .map_err(Status::internal);
+                }
+                if job.generation() != report.generation || job.phase().is_terminal() {
+                    return Err(Status::aborted(format!(
+                        "generation {} ended before checkpoint {} was committed",
+                        report.generation, report.step
+                    )));
+                }
+            }
+            let _ = changed.changed().await;
+        }
     }
 
     async fn command(&self, request: Request<pb::CommandRequest>) -> Result<Response<pb::CommandReply>, Status> {

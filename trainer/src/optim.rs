@@ -106,6 +106,16 @@ impl<B: Backend> AdamW<B> {
             .collect()
     }
 
+    /// [`AdamW::export_raw`] of the parameters with `keep[i]` only.
+    pub fn export_raw_where(&self, keep: &[bool]) -> Vec<(Vec<f32>, Vec<f32>)> {
+        self.moments
+            .iter()
+            .zip(keep)
+            .filter(|(_, k)| **k)
+            .map(|(m, _)| (shared_tensor_to_vec(m.exp_avg.clone()), shared_tensor_to_vec(m.exp_avg_sq.clone())))
+            .collect()
+    }
+
     /// Restore state saved by [`AdamW::export`]; every parameter must be present.
     pub fn import(
         cfg: &OptimConfig,
@@ -137,8 +147,16 @@ impl<B: Backend> AdamW<B> {
 
 /// Named file-layout tensors from [`AdamW::export_raw`]'s output.
 pub fn moments_to_disk(table: &ParamTable, raw: Vec<(Vec<f32>, Vec<f32>)>) -> Vec<HostTensor> {
+    moments_of_specs_to_disk(&table.specs, raw)
+}
+
+/// [`moments_to_disk`] for the parameters `specs` (one rank's share).
+pub fn moments_of_specs_to_disk(
+    specs: &[crate::model::params::ParamSpec],
+    raw: Vec<(Vec<f32>, Vec<f32>)>,
+) -> Vec<HostTensor> {
     let mut out = Vec::with_capacity(2 * raw.len());
-    for (spec, (m, v)) in table.specs.iter().zip(raw) {
+    for (spec, (m, v)) in specs.iter().zip(raw) {
         for (prefix, values) in [("exp_avg", m), ("exp_avg_sq", v)] {
             let mut host = to_disk_layout(spec, values);
             host.name = format!("{prefix}.{}", spec.name);

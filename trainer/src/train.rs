@@ -14,8 +14,9 @@ use burn::tensor::Tensor;
 use burn::tensor::backend::AutodiffBackend;
 use serde::Serialize;
 
+use crate::checkpoint::commit::{Committer, StorageCommitter};
 use crate::checkpoint::weights::{HfModelConfig, KeyMap, match_weights};
-use crate::checkpoint::{self, CheckpointData, TrainerState};
+use crate::checkpoint::{self, ShardData, TrainerState};
 use crate::collective::{Collective, all_reduce_sum_bucketed};
 use crate::config::JobConfig;
 use crate::control::RunControl;
@@ -24,11 +25,11 @@ use crate::data::pipeline::ensure_dataset;
 use crate::data::sampler::Sampler;
 use crate::data::shards::TokenDataset;
 use crate::model::params::{
-    ParamTable, assign_in_order, float_tensor, gradients_in_order, load_values, module_values, tensor_to_vec,
-    to_disk_layout, values_in_order,
+    ParamTable, assign_in_order, float_tensor, gradients_in_order, load_values, module_values, module_values_where,
+    tensor_to_vec, to_disk_layout, values_in_order,
 };
 use crate::model::world_model::{WorldModel, WorldModelDims};
-use crate::optim::{AdamW, clip_coefficient, global_norm, learning_rate, moments_to_disk};
+use crate::optim::{AdamW, clip_coefficient, global_norm, learning_rate, moments_of_specs_to_disk};
 use crate::rng::Rng;
 use crate::step::{BatchTensors, LossNorm, LossSums, LossTerms, pretrain_loss};
 use crate::storage::Storage;
@@ -56,6 +57,9 @@ pub struct TrainOptions {
     pub stop_after: Option<u64>,
     /// Stop, checkpoint or abort from outside (the worker's heartbeat thread).
     pub control: Option<Arc<RunControl>>,
+    /// Who commits checkpoints once every rank uploaded its share (default: rank 0, through
+    /// the store; under a coordinator, the coordinator).
+    pub committer: Option<Arc<dyn Committer>>,
 }
 
 /// What the loop tells its caller (the CLI draws a progress bar from it).
@@ -228,6 +232,20 @@ pub fn train<B: AutodiffBackend>(
     let mut reports = Vec::new();
     let mut last_checkpoint = None;
     let mut saver = checkpoint::AsyncCheckpointer::new(ckpt_base.clone(), cfg.checkpoint.keep_last);
+    let committer: Arc<dyn Committer> = opts.committer.clone().unwrap_or_else(|| {
+        Arc::new(StorageCommitter {
+            base: ckpt_base.clone(),
+            job: cfg.job.name.clone(),
+            world_size: world,
+            config_hash: cfg.hash(),
+            keep_last: cfg.checkpoint.keep_last,
+            timeout: std::time::Duration::from_secs_f64(2.0 * cfg.checkpoint.upload_timeout_s),
+        })
+    });
+    // This rank's share of every checkpoint: the parameters (and their moments) it uploads.
+    let sizes: Vec<usize> = table.specs.iter().map(|s| s.numel()).collect();
+    let owned: Vec<bool> = checkpoint::shard_owners(&sizes, world).into_iter().map(|r| r == rank).collect();
+    let my_specs: Vec<_> = table.specs.iter().zip(&owned).filter(|(_, o)| **o).map(|(s, _)| s.clone()).collect();
     let end_step = opts.stop_after.map_or(cfg.train.steps, |n| (start_step + n).min(cfg.train.steps));
     let control = opts.control.clone().unwrap_or_default();
     for step in start_step..end_step {
@@ -318,39 +336,36 @@ pub fn train<B: AutodiffBackend>(
         let done = step + 1;
         let periodic = cfg.checkpoint.every_steps > 0 && done % cfg.checkpoint.every_steps == 0;
         let mut report = report;
-        if rank == 0 && (periodic || checkpoint_here || stop_here || done == end_step) {
+        if periodic || checkpoint_here || stop_here || done == end_step {
+            // Every rank saves its share. Only the device → host copies of that share happen
+            // here; names, file layout, upload and commit are done by the upload thread.
             let pause = Instant::now();
             let state = TrainerState {
                 step: done,
                 sampler_position: sampler.position,
                 rng: rng.state(),
-                rank: 0,
+                rank,
                 world_size: world,
                 last_loss: Some(terms),
             };
-            // Only the device → host copies happen here; names and file layout are done by
-            // the upload thread.
-            let (model_raw, moments_raw) = (module_values(&model), optim.export_raw());
-            let (table, job, optimizer_step) = (table.clone(), cfg.job.name.clone(), optim.step);
-            let (model_config_json, config_toml, config_hash) =
-                (HfModelConfig::from_dims(&dims).to_json(), cfg.to_toml(), cfg.hash());
-            let build = move || CheckpointData {
+            let (model_raw, moments_raw) = (module_values_where(&model, &owned), optim.export_raw_where(&owned));
+            let (specs, job, optimizer_step) = (my_specs.clone(), cfg.job.name.clone(), optim.step);
+            let (model_config_json, config_toml) =
+                (HfModelConfig::from_dims(&dims).to_json(), (rank == 0).then(|| cfg.to_toml()));
+            let build = move || ShardData {
                 job,
-                model: model_raw.into_iter().zip(&table.specs).map(|(v, s)| to_disk_layout(s, v)).collect(),
+                rank,
+                world,
+                model: model_raw.into_iter().zip(&specs).map(|(v, s)| to_disk_layout(s, v)).collect(),
                 model_config_json,
-                optimizer: moments_to_disk(&table, moments_raw),
+                optimizer: moments_of_specs_to_disk(&specs, moments_raw),
                 optimizer_step,
-                states: vec![state],
+                state,
                 config_toml,
-                config_hash,
             };
             report.checkpoint_pause_ms = pause.elapsed().as_secs_f64() * 1e3;
-            let finished = if cfg.checkpoint.async_save {
-                saver.submit_with(done, build)
-            } else {
-                Some(checkpoint::save_and_retain(&ckpt_base, done, &build(), cfg.checkpoint.keep_last))
-            };
-            if let Some(outcome) = finished {
+            let previous = saver.submit_shard(done, build, committer.clone());
+            for outcome in previous.into_iter().chain(if cfg.checkpoint.async_save { None } else { saver.wait() }) {
                 last_checkpoint = checkpoint_done(outcome, observer).or(last_checkpoint);
             }
         }

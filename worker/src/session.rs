@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 use coordinator::pb;
 use coordinator::pb::coordinator_client::CoordinatorClient;
 use tonic::transport::Channel;
+use trainer::checkpoint;
+use trainer::checkpoint::commit::{Committed, Committer};
 use trainer::collective::tcp::{TcpCollective, TcpGroupConfig};
 use trainer::config::JobConfig;
 use trainer::control::RunControl;
@@ -207,7 +209,7 @@ pub fn run(opts: &WorkerOptions) -> Result<TrainSummary, Error> {
             control.clone(),
             ending.clone(),
         ));
-        let result = train_generation(&assignment, listener, &opts.token, &control, &progress);
+        let result = train_generation(&assignment, listener, (rt.handle(), &client), &opts.token, &control, &progress);
         beats.abort();
         let error = match result {
             Ok(summary) => {
@@ -254,10 +256,52 @@ pub fn run(opts: &WorkerOptions) -> Result<TrainSummary, Error> {
     }
 }
 
+/// Checkpoint reports go to the coordinator, which writes the manifest once every rank of the
+/// generation has reported.
+struct CoordinatorCommitter {
+    runtime: tokio::runtime::Handle,
+    client: CoordinatorClient<Channel>,
+    token: String,
+    assignment: pb::Assignment,
+    timeout: Duration,
+}
+
+impl Committer for CoordinatorCommitter {
+    fn report(&self, step: u64, rank: usize, files: Vec<checkpoint::FileEntry>) -> trainer::Result<Committed> {
+        let report = pb::CheckpointReport {
+            token: self.token.clone(),
+            worker_id: self.assignment.worker_id,
+            generation: self.assignment.generation,
+            step,
+            rank: rank as u32,
+            files: files.into_iter().map(|f| pb::FileEntry { name: f.name, size: f.size, sha256: f.sha256 }).collect(),
+        };
+        let mut client = self.client.clone();
+        let timeout = self.timeout;
+        let reply =
+            self.runtime.block_on(async move { tokio::time::timeout(timeout, client.report_checkpoint(report)).await });
+        match reply {
+            Ok(Ok(r)) => {
+                let r = r.into_inner();
+                Ok(Committed { url: r.url, deleted: r.deleted })
+            }
+            Ok(Err(status)) => Err(trainer::Error::Invalid(format!(
+                "rank {rank}: checkpoint {step} not committed by the coordinator: {}",
+                status.message()
+            ))),
+            Err(_) => Err(trainer::Error::Invalid(format!(
+                "rank {rank}: checkpoint {step}: no commit from the coordinator within {:.0} s",
+                timeout.as_secs_f64()
+            ))),
+        }
+    }
+}
+
 /// One generation: join the ring and train from the assignment's resume point.
 fn train_generation(
     a: &pb::Assignment,
     listener: TcpListener,
+    coordinator: (&tokio::runtime::Handle, &CoordinatorClient<Channel>),
     token: &str,
     control: &Arc<RunControl>,
     progress: &Arc<Mutex<Progress>>,
@@ -278,6 +322,13 @@ fn train_generation(
         resume: (!a.resume_from.is_empty()).then(|| Resume::At(a.resume_from.clone())),
         stop_after: None,
         control: Some(control.clone()),
+        committer: Some(Arc::new(CoordinatorCommitter {
+            runtime: coordinator.0.clone(),
+            client: coordinator.1.clone(),
+            token: token.into(),
+            assignment: a.clone(),
+            timeout: Duration::from_secs_f64(2.0 * cfg.checkpoint.upload_timeout_s),
+        })),
     };
     let mut reporter = Reporter(progress.clone());
     trainer::train::train::<CpuBackend>(&cfg, &opts, &Default::default(), &mut tcp, &mut reporter)

@@ -1,12 +1,17 @@
 //! Checkpoints: everything needed to resume exactly (model, optimizer, step, sampler position,
 //! RNG, config), written through object storage as
 //! `<base>/<job>/step-NNNNNNNNN/{model.safetensors, optimizer.safetensors, state-rank-00000.json,
-//! config.toml, MANIFEST.json}`.
+//! config.toml, MANIFEST.json}` for one rank, and for a world of N ranks with the tensors split
+//! across them by size: `model-0000r-of-0000N.safetensors`, `optimizer-0000r-of-0000N.safetensors`
+//! and `state-rank-0000r.json` from every rank r (numbered from 1 in the shard names, like HF).
 //!
-//! `MANIFEST.json` (sizes and SHA-256 of every file) is written last with a conditional create:
-//! a checkpoint exists iff its manifest exists and verifies, so a crash mid-save leaves the
-//! previous checkpoint the newest valid one.
+//! Every rank uploads its share ([`save_shard`]) and reports its files; whoever collects the
+//! reports ([`commit::Committer`]: rank 0 through the store, or the coordinator) writes
+//! `MANIFEST.json` (sizes and SHA-256 of every file) last with a conditional create: a checkpoint
+//! exists iff its manifest exists and verifies, so a crash mid-save leaves the previous checkpoint
+//! the newest valid one.
 
+pub mod commit;
 pub mod weights;
 
 use std::collections::BTreeMap;
@@ -30,6 +35,32 @@ pub const CONFIG_FILE: &str = "config.toml";
 /// Directory name of the checkpoint at `step`.
 pub fn step_dir(step: u64) -> String {
     format!("step-{step:09}")
+}
+
+/// Model shard of `rank` in a world of `world` (`model.safetensors` for a world of one).
+pub fn model_file(rank: usize, world: usize) -> String {
+    if world == 1 { MODEL_FILE.to_string() } else { format!("model-{:05}-of-{world:05}.safetensors", rank + 1) }
+}
+
+/// Optimizer shard of `rank` in a world of `world`.
+pub fn optimizer_file(rank: usize, world: usize) -> String {
+    if world == 1 { OPTIMIZER_FILE.to_string() } else { format!("optimizer-{:05}-of-{world:05}.safetensors", rank + 1) }
+}
+
+/// Which rank saves each parameter: largest first onto the least-loaded rank (ties to the
+/// lower index and rank), so shares differ by at most one parameter's size and every rank
+/// computes the same plan.
+pub fn shard_owners(sizes: &[usize], world: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..sizes.len()).collect();
+    order.sort_by(|&a, &b| sizes[b].cmp(&sizes[a]).then(a.cmp(&b)));
+    let mut load = vec![0usize; world.max(1)];
+    let mut owner = vec![0; sizes.len()];
+    for i in order {
+        let r = (0..load.len()).min_by_key(|&r| (load[r], r)).unwrap_or(0);
+        owner[i] = r;
+        load[r] += sizes[i];
+    }
+    owner
 }
 
 /// Per-rank state file name.
@@ -105,43 +136,114 @@ pub fn read_host_tensors(file: &TensorFile<'_>) -> Result<Vec<HostTensor>> {
         .collect()
 }
 
-/// Write a checkpoint under `base/<job>/step-NNNNNNNNN/`; returns its URL.
-pub fn save(base: &Storage, step: u64, data: &CheckpointData) -> Result<String> {
-    let dir = base.child(&format!("{}/{}", data.job, step_dir(step)));
+/// One rank's part of a checkpoint, on the host.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ShardData {
+    pub job: String,
+    pub rank: usize,
+    pub world: usize,
+    /// This rank's share of the parameters, file layout, HF names.
+    pub model: Vec<HostTensor>,
+    pub model_config_json: String,
+    /// The moments of the same parameters.
+    pub optimizer: Vec<HostTensor>,
+    pub optimizer_step: u64,
+    pub state: TrainerState,
+    /// The job config; rank 0 writes it.
+    pub config_toml: Option<String>,
+}
+
+/// The checkpoint directory of `job` at `step`.
+pub fn checkpoint_dir(base: &Storage, job: &str, step: u64) -> Storage {
+    base.child(&format!("{job}/{}", step_dir(step)))
+}
+
+/// Upload one rank's files (multipart for the large ones); returns their manifest entries.
+/// The checkpoint is not visible until [`commit`] writes the manifest.
+pub fn save_shard(base: &Storage, step: u64, shard: &ShardData) -> Result<Vec<FileEntry>> {
+    let dir = checkpoint_dir(base, &shard.job, step);
     if dir.exists(MANIFEST)? {
         return Err(Error::Invalid(format!("checkpoint {} already exists", dir.url())));
     }
     let mut files: Vec<(String, Vec<u8>)> = Vec::new();
     let model_meta = BTreeMap::from([
         ("format".to_string(), "pt".to_string()),
-        ("config".to_string(), data.model_config_json.clone()),
+        ("config".to_string(), shard.model_config_json.clone()),
     ]);
-    files.push((MODEL_FILE.to_string(), tensors_file(&data.model, model_meta)?));
-    let opt_meta = BTreeMap::from([("step".to_string(), data.optimizer_step.to_string())]);
-    files.push((OPTIMIZER_FILE.to_string(), tensors_file(&data.optimizer, opt_meta)?));
-    for state in &data.states {
-        let json = serde_json::to_vec_pretty(state).map_err(|e| Error::Invalid(e.to_string()))?;
-        files.push((state_file(state.rank), json));
+    files.push((model_file(shard.rank, shard.world), tensors_file(&shard.model, model_meta)?));
+    let opt_meta = BTreeMap::from([("step".to_string(), shard.optimizer_step.to_string())]);
+    files.push((optimizer_file(shard.rank, shard.world), tensors_file(&shard.optimizer, opt_meta)?));
+    let json = serde_json::to_vec_pretty(&shard.state).map_err(|e| Error::Invalid(e.to_string()))?;
+    files.push((state_file(shard.rank), json));
+    if let Some(config) = &shard.config_toml {
+        files.push((CONFIG_FILE.to_string(), config.clone().into_bytes()));
     }
-    files.push((CONFIG_FILE.to_string(), data.config_toml.clone().into_bytes()));
     let mut entries = Vec::with_capacity(files.len());
     for (name, bytes) in files {
         entries.push(FileEntry { name: name.clone(), size: bytes.len() as u64, sha256: sha256_hex(&bytes) });
-        dir.put_large(&name, bytes)?;
+        dir.put_large(&name, bytes).map_err(|e| Error::Invalid(format!("rank {}: {e}", shard.rank)))?;
+    }
+    Ok(entries)
+}
+
+/// What the manifest says besides the files.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CommitInfo {
+    pub job: String,
+    pub step: u64,
+    pub world_size: usize,
+    pub config_hash: String,
+}
+
+/// Write the manifest over every rank's reported files (rank order), making the checkpoint
+/// exist. Refuses an incomplete set: every rank's model, optimizer and state file and the config
+/// must be listed.
+pub fn commit(base: &Storage, info: &CommitInfo, files: Vec<FileEntry>) -> Result<String> {
+    let dir = checkpoint_dir(base, &info.job, info.step);
+    let names: std::collections::BTreeSet<&str> = files.iter().map(|f| f.name.as_str()).collect();
+    let world = info.world_size;
+    for rank in 0..world {
+        for needed in [model_file(rank, world), optimizer_file(rank, world), state_file(rank)] {
+            if !names.contains(needed.as_str()) {
+                return Err(Error::Invalid(format!("checkpoint {}: no rank reported {needed}", dir.url())));
+            }
+        }
+    }
+    if !names.contains(CONFIG_FILE) {
+        return Err(Error::Invalid(format!("checkpoint {}: no rank reported {CONFIG_FILE}", dir.url())));
     }
     let manifest = CheckpointManifest {
         format_version: FORMAT_VERSION,
-        job: data.job.clone(),
-        step,
-        world_size: data.states.len(),
-        config_hash: data.config_hash.clone(),
-        files: entries,
+        job: info.job.clone(),
+        step: info.step,
+        world_size: world,
+        config_hash: info.config_hash.clone(),
+        files,
     };
     let json = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::Invalid(e.to_string()))?;
     if !dir.put_if_absent(MANIFEST, json)? {
         return Err(Error::Invalid(format!("checkpoint {} was committed concurrently", dir.url())));
     }
     Ok(dir.url().to_string())
+}
+
+/// Write a whole checkpoint from one process (a world of one); returns its URL.
+pub fn save(base: &Storage, step: u64, data: &CheckpointData) -> Result<String> {
+    let state = data.states.first().cloned().ok_or_else(|| Error::Invalid("a checkpoint needs a rank state".into()))?;
+    let shard = ShardData {
+        job: data.job.clone(),
+        rank: 0,
+        world: 1,
+        model: data.model.clone(),
+        model_config_json: data.model_config_json.clone(),
+        optimizer: data.optimizer.clone(),
+        optimizer_step: data.optimizer_step,
+        state,
+        config_toml: Some(data.config_toml.clone()),
+    };
+    let files = save_shard(base, step, &shard)?;
+    let info = CommitInfo { job: data.job.clone(), step, world_size: 1, config_hash: data.config_hash.clone() };
+    commit(base, &info, files)
 }
 
 /// Read and verify the manifest of the checkpoint at `dir`; every file must match its entry.
@@ -180,17 +282,24 @@ pub fn latest(base: &Storage, job: &str) -> Result<Option<String>> {
 pub fn load(url: &str) -> Result<CheckpointData> {
     let dir = Storage::open(url)?;
     let manifest = verify(&dir)?;
-    let model_bytes = dir.get(MODEL_FILE)?;
-    let model_file = TensorFile::parse(&model_bytes, &dir.url_of(MODEL_FILE))?;
-    let model_config_json = model_file.meta("config")?.to_string();
-    let model = read_host_tensors(&model_file)?;
-    let opt_bytes = dir.get(OPTIMIZER_FILE)?;
-    let opt_file = TensorFile::parse(&opt_bytes, &dir.url_of(OPTIMIZER_FILE))?;
-    let optimizer_step = opt_file
-        .meta("step")?
-        .parse()
-        .map_err(|_| Error::format(dir.url_of(OPTIMIZER_FILE), "metadata `step` is not an integer"))?;
-    let optimizer = read_host_tensors(&opt_file)?;
+    let world = manifest.world_size;
+    let (mut model, mut optimizer) = (Vec::new(), Vec::new());
+    let (mut model_config_json, mut optimizer_step) = (String::new(), 0);
+    for rank in 0..world {
+        let name = model_file(rank, world);
+        let bytes = dir.get(&name)?;
+        let file = TensorFile::parse(&bytes, &dir.url_of(&name))?;
+        model_config_json = file.meta("config")?.to_string();
+        model.extend(read_host_tensors(&file)?);
+        let name = optimizer_file(rank, world);
+        let bytes = dir.get(&name)?;
+        let file = TensorFile::parse(&bytes, &dir.url_of(&name))?;
+        optimizer_step = file
+            .meta("step")?
+            .parse()
+            .map_err(|_| Error::format(dir.url_of(&name), "metadata `step` is not an integer"))?;
+        optimizer.extend(read_host_tensors(&file)?);
+    }
     let mut states = Vec::with_capacity(manifest.world_size);
     for rank in 0..manifest.world_size {
         let name = state_file(rank);
@@ -308,6 +417,30 @@ impl AsyncCheckpointer {
     /// save's outcome.
     pub fn submit(&mut self, step: u64, data: CheckpointData) -> Option<Result<SaveReport>> {
         self.submit_with(step, move || data)
+    }
+
+    /// Start saving this rank's share at `step`: `build` runs on the upload thread, then the
+    /// files go up and `committer` takes the report (returning once the checkpoint is
+    /// committed). Returns the previous save's outcome.
+    pub fn submit_shard(
+        &mut self,
+        step: u64,
+        build: impl FnOnce() -> ShardData + Send + 'static,
+        committer: std::sync::Arc<dyn commit::Committer>,
+    ) -> Option<Result<SaveReport>> {
+        let previous = self.wait();
+        let base = self.base.clone();
+        let handle = std::thread::spawn(move || {
+            let started = std::time::Instant::now();
+            let shard = build();
+            let bytes = shard.model.iter().chain(&shard.optimizer).map(|t| 4 * t.data.len() as u64).sum();
+            let files = save_shard(&base, step, &shard)?;
+            let upload_s = started.elapsed().as_secs_f64();
+            let committed = committer.report(step, shard.rank, files)?;
+            Ok(SaveReport { step, url: committed.url, bytes, upload_s, deleted: committed.deleted })
+        });
+        self.pending = Some((step, handle));
+        previous
     }
 
     /// Like [`AsyncCheckpointer::submit`], but the checkpoint is assembled on the upload thread

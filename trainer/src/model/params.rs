@@ -119,7 +119,7 @@ pub struct HostTensor {
 
 /// Every parameter's values on the host in burn layout, walk order.
 pub fn module_values<B: Backend, M: Module<B>>(module: &M) -> Vec<Vec<f32>> {
-    let mut out = Exporter { values: Vec::new() };
+    let mut out = Exporter { values: Vec::new(), keep: None, index: 0 };
     module.visit(&mut out);
     out.values
 }
@@ -129,13 +129,27 @@ pub fn export_params<B: Backend, M: Module<B>>(module: &M, table: &ParamTable) -
     module_values(module).into_iter().zip(&table.specs).map(|(data, spec)| to_disk_layout(spec, data)).collect()
 }
 
+/// The host values of the parameters with `keep[i]` (walk order), skipping the others without
+/// copying them: one rank's share of a checkpoint.
+pub fn module_values_where<B: Backend, M: Module<B>>(module: &M, keep: &[bool]) -> Vec<Vec<f32>> {
+    let mut out = Exporter { values: Vec::new(), keep: Some(keep.to_vec()), index: 0 };
+    module.visit(&mut out);
+    out.values
+}
+
 struct Exporter {
     values: Vec<Vec<f32>>,
+    keep: Option<Vec<bool>>,
+    index: usize,
 }
 
 impl<B: Backend> ModuleVisitor<B> for Exporter {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
-        self.values.push(shared_tensor_to_vec(param.val()));
+        let wanted = self.keep.as_ref().is_none_or(|k| k.get(self.index).copied().unwrap_or(false));
+        self.index += 1;
+        if wanted {
+            self.values.push(shared_tensor_to_vec(param.val()));
+        }
     }
 }
 
