@@ -134,6 +134,7 @@ pub fn launch(args: &ConfigArgs, launch: &LaunchArgs) -> Result<()> {
                 .args(["worker", "--coordinator", &coord.url(), "--ring-host", "127.0.0.1"])
                 .args(["--node-id", &format!("node{}", slot.node), "--device", &slot.device.to_string()])
                 .env("HYWORLD_TOKEN", &token)
+                .env("HYWORLD_LOG_FORMAT", std::env::var("HYWORLD_LOG_FORMAT").unwrap_or_default())
                 .env("RUST_BACKTRACE", "0")
                 .stdout(Stdio::from(log.try_clone()?))
                 .stderr(Stdio::from(log))
@@ -375,6 +376,7 @@ fn status_json(s: &pb::JobStatus) -> serde_json::Value {
                 "rank": r.rank, "node": r.node_id, "device": r.device_index, "pid": r.pid,
                 "state": state_name(r.state), "step": r.step, "heartbeat_age_s": r.heartbeat_age_s,
                 "tokens_per_s": r.tokens_per_s, "compute_ms": r.compute_ms, "collective_ms": r.collective_ms,
+                "straggler_score": r.straggler_score,
                 "loss": r.loss.as_ref().map(|l| l.total), "error": r.error,
             })
         })
@@ -418,12 +420,23 @@ fn status_table(s: &pb::JobStatus) -> String {
         }
     );
     out.push_str(&format!(
-        "{:>4}  {:<12} {:>3}  {:>8}  {:<9} {:>7}  {:>8}  {:>10}  {:>10}  {:>9}\n",
-        "rank", "node", "dev", "pid", "state", "step", "beat_age", "compute_ms", "collect_ms", "loss"
+        "{:>4}  {:<12} {:>3}  {:>8}  {:<9} {:>7}  {:>8}  {:>9}  {:>10}  {:>10}  {:>9}  {:>9}\n",
+        "rank",
+        "node",
+        "dev",
+        "pid",
+        "state",
+        "step",
+        "beat_age",
+        "tok/s",
+        "compute_ms",
+        "collect_ms",
+        "straggler",
+        "loss"
     ));
     for r in &s.ranks {
         out.push_str(&format!(
-            "{:>4}  {:<12} {:>3}  {:>8}  {:<9} {:>7}  {:>7.1}s  {:>10.1}  {:>10.1}  {:>9.4}\n",
+            "{:>4}  {:<12} {:>3}  {:>8}  {:<9} {:>7}  {:>7.1}s  {:>9.0}  {:>10.1}  {:>10.1}  {:>9.2}  {:>9.4}\n",
             r.rank,
             r.node_id,
             r.device_index,
@@ -431,8 +444,10 @@ fn status_table(s: &pb::JobStatus) -> String {
             state_name(r.state),
             r.step,
             r.heartbeat_age_s,
+            r.tokens_per_s,
             r.compute_ms,
             r.collective_ms,
+            r.straggler_score,
             r.loss.as_ref().map_or(f64::NAN, |l| l.total)
         ));
     }

@@ -4,6 +4,7 @@
 mod bench;
 mod cluster;
 mod commands;
+mod plot;
 mod progress;
 
 use std::path::PathBuf;
@@ -15,6 +16,10 @@ use clap::{Args, Parser, Subcommand};
 #[derive(Parser, Debug)]
 #[command(name = "hyworld", version, about)]
 struct Cli {
+    /// Log lines as readable text (`human`) or one JSON object per line (`json`, with a
+    /// worker's rank, node, generation and step in its `span`). `RUST_LOG` filters either.
+    #[arg(long, global = true, env = "HYWORLD_LOG_FORMAT", default_value = "human", value_parser = ["human", "json"])]
+    log_format: String,
     #[command(subcommand)]
     command: Command,
 }
@@ -118,6 +123,15 @@ enum Command {
         coordinator: String,
         #[arg(long, env = "HYWORLD_TOKEN", hide_env_values = true, default_value = "")]
         token: String,
+    },
+    /// Draw PNG curves from runs' metrics: loss terms (log axis), learning rate, tokens/s;
+    /// several runs are overlaid.
+    Plot {
+        /// Run directories (`runs/<job>`) or metrics.jsonl files.
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        #[arg(long, default_value = "curves.png")]
+        out: PathBuf,
     },
     /// Inspect checkpoints in any store.
     Ckpt {
@@ -254,11 +268,22 @@ fn main() {
 }
 
 fn run() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .init();
     let cli = Cli::parse();
+    let filter = || tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    if cli.log_format == "json" {
+        tracing_subscriber::fmt()
+            .json()
+            .with_current_span(true)
+            .with_span_list(false)
+            .with_env_filter(filter())
+            .with_writer(std::io::stderr)
+            .init();
+    } else {
+        tracing_subscriber::fmt().with_env_filter(filter()).with_writer(std::io::stderr).init();
+    }
+    // Workers started by `launch` log the same way.
+    // SAFETY: single-threaded here, before any thread is started.
+    unsafe { std::env::set_var("HYWORLD_LOG_FORMAT", &cli.log_format) };
     match cli.command {
         Command::Train { config, resume, stop_after, ring } => commands::train(&config, resume, stop_after, &ring),
         Command::Launch { config, overrides, resume, metrics_listen } => cluster::launch(
@@ -270,6 +295,11 @@ fn run() -> Result<()> {
         }
         Command::Worker { coordinator, token, node_id, device, ring_host, connect_timeout_s } => {
             cluster::worker(&cluster::WorkerArgs { coordinator, token, node_id, device, ring_host, connect_timeout_s })
+        }
+        Command::Plot { runs, out } => {
+            let drawn = plot::plot(&runs, &out)?;
+            println!("drew {} series from {} runs to {}", drawn.series, drawn.runs, out.display());
+            Ok(())
         }
         Command::Status { coordinator, json, watch } => cluster::status(&coordinator, json, watch),
         Command::Job { action, coordinator, token } => {

@@ -536,6 +536,8 @@ impl Job {
 
     /// The job for `hyworld status`.
     pub fn status(&self, now: Instant) -> pb::JobStatus {
+        let scores =
+            self.members.first().and_then(|m| m.beat.as_ref()).map(|b| b.straggler_scores.clone()).unwrap_or_default();
         let ranks: Vec<pb::RankStatus> = self
             .members
             .iter()
@@ -554,6 +556,7 @@ impl Job {
                     collective_ms: b.collective_ms,
                     loss: b.loss,
                     error: b.error,
+                    straggler_score: scores.get(m.rank as usize).copied().unwrap_or(0.0),
                 }
             })
             .collect();

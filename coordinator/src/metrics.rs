@@ -65,6 +65,12 @@ pub fn render(status: &pb::JobStatus) -> String {
     gauge("hyworld_rank_step", "Steps completed per rank.", "gauge", per_rank(&|r| r.step as f64));
     gauge("hyworld_rank_compute_ms", "Last step's compute time per rank.", "gauge", per_rank(&|r| r.compute_ms));
     gauge(
+        "hyworld_rank_straggler_score",
+        "Compute time over the median rank's, averaged over the straggler window.",
+        "gauge",
+        per_rank(&|r| r.straggler_score),
+    );
+    gauge(
         "hyworld_rank_collective_ms",
         "Last step's collective wait per rank.",
         "gauge",

@@ -385,6 +385,11 @@ pub struct ClusterConfig {
     pub rendezvous_timeout_s: f64,
     /// Generations after the first (each loss of a worker starts one) before the job fails.
     pub max_restarts: u32,
+    /// Steps over which a rank's compute time is compared with the median rank's.
+    pub straggler_window: usize,
+    /// A rank whose compute time stays above this multiple of the median for a whole window is
+    /// named in a warning.
+    pub straggler_factor: f64,
 }
 
 impl Default for ClusterConfig {
@@ -400,6 +405,8 @@ impl Default for ClusterConfig {
             heartbeat_timeout_s: 5.0,
             rendezvous_timeout_s: 120.0,
             max_restarts: 3,
+            straggler_window: 20,
+            straggler_factor: 1.5,
         }
     }
 }
@@ -591,6 +598,8 @@ impl JobConfig {
         positive_f("cluster.bucket_mib", self.cluster.bucket_mib)?;
         positive_f("cluster.collective_timeout_s", self.cluster.collective_timeout_s)?;
         positive_f("cluster.heartbeat_interval_s", self.cluster.heartbeat_interval_s)?;
+        positive("cluster.straggler_window", self.cluster.straggler_window)?;
+        positive_f("cluster.straggler_factor", self.cluster.straggler_factor)?;
         positive_f("cluster.rendezvous_timeout_s", self.cluster.rendezvous_timeout_s)?;
         if self.cluster.heartbeat_timeout_s <= self.cluster.heartbeat_interval_s {
             return Err(Error::config(

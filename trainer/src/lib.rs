@@ -13,7 +13,9 @@ pub mod optim;
 pub mod rng;
 pub mod step;
 pub mod storage;
+pub mod straggler;
 pub mod tensorfile;
+pub mod tfevents;
 pub mod tokenize;
 pub mod train;
 

@@ -5,7 +5,7 @@
 //! clip the summed gradient by its global norm, AdamW, log a metrics line, checkpoint when due.
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -33,6 +33,8 @@ use crate::optim::{AdamW, clip_coefficient, global_norm, learning_rate, moments_
 use crate::rng::Rng;
 use crate::step::{BatchTensors, LossNorm, LossSums, LossTerms, pretrain_loss};
 use crate::storage::Storage;
+use crate::straggler::StragglerWatch;
+use crate::tfevents::EventWriter;
 use crate::tokenize::vocab::VocabLayout;
 use crate::{Error, Result};
 
@@ -111,9 +113,50 @@ pub struct StepReport {
     pub samples_seen: u64,
     /// Training pause for a checkpoint at this step (copy to host), 0 when none.
     pub checkpoint_pause_ms: f64,
+    /// Upload rate of a checkpoint whose save finished during this step (this rank's share),
+    /// 0 when none.
+    pub checkpoint_upload_mb_per_s: f64,
+    /// Bus bandwidth of this step's gradient all-reduce, GB/s (algbw·2(n−1)/n; waits included).
+    pub allreduce_busbw_gbps: f64,
+    /// Every rank's compute time of this step (forward and backward, before the gradient
+    /// exchange), in rank order.
+    pub rank_compute_ms: Vec<f64>,
+    /// Every rank's compute time over the median rank's, averaged over `cluster.straggler_window`.
+    pub straggler_scores: Vec<f64>,
 }
 
 impl StepReport {
+    /// The TensorBoard tags and values of this step (the JSONL keys, grouped).
+    pub fn scalars(&self) -> Vec<(String, f64)> {
+        let mut out: Vec<(String, f64)> = [
+            ("loss/total", self.loss),
+            ("loss/ce", self.ce),
+            ("loss/ce_language", self.ce_language),
+            ("loss/ce_action", self.ce_action),
+            ("loss/ce_vision", self.ce_vision),
+            ("loss/latent_mse", self.latent_mse),
+            ("optim/lr", self.lr),
+            ("optim/grad_norm", self.grad_norm),
+            ("perf/tokens_per_s", self.tokens_per_s),
+            ("perf/step_ms", self.step_ms),
+            ("perf/compute_ms", self.compute_ms),
+            ("perf/collective_ms", self.collective_ms),
+            ("comm/allreduce_busbw_gbps", self.allreduce_busbw_gbps),
+            ("checkpoint/pause_ms", self.checkpoint_pause_ms),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        if self.checkpoint_upload_mb_per_s > 0.0 {
+            out.push(("checkpoint/upload_mb_per_s".into(), self.checkpoint_upload_mb_per_s));
+        }
+        for (r, (&t, &s)) in self.rank_compute_ms.iter().zip(&self.straggler_scores).enumerate() {
+            out.push((format!("rank{r}/compute_ms"), t));
+            out.push((format!("rank{r}/straggler_score"), s));
+        }
+        out
+    }
+
     pub fn terms(&self) -> LossTerms {
         LossTerms {
             total: self.loss,
@@ -248,6 +291,7 @@ pub fn train<B: AutodiffBackend>(
     let my_specs: Vec<_> = table.specs.iter().zip(&owned).filter(|(_, o)| **o).map(|(s, _)| s.clone()).collect();
     let end_step = opts.stop_after.map_or(cfg.train.steps, |n| (start_step + n).min(cfg.train.steps));
     let control = opts.control.clone().unwrap_or_default();
+    let mut stragglers = StragglerWatch::new(cfg.cluster.straggler_window, cfg.cluster.straggler_factor);
     for step in start_step..end_step {
         if let Some(reason) = control.aborted() {
             return Err(Error::Aborted(reason));
@@ -290,16 +334,43 @@ pub fn train<B: AutodiffBackend>(
             });
         }
         let mut grads = grads.unwrap_or_default();
+        // Compute time so far, without the wait in the step's first collective (where a fast rank
+        // waits for the slow one): that difference is what the straggler score looks at.
+        let waited_before = collective.take_wait_seconds();
+        let computed_s = (started.elapsed().as_secs_f64() - waited_before).max(0.0);
+        let mut rank_compute_ms = vec![0.0; world];
+        let mut busbw = 0.0;
 
         // Every rank's loss is normalised by the global totals, so the summed gradient is the
         // gradient of the whole global batch.
         if world > 1 {
+            let exchange = Instant::now();
             grads = all_reduce_gradients::<B::InnerBackend>(collective, grads, cfg.cluster.bucket_elems(), device)?;
+            let secs = exchange.elapsed().as_secs_f64().max(1e-9);
+            busbw = (4 * table.numel()) as f64 * 2.0 * (world - 1) as f64 / world as f64 / secs / 1e9;
+            // The loss sums, and every rank's compute time in its own slot.
             let mut flat: Vec<f32> = sums.to_vec().iter().map(|&x| x as f32).collect();
+            let n_sums = flat.len();
+            flat.extend((0..world).map(|r| if r == rank { (computed_s * 1e3) as f32 } else { 0.0 }));
             collective.all_reduce_sum(&mut flat)?;
-            sums = LossSums::from_vec(&flat.iter().map(|&x| x as f64).collect::<Vec<_>>());
+            sums = LossSums::from_vec(&flat[..n_sums].iter().map(|&x| x as f64).collect::<Vec<_>>());
+            rank_compute_ms = flat[n_sums..].iter().map(|&x| x as f64).collect();
+        } else {
+            rank_compute_ms[0] = computed_s * 1e3;
         }
-        let collective_s = collective.take_wait_seconds();
+        let collective_s = waited_before + collective.take_wait_seconds();
+        let straggler_scores = stragglers.push(&rank_compute_ms);
+        for r in stragglers.persistent() {
+            tracing::warn!(
+                rank = r,
+                score = straggler_scores[r],
+                factor = cfg.cluster.straggler_factor,
+                window = cfg.cluster.straggler_window,
+                "straggler: rank {r} has computed {:.2}× the median rank's time over the last {} steps",
+                straggler_scores[r],
+                cfg.cluster.straggler_window
+            );
+        }
 
         // Clip, update.
         let grad_norm = global_norm(&grads);
@@ -328,6 +399,10 @@ pub fn train<B: AutodiffBackend>(
             collective_ms: collective_s * 1e3,
             samples_seen: sampler.position,
             checkpoint_pause_ms: 0.0,
+            checkpoint_upload_mb_per_s: 0.0,
+            allreduce_busbw_gbps: busbw,
+            rank_compute_ms,
+            straggler_scores,
         };
         if !report.loss.is_finite() {
             return Err(Error::Invalid(format!("loss became {} at step {}", report.loss, report.step)));
@@ -366,7 +441,10 @@ pub fn train<B: AutodiffBackend>(
             report.checkpoint_pause_ms = pause.elapsed().as_secs_f64() * 1e3;
             let previous = saver.submit_shard(done, build, committer.clone());
             for outcome in previous.into_iter().chain(if cfg.checkpoint.async_save { None } else { saver.wait() }) {
-                last_checkpoint = checkpoint_done(outcome, observer).or(last_checkpoint);
+                if let Some(saved) = checkpoint_done(outcome, observer) {
+                    report.checkpoint_upload_mb_per_s = saved.mb_per_s();
+                    last_checkpoint = Some(saved.url);
+                }
             }
         }
         if let Some(m) = metrics.as_mut() {
@@ -379,14 +457,22 @@ pub fn train<B: AutodiffBackend>(
             break;
         }
     }
-    if let Some(outcome) = saver.wait() {
-        last_checkpoint = checkpoint_done(outcome, observer).or(last_checkpoint);
+    if let Some(outcome) = saver.wait()
+        && let Some(saved) = checkpoint_done(outcome, observer)
+    {
+        if let Some(m) = metrics.as_mut() {
+            m.scalars(saved.step, &[("checkpoint/upload_mb_per_s".into(), saved.mb_per_s())])?;
+        }
+        last_checkpoint = Some(saved.url);
     }
     Ok(TrainSummary { steps: reports, last_checkpoint, metrics_path })
 }
 
 /// Log a finished save; a failed upload fails that checkpoint, not the job.
-fn checkpoint_done(outcome: Result<checkpoint::SaveReport>, observer: &mut dyn TrainObserver) -> Option<String> {
+fn checkpoint_done(
+    outcome: Result<checkpoint::SaveReport>,
+    observer: &mut dyn TrainObserver,
+) -> Option<checkpoint::SaveReport> {
     match outcome {
         Ok(r) => {
             tracing::info!(
@@ -398,7 +484,7 @@ fn checkpoint_done(outcome: Result<checkpoint::SaveReport>, observer: &mut dyn T
                 "checkpoint committed"
             );
             observer.on_checkpoint(&r.url, r.step);
-            Some(r.url)
+            Some(r)
         }
         Err(e) => {
             tracing::error!(error = %e, "checkpoint failed (training goes on; the previous checkpoint stays the latest)");
@@ -475,10 +561,12 @@ pub fn model_from_checkpoint<B: burn::tensor::backend::Backend>(
     Ok((load_values(model, values), dims))
 }
 
-/// Appends one JSON object per step to `metrics.jsonl`.
+/// Appends one JSON object per step to `metrics.jsonl`, and the same numbers as TensorBoard
+/// scalars to an event file next to it.
 struct MetricsWriter {
     file: std::io::BufWriter<std::fs::File>,
     path: PathBuf,
+    events: EventWriter,
 }
 
 impl MetricsWriter {
@@ -504,7 +592,8 @@ impl MetricsWriter {
             Vec::new()
         };
         let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-        let mut w = MetricsWriter { file: std::io::BufWriter::new(file), path: path.clone() };
+        let events = EventWriter::create(path.parent().unwrap_or(Path::new(".")))?;
+        let mut w = MetricsWriter { file: std::io::BufWriter::new(file), path: path.clone(), events };
         for line in kept {
             writeln!(w.file, "{line}").map_err(|e| Error::io(&w.path, e))?;
         }
@@ -514,7 +603,13 @@ impl MetricsWriter {
     fn write(&mut self, report: &StepReport) -> Result<()> {
         let line = serde_json::to_string(report).map_err(|e| Error::Invalid(e.to_string()))?;
         writeln!(self.file, "{line}").map_err(|e| Error::io(&self.path, e))?;
-        self.file.flush().map_err(|e| Error::io(&self.path, e))
+        self.file.flush().map_err(|e| Error::io(&self.path, e))?;
+        self.scalars(report.step, &report.scalars())
+    }
+
+    fn scalars(&mut self, step: u64, values: &[(String, f64)]) -> Result<()> {
+        self.events.scalars(step, values)?;
+        self.events.flush()
     }
 }
 

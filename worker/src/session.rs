@@ -81,12 +81,13 @@ impl Progress {
             last_checkpoint: self.checkpoint.0.clone(),
             last_checkpoint_step: self.checkpoint.1,
             error: self.error.clone(),
+            straggler_scores: last.map(|r| r.straggler_scores.clone()).unwrap_or_default(),
         }
     }
 }
 
-/// Feeds the training loop's events into [`Progress`].
-struct Reporter(Arc<Mutex<Progress>>);
+/// Feeds the training loop's events into [`Progress`], and the step into the log span.
+struct Reporter(Arc<Mutex<Progress>>, tracing::Span);
 
 impl TrainObserver for Reporter {
     fn on_start(&mut self, info: &RunInfo) {
@@ -94,6 +95,7 @@ impl TrainObserver for Reporter {
         lock(&self.0).state = pb::WorkerState::Training;
     }
     fn on_step(&mut self, report: &StepReport) {
+        self.1.record("step", report.step);
         lock(&self.0).last = Some(report.clone());
     }
     fn on_checkpoint(&mut self, url: &str, step: u64) {
@@ -209,7 +211,15 @@ pub fn run(opts: &WorkerOptions) -> Result<TrainSummary, Error> {
             control.clone(),
             ending.clone(),
         ));
-        let result = train_generation(&assignment, listener, (rt.handle(), &client), &opts.token, &control, &progress);
+        let result = train_generation(
+            &assignment,
+            listener,
+            (rt.handle(), &client),
+            &opts.node_id,
+            &opts.token,
+            &control,
+            &progress,
+        );
         beats.abort();
         let error = match result {
             Ok(summary) => {
@@ -302,10 +312,21 @@ fn train_generation(
     a: &pb::Assignment,
     listener: TcpListener,
     coordinator: (&tokio::runtime::Handle, &CoordinatorClient<Channel>),
+    node_id: &str,
     token: &str,
     control: &Arc<RunControl>,
     progress: &Arc<Mutex<Progress>>,
 ) -> trainer::Result<TrainSummary> {
+    // Every log line of this generation carries who logs it and at which step.
+    let span = tracing::info_span!(
+        "worker",
+        rank = a.rank,
+        node = tracing::field::Empty,
+        generation = a.generation,
+        step = tracing::field::Empty
+    );
+    span.record("node", node_id);
+    let _entered = span.enter();
     let cfg = JobConfig::from_toml_str(&a.config_toml, "the config sent by the coordinator")?;
     let ring = TcpGroupConfig {
         rank: a.rank as usize,
@@ -330,7 +351,7 @@ fn train_generation(
             timeout: Duration::from_secs_f64(2.0 * cfg.checkpoint.upload_timeout_s),
         })),
     };
-    let mut reporter = Reporter(progress.clone());
+    let mut reporter = Reporter(progress.clone(), span.clone());
     trainer::train::train::<CpuBackend>(&cfg, &opts, &Default::default(), &mut tcp, &mut reporter)
 }
 
