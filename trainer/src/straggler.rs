@@ -1,6 +1,7 @@
 //! Straggler scores: each rank's compute time (not its wait in collectives, which a slow peer
 //! inflates on everyone) over the median rank's, averaged over a window of steps. A score near 1
-//! is normal; a rank that stays above `factor` for a whole window is named once in a warning.
+//! is normal; a rank whose step time stays above `factor` × the median for a whole window of
+//! consecutive steps is named once in a warning.
 
 use std::collections::VecDeque;
 
@@ -45,8 +46,10 @@ impl StragglerWatch {
         self.warned.resize(n, false);
         let scores: Vec<f64> =
             (0..n).map(|r| self.history.iter().map(|h| h[r]).sum::<f64>() / self.history.len() as f64).collect();
-        for (r, &s) in scores.iter().enumerate() {
-            self.over[r] = if s > self.factor { self.over[r] + 1 } else { 0 };
+        // "Stays over": every step of a window, so one slow step (a blip) is never named.
+        let latest = self.history.back().cloned().unwrap_or_default();
+        for (r, &ratio) in latest.iter().enumerate() {
+            self.over[r] = if ratio > self.factor { self.over[r] + 1 } else { 0 };
         }
         scores
     }
