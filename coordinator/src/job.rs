@@ -219,6 +219,22 @@ impl Job {
                 return Err(Refusal::Ended(self.message.clone()));
             }
         }
+        // The generation already ended (a neighbour reported the broken ring): a new process
+        // for a member's device still tells which worker is gone, for the record.
+        if let Some(m) = self.members.iter().find(|m| same_device(&m.slot, &slot) && m.pid != req.pid)
+            && !self.lost.iter().any(|l| l.pid == m.pid)
+        {
+            self.lost.push(pb::LostWorker {
+                generation: self.generation.saturating_sub(1),
+                node_id: m.slot.node_id.clone(),
+                device_index: m.slot.device_index,
+                pid: m.pid,
+                reason: format!("process gone: replaced by a new process (pid {})", req.pid),
+                detected_at_s: self.secs(now),
+                last_heartbeat_s: self.secs(m.last_beat),
+                silent: false,
+            });
+        }
         if let Some(i) = self.pending.iter().position(|p| same_device(&p.slot, &slot)) {
             let old = self.pending.remove(i);
             self.superseded.push(old.worker_id);
@@ -335,7 +351,7 @@ impl Job {
             self.last_checkpoint = (beat.last_checkpoint.clone(), beat.last_checkpoint_step);
         }
         if state == pb::WorkerState::Failed {
-            self.lose(i, format!("reported failure: {}", beat.error), now);
+            self.lose(i, format!("rank {rank} reported a failure: {}", beat.error), now);
             return reply(pb::Action::AbortAndRejoin, self.generation, self.message.clone());
         }
         if self.members.iter().all(|m| m.state == pb::WorkerState::Finished) {
@@ -681,6 +697,22 @@ mod tests {
         assert!(!complete);
         assert_eq!((job.generation(), job.phase()), (1, Phase::Rendezvous));
         assert!(job.lost()[0].reason.contains("replaced"), "{:?}", job.lost());
+    }
+
+    #[test]
+    fn after_a_reported_failure_the_replaced_process_is_named_too() {
+        let t = Instant::now();
+        let mut job = Job::new(spec(3), t);
+        let a = start(&mut job, t);
+        let mut failed = beat(&a[0], pb::WorkerState::Failed, 4);
+        failed.error = "receiving from rank 3: closed".into();
+        job.heartbeat(&failed, t);
+        assert_eq!((job.generation(), job.lost().len()), (1, 1));
+        // Rank 2 (node b device 0, pid 102) was the one killed: its replacement registers.
+        job.register(&req("b", 0, 777), t).unwrap();
+        let named: Vec<u32> = job.lost().iter().map(|l| l.pid).collect();
+        assert_eq!(named, vec![101, 102], "{:?}", job.lost());
+        assert_eq!(job.restarts(), 1, "one generation ended, one restart");
     }
 
     #[test]
