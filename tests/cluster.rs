@@ -246,6 +246,21 @@ fn workers_stop_loudly_when_the_coordinator_dies_and_a_stop_command_ends_a_job_c
     let err = stderr_of_failure(w, "a worker whose coordinator died");
     assert!(err.contains("lost the coordinator"), "{err}");
     assert!(killed_at.elapsed() < Duration::from_secs(20), "the worker took {:?} to stop", killed_at.elapsed());
+
+    // A hung coordinator (SIGSTOP: its sockets stay open) while a worker waits in Register: the
+    // HTTP/2 keep-alive gives up on it.
+    let hung = tmp.path().join("hung");
+    let two = ["cluster.nodes=1", "cluster.workers_per_node=2"];
+    let (mut coordinator, url) = start_coordinator(&hung, &data, "t", &two);
+    let w = worker(&url, "t", "node0", 0);
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(Command::new("kill").args(["-STOP", &coordinator.id().to_string()]).status().unwrap().success());
+    let stopped_at = Instant::now();
+    let err = stderr_of_failure(w, "a worker whose coordinator hung");
+    assert!(err.contains("stopped answering"), "{err}");
+    assert!(stopped_at.elapsed() < Duration::from_secs(30), "the worker took {:?} to give up", stopped_at.elapsed());
+    coordinator.kill().unwrap();
+    coordinator.wait().unwrap();
 }
 
 /// `GET /metrics` from the coordinator's Prometheus endpoint.

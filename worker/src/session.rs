@@ -113,12 +113,22 @@ pub fn coordinator_url(address: &str) -> String {
 }
 
 /// Connect to the coordinator, retrying until `timeout` (it may start after the workers).
+///
+/// HTTP/2 keep-alive pings (every 5 s, 5 s to answer, also while idle) make any call in flight
+/// fail when the coordinator is hung or cut off — a long-polling `Register` included — instead of
+/// waiting forever on a connection that looks open.
 pub async fn connect(url: &str, timeout: Duration) -> Result<CoordinatorClient<Channel>, Error> {
     let deadline = Instant::now() + timeout;
     let url = coordinator_url(url);
+    let endpoint = Channel::from_shared(url.clone())
+        .map_err(|e| Error::Coordinator(format!("coordinator address {url}: {e}")))?
+        .http2_keep_alive_interval(Duration::from_secs(5))
+        .keep_alive_timeout(Duration::from_secs(5))
+        .keep_alive_while_idle(true)
+        .connect_timeout(Duration::from_secs(5));
     loop {
-        match CoordinatorClient::connect(url.clone()).await {
-            Ok(client) => return Ok(client),
+        match endpoint.connect().await {
+            Ok(channel) => return Ok(CoordinatorClient::new(channel)),
             Err(e) if Instant::now() >= deadline => {
                 return Err(Error::Coordinator(format!(
                     "cannot reach the coordinator at {url} within {:.0} s: {e}",
@@ -136,6 +146,10 @@ fn rpc_error(url: &str, what: &str, s: tonic::Status) -> Error {
             Error::Refused(format!("the coordinator at {url} refused {what}: {}", s.message()))
         }
         tonic::Code::FailedPrecondition | tonic::Code::DeadlineExceeded => Error::JobEnded(s.message().to_string()),
+        tonic::Code::Unavailable => Error::Coordinator(format!(
+            "the coordinator at {url} stopped answering during {what} (dead, hung or unreachable: {})",
+            s.message()
+        )),
         _ => Error::Coordinator(format!("{what} at {url}: {} ({:?})", s.message(), s.code())),
     }
 }
