@@ -440,6 +440,16 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
         let updated = optim.update(values_in_order::<B, _>(&model), grads, cfg.optim.lr);
         model = assign_in_order::<B, _>(model, updated);
         loss = out.sums().terms(cfg.loss.lambda_latent).total; // device → host: the step is done
+        if !loss.is_finite() {
+            // A failed device op (out of memory on burn-cuda 0.21 panics a server thread and the
+            // step "finishes" with garbage) must not yield a timing.
+            bail!(
+                "step {} on {} gave loss {loss}: the step did not run (see device errors above, e.g. \
+                 out of memory; try a smaller train.micro_batch); no figures reported",
+                i + 1,
+                args.device
+            );
+        }
         if i >= args.warmup {
             times.push(t.elapsed().as_secs_f64());
         }
