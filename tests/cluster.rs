@@ -220,6 +220,18 @@ fn workers_stop_loudly_when_the_coordinator_dies_and_a_stop_command_ends_a_job_c
         assert!(Instant::now() < deadline, "the job never reached step 3");
         std::thread::sleep(Duration::from_millis(50));
     }
+    // A checkpoint command: committed at the next step rank 0 sees it, off the every-20 schedule.
+    succeed(&strings(&["job", "checkpoint", "--coordinator", &url, "--token", "t"]));
+    let asked = loop {
+        if let Some(s) = status(&url)
+            && s["last_checkpoint_step"].as_u64().unwrap_or(0) > 0
+        {
+            break s["last_checkpoint_step"].as_u64().unwrap();
+        }
+        assert!(Instant::now() < deadline, "the requested checkpoint was never committed");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(asked % 20 != 0, "checkpoint at step {asked} is a periodic one, not the requested one");
     succeed(&strings(&["job", "stop", "--coordinator", &url, "--token", "t"]));
     wait_ok(w, "the stopped worker");
     let out = wait_ok(coordinator, "the coordinator of a stopped job");
