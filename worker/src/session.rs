@@ -239,11 +239,25 @@ pub fn run(opts: &WorkerOptions) -> Result<TrainSummary, Error> {
             Ok(summary) => {
                 lock(&progress).state = pb::WorkerState::Finished;
                 let beat = lock(&progress).beat(&opts.token, &assignment);
-                // Best effort: if this beat is lost, the coordinator still sees FINISHED from
-                // nobody else and times the worker out only if it is not finished.
-                let _ = rt.block_on(async {
-                    tokio::time::timeout(Duration::from_secs(5), client.clone().heartbeat(beat)).await
+                // The coordinator must see FINISHED, or it would time this worker out and wait
+                // for a replacement that nobody starts: retry a few times before giving up.
+                let delivered = rt.block_on(async {
+                    for _ in 0..5 {
+                        let mut c = client.clone();
+                        let reply = tokio::time::timeout(Duration::from_secs(2), c.heartbeat(beat.clone())).await;
+                        if let Ok(Ok(_)) = reply {
+                            return true;
+                        }
+                        tokio::time::sleep(Duration::from_millis(500)).await;
+                    }
+                    false
                 });
+                if !delivered {
+                    tracing::warn!(
+                        generation = assignment.generation,
+                        "could not tell the coordinator this worker finished"
+                    );
+                }
                 tracing::info!(generation = assignment.generation, "finished");
                 return Ok(summary);
             }
