@@ -17,17 +17,6 @@ const BIN: &str = env!("CARGO_BIN_EXE_hyworld");
 const CONFIG_4W: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny-cpu-4w.toml");
 
 /// `--set` flags that put a job's runs, checkpoints and data under `root` (data shared by `data`).
-fn sets(root: &Path, data: &Path, extra: &[&str]) -> Vec<String> {
-    let mut kvs = vec![
-        format!("job.run_dir={}", root.join("runs").display()),
-        format!("checkpoint.url={}", root.join("ckpt").display()),
-        format!("data.url={}", data.join("tokens").display()),
-        format!("data.raw_url={}", data.join("raw").display()),
-        "data.num_clips=8".to_string(),
-    ];
-    kvs.extend(extra.iter().map(|s| s.to_string()));
-    kvs.into_iter().flat_map(|kv| ["--set".to_string(), kv]).collect()
-}
 
 fn command(args: &[String]) -> Command {
     let mut c = Command::new(BIN);
@@ -51,7 +40,7 @@ fn metrics_of(root: &Path, job: &str) -> Metrics {
 
 fn launch_args(root: &Path, data: &Path, extra: &[&str]) -> Vec<String> {
     let mut args = strings(&["launch", CONFIG_4W]);
-    args.extend(sets(root, data, extra));
+    args.extend(dir_sets(root, data, extra));
     args
 }
 
@@ -89,11 +78,11 @@ fn a_launched_job_follows_the_single_process_curve_and_survives_a_killed_worker(
     // References in one process: 1 rank × 8, and 2 × 2 ranks as threads (same ring order).
     let single = tmp.path().join("single");
     let mut args = strings(&["train"]);
-    args.extend(sets(&single, &data, &[&schedule[..], &["job.name=tiny-cpu-4w", "train.micro_batch=8"]].concat()));
+    args.extend(dir_sets(&single, &data, &[&schedule[..], &["job.name=tiny-cpu-4w", "train.micro_batch=8"]].concat()));
     succeed(&args);
     let mut args = strings(&["train", "--config", CONFIG_4W]);
     let threads = tmp.path().join("threads");
-    args.extend(sets(&threads, &data, &[&schedule[..], &["cluster.collective=local"]].concat()));
+    args.extend(dir_sets(&threads, &data, &[&schedule[..], &["cluster.collective=local"]].concat()));
     succeed(&args);
 
     // 4 worker processes through the coordinator.
@@ -151,7 +140,7 @@ fn a_launched_job_follows_the_single_process_curve_and_survives_a_killed_worker(
 fn start_coordinator(root: &Path, data: &Path, token: &str, extra: &[&str]) -> (Child, String) {
     let mut args = strings(&["coordinator", "--config", CONFIG_4W, "--listen", "127.0.0.1:0"]);
     args.extend(strings(&["--metrics-listen", "127.0.0.1:0", "--token", token]));
-    args.extend(sets(root, data, extra));
+    args.extend(dir_sets(root, data, extra));
     let mut child = command(&args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let mut line = String::new();
     BufReader::new(child.stdout.as_mut().unwrap()).read_line(&mut line).unwrap();
@@ -205,9 +194,9 @@ fn workers_stop_loudly_when_the_coordinator_dies_and_a_stop_command_ends_a_job_c
     let one = ["cluster.nodes=1", "cluster.workers_per_node=1", "train.micro_batch=8", "train.steps=100000"];
     // Data first, so the worker does not spend its first seconds synthesizing.
     let mut args = strings(&["data", "tokenize", "--config", CONFIG_4W]);
-    args.extend(sets(tmp.path(), &data, &[]));
+    args.extend(dir_sets(tmp.path(), &data, &[]));
     let mut synth = strings(&["data", "synth", "--config", CONFIG_4W]);
-    synth.extend(sets(tmp.path(), &data, &[]));
+    synth.extend(dir_sets(tmp.path(), &data, &[]));
     succeed(&synth);
     succeed(&args);
 

@@ -9,25 +9,12 @@
 mod common;
 use common::*;
 
-use std::path::Path;
 use std::process::{Command, Output};
 
 use serde_json::Value;
 
 const BIN: &str = env!("CARGO_BIN_EXE_hyworld");
 const CONFIG_4W: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny-cpu-4w.toml");
-
-fn sets(root: &Path, extra: &[&str]) -> Vec<String> {
-    let mut kvs = vec![
-        format!("job.run_dir={}", root.join("runs").display()),
-        format!("checkpoint.url={}", root.join("ckpt").display()),
-        format!("data.url={}", root.join("data/tokens").display()),
-        format!("data.raw_url={}", root.join("data/raw").display()),
-        "data.num_clips=8".to_string(),
-    ];
-    kvs.extend(extra.iter().map(|s| s.to_string()));
-    kvs.into_iter().flat_map(|kv| ["--set".to_string(), kv]).collect()
-}
 
 fn hyworld(args: &[String]) -> Output {
     let out =
@@ -40,7 +27,11 @@ fn hyworld(args: &[String]) -> Output {
 fn tensorboard_reads_back_the_jsonl_values_and_plot_draws_the_curves() {
     let tmp = tempdir();
     let mut args = strings(&["train"]);
-    args.extend(sets(tmp.path(), &["job.name=tb", "train.steps=6", "checkpoint.every_steps=3"]));
+    args.extend(dir_sets(
+        tmp.path(),
+        &tmp.path().join("data"),
+        &["job.name=tb", "train.steps=6", "checkpoint.every_steps=3"],
+    ));
     let out = hyworld(&args);
     assert!(!String::from_utf8_lossy(&out.stderr).contains("{\"timestamp\""), "human logs by default");
     let run = tmp.path().join("runs/tb");
@@ -82,7 +73,7 @@ print(json.dumps({tag: {str(e.step): e.value for e in acc.Scalars(tag)} for tag 
 
     // Two runs overlaid: 5 loss terms each, plus lr and tokens/s per run.
     let mut args = strings(&["train"]);
-    args.extend(sets(tmp.path(), &["job.name=tb2", "train.steps=4", "optim.lr=0.001"]));
+    args.extend(dir_sets(tmp.path(), &tmp.path().join("data"), &["job.name=tb2", "train.steps=4", "optim.lr=0.001"]));
     hyworld(&args);
     let png = tmp.path().join("curves.png");
     let out = hyworld(&[
@@ -106,7 +97,7 @@ print(json.dumps({tag: {str(e.step): e.value for e in acc.Scalars(tag)} for tag 
 fn json_logs_of_workers_carry_rank_node_generation_and_step() {
     let tmp = tempdir();
     let mut args = strings(&["launch", CONFIG_4W, "--log-format", "json"]);
-    args.extend(sets(tmp.path(), &["train.steps=4", "checkpoint.every_steps=2"]));
+    args.extend(dir_sets(tmp.path(), &tmp.path().join("data"), &["train.steps=4", "checkpoint.every_steps=2"]));
     hyworld(&args);
     let logs = tmp.path().join("runs/tiny-cpu-4w/logs");
     let mut seen = std::collections::BTreeSet::new();

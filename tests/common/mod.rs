@@ -82,3 +82,17 @@ pub fn parse_metrics(text: &str, source: &str) -> Metrics {
         })
         .collect()
 }
+
+/// `--set` flags that put a job's runs, checkpoints and data under `root`, with the data in
+/// `data` (shared by several jobs of a test) and 8 clips, then `extra`.
+pub fn dir_sets(root: &Path, data: &Path, extra: &[&str]) -> Vec<String> {
+    let mut kvs = vec![
+        format!("job.run_dir={}", root.join("runs").display()),
+        format!("checkpoint.url={}", root.join("ckpt").display()),
+        format!("data.url={}", data.join("tokens").display()),
+        format!("data.raw_url={}", data.join("raw").display()),
+        "data.num_clips=8".to_string(),
+    ];
+    kvs.extend(extra.iter().map(|s| s.to_string()));
+    kvs.into_iter().flat_map(|kv| ["--set".to_string(), kv]).collect()
+}
