@@ -101,6 +101,26 @@ pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>,
     Ok(())
 }
 
+pub fn data_anchors(args: &ConfigArgs, k: usize, iters: usize, out: &Path) -> Result<()> {
+    let cfg = load_config(args)?;
+    let mut bar = DataBar::default();
+    let storage = pipeline::ensure_dataset(&cfg, &mut |s, d, t| bar.update(s, d, t))?;
+    bar.finish();
+    let dataset = TokenDataset::open(storage)?;
+    let anchors = trainer::data::anchors::Anchors::fit(&dataset, k, iters, cfg.job.seed)?;
+    std::fs::write(out, anchors.to_safetensors()?).with_context(|| format!("writing {}", out.display()))?;
+    println!(
+        "wrote {} anchors of {} poses from {} trajectories to {}: mean squared distance to the nearest anchor {:.3} (after seeding {:.3})",
+        anchors.k,
+        anchors.steps,
+        dataset.len(),
+        out.display(),
+        anchors.distortion.last().copied().unwrap_or(0.0),
+        anchors.distortion.first().copied().unwrap_or(0.0)
+    );
+    Ok(())
+}
+
 pub fn data_synth(args: &ConfigArgs) -> Result<()> {
     let cfg = load_config(args)?;
     let raw = Storage::open(&cfg.data.raw_url)?;

@@ -214,6 +214,20 @@ enum DataCommand {
         #[command(flatten)]
         config: ConfigArgs,
     },
+    /// Fit the selection head's K anchor trajectories (k-means over the dataset's future
+    /// trajectories) and write them as safetensors (`anchors` [K, steps, 3]).
+    Anchors {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Number of anchors.
+        #[arg(long, default_value_t = 64)]
+        k: usize,
+        /// Lloyd iterations at most.
+        #[arg(long, default_value_t = 25)]
+        iters: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand, Debug)]
@@ -316,6 +330,9 @@ fn run() -> Result<()> {
         Command::Bench { command: BenchCommand::Step(args) } => bench::step(&args),
         Command::Data { command: DataCommand::Synth { config } } => commands::data_synth(&config),
         Command::Data { command: DataCommand::Tokenize { config } } => commands::data_tokenize(&config),
+        Command::Data { command: DataCommand::Anchors { config, k, iters, out } } => {
+            commands::data_anchors(&config, k, iters, &out)
+        }
         Command::Config { command: ConfigCommand::Print { config } } => commands::config_print(&config),
         Command::Config { command: ConfigCommand::Validate { config } } => commands::config_validate(&config),
         Command::Debug { command: DebugCommand::DumpBatch { config, out } } => commands::dump_batch(&config, &out),

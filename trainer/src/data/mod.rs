@@ -1,6 +1,7 @@
 //! Data: the procedural driving world and its camera, raw clips, the z2 encoding, the token
 //! sequence, tokenized shards, the sampler and batches.
 
+pub mod anchors;
 pub mod batch;
 pub mod camera;
 pub mod clip;

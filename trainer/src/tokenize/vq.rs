@@ -15,6 +15,7 @@ use std::collections::HashMap;
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
+use crate::kmeans;
 use crate::rng::Rng;
 use crate::{Error, Result};
 
@@ -83,42 +84,6 @@ pub struct VqCodebook {
     pub size: usize,
 }
 
-fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
-}
-
-/// Nearest code and its squared distance; ties go to the lowest index.
-fn nearest(codes: &[f32], x: &[f32]) -> (u32, f32) {
-    let mut best = (0u32, f32::INFINITY);
-    for (i, c) in codes.chunks_exact(FEATURE_DIM).enumerate() {
-        let d = sq_dist(c, x);
-        if d < best.1 {
-            best = (i as u32, d);
-        }
-    }
-    best
-}
-
-/// Nearest code of every feature, split over threads. Each point is independent, so the result
-/// does not depend on the thread count.
-fn assign(codes: &[f32], features: &[f32], labels: &mut [u32], dists: &mut [f32]) {
-    let n = labels.len();
-    let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).min(16);
-    // Below this, spawning costs more than it saves.
-    let per = n.div_ceil(threads).max(4096);
-    std::thread::scope(|scope| {
-        for ((lab, dis), feat) in
-            labels.chunks_mut(per).zip(dists.chunks_mut(per)).zip(features.chunks(per * FEATURE_DIM))
-        {
-            scope.spawn(move || {
-                for ((l, d), x) in lab.iter_mut().zip(dis.iter_mut()).zip(feat.chunks_exact(FEATURE_DIM)) {
-                    (*l, *d) = nearest(codes, x);
-                }
-            });
-        }
-    });
-}
-
 impl VqCodebook {
     /// k-means: k-means++ seeding from `Rng::derive(seed, "vq-kmeans", 0)`, then Lloyd
     /// iterations until `iters` or no assignment changes. A cluster that empties is re-seeded
@@ -147,41 +112,8 @@ impl VqCodebook {
                 format!("({k}) must be between 1 and the {n} feature vectors available"),
             ));
         }
-        let point = |i: usize| &features[i * FEATURE_DIM..(i + 1) * FEATURE_DIM];
-
-        // k-means++ seeding.
         let mut rng = Rng::derive(seed, "vq-kmeans", 0);
-        let mut codes = Vec::with_capacity(k * FEATURE_DIM);
-        codes.extend_from_slice(point(rng.below(n as u64) as usize));
-        let mut best: Vec<f32> = (0..n).map(|i| sq_dist(point(i), &codes[..FEATURE_DIM])).collect();
-        while codes.len() < k * FEATURE_DIM {
-            let total: f64 = best.iter().map(|&d| f64::from(d)).sum();
-            let pick = if total > 0.0 {
-                let target = rng.uniform() * total;
-                let mut acc = 0f64;
-                let mut chosen = None;
-                for (i, &d) in best.iter().enumerate() {
-                    acc += f64::from(d);
-                    if acc > target && d > 0.0 {
-                        chosen = Some(i);
-                        break;
-                    }
-                }
-                // Rounding can leave `target` just past the end; take the last non-zero point.
-                chosen.unwrap_or_else(|| best.iter().rposition(|&d| d > 0.0).unwrap_or(0))
-            } else {
-                // Every point already coincides with a code: duplicates are all that is left.
-                rng.below(n as u64) as usize
-            };
-            let start = codes.len();
-            codes.extend_from_slice(point(pick));
-            let new = &codes[start..];
-            for (i, b) in best.iter_mut().enumerate() {
-                *b = b.min(sq_dist(point(i), new));
-            }
-        }
-
-        let trace = lloyd(features, &mut codes, iters);
+        let (codes, trace) = kmeans::fit(features, FEATURE_DIM, k, iters, &mut rng);
         Ok((VqCodebook { codes, size: k }, trace))
     }
 
@@ -191,7 +123,7 @@ impl VqCodebook {
         let n = features.len() / FEATURE_DIM;
         let mut labels = vec![0u32; n];
         let mut dists = vec![0f32; n];
-        assign(&self.codes, &features[..n * FEATURE_DIM], &mut labels, &mut dists);
+        kmeans::assign(&self.codes, FEATURE_DIM, &features[..n * FEATURE_DIM], &mut labels, &mut dists);
         labels
     }
 
@@ -201,8 +133,8 @@ impl VqCodebook {
         let n = features.len() / FEATURE_DIM;
         let mut labels = vec![0u32; n];
         let mut dists = vec![0f32; n];
-        assign(&self.codes, &features[..n * FEATURE_DIM], &mut labels, &mut dists);
-        mean(&dists)
+        kmeans::assign(&self.codes, FEATURE_DIM, &features[..n * FEATURE_DIM], &mut labels, &mut dists);
+        kmeans::mean(&dists)
     }
 
     /// Paint a `height × width` RGB frame from patch codes (row-major patches, each patch drawn
@@ -280,59 +212,6 @@ impl VqCodebook {
             view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
         Ok(VqCodebook { codes, size: shape[0] })
     }
-}
-
-/// Lloyd iterations from the given codes until `iters` or no assignment changes; returns the
-/// distortion before the first and after every iteration.
-fn lloyd(features: &[f32], codes: &mut [f32], iters: usize) -> Vec<f64> {
-    let n = features.len() / FEATURE_DIM;
-    let k = codes.len() / FEATURE_DIM;
-    let point = |i: usize| &features[i * FEATURE_DIM..(i + 1) * FEATURE_DIM];
-    let mut labels = vec![u32::MAX; n];
-    let mut dists = vec![0f32; n];
-    let mut next_labels = vec![0u32; n];
-    let mut trace = Vec::with_capacity(iters + 1);
-    assign(codes, features, &mut next_labels, &mut dists);
-    trace.push(mean(&dists));
-    for _ in 0..iters {
-        if next_labels == labels {
-            break;
-        }
-        std::mem::swap(&mut labels, &mut next_labels);
-        let mut sums = vec![0f64; k * FEATURE_DIM];
-        let mut counts = vec![0usize; k];
-        for (i, &l) in labels.iter().enumerate() {
-            let l = l as usize;
-            counts[l] += 1;
-            for (s, &v) in sums[l * FEATURE_DIM..][..FEATURE_DIM].iter_mut().zip(point(i)) {
-                *s += f64::from(v);
-            }
-        }
-        for c in 0..k {
-            let code = &mut codes[c * FEATURE_DIM..][..FEATURE_DIM];
-            if counts[c] > 0 {
-                let inv = 1.0 / counts[c] as f64;
-                for (v, s) in code.iter_mut().zip(&sums[c * FEATURE_DIM..][..FEATURE_DIM]) {
-                    *v = (s * inv) as f32;
-                }
-            } else {
-                // Take the worst-served point and stop it from being taken again.
-                let far = dists.iter().enumerate().fold(0, |bi, (i, &d)| if d > dists[bi] { i } else { bi });
-                code.copy_from_slice(point(far));
-                dists[far] = 0.0;
-            }
-        }
-        assign(codes, features, &mut next_labels, &mut dists);
-        trace.push(mean(&dists));
-    }
-    trace
-}
-
-fn mean(values: &[f32]) -> f64 {
-    if values.is_empty() {
-        return 0.0;
-    }
-    values.iter().map(|&v| f64::from(v)).sum::<f64>() / values.len() as f64
 }
 
 #[cfg(test)]
@@ -420,7 +299,7 @@ mod tests {
         // Code 1 starts far from every point, so it gets no members in the first iteration.
         let mut codes = vec![0.5f32; FEATURE_DIM];
         codes.extend([50.0f32; FEATURE_DIM]);
-        let trace = lloyd(&features, &mut codes, 10);
+        let trace = kmeans::lloyd(&features, FEATURE_DIM, &mut codes, 10);
         let book = VqCodebook { codes, size: 2 };
         let labels = book.quantize(&features);
         assert_ne!(labels[0], labels[1]);

@@ -1,0 +1,141 @@
+//! The trajectory vocabulary of the selection head (Hydra-MDP style): K anchor trajectories —
+//! each the future poses (x, y, heading) in the current ego frame, 0.5 s apart — found by
+//! k-means over the training set's future trajectories. Written by `hyworld data anchors` as
+//! safetensors: tensor `anchors` F32 `[K, steps, 3]`, metadata `format = "hyworld-anchors-v1"`.
+
+use std::collections::BTreeMap;
+
+use crate::data::shards::TokenDataset;
+use crate::kmeans;
+use crate::rng::Rng;
+use crate::tensorfile::{NamedTensor, TensorFile, write_tensors};
+use crate::{Error, Result};
+
+pub const FORMAT: &str = "hyworld-anchors-v1";
+
+/// K anchor trajectories of `steps` poses each.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Anchors {
+    pub k: usize,
+    pub steps: usize,
+    /// `k × steps × 3` values: x, y (metres), heading (radians) per pose.
+    pub poses: Vec<f32>,
+    /// Mean squared distance of the training trajectories to their nearest anchor, after each
+    /// Lloyd iteration (non-increasing).
+    pub distortion: Vec<f64>,
+}
+
+impl Anchors {
+    /// Fit to every sample's future poses.
+    pub fn fit(dataset: &TokenDataset, k: usize, iters: usize, seed: u64) -> Result<Self> {
+        let steps = dataset.index.future_steps;
+        let mut points = Vec::with_capacity(dataset.len() * steps * 3);
+        for i in 0..dataset.len() {
+            let sample = dataset.get(i)?;
+            points.extend(sample.future_poses.iter().flatten());
+        }
+        Self::fit_points(&points, steps, k, iters, seed)
+    }
+
+    /// Fit to `points` (`n × steps × 3` values).
+    pub fn fit_points(points: &[f32], steps: usize, k: usize, iters: usize, seed: u64) -> Result<Self> {
+        let dim = steps * 3;
+        if dim == 0 || !points.len().is_multiple_of(dim) {
+            return Err(Error::Invalid(format!(
+                "anchors: {} values are not whole trajectories of {steps} poses",
+                points.len()
+            )));
+        }
+        if let Some(bad) = points.iter().find(|v| !v.is_finite()) {
+            return Err(Error::Invalid(format!("anchors: a training trajectory contains {bad}")));
+        }
+        let n = points.len() / dim;
+        if k == 0 || k > n {
+            return Err(Error::Invalid(format!(
+                "anchors: --k {k} must be between 1 and the {n} training trajectories"
+            )));
+        }
+        let mut rng = Rng::derive(seed, "anchors-kmeans", 0);
+        let (poses, distortion) = kmeans::fit(points, dim, k, iters, &mut rng);
+        Ok(Anchors { k, steps, poses, distortion })
+    }
+
+    /// Anchor `i`'s poses.
+    pub fn anchor(&self, i: usize) -> &[f32] {
+        &self.poses[i * self.steps * 3..(i + 1) * self.steps * 3]
+    }
+
+    /// The anchor nearest to a trajectory (squared L2 over all poses) and that distance.
+    pub fn nearest(&self, trajectory: &[f32]) -> (usize, f32) {
+        let (i, d) = kmeans::nearest(&self.poses, self.steps * 3, trajectory);
+        (i as usize, d)
+    }
+
+    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        let meta = BTreeMap::from([("format".to_string(), FORMAT.to_string())]);
+        write_tensors(&[NamedTensor::f32("anchors", vec![self.k, self.steps, 3], self.poses.clone())], &meta)
+    }
+
+    /// Read what [`Anchors::to_safetensors`] wrote; `location` names the file in errors.
+    pub fn from_safetensors(bytes: &[u8], location: &str) -> Result<Self> {
+        let file = TensorFile::parse(bytes, location)?;
+        if file.meta("format")? != FORMAT {
+            return Err(Error::format(location, format!("metadata format is not {FORMAT:?}")));
+        }
+        let (shape, poses) = file.f32("anchors")?;
+        if shape.len() != 3 || shape[2] != 3 || shape[0] == 0 {
+            return Err(Error::format(
+                format!("{location}: anchors"),
+                format!("shape {shape:?}, expected [K > 0, steps, 3]"),
+            ));
+        }
+        Ok(Anchors { k: shape[0], steps: shape[1], poses, distortion: Vec::new() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two families of 8-pose trajectories: straight ahead at 5 m/s, and a left curve.
+    fn families(per: usize, seed: u64) -> Vec<f32> {
+        let mut rng = Rng::new(seed);
+        let mut out = Vec::new();
+        for i in 0..2 * per {
+            let left = i % 2 == 1;
+            for t in 1..=8 {
+                let s = 2.5 * t as f32;
+                let heading = if left { 0.08 * t as f32 } else { 0.0 };
+                let (x, y) = if left { (s * (1.0 - heading / 4.0), s * heading / 2.0) } else { (s, 0.0) };
+                let mut jitter = || (rng.normal() * 0.05) as f32;
+                out.extend([x + jitter(), y + jitter(), heading]);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn two_families_give_their_means_and_every_trajectory_its_own_anchor() {
+        let points = families(50, 1);
+        let a = Anchors::fit_points(&points, 8, 2, 20, 7).unwrap();
+        assert!(a.distortion.windows(2).all(|w| w[1] <= w[0] + 1e-9), "{:?}", a.distortion);
+        let straight = (0..a.k).find(|&i| a.anchor(i)[23] == 0.0).expect("a straight anchor");
+        let last = a.anchor(straight);
+        assert!((last[21] - 20.0).abs() < 0.05 && last[22].abs() < 0.05, "{last:?}");
+        for (i, traj) in points.chunks(24).enumerate() {
+            let (nearest, _) = a.nearest(traj);
+            assert_eq!(nearest == straight, i % 2 == 0, "trajectory {i}");
+        }
+        assert_eq!(Anchors::fit_points(&points, 8, 2, 20, 7).unwrap(), a, "deterministic");
+    }
+
+    #[test]
+    fn safetensors_round_trip_and_bad_input_is_refused() {
+        let a = Anchors::fit_points(&families(5, 2), 8, 3, 10, 1).unwrap();
+        let back = Anchors::from_safetensors(&a.to_safetensors().unwrap(), "a.safetensors").unwrap();
+        assert_eq!((back.k, back.steps, &back.poses), (3, 8, &a.poses));
+        let err = Anchors::fit_points(&families(1, 2), 8, 3, 10, 1).unwrap_err().to_string();
+        assert!(err.contains("--k 3 must be between 1 and the 2 training trajectories"), "{err}");
+        assert!(Anchors::fit_points(&[1.0; 5], 8, 1, 1, 1).is_err());
+    }
+}
