@@ -8,6 +8,7 @@ pub mod config;
 pub mod control;
 pub mod data;
 pub mod error;
+pub mod flow;
 pub mod kmeans;
 pub mod model;
 pub mod optim;
