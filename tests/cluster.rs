@@ -16,8 +16,6 @@ use serde_json::Value;
 const BIN: &str = env!("CARGO_BIN_EXE_hyworld");
 const CONFIG_4W: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny-cpu-4w.toml");
 
-/// `--set` flags that put a job's runs, checkpoints and data under `root` (data shared by `data`).
-
 fn command(args: &[String]) -> Command {
     let mut c = Command::new(BIN);
     c.args(args).env("RUST_BACKTRACE", "0").env_remove("HYWORLD_TOKEN");
