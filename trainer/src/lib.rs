@@ -12,6 +12,7 @@ pub mod flow;
 pub mod kmeans;
 pub mod model;
 pub mod optim;
+pub mod pdms;
 pub mod rng;
 pub mod step;
 pub mod storage;

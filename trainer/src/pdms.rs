@@ -1,0 +1,325 @@
+//! The NAVSIM PDM score of a planned trajectory in a scene (model.md §5), on 2D geometry:
+//! PDMS = NC × DAC × (5·EP + 5·TTC + 2·C) / 12.
+//!
+//! The plan (8 poses at 2 Hz in the ego frame, as the policy outputs it) is prefixed with the
+//! ego's start pose and interpolated to 10 Hz (41 states over 4 s). Then, over every state:
+//! - NC (no collision): the ego box overlapping a vehicle gives 0, a static object ½ (min);
+//! - DAC (drivable area): 0 if any ego corner leaves every drivable polygon;
+//! - TTC: the ego box projected ahead at its speed and heading by 0, 0.3, 0.6, 0.9 s meeting an
+//!   object that is in front of the ego gives 0 (ignored below 5e-3 m/s);
+//! - C (comfort): the six NAVSIM bounds on longitudinal/lateral acceleration, jerk, yaw rate and
+//!   yaw acceleration, by finite differences;
+//! - EP (ego progress): the end's progress along the route centerline, relative to a reference
+//!   planner's (1 when neither gets 5 m).
+//!
+//! Simplifications against NAVSIM, stated so results are read right: poses are scored as planned
+//! (no LQR/bicycle tracking), comfort uses plain finite differences instead of Savitzky–Golay
+//! filters, and "at fault" collision types are not distinguished (any overlap counts).
+
+/// x, y (metres) and heading (radians).
+pub type Pose = [f64; 3];
+
+/// An oriented box.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Footprint {
+    pub length: f64,
+    pub width: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ObjectKind {
+    Vehicle,
+    Static,
+}
+
+/// Another road user or obstacle: its pose at every 10 Hz state (a static one may give one).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Object {
+    pub kind: ObjectKind,
+    pub footprint: Footprint,
+    pub poses: Vec<Pose>,
+}
+
+impl Object {
+    fn pose_at(&self, i: usize) -> Pose {
+        self.poses[i.min(self.poses.len() - 1)]
+    }
+}
+
+/// What a plan is scored against, in the ego frame at t = 0.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scene {
+    pub ego: Footprint,
+    /// Ego speed at t = 0 (m/s), for the first comfort differences.
+    pub start_speed: f64,
+    /// Drivable area: polygons (vertices in order).
+    pub drivable: Vec<Vec<[f64; 2]>>,
+    /// Route centerline, in driving order.
+    pub centerline: Vec<[f64; 2]>,
+    pub objects: Vec<Object>,
+}
+
+/// The sub-scores and the PDMS.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pdm {
+    pub nc: f64,
+    pub dac: f64,
+    pub ttc: f64,
+    pub c: f64,
+    pub ep: f64,
+    pub pdms: f64,
+    /// Progress along the centerline of this plan, metres.
+    pub progress: f64,
+}
+
+pub const DT: f64 = 0.1;
+const PLAN_DT: f64 = 0.5;
+
+/// 2 Hz plan poses → 41 states at 10 Hz from the start pose (0, 0, 0).
+pub fn interpolate(plan: &[Pose]) -> Vec<Pose> {
+    let mut knots = vec![[0.0, 0.0, 0.0]];
+    knots.extend_from_slice(plan);
+    let per = (PLAN_DT / DT).round() as usize;
+    let mut out = Vec::with_capacity(plan.len() * per + 1);
+    for w in knots.windows(2) {
+        for j in 0..per {
+            let f = j as f64 / per as f64;
+            let dh = wrap(w[1][2] - w[0][2]);
+            out.push([w[0][0] + f * (w[1][0] - w[0][0]), w[0][1] + f * (w[1][1] - w[0][1]), w[0][2] + f * dh]);
+        }
+    }
+    out.push(*knots.last().unwrap_or(&[0.0; 3]));
+    out
+}
+
+fn wrap(a: f64) -> f64 {
+    let two_pi = 2.0 * std::f64::consts::PI;
+    (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
+}
+
+fn corners(p: Pose, f: Footprint) -> [[f64; 2]; 4] {
+    let (c, s) = (p[2].cos(), p[2].sin());
+    let (hl, hw) = (f.length / 2.0, f.width / 2.0);
+    [(hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw)].map(|(dx, dy)| [p[0] + c * dx - s * dy, p[1] + s * dx + c * dy])
+}
+
+/// Separating-axis test of two oriented boxes.
+fn boxes_overlap(a: Pose, fa: Footprint, b: Pose, fb: Footprint) -> bool {
+    let (ca, cb) = (corners(a, fa), corners(b, fb));
+    for h in [a[2], a[2] + std::f64::consts::FRAC_PI_2, b[2], b[2] + std::f64::consts::FRAC_PI_2] {
+        let axis = [h.cos(), h.sin()];
+        let project = |cs: &[[f64; 2]; 4]| {
+            cs.iter()
+                .map(|p| p[0] * axis[0] + p[1] * axis[1])
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)))
+        };
+        let ((a0, a1), (b0, b1)) = (project(&ca), project(&cb));
+        if a1 < b0 || b1 < a0 {
+            return false;
+        }
+    }
+    true
+}
+
+/// Even-odd point-in-polygon.
+fn inside(p: [f64; 2], poly: &[[f64; 2]]) -> bool {
+    let mut hit = false;
+    for i in 0..poly.len() {
+        let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
+        if (a[1] > p[1]) != (b[1] > p[1]) && p[0] < a[0] + (p[1] - a[1]) / (b[1] - a[1]) * (b[0] - a[0]) {
+            hit = !hit;
+        }
+    }
+    hit
+}
+
+/// Arc length along the centerline of the point's projection.
+pub fn progress_along(centerline: &[[f64; 2]], p: [f64; 2]) -> f64 {
+    let (mut best, mut best_d, mut run) = (0.0, f64::INFINITY, 0.0);
+    for w in centerline.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        let seg = [b[0] - a[0], b[1] - a[1]];
+        let len2 = seg[0] * seg[0] + seg[1] * seg[1];
+        let t =
+            if len2 > 0.0 { (((p[0] - a[0]) * seg[0] + (p[1] - a[1]) * seg[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
+        let q = [a[0] + t * seg[0], a[1] + t * seg[1]];
+        let d = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
+        if d < best_d {
+            (best_d, best) = (d, run + t * len2.sqrt());
+        }
+        run += len2.sqrt();
+    }
+    best
+}
+
+/// Comfort: all six bounds at every state (finite differences at 10 Hz).
+fn comfortable(states: &[Pose], start_speed: f64) -> bool {
+    let n = states.len();
+    if n < 3 {
+        return true;
+    }
+    // Speed and yaw rate between consecutive states; the start speed anchors the first one.
+    let mut speed = vec![start_speed];
+    let mut yaw_rate = Vec::new();
+    for w in states.windows(2) {
+        let (dx, dy) = (w[1][0] - w[0][0], w[1][1] - w[0][1]);
+        // Signed along the heading, so reversing is negative speed.
+        speed.push((dx * w[0][2].cos() + dy * w[0][2].sin()) / DT);
+        yaw_rate.push(wrap(w[1][2] - w[0][2]) / DT);
+    }
+    let lon_accel: Vec<f64> = speed.windows(2).map(|w| (w[1] - w[0]) / DT).collect();
+    let lat_accel: Vec<f64> = speed[1..].iter().zip(&yaw_rate).map(|(v, w)| v * w).collect();
+    let lon_jerk: Vec<f64> = lon_accel.windows(2).map(|w| (w[1] - w[0]) / DT).collect();
+    let jerk: Vec<f64> = lon_accel
+        .windows(2)
+        .zip(lat_accel.windows(2))
+        .map(|(a, l)| (((a[1] - a[0]) / DT).powi(2) + ((l[1] - l[0]) / DT).powi(2)).sqrt())
+        .collect();
+    let yaw_accel: Vec<f64> = yaw_rate.windows(2).map(|w| (w[1] - w[0]) / DT).collect();
+    lon_accel.iter().all(|&a| a > -4.05 && a < 2.40)
+        && lat_accel.iter().all(|a| a.abs() < 4.89)
+        && jerk.iter().all(|j| j.abs() < 8.37)
+        && lon_jerk.iter().all(|j| j.abs() < 4.13)
+        && yaw_rate.iter().all(|w| w.abs() < 0.95)
+        && yaw_accel.iter().all(|w| w.abs() < 1.93)
+}
+
+/// Score a 2 Hz plan; `reference_progress` is the reference planner's progress in the same
+/// scene (metres).
+pub fn score(scene: &Scene, plan: &[Pose], reference_progress: f64) -> Pdm {
+    let states = interpolate(plan);
+    let mut nc: f64 = 1.0;
+    let mut dac = 1.0;
+    let mut ttc = 1.0;
+    for (i, &ego) in states.iter().enumerate() {
+        for o in &scene.objects {
+            if boxes_overlap(ego, scene.ego, o.pose_at(i), o.footprint) {
+                nc = nc.min(if o.kind == ObjectKind::Vehicle { 0.0 } else { 0.5 });
+            }
+        }
+        if corners(ego, scene.ego).iter().any(|c| !scene.drivable.iter().any(|poly| inside(*c, poly))) {
+            dac = 0.0;
+        }
+        let speed = states.get(i + 1).map_or(0.0, |n| ((n[0] - ego[0]).powi(2) + (n[1] - ego[1]).powi(2)).sqrt() / DT);
+        if speed >= 5e-3 {
+            for k in 0..4 {
+                let ahead = k as f64 * 0.3;
+                let projected = [ego[0] + ahead * speed * ego[2].cos(), ego[1] + ahead * speed * ego[2].sin(), ego[2]];
+                for o in &scene.objects {
+                    let op = o.pose_at(i + 3 * k);
+                    let in_front = (op[0] - ego[0]) * ego[2].cos() + (op[1] - ego[1]) * ego[2].sin() > 0.0;
+                    if in_front && boxes_overlap(projected, scene.ego, op, o.footprint) {
+                        ttc = 0.0;
+                    }
+                }
+            }
+        }
+    }
+    let c = if comfortable(&states, scene.start_speed) { 1.0 } else { 0.0 };
+    let end = *states.last().unwrap_or(&[0.0; 3]);
+    let progress =
+        (progress_along(&scene.centerline, [end[0], end[1]]) - progress_along(&scene.centerline, [0.0, 0.0])).max(0.0);
+    let best = progress.max(reference_progress);
+    let ep = if best > 5.0 { progress / best } else { 1.0 };
+    let pdms = nc * dac * (5.0 * ep + 5.0 * ttc + 2.0 * c) / 12.0;
+    Pdm { nc, dac, ttc, c, ep, pdms, progress }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CAR: Footprint = Footprint { length: 4.5, width: 1.9 };
+
+    /// A straight two-lane road along +x, 100 m, centerline in the ego lane (y = 0).
+    fn road(objects: Vec<Object>) -> Scene {
+        Scene {
+            ego: CAR,
+            start_speed: 5.0,
+            drivable: vec![vec![[-10.0, -1.75], [100.0, -1.75], [100.0, 5.25], [-10.0, 5.25]]],
+            centerline: vec![[-10.0, 0.0], [100.0, 0.0]],
+            objects,
+        }
+    }
+
+    /// Constant speed straight ahead in lane y.
+    fn cruise(speed: f64, y: f64) -> Vec<Pose> {
+        (1..=8).map(|t| [speed * 0.5 * t as f64, y, 0.0]).collect()
+    }
+
+    #[test]
+    fn a_clean_cruise_scores_full_marks() {
+        let s = score(&road(vec![]), &cruise(5.0, 0.0), 20.0);
+        assert_eq!((s.nc, s.dac, s.ttc, s.c), (1.0, 1.0, 1.0, 1.0));
+        assert!((s.progress - 20.0).abs() < 1e-9 && (s.ep - 1.0).abs() < 1e-9 && (s.pdms - 1.0).abs() < 1e-9, "{s:?}");
+    }
+
+    #[test]
+    fn a_collision_gives_nc_0_and_a_static_obstacle_one_half() {
+        let stopped = |kind| Object { kind, footprint: CAR, poses: vec![[12.0, 0.0, 0.0]] };
+        let s = score(&road(vec![stopped(ObjectKind::Vehicle)]), &cruise(5.0, 0.0), 20.0);
+        assert_eq!((s.nc, s.ttc, s.pdms), (0.0, 0.0, 0.0));
+        let s = score(&road(vec![stopped(ObjectKind::Static)]), &cruise(5.0, 0.0), 20.0);
+        assert_eq!(s.nc, 0.5);
+        // The same car in the next lane is passed without contact.
+        let beside = Object { kind: ObjectKind::Vehicle, footprint: CAR, poses: vec![[12.0, 3.5, 0.0]] };
+        assert_eq!(score(&road(vec![beside]), &cruise(5.0, 0.0), 20.0).nc, 1.0);
+    }
+
+    #[test]
+    fn leaving_the_road_gives_dac_0() {
+        let drift: Vec<Pose> = (1..=8).map(|t| [2.5 * t as f64, -0.4 * t as f64, -0.1]).collect();
+        let s = score(&road(vec![]), &drift, 20.0);
+        assert_eq!((s.dac, s.pdms), (0.0, 0.0));
+    }
+
+    #[test]
+    fn standing_still_gives_ep_0() {
+        let mut scene = road(vec![]);
+        scene.start_speed = 0.0;
+        let s = score(&scene, &[[0.0, 0.0, 0.0]; 8], 20.0);
+        assert_eq!((s.ep, s.ttc, s.c, s.nc, s.dac), (0.0, 1.0, 1.0, 1.0, 1.0));
+        assert!((s.pdms - 7.0 / 12.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_jerky_plan_gives_c_0() {
+        // Alternating fast and slow half-seconds: large longitudinal jerk.
+        let mut x = 0.0;
+        let jerky: Vec<Pose> = (1..=8)
+            .map(|t| {
+                x += if t % 2 == 0 { 5.0 } else { 0.5 };
+                [x, 0.0, 0.0]
+            })
+            .collect();
+        let s = score(&road(vec![]), &jerky, 20.0);
+        assert_eq!((s.c, s.nc, s.dac), (0.0, 1.0, 1.0));
+    }
+
+    #[test]
+    fn a_lead_car_braking_ahead_is_a_ttc_infraction_before_any_contact() {
+        // The lead car 9 m ahead stops; the ego brakes hard enough not to touch it, but its
+        // projection 0.9 s ahead reaches it.
+        let lead = Object { kind: ObjectKind::Vehicle, footprint: CAR, poses: vec![[9.5, 0.0, 0.0]] };
+        let mut x = 0.0;
+        let mut v = 5.0;
+        let braking: Vec<Pose> = (1..=8)
+            .map(|_| {
+                let next = (v - 1.5f64).max(0.0);
+                x += 0.25 * (v + next);
+                v = next;
+                [x, 0.0, 0.0]
+            })
+            .collect();
+        let s = score(&road(vec![lead]), &braking, 20.0);
+        assert_eq!((s.nc, s.ttc), (1.0, 0.0), "{s:?}");
+    }
+
+    #[test]
+    fn interpolation_gives_41_states_through_the_plan_poses() {
+        let states = interpolate(&cruise(5.0, 0.0));
+        assert_eq!(states.len(), 41);
+        assert_eq!(states[5], [2.5, 0.0, 0.0]);
+        assert_eq!(states[40], [20.0, 0.0, 0.0]);
+    }
+}
