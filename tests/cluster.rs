@@ -61,6 +61,27 @@ fn status(url: &str) -> Option<Value> {
     out.status.success().then(|| serde_json::from_slice(&out.stdout).expect("status --json prints JSON"))
 }
 
+/// Poll `hyworld status` until `ready` holds, failing with `what` at the deadline.
+fn wait_status(url: &str, deadline: Instant, what: &str, ready: impl Fn(&Value) -> bool) -> Value {
+    loop {
+        if let Some(s) = status(url)
+            && ready(&s)
+        {
+            return s;
+        }
+        assert!(Instant::now() < deadline, "{what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn step_of(s: &Value) -> u64 {
+    s["step"].as_u64().unwrap_or(0)
+}
+
+fn generation_of(s: &Value) -> u64 {
+    s["generation"].as_u64().unwrap_or(0)
+}
+
 fn wait_ok(child: Child, what: &str) -> String {
     let out = child.wait_with_output().unwrap();
     assert!(out.status.success(), "{what} failed:\n{}", String::from_utf8_lossy(&out.stderr));
@@ -106,27 +127,15 @@ fn a_launched_job_follows_the_single_process_curve_and_survives_a_killed_worker(
         command(&launch_args(&killed, &data, &schedule)).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let deadline = Instant::now() + Duration::from_secs(120);
     let url = launched_coordinator(&killed, deadline);
-    let pid = loop {
-        if let Some(s) = status(&url)
-            && s["phase"] == "RUNNING"
-            && s["step"].as_u64().unwrap_or(0) >= kill_step
-        {
-            break s["ranks"][victim]["pid"].as_u64().unwrap();
-        }
-        assert!(Instant::now() < deadline, "the job never reached step {kill_step}");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let running = wait_status(&url, deadline, &format!("the job never reached step {kill_step}"), |s| {
+        s["phase"] == "RUNNING" && step_of(s) >= kill_step
+    });
+    let pid = running["ranks"][victim]["pid"].as_u64().unwrap();
     let killed_at = Instant::now();
     assert!(Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap().success());
-    let detected = loop {
-        if let Some(s) = status(&url)
-            && s["generation"].as_u64().unwrap_or(0) > 0
-        {
-            break killed_at.elapsed();
-        }
-        assert!(killed_at.elapsed() < Duration::from_secs(5), "the lost worker was not detected within 5 s");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let within = killed_at + Duration::from_secs(5);
+    wait_status(&url, within, "the lost worker was not detected within 5 s", |s| generation_of(s) > 0);
+    let detected = killed_at.elapsed();
     eprintln!("detected after {detected:?}");
     let stdout = wait_ok(launch, "the launch with a killed worker");
     assert!(stdout.contains("restarts: 1"), "{stdout}");
@@ -203,21 +212,13 @@ fn workers_stop_loudly_when_the_coordinator_dies_and_a_stop_command_ends_a_job_c
     let (coordinator, url) = start_coordinator(&stopped, &data, "t", &one);
     let w = worker(&url, "t", "node0", 0);
     let deadline = Instant::now() + Duration::from_secs(60);
-    while status(&url).is_none_or(|s| s["step"].as_u64().unwrap_or(0) < 3) {
-        assert!(Instant::now() < deadline, "the job never reached step 3");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_status(&url, deadline, "the job never reached step 3", |s| step_of(s) >= 3);
     // A checkpoint command: committed at the next step rank 0 sees it, off the every-20 schedule.
     succeed(&strings(&["job", "checkpoint", "--coordinator", &url, "--token", "t"]));
-    let asked = loop {
-        if let Some(s) = status(&url)
-            && s["last_checkpoint_step"].as_u64().unwrap_or(0) > 0
-        {
-            break s["last_checkpoint_step"].as_u64().unwrap();
-        }
-        assert!(Instant::now() < deadline, "the requested checkpoint was never committed");
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let committed = wait_status(&url, deadline, "the requested checkpoint was never committed", |s| {
+        s["last_checkpoint_step"].as_u64().unwrap_or(0) > 0
+    });
+    let asked = committed["last_checkpoint_step"].as_u64().unwrap();
     assert!(asked % 20 != 0, "checkpoint at step {asked} is a periodic one, not the requested one");
     succeed(&strings(&["job", "stop", "--coordinator", &url, "--token", "t"]));
     wait_ok(w, "the stopped worker");
@@ -235,10 +236,7 @@ fn workers_stop_loudly_when_the_coordinator_dies_and_a_stop_command_ends_a_job_c
         start_coordinator(&orphan, &data, "t", &[&one[..], &["cluster.heartbeat_timeout_s=2"]].concat());
     let w = worker(&url, "t", "node0", 0);
     let deadline = Instant::now() + Duration::from_secs(60);
-    while status(&url).is_none_or(|s| s["step"].as_u64().unwrap_or(0) < 1) {
-        assert!(Instant::now() < deadline, "the job never started");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_status(&url, deadline, "the job never started", |s| step_of(s) >= 1);
     coordinator.kill().unwrap();
     coordinator.wait().unwrap();
     let killed_at = Instant::now();
@@ -289,15 +287,8 @@ fn a_hung_worker_is_found_by_its_silence_killed_and_replaced() {
         command(&launch_args(&root, &data, &extra)).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let deadline = Instant::now() + Duration::from_secs(120);
     let url = launched_coordinator(&root, deadline);
-    let pid = loop {
-        if let Some(s) = status(&url)
-            && s["step"].as_u64().unwrap_or(0) >= 8
-        {
-            break s["ranks"][1]["pid"].as_u64().unwrap();
-        }
-        assert!(Instant::now() < deadline, "the job never reached step 8");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let running = wait_status(&url, deadline, "the job never reached step 8", |s| step_of(s) >= 8);
+    let pid = running["ranks"][1]["pid"].as_u64().unwrap();
     let metrics_url: Value =
         serde_json::from_str(&std::fs::read_to_string(root.join("runs/tiny-cpu-4w/launch.json")).unwrap()).unwrap();
     let text = scrape(metrics_url["metrics"].as_str().unwrap());
@@ -307,15 +298,9 @@ fn a_hung_worker_is_found_by_its_silence_killed_and_replaced() {
     // SIGSTOP: the process and its sockets stay, only its heartbeats stop.
     let stopped_at = Instant::now();
     assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
-    let detected = loop {
-        if let Some(s) = status(&url)
-            && s["generation"].as_u64().unwrap_or(0) > 0
-        {
-            break stopped_at.elapsed();
-        }
-        assert!(stopped_at.elapsed() < Duration::from_secs(10), "the hung worker was not detected");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let within = stopped_at + Duration::from_secs(10);
+    wait_status(&url, within, "the hung worker was not detected", |s| generation_of(s) > 0);
+    let detected = stopped_at.elapsed();
     assert!(detected >= Duration::from_millis(1500), "detected after {detected:?}, before the 2 s timeout could pass");
     let stdout = wait_ok(launch, "the launch with a hung worker");
     assert!(stdout.contains(&format!("pid {pid}")) && stdout.contains("no heartbeat"), "{stdout}");

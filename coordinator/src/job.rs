@@ -75,8 +75,6 @@ pub enum Refusal {
     Full(String),
     /// Another process registered for the same (node, device) after this one.
     Superseded,
-    /// The rendezvous timed out.
-    TimedOut(String),
 }
 
 /// A checkpoint being committed.

@@ -102,7 +102,6 @@ fn refusal(r: Refusal) -> Status {
         Refusal::Superseded => {
             Status::aborted("another process registered for the same node and device; this registration is void")
         }
-        Refusal::TimedOut(m) => Status::deadline_exceeded(m),
     }
 }
 

@@ -4,6 +4,19 @@
 //! point's nearest centre is independent of the others, so the thread split changes nothing.
 
 use crate::rng::Rng;
+use crate::{Error, Result};
+
+/// The number of `dim`-value points in `points`, or an error (prefixed with `what`) if they are
+/// not whole points or not all finite.
+pub fn check(points: &[f32], dim: usize, what: &str) -> Result<usize> {
+    if dim == 0 || !points.len().is_multiple_of(dim) {
+        return Err(Error::Invalid(format!("{what}: {} values are not whole points of {dim}", points.len())));
+    }
+    if let Some(bad) = points.iter().find(|v| !v.is_finite()) {
+        return Err(Error::Invalid(format!("{what}: the points contain {bad}")));
+    }
+    Ok(points.len() / dim)
+}
 
 fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()

@@ -274,7 +274,7 @@ pub fn train<B: AutodiffBackend>(
 
     let mut reports = Vec::new();
     let mut last_checkpoint = None;
-    let mut saver = checkpoint::AsyncCheckpointer::new(ckpt_base.clone(), cfg.checkpoint.keep_last);
+    let mut saver = checkpoint::AsyncCheckpointer::new(ckpt_base.clone());
     let committer: Arc<dyn Committer> = opts.committer.clone().unwrap_or_else(|| {
         Arc::new(StorageCommitter {
             base: ckpt_base.clone(),

@@ -381,7 +381,6 @@ pub fn save_and_retain(base: &Storage, step: u64, data: &CheckpointData, keep_la
 /// state and goes on; the next checkpoint first waits for the previous one.
 pub struct AsyncCheckpointer {
     base: Storage,
-    keep_last: usize,
     pending: Option<(u64, std::thread::JoinHandle<Result<SaveReport>>)>,
 }
 
@@ -396,8 +395,8 @@ impl Drop for AsyncCheckpointer {
 }
 
 impl AsyncCheckpointer {
-    pub fn new(base: Storage, keep_last: usize) -> Self {
-        AsyncCheckpointer { base, keep_last, pending: None }
+    pub fn new(base: Storage) -> Self {
+        AsyncCheckpointer { base, pending: None }
     }
 
     /// Wait for the checkpoint in flight, if any.
@@ -411,12 +410,6 @@ impl AsyncCheckpointer {
                 .join()
                 .unwrap_or_else(|_| Err(Error::Invalid(format!("checkpoint {step}: the upload thread panicked")))),
         )
-    }
-
-    /// Start saving `data` at `step` (after the previous save finished); returns the previous
-    /// save's outcome.
-    pub fn submit(&mut self, step: u64, data: CheckpointData) -> Option<Result<SaveReport>> {
-        self.submit_with(step, move || data)
     }
 
     /// Start saving this rank's share at `step`: `build` runs on the upload thread, then the
@@ -439,20 +432,6 @@ impl AsyncCheckpointer {
             let committed = committer.report(step, shard.rank, files)?;
             Ok(SaveReport { step, url: committed.url, bytes, upload_s, deleted: committed.deleted })
         });
-        self.pending = Some((step, handle));
-        previous
-    }
-
-    /// Like [`AsyncCheckpointer::submit`], but the checkpoint is assembled on the upload thread
-    /// (layout changes, naming), so the caller pauses only for what `build` captured.
-    pub fn submit_with(
-        &mut self,
-        step: u64,
-        build: impl FnOnce() -> CheckpointData + Send + 'static,
-    ) -> Option<Result<SaveReport>> {
-        let previous = self.wait();
-        let (base, keep_last) = (self.base.clone(), self.keep_last);
-        let handle = std::thread::spawn(move || save_and_retain(&base, step, &build(), keep_last));
         self.pending = Some((step, handle));
         previous
     }
@@ -500,9 +479,29 @@ mod tests {
     fn retention_keeps_the_newest_k_committed_and_background_saves_commit() {
         let dir = tempfile::tempdir().unwrap();
         let base = Storage::open(dir.path().to_str().unwrap()).unwrap();
-        let mut saver = AsyncCheckpointer::new(base.clone(), 2);
+        let mut saver = AsyncCheckpointer::new(base.clone());
+        let committer = std::sync::Arc::new(commit::StorageCommitter {
+            base: base.clone(),
+            job: "r".into(),
+            world_size: 1,
+            config_hash: "abc".into(),
+            keep_last: 2,
+            timeout: std::time::Duration::from_secs(10),
+        });
         for step in [2, 4, 6, 8] {
-            if let Some(previous) = saver.submit(step, sample("r")) {
+            let data = sample("r");
+            let build = move || ShardData {
+                job: data.job,
+                rank: 0,
+                world: 1,
+                model: data.model,
+                model_config_json: data.model_config_json,
+                optimizer: data.optimizer,
+                optimizer_step: data.optimizer_step,
+                state: data.states[0].clone(),
+                config_toml: Some(data.config_toml),
+            };
+            if let Some(previous) = saver.submit_shard(step, build, committer.clone()) {
                 previous.unwrap();
             }
         }

@@ -40,16 +40,7 @@ impl Anchors {
     /// Fit to `points` (`n × steps × 3` values).
     pub fn fit_points(points: &[f32], steps: usize, k: usize, iters: usize, seed: u64) -> Result<Self> {
         let dim = steps * 3;
-        if dim == 0 || !points.len().is_multiple_of(dim) {
-            return Err(Error::Invalid(format!(
-                "anchors: {} values are not whole trajectories of {steps} poses",
-                points.len()
-            )));
-        }
-        if let Some(bad) = points.iter().find(|v| !v.is_finite()) {
-            return Err(Error::Invalid(format!("anchors: a training trajectory contains {bad}")));
-        }
-        let n = points.len() / dim;
+        let n = kmeans::check(points, dim, "anchors: training trajectories")?;
         if k == 0 || k > n {
             return Err(Error::Invalid(format!(
                 "anchors: --k {k} must be between 1 and the {n} training trajectories"

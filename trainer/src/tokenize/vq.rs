@@ -96,16 +96,7 @@ impl VqCodebook {
     /// [`fit`](Self::fit), also returning the distortion after seeding and after each Lloyd
     /// iteration (non-increasing), for logging.
     pub fn fit_traced(features: &[f32], k: usize, iters: usize, seed: u64) -> Result<(Self, Vec<f64>)> {
-        if !features.len().is_multiple_of(FEATURE_DIM) {
-            return Err(Error::Invalid(format!(
-                "vq: {} feature values is not a multiple of {FEATURE_DIM}",
-                features.len()
-            )));
-        }
-        if let Some(bad) = features.iter().find(|v| !v.is_finite()) {
-            return Err(Error::Invalid(format!("vq: features contain {bad}")));
-        }
-        let n = features.len() / FEATURE_DIM;
+        let n = kmeans::check(features, FEATURE_DIM, "vq features")?;
         if k == 0 || k > n {
             return Err(Error::config(
                 "tokens.visual_codebook",
