@@ -80,7 +80,22 @@ pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>,
     if ring.rank.unwrap_or(0) != 0 {
         return Ok(());
     }
-    if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last()) {
+    if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last())
+        && cfg.job.stage == trainer::config::Stage::Cofinetune
+    {
+        println!(
+            "trained steps {}..{} in {:.1}s: loss {:.4} -> {:.4} ({:?} head: action loss {:.4} -> {:.4}, latent_mse {:.4})",
+            first.step,
+            last.step,
+            started.elapsed().as_secs_f64(),
+            first.loss,
+            last.loss,
+            cfg.cofinetune.head,
+            first.action_loss,
+            last.action_loss,
+            last.latent_mse
+        );
+    } else if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last()) {
         println!(
             "trained steps {}..{} in {:.1}s: loss {:.4} -> {:.4} (ce_language {:.3}, ce_action {:.3}, ce_vision {:.3}, latent_mse {:.4})",
             first.step,
@@ -101,22 +116,76 @@ pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>,
     Ok(())
 }
 
-pub fn data_anchors(args: &ConfigArgs, k: usize, iters: usize, out: &Path) -> Result<()> {
-    let cfg = load_config(args)?;
+pub fn data_anchors(args: &ConfigArgs, k: Option<usize>, iters: usize, out: Option<String>) -> Result<()> {
+    let mut cfg = load_config(args)?;
+    if let Some(out) = out {
+        cfg.cofinetune.anchors_url = out;
+    }
+    let k = k.unwrap_or(cfg.cofinetune.num_anchors);
     let mut bar = DataBar::default();
     let storage = pipeline::ensure_dataset(&cfg, &mut |s, d, t| bar.update(s, d, t))?;
-    bar.finish();
     let dataset = TokenDataset::open(storage)?;
-    let anchors = trainer::data::anchors::Anchors::fit(&dataset, k, iters, cfg.job.seed)?;
-    std::fs::write(out, anchors.to_safetensors()?).with_context(|| format!("writing {}", out.display()))?;
+    let (anchors, url) = trainer::cofinetune::fit_and_score_anchors(&cfg, &dataset, k, iters, &mut |d, t| {
+        bar.update("score anchors", d, t)
+    })?;
+    bar.finish();
     println!(
-        "wrote {} anchors of {} poses from {} trajectories to {}: mean squared distance to the nearest anchor {:.3} (after seeding {:.3})",
+        "wrote {} anchors of {} poses, scored in {} scenes, to {url}: mean squared distance to the nearest anchor {:.3} (after seeding {:.3})",
         anchors.k,
         anchors.steps,
-        dataset.len(),
-        out.display(),
+        anchors.scored_samples(),
         anchors.distortion.last().copied().unwrap_or(0.0),
         anchors.distortion.first().copied().unwrap_or(0.0)
+    );
+    Ok(())
+}
+
+/// `hyworld predict`: trajectories of a co-fine-tuned checkpoint on held-out (or chosen) scenes.
+pub fn predict(checkpoint_url: &str, scenes: &[usize], overrides: &[String], out: Option<&Path>) -> Result<()> {
+    type Cpu = burn::backend::NdArray<f32>;
+    let data = checkpoint::load(checkpoint_url)?;
+    let cfg =
+        JobConfig::from_toml_with_overrides(&data.config_toml, &format!("{checkpoint_url} (config.toml)"), overrides)?;
+    let device = Default::default();
+    let (model, dims) = trainer::cofinetune::model_from_checkpoint::<Cpu>(checkpoint_url, &device)?;
+    let dataset = TokenDataset::open(Storage::open(&cfg.data.url)?)?;
+    let mut cfg = cfg;
+    cfg.cofinetune.init.clear();
+    let objective = trainer::cofinetune::CofinetuneObjective::new(&cfg, &dataset, dims.world.clone())?;
+    if objective.dims != dims {
+        bail!("{checkpoint_url}: the model it holds does not match its own config (dataset or anchors changed?)");
+    }
+    let indices = if scenes.is_empty() {
+        let (_, held) = trainer::train::split_holdout(&cfg, &dataset)?;
+        if held.is_empty() {
+            bail!("the checkpoint's job holds out no clips (data.holdout_clips = 0): name scenes with --scene I");
+        }
+        held
+    } else {
+        if let Some(bad) = scenes.iter().find(|&&i| i >= dataset.len()) {
+            bail!("--scene {bad}: the dataset has {} samples", dataset.len());
+        }
+        scenes.to_vec()
+    };
+    let predictions =
+        trainer::cofinetune::predict_scenes(&objective, &model, &dataset, &indices, cfg.train.micro_batch, &device)?;
+    let n = predictions.len() as f64;
+    let ade = predictions.iter().map(|p| p.ade).sum::<f64>() / n;
+    let ade_cv = predictions.iter().map(|p| p.ade_constant_velocity).sum::<f64>() / n;
+    if let Some(path) = out {
+        let json = serde_json::to_vec_pretty(&predictions)?;
+        std::fs::write(path, json).with_context(|| format!("writing {}", path.display()))?;
+    }
+    println!(
+        "{}",
+        serde_json::json!({
+            "checkpoint": checkpoint_url,
+            "head": format!("{:?}", dims.head).to_lowercase(),
+            "scenes": predictions.len(),
+            "ade_m": ade,
+            "ade_constant_velocity_m": ade_cv,
+            "first_trajectory": predictions.first().map(|p| &p.predicted),
+        })
     );
     Ok(())
 }
@@ -170,7 +239,12 @@ pub fn dump_batch(args: &ConfigArgs, out: &Path) -> Result<()> {
     bar.finish();
     let dataset = TokenDataset::open(storage)?;
     let layout = VocabLayout::new(&cfg.tokens);
-    let indices = Sampler::new(dataset.len(), cfg.job.seed).next_indices(cfg.global_batch());
+    let train_ids = trainer::train::training_indices(&cfg, &dataset)?;
+    let indices: Vec<usize> = Sampler::new(train_ids.len(), cfg.job.seed)
+        .next_indices(cfg.global_batch())
+        .into_iter()
+        .map(|i| train_ids[i])
+        .collect();
     let samples = indices.iter().map(|&i| dataset.get(i)).collect::<trainer::Result<Vec<_>>>()?;
     let batch = PretrainBatch::from_samples(&samples.iter().collect::<Vec<_>>(), &layout, cfg.loss.lambda_vision);
     std::fs::write(out, batch.to_safetensors()?).with_context(|| format!("writing {}", out.display()))?;

@@ -47,8 +47,29 @@ enum Command {
         /// Stop after this many steps of this invocation (the schedule still targets train.steps).
         #[arg(long)]
         stop_after: Option<u64>,
+        /// Co-fine-tuning: start the backbone from this pre-training checkpoint (URL or path);
+        /// the same as `--set cofinetune.init=URL`.
+        #[arg(long)]
+        init: Option<String>,
         #[command(flatten)]
         ring: RingArgs,
+    },
+    /// Predict trajectories with a co-fine-tuned checkpoint: 8 × (x, y, heading) per scene, with
+    /// the average displacement error against the log and the constant-velocity baseline's.
+    Predict {
+        /// Co-fine-tuning checkpoint (URL or path); its stored config names the dataset.
+        #[arg(long)]
+        checkpoint: String,
+        /// Dataset sample indices to predict (repeatable); default: the held-out clips'
+        /// samples (`data.holdout_clips`).
+        #[arg(long = "scene")]
+        scenes: Vec<usize>,
+        /// Override a value of the checkpoint's config, e.g. `--set data.url=…` (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        /// Write every scene's trajectories as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Run a multi-process job on this machine: a coordinator and one worker process per
     /// (node, device) of the config, restarting any worker that dies.
@@ -61,6 +82,9 @@ enum Command {
         /// Resume from `latest` or a checkpoint URL/path.
         #[arg(long)]
         resume: Option<String>,
+        /// Co-fine-tuning: start the backbone from this pre-training checkpoint.
+        #[arg(long)]
+        init: Option<String>,
         /// Where the Prometheus endpoint listens.
         #[arg(long, default_value = "127.0.0.1:0")]
         metrics_listen: String,
@@ -160,6 +184,14 @@ enum Command {
     },
 }
 
+/// `--init URL` as the config override it stands for.
+fn with_init(mut config: ConfigArgs, init: Option<String>) -> ConfigArgs {
+    if let Some(url) = init {
+        config.overrides.push(format!("cofinetune.init={url}"));
+    }
+    config
+}
+
 /// A static TCP ring (`cluster.collective = "tcp"`): this process is one rank of it.
 #[derive(Args, Debug, Clone, Default)]
 pub struct RingArgs {
@@ -214,19 +246,21 @@ enum DataCommand {
         #[command(flatten)]
         config: ConfigArgs,
     },
-    /// Fit the selection head's K anchor trajectories (k-means over the dataset's future
-    /// trajectories) and write them as safetensors (`anchors` [K, steps, 3]).
+    /// Fit the selection head's K anchor trajectories (k-means over the training samples'
+    /// future trajectories), score every anchor in every sample's scene (NC, DAC, TTC, C, EP
+    /// from the raw clips), and write both as safetensors to `cofinetune.anchors_url`.
     Anchors {
         #[command(flatten)]
         config: ConfigArgs,
-        /// Number of anchors.
-        #[arg(long, default_value_t = 64)]
-        k: usize,
+        /// Number of anchors (default: cofinetune.num_anchors).
+        #[arg(long)]
+        k: Option<usize>,
         /// Lloyd iterations at most.
         #[arg(long, default_value_t = 25)]
         iters: usize,
+        /// Write here instead of cofinetune.anchors_url.
         #[arg(long)]
-        out: PathBuf,
+        out: Option<String>,
     },
 }
 
@@ -299,9 +333,14 @@ fn run() -> Result<()> {
     // SAFETY: single-threaded here, before any thread is started.
     unsafe { std::env::set_var("HYWORLD_LOG_FORMAT", &cli.log_format) };
     match cli.command {
-        Command::Train { config, resume, stop_after, ring } => commands::train(&config, resume, stop_after, &ring),
-        Command::Launch { config, overrides, resume, metrics_listen } => cluster::launch(
-            &ConfigArgs { config: Some(config), overrides },
+        Command::Train { config, resume, stop_after, init, ring } => {
+            commands::train(&with_init(config, init), resume, stop_after, &ring)
+        }
+        Command::Predict { checkpoint, scenes, overrides, out } => {
+            commands::predict(&checkpoint, &scenes, &overrides, out.as_deref())
+        }
+        Command::Launch { config, overrides, resume, init, metrics_listen } => cluster::launch(
+            &with_init(ConfigArgs { config: Some(config), overrides }, init),
             &cluster::LaunchArgs { resume, metrics_addr: metrics_listen },
         ),
         Command::Coordinator { config, listen, metrics_listen, token, resume } => {
@@ -331,7 +370,7 @@ fn run() -> Result<()> {
         Command::Data { command: DataCommand::Synth { config } } => commands::data_synth(&config),
         Command::Data { command: DataCommand::Tokenize { config } } => commands::data_tokenize(&config),
         Command::Data { command: DataCommand::Anchors { config, k, iters, out } } => {
-            commands::data_anchors(&config, k, iters, &out)
+            commands::data_anchors(&config, k, iters, out)
         }
         Command::Config { command: ConfigCommand::Print { config } } => commands::config_print(&config),
         Command::Config { command: ConfigCommand::Validate { config } } => commands::config_validate(&config),

@@ -8,7 +8,7 @@ use plotters::prelude::*;
 use serde_json::Value;
 
 /// Loss terms drawn in the first panel.
-const TERMS: &[&str] = &["loss", "ce_language", "ce_action", "ce_vision", "latent_mse"];
+const TERMS: &[&str] = &["loss", "ce_language", "ce_action", "ce_vision", "latent_mse", "action_loss"];
 
 /// One run: its label and (step, metrics line) pairs.
 struct Run {

@@ -23,6 +23,13 @@ impl BarObserver {
 }
 
 fn step_line(r: &StepReport) -> String {
+    if r.ce == 0.0 && r.action_loss != 0.0 {
+        // Co-fine-tuning: no CE, an action loss instead.
+        return format!(
+            "loss {:.4} | action {:.4} z {:.4} | lr {:.2e} | gn {:.2} | {:.0} tok/s",
+            r.loss, r.action_loss, r.latent_mse, r.lr, r.grad_norm, r.tokens_per_s
+        );
+    }
     format!(
         "loss {:.4} | L {:.3} A {:.3} V {:.3} z {:.4} | lr {:.2e} | gn {:.2} | {:.0} tok/s",
         r.loss, r.ce_language, r.ce_action, r.ce_vision, r.latent_mse, r.lr, r.grad_norm, r.tokens_per_s

@@ -9,8 +9,19 @@ use serde_json::{Map, Value};
 
 /// Metrics keys that must be a pure function of (config, seed, data); wall-clock ones
 /// (`tokens_per_s`, `step_ms`) are left out.
-pub const DETERMINISTIC_KEYS: &[&str] =
-    &["step", "loss", "ce", "ce_language", "ce_action", "ce_vision", "latent_mse", "grad_norm", "lr", "samples_seen"];
+pub const DETERMINISTIC_KEYS: &[&str] = &[
+    "step",
+    "loss",
+    "ce",
+    "ce_language",
+    "ce_action",
+    "ce_vision",
+    "latent_mse",
+    "action_loss",
+    "grad_norm",
+    "lr",
+    "samples_seen",
+];
 
 pub const CHECKPOINT_FILES: &[&str] =
     &["model.safetensors", "optimizer.safetensors", "state-rank-00000.json", "config.toml", "MANIFEST.json"];

@@ -21,6 +21,7 @@ pub struct JobConfig {
     pub train: TrainConfig,
     pub checkpoint: CheckpointConfig,
     pub cluster: ClusterConfig,
+    pub cofinetune: CofinetuneConfig,
 }
 
 /// Which training stage a job runs.
@@ -30,6 +31,9 @@ pub enum Stage {
     /// World-model pre-training: weighted next-token CE over L/V/A tokens + latent MSE.
     #[default]
     Pretrain,
+    /// Co-fine-tuning: backbone on the history + the joint-attention action expert with a flow
+    /// or selection head, + λ3 latent MSE (`[cofinetune]`).
+    Cofinetune,
 }
 
 /// Identity of the job.
@@ -177,6 +181,9 @@ pub struct DataConfig {
     pub latent_frames: usize,
     /// Samples per tokenized shard file.
     pub shard_samples: usize,
+    /// The last this-many clips are held out of training in every stage (evaluation and
+    /// `hyworld predict` read them).
+    pub holdout_clips: usize,
 }
 
 impl Default for DataConfig {
@@ -200,6 +207,7 @@ impl Default for DataConfig {
             latent_channels: 4,
             latent_frames: 8,
             shard_samples: 256,
+            holdout_clips: 0,
         }
     }
 }
@@ -411,6 +419,141 @@ impl Default for ClusterConfig {
     }
 }
 
+/// Which head turns the action expert's states into a trajectory.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionHead {
+    /// Flow matching over 8 noisy waypoint tokens; 10 Euler steps at inference.
+    #[default]
+    Flow,
+    /// Scores K anchor trajectories; argmax at inference.
+    Selection,
+}
+
+/// How the flow head draws τ in training.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TauDistribution {
+    /// openpi: 0.999 · Beta(α, β) + 0.001 (mass near τ = 1, the noisy end).
+    #[default]
+    Beta,
+    /// DriveVLA-W0: 1 − (0.999 · Beta(α, β) + 0.001) (mass near the data).
+    FlippedBeta,
+}
+
+/// Which KL the selection head minimises.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SelectionKl {
+    /// KL(p_pred ‖ p_gt), as the paper writes it.
+    #[default]
+    PredGt,
+    /// ½ [KL(p_gt ‖ p_pred) + KL(p_pred ‖ p_gt)], as DriveVLA-W0's code.
+    Symmetric,
+}
+
+/// The co-fine-tuning stage: the action expert and its head (SPEC §3).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CofinetuneConfig {
+    /// A pre-training checkpoint (URL or path) whose backbone, latent query and latent head
+    /// initialise this job; empty = start from random weights. `--init` sets it.
+    pub init: String,
+    pub head: ActionHead,
+    /// Width d_e of the expert's residual stream (heads and head_dim are the backbone's).
+    pub expert_hidden_size: usize,
+    /// SwiGLU inner width of the expert's MLPs.
+    pub expert_intermediate_size: usize,
+    /// Feed ẑ2 (projected to d_e) to the expert as a token; off for the ablation.
+    pub latent_token: bool,
+    /// λ3: weight of the latent MSE ‖ẑ2 − z2‖².
+    pub lambda_latent: f64,
+    /// Euler steps of flow sampling at inference.
+    pub flow_steps: usize,
+    pub tau_distribution: TauDistribution,
+    pub tau_alpha: f64,
+    pub tau_beta: f64,
+    /// Anchor trajectories (+ per-sample sub-scores) of the selection head, written by
+    /// `hyworld data anchors` (fitted at the start of training when missing).
+    pub anchors_url: String,
+    /// K, when the anchors are fitted here.
+    pub num_anchors: usize,
+    /// Learnable query tokens of the selection head in the expert.
+    pub selection_queries: usize,
+    /// Attention heads of the anchor encoder / decoder.
+    pub selection_heads: usize,
+    pub selection_encoder_layers: usize,
+    pub selection_decoder_layers: usize,
+    /// NeRF positional-encoding frequencies per anchor coordinate.
+    pub pe_frequencies: usize,
+    /// Weight of log softmax(−‖τ_i − τ_gt‖ / σ) in the target logits.
+    pub imitation_weight: f64,
+    /// σ of the imitation term (metres).
+    pub imitation_sigma: f64,
+    pub kl: SelectionKl,
+}
+
+impl Default for CofinetuneConfig {
+    fn default() -> Self {
+        CofinetuneConfig {
+            init: String::new(),
+            head: ActionHead::Flow,
+            expert_hidden_size: 32,
+            expert_intermediate_size: 64,
+            latent_token: true,
+            lambda_latent: 0.1,
+            flow_steps: 10,
+            tau_distribution: TauDistribution::Beta,
+            tau_alpha: 1.5,
+            tau_beta: 1.0,
+            anchors_url: "runs/data/tiny-v1/anchors.safetensors".into(),
+            num_anchors: 64,
+            selection_queries: 8,
+            selection_heads: 4,
+            selection_encoder_layers: 1,
+            selection_decoder_layers: 1,
+            pe_frequencies: 10,
+            imitation_weight: 0.1,
+            imitation_sigma: 1.0,
+            kl: SelectionKl::PredGt,
+        }
+    }
+}
+
+impl CofinetuneConfig {
+    /// τ sampling as the flow module draws it.
+    pub fn tau_sampling(&self) -> crate::flow::TauSampling {
+        let (alpha, beta) = (self.tau_alpha, self.tau_beta);
+        match self.tau_distribution {
+            TauDistribution::Beta => crate::flow::TauSampling::Beta { alpha, beta },
+            TauDistribution::FlippedBeta => crate::flow::TauSampling::FlippedBeta { alpha, beta },
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        positive("cofinetune.expert_hidden_size", self.expert_hidden_size)?;
+        positive("cofinetune.expert_intermediate_size", self.expert_intermediate_size)?;
+        non_negative_f("cofinetune.lambda_latent", self.lambda_latent)?;
+        positive("cofinetune.flow_steps", self.flow_steps)?;
+        positive_f("cofinetune.tau_alpha", self.tau_alpha)?;
+        positive_f("cofinetune.tau_beta", self.tau_beta)?;
+        non_empty("cofinetune.anchors_url", &self.anchors_url)?;
+        positive("cofinetune.num_anchors", self.num_anchors)?;
+        positive("cofinetune.selection_queries", self.selection_queries)?;
+        positive("cofinetune.selection_heads", self.selection_heads)?;
+        if self.expert_hidden_size % self.selection_heads != 0 {
+            return Err(Error::config(
+                "cofinetune.selection_heads",
+                format!("must divide cofinetune.expert_hidden_size ({})", self.expert_hidden_size),
+            ));
+        }
+        positive("cofinetune.pe_frequencies", self.pe_frequencies)?;
+        non_negative_f("cofinetune.imitation_weight", self.imitation_weight)?;
+        positive_f("cofinetune.imitation_sigma", self.imitation_sigma)?;
+        Ok(())
+    }
+}
+
 impl ClusterConfig {
     /// Total number of data-parallel workers.
     pub fn world_size(&self) -> usize {
@@ -565,6 +708,13 @@ impl JobConfig {
         let l = &self.loss;
         non_negative_f("loss.lambda_vision", l.lambda_vision)?;
         non_negative_f("loss.lambda_latent", l.lambda_latent)?;
+        if d.holdout_clips >= d.num_clips {
+            return Err(Error::config(
+                "data.holdout_clips",
+                format!("({}) must leave clips to train on (data.num_clips = {})", d.holdout_clips, d.num_clips),
+            ));
+        }
+        self.cofinetune.validate()?;
 
         let o = &self.optim;
         positive_f("optim.lr", o.lr)?;
@@ -729,5 +879,42 @@ mod tests {
             (1024, 16, 43008, 2048)
         );
         assert_eq!(bench.data.latent_dim(), 5832);
+
+        // Co-fine-tuning: the tiny job shares its data with the 192-clip pre-training job; the
+        // paper-scale job is the paper's recipe.
+        let tiny_ft = JobConfig::from_file(&root.join("tiny-cpu-cofinetune.toml")).unwrap();
+        let tiny_pt = JobConfig::from_file(&root.join("tiny-cpu-pretrain-192.toml")).unwrap();
+        assert_eq!(tiny_ft.job.stage, Stage::Cofinetune);
+        assert_eq!(tiny_ft.data, tiny_pt.data);
+        assert_eq!((tiny_ft.model.clone(), tiny_ft.tokens.clone()), (tiny_pt.model.clone(), tiny_pt.tokens.clone()));
+        let ft = JobConfig::from_file(&root.join("cofinetune-2x16.toml")).unwrap();
+        assert_eq!(ft.job.stage, Stage::Cofinetune);
+        assert_eq!(
+            (ft.optim.lr, ft.train.steps, ft.global_batch(), ft.cofinetune.lambda_latent),
+            (5e-5, 4000, 96, 0.1)
+        );
+        assert_eq!(ft.model, paper.model);
+        assert_eq!(ft.cofinetune.num_anchors, 8192);
+    }
+
+    #[test]
+    fn cofinetune_fields_are_checked_by_name() {
+        for (kv, field) in [
+            ("cofinetune.selection_heads=5", "cofinetune.selection_heads"),
+            ("cofinetune.flow_steps=0", "cofinetune.flow_steps"),
+            ("cofinetune.tau_alpha=-1", "cofinetune.tau_alpha"),
+            ("data.holdout_clips=48", "data.holdout_clips"),
+        ] {
+            let err = JobConfig::from_toml_with_overrides("", "t", &[kv.into()]).unwrap_err().to_string();
+            assert!(err.starts_with(field), "{kv}: {err}");
+        }
+        let c = JobConfig::from_toml_with_overrides(
+            "",
+            "t",
+            &["cofinetune.head=selection".into(), "cofinetune.tau_distribution=flipped_beta".into()],
+        )
+        .unwrap();
+        assert_eq!(c.cofinetune.head, ActionHead::Selection);
+        assert_eq!(c.cofinetune.tau_sampling(), crate::flow::TauSampling::FlippedBeta { alpha: 1.5, beta: 1.0 });
     }
 }

@@ -145,6 +145,18 @@ mod tests {
     }
 
     #[test]
+    fn euler_with_the_exact_field_of_a_point_mass_lands_on_it() {
+        // Data = a point mass at `a`: the marginal velocity is v(x, τ) = (x − a)/τ, which the
+        // sampler sees without knowing the noise it started from.
+        let a = vec![3.0f32, -1.5, 0.25];
+        let start = vec![-0.8f32, 2.2, 1.3];
+        let x = euler_sample(start, 10, |x, tau| x.iter().zip(&a).map(|(xi, ai)| (xi - ai) / tau).collect());
+        for (xi, ai) in x.iter().zip(&a) {
+            assert!((xi - ai).abs() < 1e-5, "{x:?} vs {a:?}");
+        }
+    }
+
+    #[test]
     fn the_tau_embedding_is_sin_then_cos_over_geometric_periods() {
         let e = sincos_embedding(0.0, 8, 4e-3, 4.0);
         assert_eq!(e, vec![0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]);

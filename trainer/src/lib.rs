@@ -3,6 +3,7 @@
 //! worker processes are thin layers around it.
 
 pub mod checkpoint;
+pub mod cofinetune;
 pub mod collective;
 pub mod config;
 pub mod control;
@@ -11,6 +12,7 @@ pub mod error;
 pub mod flow;
 pub mod kmeans;
 pub mod model;
+pub mod objective;
 pub mod optim;
 pub mod pdms;
 pub mod rng;

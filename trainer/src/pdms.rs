@@ -73,7 +73,7 @@ pub struct Pdm {
 }
 
 pub const DT: f64 = 0.1;
-const PLAN_DT: f64 = 0.5;
+pub const PLAN_DT: f64 = 0.5;
 
 /// 2 Hz plan poses → 41 states at 10 Hz from the start pose (0, 0, 0).
 pub fn interpolate(plan: &[Pose]) -> Vec<Pose> {

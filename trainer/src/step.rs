@@ -22,6 +22,9 @@ pub struct LossNorm {
     pub weight_sum: f64,
     /// Number of z2 values in the global batch (samples × latent_dim).
     pub latent_count: f64,
+    /// What the action loss is averaged over in the global batch (co-fine-tuning: waypoint
+    /// values for the flow head, samples for the selection head; 0 in pre-training).
+    pub action_count: f64,
 }
 
 impl LossNorm {
@@ -30,6 +33,7 @@ impl LossNorm {
         LossNorm {
             weight_sum: batches.iter().map(|b| b.weight_sum()).sum(),
             latent_count: batches.iter().map(|b| (b.batch * b.latent_dim) as f64).sum(),
+            action_count: 0.0,
         }
     }
 }
@@ -47,6 +51,9 @@ pub struct LossSums {
     pub n_action: f64,
     pub latent_sq: f64,
     pub latent_count: f64,
+    /// Co-fine-tuning's action loss summed (flow: Σ (v̂ − u)²; selection: Σ KL per sample).
+    pub action: f64,
+    pub action_count: f64,
 }
 
 impl LossSums {
@@ -61,6 +68,8 @@ impl LossSums {
         self.n_action += o.n_action;
         self.latent_sq += o.latent_sq;
         self.latent_count += o.latent_count;
+        self.action += o.action;
+        self.action_count += o.action_count;
     }
 
     /// From [`LossSums::to_vec`]'s layout.
@@ -77,6 +86,8 @@ impl LossSums {
             n_action: at(7),
             latent_sq: at(8),
             latent_count: at(9),
+            action: at(10),
+            action_count: at(11),
         }
     }
 
@@ -93,6 +104,8 @@ impl LossSums {
             self.n_action,
             self.latent_sq,
             self.latent_count,
+            self.action,
+            self.action_count,
         ]
     }
 
@@ -101,19 +114,21 @@ impl LossSums {
         let div = |a: f64, b: f64| if b > 0.0 { a / b } else { 0.0 };
         let ce = div(self.weighted_ce, self.weight);
         let latent_mse = div(self.latent_sq, self.latent_count);
+        let action = div(self.action, self.action_count);
         LossTerms {
-            total: ce + lambda_latent * latent_mse,
+            total: ce + lambda_latent * latent_mse + action,
             ce,
             ce_language: div(self.ce_language, self.n_language),
             ce_vision: div(self.ce_vision, self.n_vision),
             ce_action: div(self.ce_action, self.n_action),
             latent_mse,
+            action,
         }
     }
 }
 
-/// Loss terms as logged: `total = ce + λ2 · latent_mse`; the per-modality CEs are plain means
-/// over that modality's targets.
+/// Loss terms as logged: `total = ce + λ · latent_mse + action`; the per-modality CEs are plain
+/// means over that modality's targets. Pre-training has no action term; co-fine-tuning no CE.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LossTerms {
     pub total: f64,
@@ -122,6 +137,9 @@ pub struct LossTerms {
     pub ce_vision: f64,
     pub ce_action: f64,
     pub latent_mse: f64,
+    /// Co-fine-tuning's action loss: the flow MSE or the selection KL.
+    #[serde(default)]
+    pub action: f64,
 }
 
 /// A host batch moved to the device.

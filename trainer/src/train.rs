@@ -17,10 +17,10 @@ use serde::Serialize;
 use crate::checkpoint::commit::{Committer, StorageCommitter};
 use crate::checkpoint::weights::{HfModelConfig, KeyMap, match_weights};
 use crate::checkpoint::{self, ShardData, TrainerState};
+use crate::cofinetune::{CofinetuneObjective, ensure_anchors};
 use crate::collective::{Collective, all_reduce_sum_bucketed};
-use crate::config::JobConfig;
+use crate::config::{JobConfig, Stage};
 use crate::control::RunControl;
-use crate::data::batch::PretrainBatch;
 use crate::data::pipeline::ensure_dataset;
 use crate::data::sampler::Sampler;
 use crate::data::shards::TokenDataset;
@@ -29,9 +29,10 @@ use crate::model::params::{
     tensor_to_vec, to_disk_layout, values_in_order,
 };
 use crate::model::world_model::{WorldModel, WorldModelDims};
+use crate::objective::{Objective, PretrainObjective};
 use crate::optim::{AdamW, clip_coefficient, global_norm, learning_rate, moments_of_specs_to_disk};
 use crate::rng::Rng;
-use crate::step::{BatchTensors, LossNorm, LossSums, LossTerms, pretrain_loss};
+use crate::step::{LossNorm, LossSums, LossTerms};
 use crate::storage::Storage;
 use crate::straggler::StragglerWatch;
 use crate::tfevents::EventWriter;
@@ -101,6 +102,8 @@ pub struct StepReport {
     pub ce_action: f64,
     pub ce_vision: f64,
     pub latent_mse: f64,
+    /// Co-fine-tuning's action loss (flow MSE or selection KL); 0 in pre-training.
+    pub action_loss: f64,
     pub lr: f64,
     pub grad_norm: f64,
     pub tokens_per_s: f64,
@@ -135,6 +138,7 @@ impl StepReport {
             ("loss/ce_action", self.ce_action),
             ("loss/ce_vision", self.ce_vision),
             ("loss/latent_mse", self.latent_mse),
+            ("loss/action", self.action_loss),
             ("optim/lr", self.lr),
             ("optim/grad_norm", self.grad_norm),
             ("perf/tokens_per_s", self.tokens_per_s),
@@ -165,6 +169,7 @@ impl StepReport {
             ce_vision: self.ce_vision,
             ce_action: self.ce_action,
             latent_mse: self.latent_mse,
+            action: self.action_loss,
         }
     }
 }
@@ -203,17 +208,87 @@ pub fn train<B: AutodiffBackend>(
     collective.barrier()?;
     let dataset = TokenDataset::open(dataset_storage)?;
     let layout = check_dataset(cfg, &dataset)?;
-
-    // Model and optimizer.
-    let dims = WorldModelDims {
+    let train_ids = training_indices(cfg, &dataset)?;
+    let world_dims = WorldModelDims {
         model: cfg.model.clone(),
         vocab_size: layout.vocab_size() as usize,
         latent_dim: dataset.index.latent_dim(),
     };
-    let mut model = WorldModel::<B>::new(&dims, cfg.job.seed, device);
+    match cfg.job.stage {
+        Stage::Pretrain => {
+            let objective = PretrainObjective {
+                dims: world_dims,
+                layout,
+                seed: cfg.job.seed,
+                lambda_vision: cfg.loss.lambda_vision,
+                lambda_latent: cfg.loss.lambda_latent,
+            };
+            run::<B, _>(cfg, opts, device, collective, observer, &dataset, &train_ids, &objective)
+        }
+        Stage::Cofinetune => {
+            if rank == 0 {
+                ensure_anchors(cfg, &dataset, &mut |d, t| observer.on_data_progress("score anchors", d, t))?;
+            }
+            collective.barrier()?;
+            let objective = CofinetuneObjective::new(cfg, &dataset, world_dims)?;
+            run::<B, _>(cfg, opts, device, collective, observer, &dataset, &train_ids, &objective)
+        }
+    }
+}
+
+/// The dataset indices training draws from: all but the samples of the last
+/// `data.holdout_clips` clips.
+pub fn training_indices(cfg: &JobConfig, dataset: &TokenDataset) -> Result<Vec<usize>> {
+    split_holdout(cfg, dataset).map(|(train, _)| train)
+}
+
+/// (training, held-out) dataset indices by `data.holdout_clips`.
+pub fn split_holdout(cfg: &JobConfig, dataset: &TokenDataset) -> Result<(Vec<usize>, Vec<usize>)> {
+    let holdout = cfg.data.holdout_clips;
+    if holdout == 0 {
+        return Ok(((0..dataset.len()).collect(), Vec::new()));
+    }
+    let first_held = cfg.data.num_clips.saturating_sub(holdout) as u32;
+    let (mut train, mut held) = (Vec::new(), Vec::new());
+    for i in 0..dataset.len() {
+        let (clip, _) = dataset.get(i)?.origin.ok_or_else(|| {
+            Error::config(
+                "data.holdout_clips",
+                format!(
+                    "needs samples that know their clip, but {} predates that; re-tokenize",
+                    dataset.storage().url()
+                ),
+            )
+        })?;
+        if clip >= first_held { held.push(i) } else { train.push(i) }
+    }
+    if train.is_empty() || held.is_empty() {
+        return Err(Error::config(
+            "data.holdout_clips",
+            format!("({holdout}) leaves {} training and {} held-out samples", train.len(), held.len()),
+        ));
+    }
+    Ok((train, held))
+}
+
+/// The loop itself, for one stage's objective.
+#[allow(clippy::too_many_arguments)]
+fn run<B: AutodiffBackend, O: Objective<B>>(
+    cfg: &JobConfig,
+    opts: &TrainOptions,
+    device: &B::Device,
+    collective: &mut dyn Collective,
+    observer: &mut dyn TrainObserver,
+    dataset: &TokenDataset,
+    train_ids: &[usize],
+    objective: &O,
+) -> Result<TrainSummary> {
+    let (rank, world) = (collective.rank(), collective.world_size());
+    // Model and optimizer.
+    let mut model = objective.init_model(device)?;
     let table = ParamTable::of(&model);
     let mut optim = AdamW::<B::InnerBackend>::new(&cfg.optim, &table, device);
-    let mut sampler = Sampler::new(dataset.len(), cfg.job.seed);
+    let mut sampler = Sampler::new(train_ids.len(), cfg.job.seed);
     let mut rng = Rng::derive(cfg.job.seed, "train", 0);
     let mut start_step = 0;
 
@@ -231,15 +306,12 @@ pub fn train<B: AutodiffBackend>(
             })?,
         };
         let data = checkpoint::load(&url)?;
-        let saved = HfModelConfig::from_json(&data.model_config_json, &url)?;
-        if saved != HfModelConfig::from_dims(&dims) {
-            return Err(Error::Invalid(format!("{url}: the checkpoint's model config differs from this job's")));
-        }
+        objective.check_saved_config(&data.model_config_json, &url)?;
         let (values, _) = match_weights(&table, &data.model, &KeyMap::identity(), false, &url)?;
         model = load_values(model, values.into_iter().flatten().collect());
         optim = AdamW::import(&cfg.optim, &table, &data.optimizer, data.optimizer_step, &url, device)?;
         let state = data.states.first().ok_or_else(|| Error::format(&url, "no rank state"))?;
-        sampler = Sampler::at(dataset.len(), cfg.job.seed, state.sampler_position);
+        sampler = Sampler::at(train_ids.len(), cfg.job.seed, state.sampler_position);
         rng = Rng::from_state(state.rng);
         start_step = state.step;
         tracing::info!(checkpoint = %url, step = start_step, "resumed");
@@ -267,7 +339,7 @@ pub fn train<B: AutodiffBackend>(
         start_step,
         total_steps: cfg.train.steps,
         parameters: table.numel(),
-        dataset_samples: dataset.len(),
+        dataset_samples: train_ids.len(),
         global_batch: cfg.global_batch(),
         metrics_path: metrics_path.clone(),
     });
@@ -300,23 +372,39 @@ pub fn train<B: AutodiffBackend>(
         let lr = learning_rate(&cfg.optim, step, cfg.train.steps);
 
         // The global batch; this rank takes its contiguous share, as micro-batches.
-        let indices = sampler.next_indices(cfg.global_batch());
-        let share = cfg.train.micro_batch * cfg.train.grad_accum;
+        let first_ordinal = sampler.position;
+        let indices: Vec<usize> = sampler.next_indices(cfg.global_batch()).into_iter().map(|i| train_ids[i]).collect();
+        let (share, micro) = (cfg.train.micro_batch * cfg.train.grad_accum, cfg.train.micro_batch);
         let mine = &indices[rank * share..(rank + 1) * share];
         let samples = mine.iter().map(|&i| dataset.get(i)).collect::<Result<Vec<_>>>()?;
-        let batches: Vec<PretrainBatch> = samples
-            .chunks(cfg.train.micro_batch)
-            .map(|c| PretrainBatch::from_samples(&c.iter().collect::<Vec<_>>(), &layout, cfg.loss.lambda_vision))
-            .collect();
-        let mut norm = LossNorm::of(&batches.iter().collect::<Vec<_>>());
+        let batches = samples
+            .chunks(micro)
+            .zip(mine.chunks(micro))
+            .enumerate()
+            .map(|(j, (c, ids))| {
+                let ordinal = first_ordinal + (rank * share + j * micro) as u64;
+                objective.batch(&c.iter().collect::<Vec<_>>(), ids, ordinal)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut norm = objective.norm(&batches);
         // Rank 0's stop/checkpoint requests ride along, so every rank acts on them at this step.
         let [mut stop_here, mut checkpoint_here] = control.take_flags(rank);
         if world > 1 {
             // Weight sums are multiples of λ1-steps far below 2^24: exact in f32.
-            let mut totals = [norm.weight_sum as f32, norm.latent_count as f32, stop_here, checkpoint_here];
+            let mut totals = [
+                norm.weight_sum as f32,
+                norm.latent_count as f32,
+                norm.action_count as f32,
+                stop_here,
+                checkpoint_here,
+            ];
             collective.all_reduce_sum(&mut totals)?;
-            norm = LossNorm { weight_sum: totals[0] as f64, latent_count: totals[1] as f64 };
-            [stop_here, checkpoint_here] = [totals[2], totals[3]];
+            norm = LossNorm {
+                weight_sum: totals[0] as f64,
+                latent_count: totals[1] as f64,
+                action_count: totals[2] as f64,
+            };
+            [stop_here, checkpoint_here] = [totals[3], totals[4]];
         }
         let (stop_here, checkpoint_here) = (stop_here > 0.0, checkpoint_here > 0.0);
 
@@ -324,10 +412,9 @@ pub fn train<B: AutodiffBackend>(
         let mut sums = LossSums::default();
         let mut grads: Option<Vec<Tensor<B::InnerBackend, 1>>> = None;
         for batch in &batches {
-            let tensors = BatchTensors::<B>::new(batch, device);
-            let out = pretrain_loss(&model, batch, &tensors, norm, cfg.loss.lambda_latent);
-            sums.add(&out.sums());
-            let micro = gradients_in_order::<B, _>(&model, &GradientsParams::from_grads(out.loss.backward(), &model));
+            let (loss, batch_sums) = objective.loss(&model, batch, norm, device);
+            sums.add(&batch_sums);
+            let micro = gradients_in_order::<B, _>(&model, &GradientsParams::from_grads(loss.backward(), &model));
             grads = Some(match grads {
                 None => micro,
                 Some(acc) => acc.into_iter().zip(micro).map(|(a, g)| a + g).collect(),
@@ -381,8 +468,8 @@ pub fn train<B: AutodiffBackend>(
 
         // Report.
         let secs = started.elapsed().as_secs_f64();
-        let tokens: usize = batches.iter().map(PretrainBatch::real_tokens).sum();
-        let terms = sums.terms(cfg.loss.lambda_latent);
+        let tokens: usize = batches.iter().map(|b| objective.tokens(b)).sum();
+        let terms = sums.terms(objective.lambda_latent());
         let report = StepReport {
             step: step + 1,
             loss: terms.total,
@@ -391,6 +478,7 @@ pub fn train<B: AutodiffBackend>(
             ce_action: terms.ce_action,
             ce_vision: terms.ce_vision,
             latent_mse: terms.latent_mse,
+            action_loss: terms.action,
             lr,
             grad_norm,
             tokens_per_s: (tokens * world) as f64 / secs.max(1e-9),
@@ -425,8 +513,7 @@ pub fn train<B: AutodiffBackend>(
             };
             let (model_raw, moments_raw) = (module_values_where(&model, &owned), optim.export_raw_where(&owned));
             let (specs, job, optimizer_step) = (my_specs.clone(), cfg.job.name.clone(), optim.step);
-            let (model_config_json, config_toml) =
-                (HfModelConfig::from_dims(&dims).to_json(), (rank == 0).then(|| cfg.to_toml()));
+            let (model_config_json, config_toml) = (objective.model_config_json(), (rank == 0).then(|| cfg.to_toml()));
             let build = move || ShardData {
                 job,
                 rank,

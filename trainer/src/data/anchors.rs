@@ -1,12 +1,18 @@
 //! The trajectory vocabulary of the selection head (Hydra-MDP style): K anchor trajectories —
 //! each the future poses (x, y, heading) in the current ego frame, 0.5 s apart — found by
 //! k-means over the training set's future trajectories. Written by `hyworld data anchors` as
-//! safetensors: tensor `anchors` F32 `[K, steps, 3]`, metadata `format = "hyworld-anchors-v1"`.
+//! safetensors: tensor `anchors` F32 `[K, steps, 3]`, metadata `format = "hyworld-anchors-v1"`,
+//! and, once scored, tensor `scores` F32 `[samples, K, 5]`: every anchor's PDM sub-scores
+//! (NC, DAC, TTC, C, EP) in every training sample's scene (the NAVSIM teacher scores the
+//! selection head's target is built from), with metadata `num_samples`.
 
 use std::collections::BTreeMap;
 
+use crate::data::clip::Clip;
+use crate::data::scene::{plan_poses, progress_of, scene_at};
 use crate::data::shards::TokenDataset;
 use crate::kmeans;
+use crate::pdms;
 use crate::rng::Rng;
 use crate::tensorfile::{NamedTensor, TensorFile, write_tensors};
 use crate::{Error, Result};
@@ -23,14 +29,19 @@ pub struct Anchors {
     /// Mean squared distance of the training trajectories to their nearest anchor, after each
     /// Lloyd iteration (non-increasing).
     pub distortion: Vec<f64>,
+    /// `[samples, K, 5]` sub-scores (NC, DAC, TTC, C, EP) of each anchor in each sample's scene.
+    pub scores: Option<Vec<f32>>,
 }
 
+/// Sub-scores stored per (sample, anchor), in this order.
+pub const SUBSCORES: [&str; 5] = ["nc", "dac", "ttc", "c", "ep"];
+
 impl Anchors {
-    /// Fit to every sample's future poses.
-    pub fn fit(dataset: &TokenDataset, k: usize, iters: usize, seed: u64) -> Result<Self> {
+    /// Fit to the future poses of the samples at `indices` (the training samples).
+    pub fn fit(dataset: &TokenDataset, indices: &[usize], k: usize, iters: usize, seed: u64) -> Result<Self> {
         let steps = dataset.index.future_steps;
-        let mut points = Vec::with_capacity(dataset.len() * steps * 3);
-        for i in 0..dataset.len() {
+        let mut points = Vec::with_capacity(indices.len() * steps * 3);
+        for &i in indices {
             let sample = dataset.get(i)?;
             points.extend(sample.future_poses.iter().flatten());
         }
@@ -48,7 +59,7 @@ impl Anchors {
         }
         let mut rng = Rng::derive(seed, "anchors-kmeans", 0);
         let (poses, distortion) = kmeans::fit(points, dim, k, iters, &mut rng);
-        Ok(Anchors { k, steps, poses, distortion })
+        Ok(Anchors { k, steps, poses, distortion, scores: None })
     }
 
     /// Anchor `i`'s poses.
@@ -62,9 +73,59 @@ impl Anchors {
         (i as usize, d)
     }
 
+    /// Score every anchor in every sample's scene (the clips are the raw clips the dataset was
+    /// tokenized from). EP is relative to the logged (human) future's progress.
+    pub fn score_samples(
+        &mut self,
+        dataset: &TokenDataset,
+        clips: &[Clip],
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<()> {
+        let mut scores = Vec::with_capacity(dataset.len() * self.k * SUBSCORES.len());
+        for i in 0..dataset.len() {
+            let sample = dataset.get(i)?;
+            let (clip, frame) = sample.origin.ok_or_else(|| {
+                Error::Invalid(format!(
+                    "{}: samples carry no clip origin (tokenized by an older version); re-run `hyworld data tokenize`",
+                    dataset.storage().url()
+                ))
+            })?;
+            let clip = clips.get(clip as usize).ok_or_else(|| {
+                Error::Invalid(format!("sample {i} comes from clip {clip}, but the raw index has {}", clips.len()))
+            })?;
+            let scene = scene_at(clip, frame as usize, self.steps)?;
+            let logged: Vec<f32> = sample.future_poses.iter().flatten().copied().collect();
+            let reference = progress_of(&scene, &plan_poses(&logged));
+            for a in 0..self.k {
+                let pdm = pdms::score(&scene, &plan_poses(self.anchor(a)), reference);
+                scores.extend([pdm.nc, pdm.dac, pdm.ttc, pdm.c, pdm.ep].map(|x| x as f32));
+            }
+            progress(i + 1, dataset.len());
+        }
+        self.scores = Some(scores);
+        Ok(())
+    }
+
+    /// Sub-scores of every anchor in sample `i`'s scene: `K × 5` values.
+    pub fn sample_scores(&self, i: usize) -> Option<&[f32]> {
+        let per = self.k * SUBSCORES.len();
+        self.scores.as_ref().and_then(|s| s.get(i * per..(i + 1) * per))
+    }
+
+    /// Samples scored (0 when unscored).
+    pub fn scored_samples(&self) -> usize {
+        self.scores.as_ref().map_or(0, |s| s.len() / (self.k * SUBSCORES.len()))
+    }
+
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
-        let meta = BTreeMap::from([("format".to_string(), FORMAT.to_string())]);
-        write_tensors(&[NamedTensor::f32("anchors", vec![self.k, self.steps, 3], self.poses.clone())], &meta)
+        let mut meta = BTreeMap::from([("format".to_string(), FORMAT.to_string())]);
+        let mut tensors = vec![NamedTensor::f32("anchors", vec![self.k, self.steps, 3], self.poses.clone())];
+        if let Some(scores) = &self.scores {
+            let n = self.scored_samples();
+            meta.insert("num_samples".into(), n.to_string());
+            tensors.push(NamedTensor::f32("scores", vec![n, self.k, SUBSCORES.len()], scores.clone()));
+        }
+        write_tensors(&tensors, &meta)
     }
 
     /// Read what [`Anchors::to_safetensors`] wrote; `location` names the file in errors.
@@ -80,7 +141,19 @@ impl Anchors {
                 format!("shape {shape:?}, expected [K > 0, steps, 3]"),
             ));
         }
-        Ok(Anchors { k: shape[0], steps: shape[1], poses, distortion: Vec::new() })
+        let scores = if file.contains("scores") {
+            let (ss, scores) = file.f32("scores")?;
+            if ss.len() != 3 || ss[1] != shape[0] || ss[2] != SUBSCORES.len() {
+                return Err(Error::format(
+                    format!("{location}: scores"),
+                    format!("shape {ss:?}, expected [samples, {}, {}]", shape[0], SUBSCORES.len()),
+                ));
+            }
+            Some(scores)
+        } else {
+            None
+        };
+        Ok(Anchors { k: shape[0], steps: shape[1], poses, distortion: Vec::new(), scores })
     }
 }
 

@@ -8,6 +8,7 @@ pub mod clip;
 pub mod latent;
 pub mod pipeline;
 pub mod sampler;
+pub mod scene;
 pub mod sequence;
 pub mod shards;
 pub mod world;

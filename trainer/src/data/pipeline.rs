@@ -245,6 +245,7 @@ pub fn tokenize(
             future_poses: cumulate(&future),
             future,
             command: clip.commands[k],
+            origin: Some((ci as u32, k as u32)),
         });
         if pending.len() == cfg.data.shard_samples || n + 1 == windows.len() {
             let file = format!("shard-{:05}.safetensors", index.shards.len());

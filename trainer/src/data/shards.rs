@@ -74,6 +74,9 @@ pub struct Sample {
     pub future_poses: Vec<[f32; 3]>,
     /// Driving command at the current frame.
     pub command: u8,
+    /// Where the sample comes from: (clip number in the raw index, current frame). Shards
+    /// written before this field existed have none.
+    pub origin: Option<(u32, u32)>,
 }
 
 fn triples(v: &[[f32; 3]]) -> Vec<f32> {
@@ -125,6 +128,12 @@ pub fn write_shard(samples: &[Sample], index: &DatasetIndex) -> Result<Vec<u8>> 
         ),
         NamedTensor::u8("command", vec![n], samples.iter().map(|x| x.command).collect()),
     ];
+    let mut tensors = tensors;
+    if samples.iter().all(|x| x.origin.is_some()) {
+        let origins: Vec<(u32, u32)> = samples.iter().filter_map(|x| x.origin).collect();
+        tensors.push(NamedTensor::i32("clip", vec![n], origins.iter().map(|o| o.0 as i32).collect()));
+        tensors.push(NamedTensor::i32("frame", vec![n], origins.iter().map(|o| o.1 as i32).collect()));
+    }
     let meta = BTreeMap::from([("format".to_string(), FORMAT.to_string())]);
     write_tensors(&tensors, &meta)
 }
@@ -157,6 +166,15 @@ pub fn read_shard(bytes: &[u8], location: &str, index: &DatasetIndex) -> Result<
     let future_poses = file.f32_shaped("future_poses", &[n, f, 3])?;
     let (cs, command) = file.u8("command")?;
     file.check_shape("command", &cs, &[n])?;
+    let origins = if file.contains("clip") {
+        let (cls, clip) = file.i32("clip")?;
+        file.check_shape("clip", &cls, &[n])?;
+        let (fs, frame) = file.i32("frame")?;
+        file.check_shape("frame", &fs, &[n])?;
+        Some(clip.into_iter().zip(frame).map(|(c, f)| (c.max(0) as u32, f.max(0) as u32)).collect::<Vec<_>>())
+    } else {
+        None
+    };
     let vocab = index.vocab.vocab_size() as i32;
     (0..n)
         .map(|i| {
@@ -181,6 +199,7 @@ pub fn read_shard(bytes: &[u8], location: &str, index: &DatasetIndex) -> Result<
                 future: untriples(&future[i * f * 3..(i + 1) * f * 3]),
                 future_poses: untriples(&future_poses[i * f * 3..(i + 1) * f * 3]),
                 command: command[i],
+                origin: origins.as_ref().map(|o| o[i]),
             })
         })
         .collect()

@@ -20,12 +20,22 @@ pub struct Initializer {
 
 impl Initializer {
     pub fn new(seed: u64, std: f64) -> Self {
-        Initializer { rng: Rng::derive(seed, "init", 0), std }
+        Self::derived(seed, "init", std)
+    }
+
+    /// A stream of its own for a part built after others (adding it leaves their weights alone).
+    pub fn derived(seed: u64, purpose: &str, std: f64) -> Self {
+        Initializer { rng: Rng::derive(seed, purpose, 0), std }
     }
 
     /// `n` normal draws.
     pub fn normal(&mut self, n: usize) -> Vec<f32> {
         (0..n).map(|_| (self.rng.normal() * self.std) as f32).collect()
+    }
+
+    /// `n` draws of N(0, std²) from the same stream (layers with their own init scale).
+    pub fn normal_std(&mut self, n: usize, std: f64) -> Vec<f32> {
+        (0..n).map(|_| (self.rng.normal() * std) as f32).collect()
     }
 
     /// A normal-initialised parameter of the given shape.

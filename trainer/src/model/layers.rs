@@ -102,34 +102,88 @@ pub struct Attention<B: Backend> {
 
 impl<B: Backend> Attention<B> {
     pub fn new(d: usize, heads: usize, kv_heads: usize, init: &mut Initializer, device: &B::Device) -> Self {
-        let hd = d / heads;
+        Self::with_head_dim(d, heads, kv_heads, d / heads, init, device)
+    }
+
+    /// Heads of `head_dim` over a residual stream of width `d` (the action expert shares the
+    /// backbone's heads and head_dim at its own width).
+    pub fn with_head_dim(
+        d: usize,
+        heads: usize,
+        kv_heads: usize,
+        head_dim: usize,
+        init: &mut Initializer,
+        device: &B::Device,
+    ) -> Self {
         Attention {
-            q_proj: init.linear(d, heads * hd, false, device),
-            k_proj: init.linear(d, kv_heads * hd, false, device),
-            v_proj: init.linear(d, kv_heads * hd, false, device),
-            o_proj: init.linear(heads * hd, d, false, device),
+            q_proj: init.linear(d, heads * head_dim, false, device),
+            k_proj: init.linear(d, kv_heads * head_dim, false, device),
+            v_proj: init.linear(d, kv_heads * head_dim, false, device),
+            o_proj: init.linear(heads * head_dim, d, false, device),
             num_heads: heads,
             num_kv_heads: kv_heads,
-            head_dim: hd,
+            head_dim,
         }
     }
 
-    /// x: [batch, seq, d]; mask: [seq, seq], true = blocked.
-    pub fn forward(&self, x: Tensor<B, 3>, rope: &RotaryHalf<B>, mask: &Tensor<B, 2, Bool>) -> Tensor<B, 3> {
+    /// Queries [b, h, s, hd] of x: [b, s, d], rotated when `rope` is given.
+    pub fn queries(&self, x: Tensor<B, 3>, rope: Option<&RotaryHalf<B>>) -> Tensor<B, 4> {
         let [b, s, _] = x.dims();
-        let (h, kv, hd) = (self.num_heads, self.num_kv_heads, self.head_dim);
-        let q = self.q_proj.forward(x.clone()).reshape([b, s, h, hd]).swap_dims(1, 2);
+        let q = self.q_proj.forward(x).reshape([b, s, self.num_heads, self.head_dim]).swap_dims(1, 2);
+        match rope {
+            Some(r) => r.apply(q),
+            None => q,
+        }
+    }
+
+    /// Keys and values [b, kv, s, hd] of x: [b, s, d] (keys rotated when `rope` is given),
+    /// before the grouped heads are repeated.
+    pub fn keys_values(&self, x: Tensor<B, 3>, rope: Option<&RotaryHalf<B>>) -> (Tensor<B, 4>, Tensor<B, 4>) {
+        let [b, s, _] = x.dims();
+        let (kv, hd) = (self.num_kv_heads, self.head_dim);
         let k = self.k_proj.forward(x.clone()).reshape([b, s, kv, hd]).swap_dims(1, 2);
         let v = self.v_proj.forward(x).reshape([b, s, kv, hd]).swap_dims(1, 2);
-        let q = rope.apply(q); // [b, h, s, hd]
-        let k = repeat_kv(rope.apply(k), h / kv); // [b, h, s, hd]
-        let v = repeat_kv(v, h / kv);
-        let out = attend(q, k, v, mask); // [b, h, s, hd]
-        self.o_proj.forward(out.swap_dims(1, 2).reshape([b, s, h * hd]))
+        match rope {
+            Some(r) => (r.apply(k), v),
+            None => (k, v),
+        }
+    }
+
+    /// Attention of `q` over grouped `k`/`v`, projected back: [b, h, sq, hd] → [b, sq, d].
+    /// mask: [b or 1, sq, sk], true = blocked.
+    pub fn attend_out(
+        &self,
+        q: Tensor<B, 4>,
+        k: Tensor<B, 4>,
+        v: Tensor<B, 4>,
+        mask: &Tensor<B, 3, Bool>,
+    ) -> Tensor<B, 3> {
+        let [b, h, sq, hd] = q.dims();
+        let groups = self.num_heads / self.num_kv_heads;
+        let out = attend(q, repeat_kv(k, groups), repeat_kv(v, groups), mask); // [b, h, sq, hd]
+        self.o_proj.forward(out.swap_dims(1, 2).reshape([b, sq, h * hd]))
+    }
+
+    /// Self-attention of x: [batch, seq, d]; mask: [seq, seq], true = blocked. Also returns
+    /// this layer's keys and values (rotated, grouped) for towers that attend to them.
+    pub fn forward_kv(
+        &self,
+        x: Tensor<B, 3>,
+        rope: &RotaryHalf<B>,
+        mask: &Tensor<B, 2, Bool>,
+    ) -> (Tensor<B, 3>, Tensor<B, 4>, Tensor<B, 4>) {
+        let q = self.queries(x.clone(), Some(rope));
+        let (k, v) = self.keys_values(x, Some(rope));
+        (self.attend_out(q, k.clone(), v.clone(), &mask.clone().unsqueeze::<3>()), k, v)
+    }
+
+    /// Self-attention of x: [batch, seq, d]; mask: [seq, seq], true = blocked.
+    pub fn forward(&self, x: Tensor<B, 3>, rope: &RotaryHalf<B>, mask: &Tensor<B, 2, Bool>) -> Tensor<B, 3> {
+        self.forward_kv(x, rope, mask).0
     }
 }
 
-/// Scaled dot-product attention; q: [b, h, sq, hd], k/v: [b, h, sk, hd], mask: [sq, sk].
+/// Scaled dot-product attention; q: [b, h, sq, hd], k/v: [b, h, sk, hd], mask: [b or 1, sq, sk].
 ///
 /// burn 0.21 has no fused attention backward, so this is the explicit form; masked logits are
 /// set to a large negative constant, so a masked key contributes exactly zero (changing a later
@@ -138,19 +192,19 @@ pub fn attend<B: Backend>(
     q: Tensor<B, 4>,
     k: Tensor<B, 4>,
     v: Tensor<B, 4>,
-    mask: &Tensor<B, 2, Bool>,
+    mask: &Tensor<B, 3, Bool>,
 ) -> Tensor<B, 4> {
     let [b, h, sq, hd] = q.dims();
     let sk = k.dims()[2];
     let scale = 1.0 / (hd as f64).sqrt();
     let scores = q.matmul(k.swap_dims(2, 3)) * scale; // [b, h, sq, sk]
-    let mask4 = mask.clone().unsqueeze::<4>().expand([b, h, sq, sk]);
+    let mask4 = mask.clone().unsqueeze_dim::<4>(1).expand([b, h, sq, sk]);
     let probs = softmax(scores.mask_fill(mask4, MASKED_LOGIT), 3);
     probs.matmul(v)
 }
 
 /// Repeat each key/value head `groups` times: [b, kv, s, hd] → [b, kv·groups, s, hd].
-fn repeat_kv<B: Backend>(x: Tensor<B, 4>, groups: usize) -> Tensor<B, 4> {
+pub fn repeat_kv<B: Backend>(x: Tensor<B, 4>, groups: usize) -> Tensor<B, 4> {
     if groups == 1 {
         return x;
     }
@@ -198,8 +252,19 @@ pub struct DecoderLayer<B: Backend> {
 
 impl<B: Backend> DecoderLayer<B> {
     pub fn forward(&self, x: Tensor<B, 3>, rope: &RotaryHalf<B>, mask: &Tensor<B, 2, Bool>) -> Tensor<B, 3> {
+        self.forward_kv(x, rope, mask).0
+    }
+
+    /// The block's output and its attention keys/values ([b, kv, s, hd], keys rotated).
+    pub fn forward_kv(
+        &self,
+        x: Tensor<B, 3>,
+        rope: &RotaryHalf<B>,
+        mask: &Tensor<B, 2, Bool>,
+    ) -> (Tensor<B, 3>, Tensor<B, 4>, Tensor<B, 4>) {
         // x: [batch, seq, d]
-        let x = x.clone() + self.self_attn.forward(self.input_layernorm.forward(x), rope, mask);
-        x.clone() + self.mlp.forward(self.post_attention_layernorm.forward(x))
+        let (attn, k, v) = self.self_attn.forward_kv(self.input_layernorm.forward(x.clone()), rope, mask);
+        let x = x + attn;
+        (x.clone() + self.mlp.forward(self.post_attention_layernorm.forward(x)), k, v)
     }
 }

@@ -1,10 +1,15 @@
-//! The models: the Llama-style world model with its latent head, the layers it is built from,
-//! deterministic initialisation, and parameters by name.
+//! The models: the Llama-style world model with its latent head, the co-fine-tuning model with
+//! its action expert and heads, the layers they are built from, deterministic initialisation,
+//! and parameters by name.
 
+pub mod action_expert;
+pub mod cofinetune;
 pub mod init;
 pub mod layers;
 pub mod params;
 pub mod world_model;
 
+#[cfg(test)]
+mod joint_tests;
 #[cfg(test)]
 mod tests;

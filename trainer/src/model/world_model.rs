@@ -29,6 +29,43 @@ pub struct LlamaModel<B: Backend> {
     pub norm: RmsNorm<B>,
 }
 
+impl<B: Backend> LlamaModel<B> {
+    /// Final hidden states [b, s, d] and every layer's keys/values ([b, kv, s, hd], keys
+    /// rotated) of a causal pass; Q positions (query_mask 1.0) take `latent_query` as input.
+    pub fn forward(
+        &self,
+        input_ids: Tensor<B, 2, Int>,
+        query_mask: Tensor<B, 2>,
+        latent_query: &Param<Tensor<B, 1>>,
+        rope_theta: f64,
+        head_dim: usize,
+    ) -> (Tensor<B, 3>, Vec<(Tensor<B, 4>, Tensor<B, 4>)>) {
+        let [_, s] = input_ids.dims();
+        let device = input_ids.device();
+        let embedded = self.embed_tokens.forward(input_ids); // [b, s, d]
+        let qm = query_mask.unsqueeze_dim::<3>(2); // [b, s, 1]
+        let query = latent_query.val().unsqueeze::<3>(); // [1, 1, d]
+        let mut x = embedded * (qm.clone().neg() + 1.0) + qm * query;
+        let rope = RotaryHalf::sequential(s, head_dim, rope_theta, &device);
+        let mask = causal_mask::<B>(s, &device);
+        let mut kv = Vec::with_capacity(self.layers.len());
+        for layer in &self.layers {
+            let (out, k, v) = layer.forward_kv(x, &rope, &mask);
+            x = out;
+            kv.push((k, v));
+        }
+        (self.norm.forward(x), kv)
+    }
+}
+
+/// Rows `positions[i]` of every batch element: hidden [b, s, d] → [b, d].
+pub fn rows_at<B: Backend>(hidden: Tensor<B, 3>, positions: Tensor<B, 1, Int>) -> Tensor<B, 2> {
+    let [b, s, d] = hidden.dims();
+    let device = hidden.device();
+    let offsets = Tensor::<B, 1, Int>::arange(0..b as i64, &device) * s as i64;
+    hidden.reshape([b * s, d]).select(0, offsets + positions)
+}
+
 /// MLP d → hidden → dim(z2) with exact (erf) GELU.
 #[derive(Module, Debug)]
 pub struct LatentHead<B: Backend> {
@@ -96,18 +133,7 @@ impl<B: Backend> WorldModel<B> {
     /// input_ids: [batch, seq]; query_mask: [batch, seq], 1.0 where the token is Q (its input
     /// embedding is replaced by `latent_query`), else 0.0. Returns [batch, seq, d].
     pub fn hidden_states(&self, input_ids: Tensor<B, 2, Int>, query_mask: Tensor<B, 2>) -> Tensor<B, 3> {
-        let [_, s] = input_ids.dims();
-        let device = input_ids.device();
-        let embedded = self.model.embed_tokens.forward(input_ids); // [b, s, d]
-        let qm = query_mask.unsqueeze_dim::<3>(2); // [b, s, 1]
-        let query = self.latent_query.val().unsqueeze::<3>(); // [1, 1, d]
-        let mut x = embedded * (qm.clone().neg() + 1.0) + qm * query;
-        let rope = RotaryHalf::sequential(s, self.head_dim, self.rope_theta, &device);
-        let mask = causal_mask::<B>(s, &device);
-        for layer in &self.model.layers {
-            x = layer.forward(x, &rope, &mask);
-        }
-        self.model.norm.forward(x)
+        self.model.forward(input_ids, query_mask, &self.latent_query, self.rope_theta, self.head_dim).0
     }
 
     /// Next-token logits: [batch, seq, d] → [batch, seq, vocab].
@@ -117,10 +143,11 @@ impl<B: Backend> WorldModel<B> {
 
     /// ẑ2 from the hidden state at Q. hidden: [batch, seq, d]; q_positions: [batch].
     pub fn latent(&self, hidden: Tensor<B, 3>, q_positions: Tensor<B, 1, Int>) -> Tensor<B, 2> {
-        let [b, s, d] = hidden.dims();
-        let device = hidden.device();
-        let offsets = Tensor::<B, 1, Int>::arange(0..b as i64, &device) * s as i64;
-        let rows = hidden.reshape([b * s, d]).select(0, offsets + q_positions); // [b, d]
-        self.latent_head.forward(rows)
+        self.latent_head.forward(rows_at(hidden, q_positions))
+    }
+
+    /// Split into its parts (co-fine-tuning keeps all but the LM head).
+    pub fn into_parts(self) -> (LlamaModel<B>, Linear<B>, Param<Tensor<B, 1>>, LatentHead<B>) {
+        (self.model, self.lm_head, self.latent_query, self.latent_head)
     }
 }

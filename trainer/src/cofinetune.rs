@@ -1,0 +1,557 @@
+//! The co-fine-tuning stage (SPEC §1, §3): host batches, the flow-matching and selection losses
+//! (+ λ3 latent MSE), loading the pre-trained backbone, and trajectory prediction.
+//!
+//! Trajectories are 8 future poses at 2 Hz in the current ego frame. The flow head works on the
+//! normalised SE(2) deltas (the q01/q99 normaliser of the dataset's tokenizers, so unit noise is
+//! well scaled); predictions are denormalised and integrated into poses. The selection head
+//! scores anchor poses directly.
+
+use burn::tensor::activation::log_softmax;
+use burn::tensor::backend::{AutodiffBackend, Backend};
+use burn::tensor::{Int, Tensor};
+
+use crate::checkpoint::weights::{HfModelConfig, KeyMap, match_weights};
+use crate::checkpoint::{self};
+use crate::config::{ActionHead, CofinetuneConfig, JobConfig, SelectionKl};
+use crate::data::anchors::{Anchors, SUBSCORES};
+use crate::data::pipeline::{read_raw, read_tokenizers};
+use crate::data::shards::{Sample, TokenDataset};
+use crate::flow::{self, TauSampling};
+use crate::model::action_expert::anchor_encoding;
+use crate::model::cofinetune::{BackboneContext, CofinetuneDims, CofinetuneModel};
+use crate::model::params::{ParamTable, float_tensor, int_tensor, load_values, module_values, tensor_to_vec};
+use crate::model::world_model::WorldModelDims;
+use crate::objective::Objective;
+use crate::rng::Rng;
+use crate::step::{LossNorm, LossSums};
+use crate::storage::Storage;
+use crate::tokenize::actions::{ActionNormalizer, cumulate};
+use crate::tokenize::vocab;
+use crate::{Error, Result};
+
+/// Periods of the τ embedding (openpi's `posemb_sincos`).
+const TAU_MIN_PERIOD: f64 = 4e-3;
+const TAU_MAX_PERIOD: f64 = 4.0;
+/// Lloyd iterations when the anchors are fitted at the start of training.
+const ANCHOR_KMEANS_ITERS: usize = 25;
+/// Sub-scores are clamped here before their logs (DriveVLA-W0's eps).
+const SCORE_FLOOR: f64 = 1e-6;
+
+/// One micro-batch, row-major on the host.
+#[derive(Clone, Debug)]
+pub struct CofinetuneBatch {
+    pub batch: usize,
+    /// Longest history in the batch: the backbone runs over this many tokens.
+    pub seq_len: usize,
+    pub latent_dim: usize,
+    /// [b, seq_len] `[bos] L1 V1 A1 L2 V2 Q`, right-padded.
+    pub input_ids: Vec<i64>,
+    pub lengths: Vec<usize>,
+    pub q_positions: Vec<i64>,
+    pub z2: Vec<f32>,
+    /// [b, 3·H + 4]: normalised history deltas, one-hot command.
+    pub state: Vec<f32>,
+    /// [b, steps, 3] logged future poses (ego frame).
+    pub gt_poses: Vec<f32>,
+    /// Flow head: x_τ, u = ε − a [b, steps, 3] and the τ embeddings [b, d_e].
+    pub x_tau: Vec<f32>,
+    pub velocity: Vec<f32>,
+    pub tau_emb: Vec<f32>,
+    /// Selection head: log p_gt [b, K].
+    pub target_log_p: Vec<f32>,
+}
+
+/// The co-fine-tuning objective of one job.
+pub struct CofinetuneObjective {
+    pub dims: CofinetuneDims,
+    pub cfg: CofinetuneConfig,
+    pub seed: u64,
+    pub normalizer: ActionNormalizer,
+    /// Selection head: the anchors (with per-sample sub-scores) and their encoding [K, enc].
+    pub anchors: Option<Anchors>,
+    pub encoding: Vec<f32>,
+    tau: TauSampling,
+}
+
+/// The anchors file of a job: (its directory, its name).
+fn anchors_location(cfg: &CofinetuneConfig) -> Result<(Storage, String)> {
+    let url = cfg.anchors_url.trim_end_matches('/');
+    let (dir, name) = url.rsplit_once('/').unwrap_or((".", url));
+    Ok((Storage::open(dir)?, name.to_string()))
+}
+
+/// Fit `k` anchors on the dataset's trajectories and score them in every sample's scene (from
+/// the raw clips at `data.raw_url`); written to `cofinetune.anchors_url`.
+pub fn fit_and_score_anchors(
+    cfg: &JobConfig,
+    dataset: &TokenDataset,
+    k: usize,
+    iters: usize,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<(Anchors, String)> {
+    // Fitted on the training samples only; scored in every scene (held-out ones included, for
+    // evaluation).
+    let train = crate::train::training_indices(cfg, dataset)?;
+    let mut anchors = Anchors::fit(dataset, &train, k, iters, cfg.job.seed)?;
+    let clips = read_raw(&Storage::open(&cfg.data.raw_url)?, &mut |_, _, _| {})?;
+    anchors.score_samples(dataset, &clips, progress)?;
+    let (dir, name) = anchors_location(&cfg.cofinetune)?;
+    dir.put(&name, anchors.to_safetensors()?)?;
+    Ok((anchors, dir.url_of(&name)))
+}
+
+/// Make sure the selection head's anchors exist (fitted and scored when the file is missing).
+pub fn ensure_anchors(cfg: &JobConfig, dataset: &TokenDataset, progress: &mut dyn FnMut(usize, usize)) -> Result<()> {
+    if cfg.cofinetune.head != ActionHead::Selection {
+        return Ok(());
+    }
+    let (dir, name) = anchors_location(&cfg.cofinetune)?;
+    if dir.exists(&name)? {
+        return Ok(());
+    }
+    tracing::info!(anchors = %dir.url_of(&name), k = cfg.cofinetune.num_anchors, "fitting and scoring anchors");
+    fit_and_score_anchors(cfg, dataset, cfg.cofinetune.num_anchors, ANCHOR_KMEANS_ITERS, progress).map(|_| ())
+}
+
+impl CofinetuneObjective {
+    /// Read what the stage needs from the dataset (and the anchors file for the selection head).
+    pub fn new(cfg: &JobConfig, dataset: &TokenDataset, world: WorldModelDims) -> Result<Self> {
+        let c = &cfg.cofinetune;
+        let (tokenizers, _) = read_tokenizers(dataset.storage())?;
+        let index = &dataset.index;
+        let anchors = if c.head == ActionHead::Selection {
+            let (dir, name) = anchors_location(c)?;
+            let location = dir.url_of(&name);
+            let a = Anchors::from_safetensors(&dir.get(&name)?, &location)?;
+            if a.steps != index.future_steps {
+                return Err(Error::format(
+                    &location,
+                    format!("anchors have {} poses, samples {}", a.steps, index.future_steps),
+                ));
+            }
+            if a.scored_samples() != dataset.len() {
+                return Err(Error::format(
+                    &location,
+                    format!(
+                        "holds sub-scores for {} samples, the dataset has {}; re-run `hyworld data anchors`",
+                        a.scored_samples(),
+                        dataset.len()
+                    ),
+                ));
+            }
+            Some(a)
+        } else {
+            None
+        };
+        let k = anchors.as_ref().map_or(0, |a| a.k);
+        let dims = CofinetuneDims::new(world, c, index.history_steps, index.future_steps, k);
+        let encoding = anchors.as_ref().map_or(Vec::new(), |a| anchor_encoding(&a.poses, a.k, c.pe_frequencies));
+        Ok(CofinetuneObjective {
+            dims,
+            cfg: c.clone(),
+            seed: cfg.job.seed,
+            normalizer: tokenizers.normalizer,
+            anchors,
+            encoding,
+            tau: c.tau_sampling(),
+        })
+    }
+
+    /// The model state token's inputs of a sample.
+    fn state_of(&self, s: &Sample) -> Vec<f32> {
+        let mut v: Vec<f32> = s.history.iter().flat_map(|d| self.normalizer.normalize(*d)).collect();
+        v.extend((0..4).map(|c| if c == s.command as usize { 1.0 } else { 0.0 }));
+        v
+    }
+
+    /// log p_gt over the anchors for the sample at dataset index `i` with logged poses `gt`.
+    fn target_log_p(&self, i: usize, gt: &[f32]) -> Result<Vec<f32>> {
+        let anchors = self.anchors.as_ref().ok_or_else(|| Error::Invalid("selection head without anchors".into()))?;
+        let scores =
+            anchors.sample_scores(i).ok_or_else(|| Error::Invalid(format!("no anchor scores for sample {i}")))?;
+        let sigma = self.cfg.imitation_sigma;
+        let neg_dist: Vec<f64> = (0..anchors.k)
+            .map(|a| {
+                let d2: f64 = anchors.anchor(a).iter().zip(gt).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+                -d2.sqrt() / sigma
+            })
+            .collect();
+        let imitation = log_softmax_host(&neg_dist);
+        let n = SUBSCORES.len();
+        let g: Vec<f64> = (0..anchors.k)
+            .map(|a| {
+                let s = |j: usize| scores[a * n + j] as f64;
+                let (nc, dac, ttc, c, ep) = (s(0), s(1), s(2), s(3), s(4));
+                self.cfg.imitation_weight * imitation[a]
+                    + nc.max(SCORE_FLOOR).ln()
+                    + dac.max(SCORE_FLOOR).ln()
+                    + (5.0 * ttc + 2.0 * c + 5.0 * ep).max(SCORE_FLOOR).ln()
+            })
+            .collect();
+        Ok(log_softmax_host(&g).into_iter().map(|x| x as f32).collect())
+    }
+
+    /// Build the stage's model, filling the backbone from `cofinetune.init` when set.
+    pub fn build_model<B: Backend>(&self, device: &B::Device) -> Result<CofinetuneModel<B>> {
+        let model = CofinetuneModel::<B>::new(&self.dims, self.seed, device);
+        if self.cfg.init.is_empty() {
+            tracing::warn!(
+                "cofinetune.init is empty: the backbone starts from random weights, not a pre-training checkpoint"
+            );
+            return Ok(model);
+        }
+        load_pretrained_backbone(model, &self.dims.world, &self.cfg.init)
+    }
+
+    fn is_selection(&self) -> bool {
+        self.dims.head == ActionHead::Selection
+    }
+}
+
+/// Fill the backbone, latent query and latent head from a pre-training checkpoint (its LM head
+/// is not used in this stage); the expert and head keep their fresh weights.
+pub fn load_pretrained_backbone<B: Backend>(
+    model: CofinetuneModel<B>,
+    world: &WorldModelDims,
+    url: &str,
+) -> Result<CofinetuneModel<B>> {
+    let data = checkpoint::load(url)?;
+    let saved = HfModelConfig::from_json(&data.model_config_json, url)?;
+    if saved != HfModelConfig::from_dims(world) {
+        return Err(Error::Invalid(format!(
+            "--init {url}: its backbone ({} layers, d {}, vocab {}, dim(z2) {}) is not this job's ({} layers, d {}, vocab {}, dim(z2) {})",
+            saved.num_hidden_layers,
+            saved.hidden_size,
+            saved.vocab_size,
+            saved.latent_dim,
+            world.model.num_hidden_layers,
+            world.model.hidden_size,
+            world.vocab_size,
+            world.latent_dim
+        )));
+    }
+    let table = ParamTable::of(&model);
+    let (values, report) = match_weights(&table, &data.model, &KeyMap::emu3(), true, url)?;
+    let new_part = |name: &str| ["action_expert.", "flow_head.", "selection_head."].iter().any(|p| name.starts_with(p));
+    if let Some(missing) = report.missing.iter().find(|n| !new_part(n)) {
+        return Err(Error::format(url, format!("no tensor for backbone parameter {missing}")));
+    }
+    tracing::info!(
+        checkpoint = %url,
+        loaded = report.applied.len(),
+        initialised = report.missing.len(),
+        unused = ?report.unused,
+        "backbone initialised from the pre-training checkpoint"
+    );
+    let current = module_values(&model);
+    Ok(load_values(model, values.into_iter().zip(current).map(|(v, c)| v.unwrap_or(c)).collect()))
+}
+
+fn log_softmax_host(x: &[f64]) -> Vec<f64> {
+    let max = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let lse = max + x.iter().map(|v| (v - max).exp()).sum::<f64>().ln();
+    x.iter().map(|v| v - lse).collect()
+}
+
+/// Backbone input tensors of a batch.
+struct BackboneInputs<B: Backend> {
+    input_ids: Tensor<B, 2, Int>,
+    query_mask: Tensor<B, 2>,
+    q_positions: Tensor<B, 1, Int>,
+}
+
+impl<B: Backend> BackboneInputs<B> {
+    fn new(batch: &CofinetuneBatch, device: &B::Device) -> Self {
+        let (b, s) = (batch.batch, batch.seq_len);
+        let qm = batch.input_ids.iter().map(|&id| if id as u32 == vocab::QUERY { 1.0 } else { 0.0 }).collect();
+        BackboneInputs {
+            input_ids: int_tensor(batch.input_ids.clone(), [b, s], device),
+            query_mask: float_tensor(qm, [b, s], device),
+            q_positions: int_tensor(batch.q_positions.clone(), [b], device),
+        }
+    }
+
+    fn run(self, model: &CofinetuneModel<B>, batch: &CofinetuneBatch) -> BackboneContext<B> {
+        model.backbone(self.input_ids, self.query_mask, self.q_positions, batch.lengths.clone())
+    }
+}
+
+impl CofinetuneObjective {
+    /// A batch; `indices` are the samples' dataset indices (for their anchor scores).
+    pub fn make_batch(&self, samples: &[&Sample], indices: &[usize], first_ordinal: u64) -> Result<CofinetuneBatch> {
+        let b = samples.len();
+        let lengths: Vec<usize> = samples.iter().map(|s| s.q_pos + 1).collect();
+        let seq_len = lengths.iter().copied().max().unwrap_or(1);
+        let mut input_ids = Vec::with_capacity(b * seq_len);
+        for s in samples {
+            let history = &s.input_ids[..=s.q_pos];
+            input_ids.extend(history.iter().map(|&x| x as i64));
+            input_ids.extend(std::iter::repeat_n(vocab::PAD as i64, seq_len - history.len()));
+        }
+        let steps = self.dims.action_steps;
+        let d_e = self.dims.expert.hidden_size;
+        let mut batch = CofinetuneBatch {
+            batch: b,
+            seq_len,
+            latent_dim: samples.first().map_or(0, |s| s.z2.len()),
+            input_ids,
+            q_positions: samples.iter().map(|s| s.q_pos as i64).collect(),
+            lengths,
+            z2: samples.iter().flat_map(|s| s.z2.iter().copied()).collect(),
+            state: samples.iter().flat_map(|s| self.state_of(s)).collect(),
+            gt_poses: samples.iter().flat_map(|s| s.future_poses.iter().flatten().copied()).collect(),
+            x_tau: Vec::new(),
+            velocity: Vec::new(),
+            tau_emb: Vec::new(),
+            target_log_p: Vec::new(),
+        };
+        for (j, s) in samples.iter().enumerate() {
+            if s.future.len() != steps {
+                return Err(Error::Invalid(format!("sample has {} future steps, the model {steps}", s.future.len())));
+            }
+            if self.is_selection() {
+                let gt = &batch.gt_poses[j * steps * 3..(j + 1) * steps * 3];
+                let target = self.target_log_p(indices[j], gt)?;
+                batch.target_log_p.extend(target);
+            } else {
+                let actions: Vec<f32> = s.future.iter().flat_map(|d| self.normalizer.normalize(*d)).collect();
+                let mut rng = Rng::derive(self.seed, "flow-noise", first_ordinal + j as u64);
+                let tau = self.tau.sample(&mut rng);
+                let noise: Vec<f32> = (0..actions.len()).map(|_| rng.normal() as f32).collect();
+                batch.x_tau.extend(flow::noisy(&actions, &noise, tau as f32));
+                batch.velocity.extend(flow::velocity_target(&actions, &noise));
+                batch.tau_emb.extend(flow::sincos_embedding(tau, d_e, TAU_MIN_PERIOD, TAU_MAX_PERIOD));
+            }
+        }
+        Ok(batch)
+    }
+
+    /// The loss of one micro-batch; see [`Objective::loss`].
+    pub fn batch_loss<B: Backend>(
+        &self,
+        model: &CofinetuneModel<B>,
+        batch: &CofinetuneBatch,
+        norm: LossNorm,
+        device: &B::Device,
+    ) -> (Tensor<B, 1>, LossSums) {
+        let (b, steps, d_e) = (batch.batch, self.dims.action_steps, self.dims.expert.hidden_size);
+        let ctx = BackboneInputs::new(batch, device).run(model, batch);
+        let z2 = float_tensor::<B, 2>(batch.z2.clone(), [b, batch.latent_dim], device);
+        let latent_sq = (ctx.z_hat.clone() - z2).powi_scalar(2).sum();
+        let state = float_tensor::<B, 2>(batch.state.clone(), [b, self.dims.expert.state_dim], device);
+        let (action, action_count) = if self.is_selection() {
+            let k = self.dims.num_anchors;
+            let encoding = float_tensor::<B, 2>(self.encoding.clone(), [k, self.encoding.len() / k.max(1)], device);
+            let log_p = log_softmax(model.anchor_logits(&ctx, state, encoding), 1);
+            let log_q = float_tensor::<B, 2>(batch.target_log_p.clone(), [b, k], device);
+            (selection_kl(log_p, log_q, self.cfg.kl), b as f64)
+        } else {
+            let x_tau = float_tensor::<B, 3>(batch.x_tau.clone(), [b, steps, 3], device);
+            let tau_emb = float_tensor::<B, 2>(batch.tau_emb.clone(), [b, d_e], device);
+            let u = float_tensor::<B, 3>(batch.velocity.clone(), [b, steps, 3], device);
+            let v_hat = model.velocity(&ctx, state, x_tau, tau_emb);
+            ((v_hat - u).powi_scalar(2).sum(), (b * steps * 3) as f64)
+        };
+        let loss = action.clone() / norm.action_count.max(1e-12)
+            + latent_sq.clone() * (self.cfg.lambda_latent / norm.latent_count.max(1.0));
+        let v = tensor_to_vec(Tensor::cat(vec![action, latent_sq], 0));
+        let sums = LossSums {
+            action: v[0] as f64,
+            action_count,
+            latent_sq: v[1] as f64,
+            latent_count: (b * batch.latent_dim) as f64,
+            ..LossSums::default()
+        };
+        (loss, sums)
+    }
+
+    /// Predicted trajectories (8 poses in the ego frame, flattened x, y, heading) of a batch:
+    /// `flow_steps` Euler steps from seeded noise for the flow head (the backbone runs once),
+    /// the best-scored anchor for the selection head.
+    pub fn predict<B: Backend>(
+        &self,
+        model: &CofinetuneModel<B>,
+        batch: &CofinetuneBatch,
+        noise_seed: u64,
+        device: &B::Device,
+    ) -> Vec<Vec<f32>> {
+        let (b, steps, d_e) = (batch.batch, self.dims.action_steps, self.dims.expert.hidden_size);
+        let ctx = BackboneInputs::new(batch, device).run(model, batch);
+        let state = float_tensor::<B, 2>(batch.state.clone(), [b, self.dims.expert.state_dim], device);
+        if let Some(anchors) = &self.anchors {
+            let k = anchors.k;
+            let encoding = float_tensor::<B, 2>(self.encoding.clone(), [k, self.encoding.len() / k.max(1)], device);
+            let logits = tensor_to_vec(model.anchor_logits(&ctx, state, encoding));
+            return logits
+                .chunks(k)
+                .map(|row| {
+                    let best = (0..k).fold(0, |best, a| if row[a] > row[best] { a } else { best });
+                    anchors.anchor(best).to_vec()
+                })
+                .collect();
+        }
+        let mut rng = Rng::derive(noise_seed, "predict-noise", 0);
+        let start: Vec<f32> = (0..b * steps * 3).map(|_| rng.normal() as f32).collect();
+        let deltas = flow::euler_sample(start, self.cfg.flow_steps, |x, tau| {
+            let emb: Vec<f32> =
+                (0..b).flat_map(|_| flow::sincos_embedding(tau as f64, d_e, TAU_MIN_PERIOD, TAU_MAX_PERIOD)).collect();
+            let x = float_tensor::<B, 3>(x.to_vec(), [b, steps, 3], device);
+            let emb = float_tensor::<B, 2>(emb, [b, d_e], device);
+            tensor_to_vec(model.velocity(&ctx, state.clone(), x, emb))
+        });
+        deltas
+            .chunks(steps * 3)
+            .map(|row| {
+                let d: Vec<[f32; 3]> = row.chunks(3).map(|c| self.normalizer.denormalize([c[0], c[1], c[2]])).collect();
+                cumulate(&d).into_iter().flatten().collect()
+            })
+            .collect()
+    }
+}
+
+impl<B: AutodiffBackend> Objective<B> for CofinetuneObjective {
+    type Model = CofinetuneModel<B>;
+    type Batch = CofinetuneBatch;
+
+    fn init_model(&self, device: &B::Device) -> Result<CofinetuneModel<B>> {
+        self.build_model(device)
+    }
+
+    fn model_config_json(&self) -> String {
+        self.dims.to_json()
+    }
+
+    fn check_saved_config(&self, json: &str, url: &str) -> Result<()> {
+        match CofinetuneDims::from_json(json) {
+            Some(d) if d == self.dims => Ok(()),
+            Some(_) => {
+                Err(Error::Invalid(format!("{url}: the checkpoint's co-fine-tuning model differs from this job's")))
+            }
+            None => Err(Error::Invalid(format!(
+                "{url} is not a co-fine-tuning checkpoint; start from a pre-training checkpoint with --init, not --resume"
+            ))),
+        }
+    }
+
+    fn batch(&self, samples: &[&Sample], indices: &[usize], first_ordinal: u64) -> Result<CofinetuneBatch> {
+        self.make_batch(samples, indices, first_ordinal)
+    }
+
+    fn norm(&self, batches: &[CofinetuneBatch]) -> LossNorm {
+        let per_sample = if self.is_selection() { 1 } else { self.dims.action_steps * 3 };
+        LossNorm {
+            weight_sum: 0.0,
+            latent_count: batches.iter().map(|b| (b.batch * b.latent_dim) as f64).sum(),
+            action_count: batches.iter().map(|b| (b.batch * per_sample) as f64).sum(),
+        }
+    }
+
+    fn loss(
+        &self,
+        model: &CofinetuneModel<B>,
+        batch: &CofinetuneBatch,
+        norm: LossNorm,
+        device: &B::Device,
+    ) -> (Tensor<B, 1>, LossSums) {
+        self.batch_loss(model, batch, norm, device)
+    }
+
+    fn lambda_latent(&self) -> f64 {
+        self.cfg.lambda_latent
+    }
+
+    fn tokens(&self, batch: &CofinetuneBatch) -> usize {
+        batch.lengths.iter().sum()
+    }
+}
+
+/// The co-fine-tuning model a checkpoint holds, and its dims.
+pub fn model_from_checkpoint<B: Backend>(
+    url: &str,
+    device: &B::Device,
+) -> Result<(CofinetuneModel<B>, CofinetuneDims)> {
+    let data = checkpoint::load(url)?;
+    let dims = CofinetuneDims::from_json(&data.model_config_json).ok_or_else(|| {
+        Error::format(url, "not a co-fine-tuning checkpoint (its model config has no `cofinetune` entry)")
+    })?;
+    let model = CofinetuneModel::<B>::new(&dims, 0, device);
+    let table = ParamTable::of(&model);
+    let (values, _) = match_weights(&table, &data.model, &KeyMap::identity(), false, url)?;
+    Ok((load_values(model, values.into_iter().flatten().collect()), dims))
+}
+
+/// Σ over rows of KL(p ‖ q) (or the symmetric ½[KL(q ‖ p) + KL(p ‖ q)]) from log-probabilities
+/// [b, K]: p the prediction, q the target.
+pub fn selection_kl<B: Backend>(log_p: Tensor<B, 2>, log_q: Tensor<B, 2>, kind: SelectionKl) -> Tensor<B, 1> {
+    let pred_gt = (log_p.clone().exp() * (log_p.clone() - log_q.clone())).sum();
+    match kind {
+        SelectionKl::PredGt => pred_gt,
+        SelectionKl::Symmetric => (pred_gt + (log_q.clone().exp() * (log_q - log_p)).sum()) * 0.5,
+    }
+}
+
+/// One scene's prediction next to the log and the constant-velocity baseline.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ScenePrediction {
+    /// Dataset index of the sample.
+    pub sample: usize,
+    /// (clip, frame) of the scene, when the shards record it.
+    pub origin: Option<(u32, u32)>,
+    /// 8 × (x, y, heading) in the ego frame.
+    pub predicted: Vec<f32>,
+    pub logged: Vec<f32>,
+    pub constant_velocity: Vec<f32>,
+    pub ade: f64,
+    pub ade_constant_velocity: f64,
+}
+
+/// Predict the trajectory of every sample in `indices` (micro-batches of `batch`).
+pub fn predict_scenes<B: Backend>(
+    objective: &CofinetuneObjective,
+    model: &CofinetuneModel<B>,
+    dataset: &TokenDataset,
+    indices: &[usize],
+    batch: usize,
+    device: &B::Device,
+) -> Result<Vec<ScenePrediction>> {
+    let steps = objective.dims.action_steps;
+    let mut out = Vec::with_capacity(indices.len());
+    for (n, chunk) in indices.chunks(batch.max(1)).enumerate() {
+        let samples = chunk.iter().map(|&i| dataset.get(i)).collect::<Result<Vec<_>>>()?;
+        let refs: Vec<&Sample> = samples.iter().collect();
+        let host = objective.make_batch(&refs, chunk, 0)?;
+        let predicted = objective.predict(model, &host, objective.seed.wrapping_add(n as u64), device);
+        for ((&i, s), p) in chunk.iter().zip(&samples).zip(predicted) {
+            let logged: Vec<f32> = s.future_poses.iter().flatten().copied().collect();
+            let cv = constant_velocity(s, steps);
+            out.push(ScenePrediction {
+                sample: i,
+                origin: s.origin,
+                ade: ade(&p, &logged),
+                ade_constant_velocity: ade(&cv, &logged),
+                predicted: p,
+                logged,
+                constant_velocity: cv,
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// Average displacement error (mean xy distance over the poses) of `pred` against `gt`.
+pub fn ade(pred: &[f32], gt: &[f32]) -> f64 {
+    let n = (gt.len() / 3).max(1);
+    pred.chunks(3)
+        .zip(gt.chunks(3))
+        .map(|(p, g)| (((p[0] - g[0]).powi(2) + (p[1] - g[1]).powi(2)) as f64).sqrt())
+        .sum::<f64>()
+        / n as f64
+}
+
+/// NAVSIM's constant-velocity baseline: straight ahead at the current speed (from the last
+/// history delta), `steps` poses 0.5 s apart.
+pub fn constant_velocity(sample: &Sample, steps: usize) -> Vec<f32> {
+    let last = sample.history.last().copied().unwrap_or([0.0; 3]);
+    let step = (last[0].powi(2) + last[1].powi(2)).sqrt();
+    (1..=steps).flat_map(|j| [step * j as f32, 0.0, 0.0]).collect()
+}
