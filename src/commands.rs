@@ -140,35 +140,59 @@ pub fn data_anchors(args: &ConfigArgs, k: Option<usize>, iters: usize, out: Opti
     Ok(())
 }
 
-/// `hyworld predict`: trajectories of a co-fine-tuned checkpoint on held-out (or chosen) scenes.
-pub fn predict(checkpoint_url: &str, scenes: &[usize], overrides: &[String], out: Option<&Path>) -> Result<()> {
-    type Cpu = burn::backend::NdArray<f32>;
+/// A co-fine-tuned policy with the job and data it came from.
+pub struct Policy {
+    pub cfg: JobConfig,
+    pub dataset: TokenDataset,
+    pub objective: trainer::cofinetune::CofinetuneObjective,
+    pub model: trainer::model::cofinetune::CofinetuneModel<Cpu>,
+}
+
+/// Inference runs on the CPU backend.
+pub type Cpu = burn::backend::NdArray<f32>;
+
+/// Load a co-fine-tuning checkpoint, its stored config (+ overrides) and its dataset.
+pub fn load_policy(checkpoint_url: &str, overrides: &[String]) -> Result<Policy> {
     let data = checkpoint::load(checkpoint_url)?;
-    let cfg =
+    let mut cfg =
         JobConfig::from_toml_with_overrides(&data.config_toml, &format!("{checkpoint_url} (config.toml)"), overrides)?;
-    let device = Default::default();
-    let (model, dims) = trainer::cofinetune::model_from_checkpoint::<Cpu>(checkpoint_url, &device)?;
+    let (model, dims) = trainer::cofinetune::model_from_checkpoint::<Cpu>(checkpoint_url, &Default::default())?;
     let dataset = TokenDataset::open(Storage::open(&cfg.data.url)?)?;
-    let mut cfg = cfg;
     cfg.cofinetune.init.clear();
     let objective = trainer::cofinetune::CofinetuneObjective::new(&cfg, &dataset, dims.world.clone())?;
     if objective.dims != dims {
         bail!("{checkpoint_url}: the model it holds does not match its own config (dataset or anchors changed?)");
     }
-    let indices = if scenes.is_empty() {
-        let (_, held) = trainer::train::split_holdout(&cfg, &dataset)?;
+    Ok(Policy { cfg, dataset, objective, model })
+}
+
+/// `--scene` indices, or the held-out clips' samples.
+fn scene_indices(policy: &Policy, scenes: &[usize]) -> Result<Vec<usize>> {
+    if scenes.is_empty() {
+        let (_, held) = trainer::train::split_holdout(&policy.cfg, &policy.dataset)?;
         if held.is_empty() {
             bail!("the checkpoint's job holds out no clips (data.holdout_clips = 0): name scenes with --scene I");
         }
-        held
-    } else {
-        if let Some(bad) = scenes.iter().find(|&&i| i >= dataset.len()) {
-            bail!("--scene {bad}: the dataset has {} samples", dataset.len());
-        }
-        scenes.to_vec()
-    };
-    let predictions =
-        trainer::cofinetune::predict_scenes(&objective, &model, &dataset, &indices, cfg.train.micro_batch, &device)?;
+        return Ok(held);
+    }
+    if let Some(bad) = scenes.iter().find(|&&i| i >= policy.dataset.len()) {
+        bail!("--scene {bad}: the dataset has {} samples", policy.dataset.len());
+    }
+    Ok(scenes.to_vec())
+}
+
+/// `hyworld predict`: trajectories of a co-fine-tuned checkpoint on held-out (or chosen) scenes.
+pub fn predict(checkpoint_url: &str, scenes: &[usize], overrides: &[String], out: Option<&Path>) -> Result<()> {
+    let policy = load_policy(checkpoint_url, overrides)?;
+    let indices = scene_indices(&policy, scenes)?;
+    let predictions = trainer::cofinetune::predict_scenes(
+        &policy.objective,
+        &policy.model,
+        &policy.dataset,
+        &indices,
+        policy.cfg.train.micro_batch,
+        &Default::default(),
+    )?;
     let n = predictions.len() as f64;
     let ade = predictions.iter().map(|p| p.ade).sum::<f64>() / n;
     let ade_cv = predictions.iter().map(|p| p.ade_constant_velocity).sum::<f64>() / n;
@@ -180,13 +204,83 @@ pub fn predict(checkpoint_url: &str, scenes: &[usize], overrides: &[String], out
         "{}",
         serde_json::json!({
             "checkpoint": checkpoint_url,
-            "head": format!("{:?}", dims.head).to_lowercase(),
+            "head": format!("{:?}", policy.objective.dims.head).to_lowercase(),
             "scenes": predictions.len(),
             "ade_m": ade,
             "ade_constant_velocity_m": ade_cv,
             "first_trajectory": predictions.first().map(|p| &p.predicted),
         })
     );
+    Ok(())
+}
+
+/// What `eval` and `viz` need to rebuild scenes: raw clips and the dataset's tokenizers.
+pub struct SceneData {
+    pub clips: Vec<trainer::data::clip::Clip>,
+    pub tokenizers: pipeline::Tokenizers,
+    pub vq: trainer::tokenize::vq::VqCodebook,
+}
+
+pub fn scene_data(policy: &Policy) -> Result<SceneData> {
+    let clips = pipeline::read_raw(&Storage::open(&policy.cfg.data.raw_url)?, &mut |_, _, _| {})?;
+    let (tokenizers, vq) = pipeline::read_tokenizers(policy.dataset.storage())?;
+    Ok(SceneData { clips, tokenizers, vq })
+}
+
+/// Score the policy and the baselines on `indices`.
+pub fn evaluate_policy(
+    policy: &Policy,
+    data: &SceneData,
+    indices: &[usize],
+    corrupt: Option<&str>,
+) -> Result<(Vec<trainer::eval::PlannerScore>, Vec<trainer::eval::SceneEval>)> {
+    let corruption = corrupt.map(str::parse).transpose()?;
+    let inputs = trainer::eval::EvalInputs {
+        cfg: &policy.cfg,
+        dataset: &policy.dataset,
+        clips: &data.clips,
+        tokenizers: &data.tokenizers,
+        vq: &data.vq,
+        corruption,
+    };
+    let mut bar = DataBar::default();
+    let out = trainer::eval::evaluate(
+        &inputs,
+        &policy.objective,
+        &policy.model,
+        indices,
+        &Default::default(),
+        &mut |d, t| bar.update("evaluate scenes", d, t),
+    )?;
+    bar.finish();
+    Ok(out)
+}
+
+/// `hyworld eval`: PDMS and its sub-scores of the policy and the baselines.
+pub fn eval(
+    checkpoint_url: &str,
+    scenes: &[usize],
+    corrupt: Option<&str>,
+    overrides: &[String],
+    out: Option<&Path>,
+) -> Result<()> {
+    let policy = load_policy(checkpoint_url, overrides)?;
+    let indices = scene_indices(&policy, scenes)?;
+    let data = scene_data(&policy)?;
+    let (scores, per_scene) = evaluate_policy(&policy, &data, &indices, corrupt)?;
+    if let Some(path) = out {
+        std::fs::write(path, serde_json::to_vec_pretty(&per_scene)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    println!("{} scenes, corruption: {}", indices.len(), corrupt.unwrap_or("none"));
+    println!("{:<18} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7}", "planner", "NC", "DAC", "TTC", "C", "EP", "PDMS");
+    for s in &scores {
+        println!(
+            "{:<18} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>7.4}",
+            s.planner, s.nc, s.dac, s.ttc, s.c, s.ep, s.pdms
+        );
+    }
+    println!("{}", serde_json::json!({ "checkpoint": checkpoint_url, "corruption": corrupt, "scores": scores }));
     Ok(())
 }
 

@@ -6,6 +6,7 @@ mod cluster;
 mod commands;
 mod plot;
 mod progress;
+mod viz;
 
 use std::path::PathBuf;
 
@@ -155,6 +156,37 @@ enum Command {
         #[arg(required = true)]
         runs: Vec<PathBuf>,
         #[arg(long, default_value = "curves.png")]
+        out: PathBuf,
+    },
+    /// Score a co-fine-tuned policy NAVSIM-style (NC, DAC, TTC, C, EP, PDMS) on held-out scenes
+    /// rebuilt from their raw clips, next to constant velocity, a reference planner and the
+    /// human log; `--corrupt` re-tokenizes the scenes after fog, rain, darkening or blur.
+    Eval {
+        #[arg(long)]
+        checkpoint: String,
+        #[arg(long = "scene")]
+        scenes: Vec<usize>,
+        #[arg(long, value_parser = ["fog", "rain", "dark", "blur"])]
+        corrupt: Option<String>,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        /// Every scene's plans and PDMS as JSON.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Draw one scene to PNG: the front camera (and its VQ tokens decoded), and a bird's-eye
+    /// view of the road, the other vehicles and the logged, predicted and baseline trajectories.
+    Viz {
+        #[arg(long)]
+        checkpoint: String,
+        /// Dataset sample index (default: the first held-out scene).
+        #[arg(long)]
+        scene: Option<usize>,
+        #[arg(long, value_parser = ["fog", "rain", "dark", "blur"])]
+        corrupt: Option<String>,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        #[arg(long, default_value = "scene.png")]
         out: PathBuf,
     },
     /// Inspect checkpoints in any store.
@@ -335,6 +367,12 @@ fn run() -> Result<()> {
     match cli.command {
         Command::Train { config, resume, stop_after, init, ring } => {
             commands::train(&with_init(config, init), resume, stop_after, &ring)
+        }
+        Command::Eval { checkpoint, scenes, corrupt, overrides, out } => {
+            commands::eval(&checkpoint, &scenes, corrupt.as_deref(), &overrides, out.as_deref())
+        }
+        Command::Viz { checkpoint, scene, corrupt, overrides, out } => {
+            viz::draw(&checkpoint, scene, corrupt.as_deref(), &overrides, &out)
         }
         Command::Predict { checkpoint, scenes, overrides, out } => {
             commands::predict(&checkpoint, &scenes, &overrides, out.as_deref())

@@ -69,6 +69,12 @@ fn load_font() -> Result<&'static [u8]> {
     bail!("no TrueType font found for the plot labels (tried {candidates:?}); set HYWORLD_FONT=path/to/font.ttf")
 }
 
+/// Make the label font available to plotters as "sans-serif".
+pub fn register_font() -> Result<()> {
+    plotters::style::register_font("sans-serif", FontStyle::Normal, load_font()?)
+        .map_err(|_| anyhow::anyhow!("the font file is not a usable TrueType font"))
+}
+
 /// What was drawn.
 pub struct Drawn {
     pub series: usize,
@@ -84,8 +90,7 @@ pub fn plot(inputs: &[PathBuf], out: &Path) -> Result<Drawn> {
         bail!("give at least one run directory (runs/<job>) or metrics.jsonl");
     }
     let runs = inputs.iter().map(|p| read_run(p)).collect::<Result<Vec<_>>>()?;
-    plotters::style::register_font("sans-serif", FontStyle::Normal, load_font()?)
-        .map_err(|_| anyhow::anyhow!("the font file is not a usable TrueType font"))?;
+    register_font()?;
     let root = BitMapBackend::new(out, (1200, 1000)).into_drawing_area();
     root.fill(&WHITE)?;
     let panels = root.split_by_breakpoints([] as [u32; 0], [520, 760]);

@@ -557,13 +557,15 @@ fn data_commands_write_readable_shards() {
     }
     assert_eq!(index["num_samples"].as_u64(), Some(total as u64), "num_samples vs sum of shard samples");
 
-    // The selection head's anchors: K trajectories of 8 future poses, from this dataset.
+    // The selection head's anchors: K trajectories of 8 future poses, from this dataset, scored
+    // in every sample's scene.
     let anchors = tmp.path().join("anchors.safetensors");
     let out = job.run(&["data", "anchors"], &["--k", "8", "--out", anchors.to_str().unwrap()]);
-    assert!(out.contains(&format!("wrote 8 anchors of 8 poses from {total} trajectories")), "{out}");
+    assert!(out.contains(&format!("wrote 8 anchors of 8 poses, scored in {total} scenes")), "{out}");
     let bytes = read_safetensors(&anchors);
     let st = SafeTensors::deserialize(&bytes).unwrap();
     assert_eq!(tensor(&st, "anchors").shape(), &[8, 8, 3]);
+    assert_eq!(tensor(&st, "scores").shape(), &[total, 8, 5]);
     let poses = f32s(&tensor(&st, "anchors"));
     assert!(poses.iter().all(|v| v.is_finite()) && poses.chunks(24).any(|a| a[21] > 1.0), "{poses:?}");
 

@@ -1,7 +1,7 @@
 //! The co-fine-tuning stage end to end, with real processes and files: a short pre-training run,
 //! then the flow and the selection head started from its checkpoint with `--init`, resumed bit
-//! for bit, run under `hyworld launch` with 4 worker processes, and `hyworld predict` on the
-//! held-out clips. Runs are tiny (12 clips, 3 held out) because CI has 2 cores.
+//! for bit, run under `hyworld launch` with 4 worker processes, and `hyworld predict`, `eval`
+//! (clean and corrupted) and `viz` on the held-out clips. Runs are tiny (12 clips, 3 held out) because CI has 2 cores.
 
 mod common;
 use common::*;
@@ -112,6 +112,29 @@ fn the_flow_head_trains_from_a_pretraining_checkpoint_resumes_bit_for_bit_and_pr
     assert!(
         all.iter().all(|p| p["predicted"].as_array().unwrap().len() == 24 && p["origin"][0].as_u64().unwrap() >= 9)
     );
+
+    // NAVSIM-style scores of the policy and the three baselines, clean and in fog; a picture.
+    let checkpoint = ft.join("ckpt/ft/step-000000060");
+    let checkpoint = checkpoint.to_str().unwrap();
+    for corrupt in [&[][..], &["--corrupt", "fog"][..]] {
+        let stdout = ok(&[strings(&["eval", "--checkpoint", checkpoint]), strings(corrupt)].concat());
+        let report: Value =
+            serde_json::from_str(stdout.lines().last().unwrap()).unwrap_or_else(|e| panic!("{e}: {stdout}"));
+        let scores = report["scores"].as_array().unwrap();
+        let planners: Vec<&str> = scores.iter().map(|s| s["planner"].as_str().unwrap()).collect();
+        assert_eq!(planners, ["policy", "constant_velocity", "reference", "human"]);
+        for s in scores {
+            assert_eq!(s["scenes"].as_u64(), Some(scenes), "{s}");
+            let pdms = s["pdms"].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&pdms), "{s}");
+        }
+        // The reference planner defines EP = 1 and stays on the road.
+        assert!((scores[2]["ep"].as_f64().unwrap() - 1.0).abs() < 1e-6, "{}", scores[2]);
+        assert_eq!(scores[2]["dac"].as_f64(), Some(1.0), "{}", scores[2]);
+    }
+    let png = tmp.path().join("scene.png");
+    ok(&strings(&["viz", "--checkpoint", checkpoint, "--corrupt", "rain", "--out", png.to_str().unwrap()]));
+    assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
 
     // Wrong starting points are refused with the reason.
     let wrong_shape = fails(

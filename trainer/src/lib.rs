@@ -9,6 +9,7 @@ pub mod config;
 pub mod control;
 pub mod data;
 pub mod error;
+pub mod eval;
 pub mod flow;
 pub mod kmeans;
 pub mod model;

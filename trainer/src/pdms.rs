@@ -2,7 +2,7 @@
 //! PDMS = NC × DAC × (5·EP + 5·TTC + 2·C) / 12.
 //!
 //! The plan (8 poses at 2 Hz in the ego frame, as the policy outputs it) is prefixed with the
-//! ego's start pose and interpolated to 10 Hz (41 states over 4 s). Then, over every state:
+//! ego's start pose and interpolated to 10 Hz (41 states over 4 s) by a Catmull-Rom spline. Then, over every state:
 //! - NC (no collision): the ego box overlapping a vehicle gives 0, a static object ½ (min);
 //! - DAC (drivable area): 0 if any ego corner leaves every drivable polygon;
 //! - TTC: the ego box projected ahead at its speed and heading by 0, 0.3, 0.6, 0.9 s meeting an
@@ -50,7 +50,7 @@ impl Object {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Scene {
     pub ego: Footprint,
-    /// Ego speed at t = 0 (m/s), for the first comfort differences.
+    /// Ego speed at t = 0 (m/s): the knot before the start of a plan too short to extrapolate.
     pub start_speed: f64,
     /// Drivable area: polygons (vertices in order).
     pub drivable: Vec<Vec<[f64; 2]>>,
@@ -75,20 +75,53 @@ pub struct Pdm {
 pub const DT: f64 = 0.1;
 pub const PLAN_DT: f64 = 0.5;
 
-/// 2 Hz plan poses → 41 states at 10 Hz from the start pose (0, 0, 0).
-pub fn interpolate(plan: &[Pose]) -> Vec<Pose> {
+/// 2 Hz plan poses → 41 states at 10 Hz from the start pose (0, 0, 0), through a uniform
+/// Catmull-Rom spline of x, y and (unwrapped) heading. A piecewise-linear path would put an
+/// acceleration step and so a jerk spike at every knot, failing comfort for any plan that is
+/// not a straight cruise; the spline reproduces constant-acceleration motion exactly. The knots
+/// before the start and after the end extrapolate the nearest three quadratically (linearly
+/// with fewer knots; a plan of one pose continues the start speed back).
+pub fn interpolate(plan: &[Pose], start_speed: f64) -> Vec<Pose> {
     let mut knots = vec![[0.0, 0.0, 0.0]];
     knots.extend_from_slice(plan);
+    for i in 1..knots.len() {
+        knots[i][2] = knots[i - 1][2] + wrap(knots[i][2] - knots[i - 1][2]);
+    }
+    let n = knots.len();
+    let k = |i: usize, c: usize| knots[i][c];
+    let (before, after): (Pose, Pose) = if n >= 3 {
+        (
+            std::array::from_fn(|c| 3.0 * k(0, c) - 3.0 * k(1, c) + k(2, c)),
+            std::array::from_fn(|c| 3.0 * k(n - 1, c) - 3.0 * k(n - 2, c) + k(n - 3, c)),
+        )
+    } else {
+        let after = if n == 2 { std::array::from_fn(|c| 2.0 * k(1, c) - k(0, c)) } else { knots[0] };
+        ([-start_speed * PLAN_DT, 0.0, 0.0], after)
+    };
+    let at = |i: isize| -> Pose {
+        if i < 0 {
+            before
+        } else if i as usize >= n {
+            after
+        } else {
+            knots[i as usize]
+        }
+    };
     let per = (PLAN_DT / DT).round() as usize;
     let mut out = Vec::with_capacity(plan.len() * per + 1);
-    for w in knots.windows(2) {
+    for seg in 0..n.saturating_sub(1) as isize {
+        let (p0, p1, p2, p3) = (at(seg - 1), at(seg), at(seg + 1), at(seg + 2));
         for j in 0..per {
-            let f = j as f64 / per as f64;
-            let dh = wrap(w[1][2] - w[0][2]);
-            out.push([w[0][0] + f * (w[1][0] - w[0][0]), w[0][1] + f * (w[1][1] - w[0][1]), w[0][2] + f * dh]);
+            let t = j as f64 / per as f64;
+            out.push(std::array::from_fn(|c| {
+                0.5 * (2.0 * p1[c]
+                    + (p2[c] - p0[c]) * t
+                    + (2.0 * p0[c] - 5.0 * p1[c] + 4.0 * p2[c] - p3[c]) * t * t
+                    + (3.0 * p1[c] - p0[c] - 3.0 * p2[c] + p3[c]) * t * t * t)
+            }));
         }
     }
-    out.push(*knots.last().unwrap_or(&[0.0; 3]));
+    out.push(knots[n - 1]);
     out
 }
 
@@ -152,14 +185,18 @@ pub fn progress_along(centerline: &[[f64; 2]], p: [f64; 2]) -> f64 {
     best
 }
 
-/// Comfort: all six bounds at every state (finite differences at 10 Hz).
-fn comfortable(states: &[Pose], start_speed: f64) -> bool {
+/// Comfort: all six bounds at every state (finite differences at 10 Hz) of the plan's own
+/// motion. The logged start speed is not differenced against the first interval: without a
+/// tracker (NAVSIM's LQR starts from the ego state and smooths the join) a few tenths of m/s
+/// between the log's instantaneous speed and the plan's first 0.1 s already break the bounds,
+/// for the human log too.
+fn comfortable(states: &[Pose]) -> bool {
     let n = states.len();
     if n < 3 {
         return true;
     }
-    // Speed and yaw rate between consecutive states; the start speed anchors the first one.
-    let mut speed = vec![start_speed];
+    // Speed and yaw rate between consecutive states.
+    let mut speed = Vec::with_capacity(n);
     let mut yaw_rate = Vec::new();
     for w in states.windows(2) {
         let (dx, dy) = (w[1][0] - w[0][0], w[1][1] - w[0][1]);
@@ -168,7 +205,7 @@ fn comfortable(states: &[Pose], start_speed: f64) -> bool {
         yaw_rate.push(wrap(w[1][2] - w[0][2]) / DT);
     }
     let lon_accel: Vec<f64> = speed.windows(2).map(|w| (w[1] - w[0]) / DT).collect();
-    let lat_accel: Vec<f64> = speed[1..].iter().zip(&yaw_rate).map(|(v, w)| v * w).collect();
+    let lat_accel: Vec<f64> = speed.iter().zip(&yaw_rate).map(|(v, w)| v * w).collect();
     let lon_jerk: Vec<f64> = lon_accel.windows(2).map(|w| (w[1] - w[0]) / DT).collect();
     let jerk: Vec<f64> = lon_accel
         .windows(2)
@@ -187,7 +224,7 @@ fn comfortable(states: &[Pose], start_speed: f64) -> bool {
 /// Score a 2 Hz plan; `reference_progress` is the reference planner's progress in the same
 /// scene (metres).
 pub fn score(scene: &Scene, plan: &[Pose], reference_progress: f64) -> Pdm {
-    let states = interpolate(plan);
+    let states = interpolate(plan, scene.start_speed);
     let mut nc: f64 = 1.0;
     let mut dac = 1.0;
     let mut ttc = 1.0;
@@ -215,7 +252,7 @@ pub fn score(scene: &Scene, plan: &[Pose], reference_progress: f64) -> Pdm {
             }
         }
     }
-    let c = if comfortable(&states, scene.start_speed) { 1.0 } else { 0.0 };
+    let c = if comfortable(&states) { 1.0 } else { 0.0 };
     let end = *states.last().unwrap_or(&[0.0; 3]);
     let progress =
         (progress_along(&scene.centerline, [end[0], end[1]]) - progress_along(&scene.centerline, [0.0, 0.0])).max(0.0);
@@ -316,8 +353,35 @@ mod tests {
     }
 
     #[test]
+    fn steady_braking_and_a_gentle_curve_are_comfortable() {
+        // Constant deceleration of 2 m/s² from 8 m/s: the spline keeps the jerk at zero.
+        let (mut scene, mut x, mut v) = (road(vec![]), 0.0, 8.0);
+        scene.start_speed = 8.0;
+        let braking: Vec<Pose> = (1..=8)
+            .map(|_| {
+                let next = v - 1.0;
+                x += 0.25 * (v + next);
+                v = next;
+                [x, 0.0, 0.0]
+            })
+            .collect();
+        assert_eq!(score(&scene, &braking, 20.0).c, 1.0);
+        // A constant-curvature arc at 6 m/s (yaw rate 0.1 rad/s).
+        let arc: Vec<Pose> = (1..=8)
+            .map(|t| {
+                let a = 0.1 * 0.5 * t as f64;
+                [60.0 * a.sin(), 60.0 * (1.0 - a.cos()), a]
+            })
+            .collect();
+        let mut curved = road(vec![]);
+        curved.start_speed = 6.0;
+        curved.drivable = vec![vec![[-10.0, -5.0], [100.0, -5.0], [100.0, 20.0], [-10.0, 20.0]]];
+        assert_eq!(score(&curved, &arc, 20.0).c, 1.0);
+    }
+
+    #[test]
     fn interpolation_gives_41_states_through_the_plan_poses() {
-        let states = interpolate(&cruise(5.0, 0.0));
+        let states = interpolate(&cruise(5.0, 0.0), 5.0);
         assert_eq!(states.len(), 41);
         assert_eq!(states[5], [2.5, 0.0, 0.0]);
         assert_eq!(states[40], [20.0, 0.0, 0.0]);

@@ -5,6 +5,7 @@ pub mod anchors;
 pub mod batch;
 pub mod camera;
 pub mod clip;
+pub mod corrupt;
 pub mod latent;
 pub mod pipeline;
 pub mod sampler;

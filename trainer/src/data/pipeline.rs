@@ -217,36 +217,10 @@ pub fn tokenize(
         vq_codebook_file: VQ_FILE.into(),
         source: source.to_string(),
     };
+    let builder = SampleBuilder { cfg, geo, layout, words: &words, fast: &fast, normalizer: &normalizer };
     let mut pending = Vec::with_capacity(cfg.data.shard_samples);
     for (n, &(ci, k)) in windows.iter().enumerate() {
-        let clip = &clips[ci];
-        let d = &deltas[ci];
-        let chunks: Vec<ChunkTokens> = (0..geo.chunks)
-            .map(|j| {
-                let s = geo.chunk_start(k, j);
-                let text = COMMAND_TEXTS[clip.commands[s] as usize];
-                Ok(ChunkTokens {
-                    language: words.encode(text),
-                    visual: codes_per_clip[ci][s].clone(),
-                    action: fast.encode(&chunk_actions(d, s, geo.steps_per_chunk, &normalizer))?,
-                })
-            })
-            .collect::<Result<_>>()?;
-        let seq = build_pretrain_sequence(&layout, &chunks, geo.history_chunks, cfg.data.seq_len)?;
-        let future_frames: Vec<&[u8]> = (k + 1..=k + geo.latent_frames).map(|f| clip.frame(f)).collect();
-        let future = d[k..k + geo.future_steps].to_vec();
-        pending.push(Sample {
-            input_ids: seq.input_ids,
-            modality: seq.modality,
-            q_pos: seq.q_pos,
-            length: seq.length,
-            z2: encode_future_frames(&future_frames, h, w)?,
-            history: d[k - HISTORY_DELTAS..k].to_vec(),
-            future_poses: cumulate(&future),
-            future,
-            command: clip.commands[k],
-            origin: Some((ci as u32, k as u32)),
-        });
+        pending.push(builder.build(&clips[ci], ci, k, &deltas[ci], &|f| Ok(codes_per_clip[ci][f].clone()))?);
         if pending.len() == cfg.data.shard_samples || n + 1 == windows.len() {
             let file = format!("shard-{:05}.safetensors", index.shards.len());
             let bytes = write_shard(&pending, &index)?;
@@ -263,6 +237,75 @@ pub fn tokenize(
     out.put(VQ_FILE, vq.to_safetensors()?)?;
     out.put(INDEX_FILE, serde_json::to_vec_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?)?;
     Ok(index)
+}
+
+/// Builds one sample of a clip with fitted tokenizers (tokenizing, and re-tokenizing a scene
+/// whose frames were changed, e.g. corrupted for evaluation).
+pub struct SampleBuilder<'a> {
+    cfg: &'a JobConfig,
+    geo: Geometry,
+    layout: VocabLayout,
+    words: &'a WordTokenizer,
+    fast: &'a FastTokenizer,
+    normalizer: &'a ActionNormalizer,
+}
+
+impl<'a> SampleBuilder<'a> {
+    /// With a dataset's tokenizers (see [`read_tokenizers`]).
+    pub fn new(cfg: &'a JobConfig, tokenizers: &'a Tokenizers) -> Self {
+        SampleBuilder {
+            cfg,
+            geo: Geometry::new(cfg),
+            layout: VocabLayout::new(&cfg.tokens),
+            words: &tokenizers.words,
+            fast: &tokenizers.fast,
+            normalizer: &tokenizers.normalizer,
+        }
+    }
+
+    /// Current-frame indices of every sample a clip of `frames` frames holds.
+    pub fn sample_frames(&self, frames: usize) -> Vec<usize> {
+        self.geo.sample_frames(frames)
+    }
+
+    /// The sample at current frame `k` of clip number `ci`; `deltas` are the clip's relative
+    /// deltas and `codes(f)` frame f's VQ codes.
+    pub fn build(
+        &self,
+        clip: &Clip,
+        ci: usize,
+        k: usize,
+        deltas: &[[f32; 3]],
+        codes: &dyn Fn(usize) -> Result<Vec<u32>>,
+    ) -> Result<Sample> {
+        let (geo, d) = (&self.geo, deltas);
+        let chunks: Vec<ChunkTokens> = (0..geo.chunks)
+            .map(|j| {
+                let s = geo.chunk_start(k, j);
+                let text = COMMAND_TEXTS[clip.commands[s] as usize];
+                Ok(ChunkTokens {
+                    language: self.words.encode(text),
+                    visual: codes(s)?,
+                    action: self.fast.encode(&chunk_actions(d, s, geo.steps_per_chunk, self.normalizer))?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        let seq = build_pretrain_sequence(&self.layout, &chunks, geo.history_chunks, self.cfg.data.seq_len)?;
+        let future_frames: Vec<&[u8]> = (k + 1..=k + geo.latent_frames).map(|f| clip.frame(f)).collect();
+        let future = d[k..k + geo.future_steps].to_vec();
+        Ok(Sample {
+            input_ids: seq.input_ids,
+            modality: seq.modality,
+            q_pos: seq.q_pos,
+            length: seq.length,
+            z2: encode_future_frames(&future_frames, clip.height, clip.width)?,
+            history: d[k - HISTORY_DELTAS..k].to_vec(),
+            future_poses: cumulate(&future),
+            future,
+            command: clip.commands[k],
+            origin: Some((ci as u32, k as u32)),
+        })
+    }
 }
 
 /// Read the tokenizers stored next to a dataset.
