@@ -347,25 +347,75 @@ pub struct StepArgs {
     /// Dense peak TFLOP/s for MFU (H100 SXM bf16 datasheet: 989).
     #[arg(long, default_value_t = 989.0)]
     pub peak_tflops: f64,
+    /// Float type of the whole step: parameters, activations, gradients and Adam state alike
+    /// (`bf16` has no f32 master weights; cuda only, burn-ndarray has no bf16 kernels).
+    #[arg(long, value_enum, default_value = "f32")]
+    pub dtype: StepDtype,
+    /// Also time the step's phases (forward, backward, gradient norm, optimizer), with a device
+    /// sync after each; the sum is a little above the plain step time.
+    #[arg(long)]
+    pub phases: bool,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
+pub enum StepDtype {
+    F32,
+    Bf16,
 }
 
 pub fn step(args: &StepArgs) -> Result<()> {
     let cfg = crate::commands::load_config(&args.config)?;
-    match args.device.as_str() {
-        "cpu" => step_on::<burn::backend::Autodiff<burn::backend::NdArray<f32>>>(&cfg, args, &Default::default()),
-        #[cfg(feature = "cuda")]
-        "cuda" => {
-            let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
-            step_on::<burn::backend::Autodiff<burn::backend::Cuda>>(
-                &cfg,
-                args,
-                &burn::backend::cuda::CudaDevice::new(local_rank),
+    match (args.device.as_str(), args.dtype) {
+        ("cpu", StepDtype::F32) => step_on::<burn::backend::Autodiff<burn::backend::NdArray<f32>>>(
+            &cfg,
+            args,
+            &Default::default(),
+            "f32 params/activations",
+            None,
+        ),
+        ("cpu", StepDtype::Bf16) => {
+            bail!(
+                "--dtype bf16 --device cpu: burn-ndarray has no bf16 kernels; use --dtype f32 on cpu, or --device cuda"
             )
         }
-        other => {
+        #[cfg(feature = "cuda")]
+        ("cuda", dtype) => {
+            let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+            let device = burn::backend::cuda::CudaDevice::new(local_rank);
+            match dtype {
+                StepDtype::F32 => step_on::<burn::backend::Autodiff<burn::backend::Cuda>>(
+                    &cfg,
+                    args,
+                    &device,
+                    "f32 params/activations (tf32 matmuls where cubecl picks them)",
+                    Some(local_rank),
+                ),
+                // Pure bf16: the device's default float type is set by the first backend that
+                // touches it, here this one, so every tensor the model makes is bf16 too.
+                StepDtype::Bf16 => step_on::<burn::backend::Autodiff<burn::backend::Cuda<burn::tensor::bf16, i32>>>(
+                    &cfg,
+                    args,
+                    &device,
+                    "bf16 params+activations+grads+Adam state, no f32 master weights",
+                    Some(local_rank),
+                ),
+            }
+        }
+        (other, _) => {
             bail!("--device {other}: this build knows `cpu`{}", if cfg!(feature = "cuda") { " and `cuda`" } else { "" })
         }
     }
+}
+
+/// GiB in use on GPU `index` by nvidia-smi's count. Read after the timed steps: cubecl keeps the
+/// blocks its pools reserved, so this is the reserved peak (the CUDA context included).
+fn gpu_memory_used_gib(index: usize) -> Option<f64> {
+    let out = Command::new("nvidia-smi")
+        .args(["--query-gpu=memory.used", "--format=csv,noheader,nounits", "-i", &index.to_string()])
+        .output()
+        .ok()?;
+    let mib: f64 = String::from_utf8_lossy(&out.stdout).trim().parse().ok()?;
+    Some((mib / 1024.0 * 100.0).round() / 100.0)
 }
 
 /// The synthetic batch of the torch reference: random ids, targets = ids rolled by one,
@@ -411,6 +461,8 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
     cfg: &trainer::config::JobConfig,
     args: &StepArgs,
     device: &B::Device,
+    precision: &str,
+    gpu_index: Option<usize>,
 ) -> Result<()> {
     use burn::optim::GradientsParams;
     use trainer::model::params::{ParamTable, assign_in_order, gradients_in_order, values_in_order};
@@ -430,15 +482,32 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
     let norm = LossNorm::of(&[&batch]);
     let mut times = Vec::with_capacity(args.steps);
     let mut loss = 0.0;
+    let mut first_loss = 0.0; // step 1, before any update: the same weights on every device/dtype
+    // Phase boundaries are device syncs only under --phases, so the plain timing is untouched.
+    let mut phase_times: [Vec<f64>; 4] = Default::default();
+    let mut mark = |phase: Option<usize>, since: &mut Instant| -> Result<()> {
+        if let (true, Some(k)) = (args.phases, phase) {
+            B::sync(device).map_err(|e| anyhow::anyhow!("device sync: {e:?}"))?;
+            phase_times[k].push(since.elapsed().as_secs_f64());
+            *since = Instant::now();
+        }
+        Ok(())
+    };
     for i in 0..args.warmup + args.steps {
         let t = Instant::now();
+        let mut since = t;
+        let timed = |k: usize| (i >= args.warmup).then_some(k);
         let tensors = BatchTensors::<B>::new(&batch, device);
         let out = pretrain_loss(&model, &batch, &tensors, norm, cfg.loss.lambda_latent);
+        mark(timed(0), &mut since)?;
         let grads = gradients_in_order::<B, _>(&model, &GradientsParams::from_grads(out.loss.backward(), &model));
+        mark(timed(1), &mut since)?;
         let coef = clip_coefficient(global_norm(&grads), cfg.optim.grad_clip); // reads back: syncs
         let grads = if coef < 1.0 { grads.into_iter().map(|g| g * coef).collect() } else { grads };
+        mark(timed(2), &mut since)?;
         let updated = optim.update(values_in_order::<B, _>(&model), grads, cfg.optim.lr);
         model = assign_in_order::<B, _>(model, updated);
+        mark(timed(3), &mut since)?;
         loss = out.sums().terms(cfg.loss.lambda_latent).total; // device → host: the step is done
         if !loss.is_finite() {
             // A failed device op (out of memory on burn-cuda 0.21 panics a server thread and the
@@ -450,10 +519,26 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
                 args.device
             );
         }
+        if i == 0 {
+            first_loss = loss;
+        }
         if i >= args.warmup {
             times.push(t.elapsed().as_secs_f64());
         }
     }
+    let peak_memory_gib = gpu_index.and_then(gpu_memory_used_gib);
+    let phase_ms = args.phases.then(|| {
+        let names = ["forward", "backward", "grad_norm", "optimizer"];
+        let ms: serde_json::Map<String, Value> = names
+            .iter()
+            .zip(phase_times.iter_mut())
+            .map(|(name, v)| {
+                v.sort_by(f64::total_cmp);
+                (name.to_string(), json!((v[v.len() / 2] * 1e5).round() / 100.0))
+            })
+            .collect();
+        Value::Object(ms)
+    });
     times.sort_by(f64::total_cmp);
     let median = times[times.len() / 2];
     let tokens = (batch.batch * batch.seq_len) as f64;
@@ -474,7 +559,12 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
             "tokens_per_s": (tokens / median).round(),
             "model_tflops": (tflops * 10.0).round() / 10.0,
             "mfu_vs_peak": (tflops / args.peak_tflops * 1e3).round() / 1e3,
-            "precision": "f32 params/activations (tf32 matmuls where cubecl picks them)",
+            "dtype": format!("{:?}", args.dtype).to_lowercase(),
+            "precision": precision,
+            "peak_memory_gib": peak_memory_gib,
+            "peak_memory_source": gpu_index.map(|_| "nvidia-smi memory.used after the timed steps (cubecl pools keep their blocks)"),
+            "phase_ms_median": phase_ms,
+            "first_loss": (first_loss * 1e4).round() / 1e4,
             "final_loss": (loss * 1e4).round() / 1e4,
         })
     );
