@@ -81,6 +81,20 @@ pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>,
         return Ok(());
     }
     if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last())
+        && cfg.job.stage == trainer::config::Stage::Vq
+    {
+        println!(
+            "trained steps {}..{} in {:.1}s: loss {:.4} -> {:.4} (recon L1 {:.4} -> {:.4}, codebook + commitment + entropy {:.4})",
+            first.step,
+            last.step,
+            started.elapsed().as_secs_f64(),
+            first.loss,
+            last.loss,
+            first.recon_loss,
+            last.recon_loss,
+            last.quant_loss
+        );
+    } else if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last())
         && cfg.job.stage == trainer::config::Stage::Cofinetune
     {
         println!(
@@ -218,13 +232,13 @@ pub fn predict(checkpoint_url: &str, scenes: &[usize], overrides: &[String], out
 pub struct SceneData {
     pub clips: Vec<trainer::data::clip::Clip>,
     pub tokenizers: pipeline::Tokenizers,
-    pub vq: trainer::tokenize::vq::VqCodebook,
+    pub images: trainer::tokenize::frames::FrameTokenizer,
 }
 
 pub fn scene_data(policy: &Policy) -> Result<SceneData> {
     let clips = pipeline::read_raw(&Storage::open(&policy.cfg.data.raw_url)?, &mut |_, _, _| {})?;
-    let (tokenizers, vq) = pipeline::read_tokenizers(policy.dataset.storage())?;
-    Ok(SceneData { clips, tokenizers, vq })
+    let (tokenizers, images) = pipeline::read_tokenizers(policy.dataset.storage())?;
+    Ok(SceneData { clips, tokenizers, images })
 }
 
 /// Score the policy and the baselines on `indices`.
@@ -240,7 +254,7 @@ pub fn evaluate_policy(
         dataset: &policy.dataset,
         clips: &data.clips,
         tokenizers: &data.tokenizers,
-        vq: &data.vq,
+        images: &data.images,
         corruption,
     };
     let mut bar = DataBar::default();
@@ -256,7 +270,28 @@ pub fn evaluate_policy(
     Ok(out)
 }
 
-/// `hyworld eval`: PDMS and its sub-scores of the policy and the baselines.
+/// `hyworld eval` of a `vq` stage checkpoint: PSNR and codebook use on the held-out clips'
+/// frames (every frame of every held-out clip).
+fn eval_vq(checkpoint_url: &str, overrides: &[String]) -> Result<()> {
+    let data = checkpoint::load(checkpoint_url)?;
+    let cfg =
+        JobConfig::from_toml_with_overrides(&data.config_toml, &format!("{checkpoint_url} (config.toml)"), overrides)?;
+    let model = trainer::vq_stage::model_from_checkpoint::<Cpu>(checkpoint_url, &Default::default())?;
+    let clips = pipeline::read_raw(&Storage::open(&cfg.data.raw_url)?, &mut |_, _, _| {})?;
+    let held = cfg.data.holdout_clips.min(clips.len());
+    if held == 0 {
+        bail!("the checkpoint's job holds out no clips (data.holdout_clips = 0)");
+    }
+    let frames: Vec<&[u8]> =
+        clips[clips.len() - held..].iter().flat_map(|c| (0..c.num_frames()).map(move |f| c.frame(f))).collect();
+    let (h, w) = (clips[0].height, clips[0].width);
+    let report = trainer::vq_stage::evaluate(&model, &frames, h, w, &Default::default());
+    println!("{}", serde_json::json!({ "checkpoint": checkpoint_url, "held_out_clips": held, "vq": report }));
+    Ok(())
+}
+
+/// `hyworld eval`: PDMS and its sub-scores of the policy and the baselines (or, for a `vq`
+/// stage checkpoint, the tokenizer's reconstruction quality).
 pub fn eval(
     checkpoint_url: &str,
     scenes: &[usize],
@@ -264,6 +299,9 @@ pub fn eval(
     overrides: &[String],
     out: Option<&Path>,
 ) -> Result<()> {
+    if checkpoint::load(checkpoint_url)?.model_config_json.contains("\"vqgan\"") {
+        return eval_vq(checkpoint_url, overrides);
+    }
     let policy = load_policy(checkpoint_url, overrides)?;
     let indices = scene_indices(&policy, scenes)?;
     let data = scene_data(&policy)?;
@@ -294,13 +332,14 @@ pub fn data_synth(args: &ConfigArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn data_tokenize(args: &ConfigArgs) -> Result<()> {
+pub fn data_tokenize(args: &ConfigArgs, vq: Option<&str>) -> Result<()> {
     let cfg = load_config(args)?;
     let raw = Storage::open(&cfg.data.raw_url)?;
     let out = Storage::open(&cfg.data.url)?;
+    let images = vq.map(trainer::tokenize::frames::FrameTokenizer::from_checkpoint).transpose()?;
     let mut bar = DataBar::default();
     let clips = pipeline::read_raw(&raw, &mut |s, d, t| bar.update(s, d, t))?;
-    let index = pipeline::tokenize(&cfg, &clips, raw.url(), &out, &mut |s, d, t| bar.update(s, d, t))?;
+    let index = pipeline::tokenize_with(&cfg, &clips, raw.url(), &out, images, &mut |s, d, t| bar.update(s, d, t))?;
     bar.finish();
     println!("wrote {} samples in {} shards to {}", index.num_samples, index.shards.len(), out.url());
     Ok(())

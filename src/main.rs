@@ -160,7 +160,8 @@ enum Command {
     },
     /// Score a co-fine-tuned policy NAVSIM-style (NC, DAC, TTC, C, EP, PDMS) on held-out scenes
     /// rebuilt from their raw clips, next to constant velocity, a reference planner and the
-    /// human log; `--corrupt` re-tokenizes the scenes after fog, rain, darkening or blur.
+    /// human log; `--corrupt` re-tokenizes the scenes after fog, rain, darkening or blur. Given a
+    /// `vq` stage checkpoint: reconstruction PSNR and codebook use on the held-out clips' frames.
     Eval {
         #[arg(long)]
         checkpoint: String,
@@ -277,6 +278,10 @@ enum DataCommand {
     Tokenize {
         #[command(flatten)]
         config: ConfigArgs,
+        /// Take the visual tokens from this `vq` stage checkpoint (the learned tokenizer)
+        /// instead of fitting the interim k-means codebook.
+        #[arg(long)]
+        vq: Option<String>,
     },
     /// Fit the selection head's K anchor trajectories (k-means over the training samples'
     /// future trajectories), score every anchor in every sample's scene (NC, DAC, TTC, C, EP
@@ -406,7 +411,7 @@ fn run() -> Result<()> {
         Command::Bench { command: BenchCommand::Checkpoint(args) } => bench::checkpoint(&args),
         Command::Bench { command: BenchCommand::Step(args) } => bench::step(&args),
         Command::Data { command: DataCommand::Synth { config } } => commands::data_synth(&config),
-        Command::Data { command: DataCommand::Tokenize { config } } => commands::data_tokenize(&config),
+        Command::Data { command: DataCommand::Tokenize { config, vq } } => commands::data_tokenize(&config, vq.as_deref()),
         Command::Data { command: DataCommand::Anchors { config, k, iters, out } } => {
             commands::data_anchors(&config, k, iters, out)
         }

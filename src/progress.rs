@@ -23,6 +23,13 @@ impl BarObserver {
 }
 
 fn step_line(r: &StepReport) -> String {
+    if r.recon_loss != 0.0 {
+        // The vq stage.
+        return format!(
+            "loss {:.4} | recon {:.4} quant {:.4} | lr {:.2e} | gn {:.2}",
+            r.loss, r.recon_loss, r.quant_loss, r.lr, r.grad_norm
+        );
+    }
     if r.ce == 0.0 && r.action_loss != 0.0 {
         // Co-fine-tuning: no CE, an action loss instead.
         return format!(

@@ -8,7 +8,6 @@ use std::path::Path;
 use anyhow::{Context, Result, bail};
 use plotters::prelude::*;
 use trainer::data::scene::scene_at;
-use trainer::tokenize::vq::patch_features;
 
 use crate::commands::{evaluate_policy, load_policy, scene_data};
 
@@ -41,7 +40,7 @@ pub fn draw(
     let geometry = scene_at(&clip, k, policy.objective.dims.action_steps)?;
     let (h, w) = (clip.height, clip.width);
     let camera = clip.frame(k).to_vec();
-    let decoded = data.vq.decode_frame(&data.vq.quantize(&patch_features(&camera, h, w)?), h, w);
+    let decoded = data.images.decode(&data.images.codes(&camera, h, w)?, h, w);
 
     crate::plot::register_font()?;
     let (cam_w, cam_h) = (w as u32 * SCALE, h as u32 * SCALE);

@@ -443,6 +443,7 @@ impl<B: AutodiffBackend> Objective<B> for CofinetuneObjective {
             weight_sum: 0.0,
             latent_count: batches.iter().map(|b| (b.batch * b.latent_dim) as f64).sum(),
             action_count: batches.iter().map(|b| (b.batch * per_sample) as f64).sum(),
+            ..LossNorm::default()
         }
     }
 

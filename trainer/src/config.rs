@@ -22,6 +22,7 @@ pub struct JobConfig {
     pub checkpoint: CheckpointConfig,
     pub cluster: ClusterConfig,
     pub cofinetune: CofinetuneConfig,
+    pub vq: VqConfig,
 }
 
 /// Which training stage a job runs.
@@ -34,6 +35,9 @@ pub enum Stage {
     /// Co-fine-tuning: backbone on the history + the joint-attention action expert with a flow
     /// or selection head, + λ3 latent MSE (`[cofinetune]`).
     Cofinetune,
+    /// The learned image tokenizer (VQGAN-style, `[vq]`): L1 reconstruction + codebook +
+    /// β commitment, on the clips' frames.
+    Vq,
 }
 
 /// Identity of the job.
@@ -554,6 +558,28 @@ impl CofinetuneConfig {
     }
 }
 
+/// The `vq` stage's tokenizer (its codebook size is `tokens.visual_codebook`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VqConfig {
+    /// Channels of every conv stage of the encoder and decoder.
+    pub channels: usize,
+    /// Dimension of a code.
+    pub code_dim: usize,
+    /// β of the commitment term.
+    pub beta: f64,
+    /// Weight of the entropy penalty that keeps codes in use (0 = off).
+    pub entropy_weight: f64,
+    /// Temperature of the soft code assignments in that penalty (squared-distance units).
+    pub entropy_temperature: f64,
+}
+
+impl Default for VqConfig {
+    fn default() -> Self {
+        VqConfig { channels: 32, code_dim: 8, beta: 0.25, entropy_weight: 0.1, entropy_temperature: 0.1 }
+    }
+}
+
 impl ClusterConfig {
     /// Total number of data-parallel workers.
     pub fn world_size(&self) -> usize {
@@ -715,6 +741,11 @@ impl JobConfig {
             ));
         }
         self.cofinetune.validate()?;
+        positive("vq.channels", self.vq.channels)?;
+        positive("vq.code_dim", self.vq.code_dim)?;
+        non_negative_f("vq.beta", self.vq.beta)?;
+        non_negative_f("vq.entropy_weight", self.vq.entropy_weight)?;
+        positive_f("vq.entropy_temperature", self.vq.entropy_temperature)?;
 
         let o = &self.optim;
         positive_f("optim.lr", o.lr)?;

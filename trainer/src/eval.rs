@@ -18,7 +18,7 @@ use crate::model::cofinetune::CofinetuneModel;
 use crate::pdms::{self, Pdm, Pose, Scene};
 use crate::rng::Rng;
 use crate::tokenize::actions::relative_deltas;
-use crate::tokenize::vq::{VqCodebook, patch_features};
+use crate::tokenize::frames::FrameTokenizer;
 use crate::{Error, Result};
 
 /// The planners scored, in report order.
@@ -152,7 +152,7 @@ pub struct EvalInputs<'a> {
     pub dataset: &'a TokenDataset,
     pub clips: &'a [Clip],
     pub tokenizers: &'a Tokenizers,
-    pub vq: &'a VqCodebook,
+    pub images: &'a FrameTokenizer,
     pub corruption: Option<Corruption>,
 }
 
@@ -240,7 +240,7 @@ fn corrupted_sample(
     let (h, w) = (clip.height, clip.width);
     let corrupted = corrupted_clip(inputs.cfg.job.seed, clip, ci, kind);
     let deltas = relative_deltas(&corrupted.poses);
-    builder.build(&corrupted, ci, k, &deltas, &|f| Ok(inputs.vq.quantize(&patch_features(corrupted.frame(f), h, w)?)))
+    builder.build(&corrupted, ci, k, &deltas, &|f| inputs.images.codes(corrupted.frame(f), h, w))
 }
 
 #[cfg(test)]

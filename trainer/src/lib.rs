@@ -24,5 +24,6 @@ pub mod tensorfile;
 pub mod tfevents;
 pub mod tokenize;
 pub mod train;
+pub mod vq_stage;
 
 pub use error::{Error, Result};

@@ -2,7 +2,9 @@
 //! PDMS = NC × DAC × (5·EP + 5·TTC + 2·C) / 12.
 //!
 //! The plan (8 poses at 2 Hz in the ego frame, as the policy outputs it) is prefixed with the
-//! ego's start pose and interpolated to 10 Hz (41 states over 4 s) by a Catmull-Rom spline. Then, over every state:
+//! ego's start pose and interpolated to 10 Hz (41 states over 4 s) by a Catmull-Rom spline; that
+//! is the reference a kinematic bicycle tracks from the ego's start speed ([`track`]), as
+//! NAVSIM's `PDMSimulator` does, and the 41 simulated states are scored:
 //! - NC (no collision): the ego box overlapping a vehicle gives 0, a static object ½ (min);
 //! - DAC (drivable area): 0 if any ego corner leaves every drivable polygon;
 //! - TTC: the ego box projected ahead at its speed and heading by 0, 0.3, 0.6, 0.9 s meeting an
@@ -12,9 +14,16 @@
 //! - EP (ego progress): the end's progress along the route centerline, relative to a reference
 //!   planner's (1 when neither gets 5 m).
 //!
-//! Simplifications against NAVSIM, stated so results are read right: poses are scored as planned
-//! (no LQR/bicycle tracking), comfort uses plain finite differences instead of Savitzky–Golay
-//! filters, and "at fault" collision types are not distinguished (any overlap counts).
+//! Simplifications against NAVSIM, stated so results are read right: the tracker is a
+//! critically damped PD law on the along-track error plus a curvature-feedforward law on the
+//! lateral and heading errors, in place of NAVSIM's LQR, and its bicycle has no actuator lag
+//! (NAVSIM: 0.2 s on acceleration, 0.05 s on steering) but rate and angle limits instead; the
+//! ego cannot reverse; the start steering angle is the plan's own initial curvature (the scene
+//! carries no logged yaw rate); comfort uses plain finite differences of the simulated poses
+//! instead of Savitzky–Golay filters; and "at fault" collision types are not distinguished (any
+//! overlap counts).
+
+use crate::data::world::WHEELBASE;
 
 /// x, y (metres) and heading (radians).
 pub type Pose = [f64; 3];
@@ -125,6 +134,102 @@ pub fn interpolate(plan: &[Pose], start_speed: f64) -> Vec<Pose> {
     out
 }
 
+/// Longitudinal bandwidth ω (rad/s) of the tracker: acceleration = reference acceleration +
+/// 2ω·(speed error) + ω²·(along-track position error), so the along-track error obeys
+/// ë + 2ωė + ω²e = 0, critically damped. At 1 rad/s a speed offset between the log and the
+/// plan is closed within about 2 s, and a 0.5 m/s offset costs a jerk near 3ω²·0.5 = 1.5 m/s³,
+/// well inside the 4.13 m/s³ comfort bound, so the tracker itself does not fail comfort. (NAVSIM's
+/// LQR tracks speed alone, with Q = 10, R = 1 over a 1 s horizon: a similar ~1 s⁻¹ gain.)
+const LONGITUDINAL_BANDWIDTH: f64 = 1.0;
+/// Lateral convergence rate λ (1/m): curvature = reference curvature − 2λ·(heading error) −
+/// λ²·(lateral error), so the lateral error obeys e'' + 2λe' + λ²e = 0 in distance travelled,
+/// critically damped, settling in about 4/λ = 20 m regardless of speed — what a driver does on
+/// a lane change, and a steering demand that stays small at low speed.
+const LATERAL_RATE: f64 = 0.2;
+/// Cap (rad/s) on the lateral bandwidth λ·v: above 7.5 m/s λ shrinks so the time-domain
+/// response stays near 1.5 rad/s rather than growing with speed into the steering-rate limit.
+const LATERAL_BANDWIDTH_MAX: f64 = 1.5;
+/// Acceleration limits (m/s²): 4 m/s² is a strong passenger car (NAVSIM's Pacifica is slower);
+/// 8 m/s² is an ABS stop on dry asphalt (≈ 0.8 g). A plan asking more is not followed.
+pub const MAX_ACCEL: f64 = 4.0;
+pub const MAX_BRAKE: f64 = 8.0;
+/// Front-wheel angle limit (rad), as the data's own pure-pursuit driver (`data::world`): a
+/// turning radius of L / tan 0.6 ≈ 4.2 m at the 2.9 m wheelbase.
+pub const MAX_STEER: f64 = 0.6;
+/// Front-wheel rate limit (rad/s): about 550°/s at the steering wheel with a 16:1 rack, a quick
+/// but human hand. It is what keeps an impossible plan from being followed: yaw acceleration
+/// is bounded by v/L·MAX_STEER_RATE (up to the cos² of the angle).
+pub const MAX_STEER_RATE: f64 = 0.6;
+/// Reference curvature is the reference yaw rate over the reference speed, floored here
+/// (m/s) so a plan that turns in place asks a bounded curvature.
+const CURVATURE_MIN_SPEED: f64 = 1.0;
+
+/// Track a 2 Hz plan with a kinematic bicycle at 10 Hz, from the start pose (0, 0, 0) at
+/// `start_speed`, as NAVSIM's `PDMSimulator` does before scoring: the reference is the spline
+/// of [`interpolate`]; the controls are the acceleration and front-wheel angle of the laws
+/// above, clamped to the limits above; the state is integrated by explicit Euler
+/// (x += v cos θ dt, y += v sin θ dt, θ += v/L tan δ dt, v += a dt, v ≥ 0). Returns the same
+/// number of states as [`interpolate`] (41 for 8 poses), the first one the start pose.
+pub fn track(plan: &[Pose], start_speed: f64) -> Vec<Pose> {
+    let reference = interpolate(plan, start_speed);
+    let n = reference.len();
+    if n < 2 {
+        return reference;
+    }
+    // Per 0.1 s interval of the reference: speed along its mean heading (the chord direction of
+    // a circular arc, so a constant-curvature plan gives its true speed), and yaw rate. The Euler
+    // step moves by v_k·dt over interval k, so these are what v_k and the yaw increment must be.
+    let mut speed = Vec::with_capacity(n - 1);
+    let mut yaw_rate = Vec::with_capacity(n - 1);
+    for w in reference.windows(2) {
+        let turn = wrap(w[1][2] - w[0][2]);
+        let mid = w[0][2] + 0.5 * turn;
+        speed.push(((w[1][0] - w[0][0]) * mid.cos() + (w[1][1] - w[0][1]) * mid.sin()) / DT);
+        yaw_rate.push(turn / DT);
+    }
+    // The last interval keeps the previous acceleration: dropping it to 0 would be a jerk step.
+    let accel: Vec<f64> = (0..n - 1)
+        .map(|k| match (speed.get(k + 1), k) {
+            (Some(next), _) => (next - speed[k]) / DT,
+            (None, 0) => 0.0,
+            (None, _) => (speed[k] - speed[k - 1]) / DT,
+        })
+        .collect();
+    let curvature = |k: usize| yaw_rate[k] / speed[k].abs().max(CURVATURE_MIN_SPEED);
+
+    let (kv, kp) = (2.0 * LONGITUDINAL_BANDWIDTH, LONGITUDINAL_BANDWIDTH * LONGITUDINAL_BANDWIDTH);
+    let [mut x, mut y, mut heading] = [0.0; 3];
+    let mut v = start_speed.max(0.0);
+    let mut steer = (WHEELBASE * curvature(0)).atan().clamp(-MAX_STEER, MAX_STEER);
+    let mut states = Vec::with_capacity(n);
+    states.push([x, y, heading]);
+    for (k, r) in reference.iter().take(n - 1).enumerate() {
+        // Errors of the ego in the reference pose's frame.
+        let (c, s) = (r[2].cos(), r[2].sin());
+        let (dx, dy) = (x - r[0], y - r[1]);
+        let ahead = dx * c + dy * s;
+        let left = -dx * s + dy * c;
+        let heading_error = wrap(heading - r[2]);
+
+        let a = (accel[k] + kv * (speed[k] - v) - kp * ahead).clamp(-MAX_BRAKE, MAX_ACCEL);
+        // The heading (relative to the reference) that closes the lateral error, saturating at
+        // a right angle so a large offset is approached, not circled; linearised, the law is
+        // κ = κ_ref − 2λ·e_θ − λ²·e_y.
+        let lambda = LATERAL_RATE.min(LATERAL_BANDWIDTH_MAX / v.max(1e-3));
+        let approach = -(0.5 * lambda * left).atan();
+        let kappa = curvature(k) + 2.0 * lambda * wrap(approach - heading_error);
+        let wanted = (WHEELBASE * kappa).atan();
+        steer = wanted.clamp(steer - MAX_STEER_RATE * DT, steer + MAX_STEER_RATE * DT).clamp(-MAX_STEER, MAX_STEER);
+
+        x += v * heading.cos() * DT;
+        y += v * heading.sin() * DT;
+        heading += v / WHEELBASE * steer.tan() * DT;
+        v = (v + a * DT).max(0.0);
+        states.push([x, y, heading]);
+    }
+    states
+}
+
 fn wrap(a: f64) -> f64 {
     let two_pi = 2.0 * std::f64::consts::PI;
     (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
@@ -185,11 +290,10 @@ pub fn progress_along(centerline: &[[f64; 2]], p: [f64; 2]) -> f64 {
     best
 }
 
-/// Comfort: all six bounds at every state (finite differences at 10 Hz) of the plan's own
-/// motion. The logged start speed is not differenced against the first interval: without a
-/// tracker (NAVSIM's LQR starts from the ego state and smooths the join) a few tenths of m/s
-/// between the log's instantaneous speed and the plan's first 0.1 s already break the bounds,
-/// for the human log too.
+/// Comfort: all six bounds at every state (finite differences at 10 Hz) of the tracked motion.
+/// The first interval moves at the logged start speed (the tracker starts there), so a plan
+/// that disagrees with it shows up as the tracker's catch-up acceleration, bounded by its
+/// gains, rather than as a speed step; there is no jerk before the first acceleration.
 fn comfortable(states: &[Pose]) -> bool {
     let n = states.len();
     if n < 3 {
@@ -224,7 +328,7 @@ fn comfortable(states: &[Pose]) -> bool {
 /// Score a 2 Hz plan; `reference_progress` is the reference planner's progress in the same
 /// scene (metres).
 pub fn score(scene: &Scene, plan: &[Pose], reference_progress: f64) -> Pdm {
-    let states = interpolate(plan, scene.start_speed);
+    let states = track(plan, scene.start_speed);
     let mut nc: f64 = 1.0;
     let mut dac = 1.0;
     let mut ttc = 1.0;
@@ -354,7 +458,8 @@ mod tests {
 
     #[test]
     fn steady_braking_and_a_gentle_curve_are_comfortable() {
-        // Constant deceleration of 2 m/s² from 8 m/s: the spline keeps the jerk at zero.
+        // Constant deceleration of 2 m/s² from 8 m/s: the spline keeps the jerk at zero and the
+        // tracker's feedforward keeps it so.
         let (mut scene, mut x, mut v) = (road(vec![]), 0.0, 8.0);
         scene.start_speed = 8.0;
         let braking: Vec<Pose> = (1..=8)
@@ -385,5 +490,88 @@ mod tests {
         assert_eq!(states.len(), 41);
         assert_eq!(states[5], [2.5, 0.0, 0.0]);
         assert_eq!(states[40], [20.0, 0.0, 0.0]);
+    }
+
+    /// A constant-curvature arc at `speed` with yaw rate `yaw_rate`, 8 poses at 2 Hz.
+    fn arc(speed: f64, yaw_rate: f64) -> Vec<Pose> {
+        let radius = speed / yaw_rate;
+        (1..=8)
+            .map(|t| {
+                let a = yaw_rate * 0.5 * t as f64;
+                [radius * a.sin(), radius * (1.0 - a.cos()), a]
+            })
+            .collect()
+    }
+
+    fn distance(a: Pose, b: Pose) -> f64 {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+    }
+
+    #[test]
+    fn tracking_a_straight_cruise_reproduces_it() {
+        let plan = cruise(5.0, 0.0);
+        let (tracked, reference) = (track(&plan, 5.0), interpolate(&plan, 5.0));
+        assert_eq!(tracked.len(), 41);
+        for (t, r) in tracked.iter().zip(&reference) {
+            assert!(distance(*t, *r) < 0.05 && (t[2] - r[2]).abs() < 1e-6, "{t:?} vs {r:?}");
+        }
+    }
+
+    #[test]
+    fn tracking_a_constant_curvature_arc_ends_near_its_end() {
+        // The gentle arc of the comfort test, and a tight one: 8 m/s on a 20 m radius.
+        for (speed, yaw_rate) in [(6.0, 0.1), (8.0, 0.4)] {
+            let plan = arc(speed, yaw_rate);
+            let tracked = track(&plan, speed);
+            let (end, goal) = (tracked[40], plan[7]);
+            assert!(distance(end, goal) < 0.5 && wrap(end[2] - goal[2]).abs() < 0.05, "{end:?} vs {goal:?}");
+        }
+    }
+
+    #[test]
+    fn an_impossible_sideways_jump_is_not_followed() {
+        // 20 m to the left within the first 0.5 s, then straight on at 5 m/s.
+        let plan: Vec<Pose> = cruise(5.0, 20.0);
+        let tracked = track(&plan, 5.0);
+        assert!(tracked[5][1] < 1.0, "followed the jump: {:?}", tracked[5]);
+        // Every step is one a bicycle can make: speed within the acceleration limits, yaw rate
+        // within v/L·tan(MAX_STEER), and the implied wheel angle moving within the rate limit.
+        let mut last_steer: Option<f64> = None;
+        for (k, w) in tracked.windows(2).enumerate() {
+            let v = distance(w[1], w[0]) / DT;
+            assert!(v <= 5.0 + MAX_ACCEL * DT * k as f64 + 1e-9, "step {k}: {v} m/s");
+            let yaw_rate = wrap(w[1][2] - w[0][2]) / DT;
+            assert!(yaw_rate.abs() <= v / WHEELBASE * MAX_STEER.tan() + 1e-9, "step {k}: yaw rate {yaw_rate}");
+            let steer = (WHEELBASE * yaw_rate / v).atan();
+            if let Some(last) = last_steer {
+                assert!((steer - last).abs() <= MAX_STEER_RATE * DT + 1e-9, "step {k}: steer {last} -> {steer}");
+            }
+            last_steer = Some(steer);
+        }
+        // It does head over: by 4 s it has turned towards the plan and closed part of the gap.
+        assert!(tracked[40][1] > 2.0, "{:?}", tracked[40]);
+    }
+
+    #[test]
+    fn braking_from_a_logged_speed_off_the_plan_stays_comfortable() {
+        // The 2 m/s² braking plan from 8 m/s, with the log 0.3 m/s faster: the tracker closes the
+        // gap within the jerk bounds instead of starting with a speed step.
+        let (mut x, mut v) = (0.0, 8.0);
+        let braking: Vec<Pose> = (1..=8)
+            .map(|_| {
+                let next = v - 1.0;
+                x += 0.25 * (v + next);
+                v = next;
+                [x, 0.0, 0.0]
+            })
+            .collect();
+        for start_speed in [8.0, 8.3, 7.7] {
+            let mut scene = road(vec![]);
+            scene.start_speed = start_speed;
+            let s = score(&scene, &braking, 20.0);
+            assert_eq!((s.c, s.nc, s.dac), (1.0, 1.0, 1.0), "start {start_speed}: {s:?}");
+            let end = track(&braking, start_speed)[40];
+            assert!(distance(end, braking[7]) < 0.1, "start {start_speed}: {end:?}");
+        }
     }
 }

@@ -16,7 +16,7 @@ use crate::model::world_model::WorldModel;
 use crate::tokenize::vocab::Modality;
 
 /// Denominators of the loss over the whole global batch.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct LossNorm {
     /// Σ w over all labelled targets of the global batch.
     pub weight_sum: f64,
@@ -25,6 +25,9 @@ pub struct LossNorm {
     /// What the action loss is averaged over in the global batch (co-fine-tuning: waypoint
     /// values for the flow head, samples for the selection head; 0 in pre-training).
     pub action_count: f64,
+    /// The `vq` stage: pixel values reconstructed, and code values quantized.
+    pub recon_count: f64,
+    pub quant_count: f64,
 }
 
 impl LossNorm {
@@ -33,7 +36,7 @@ impl LossNorm {
         LossNorm {
             weight_sum: batches.iter().map(|b| b.weight_sum()).sum(),
             latent_count: batches.iter().map(|b| (b.batch * b.latent_dim) as f64).sum(),
-            action_count: 0.0,
+            ..LossNorm::default()
         }
     }
 }
@@ -54,6 +57,11 @@ pub struct LossSums {
     /// Co-fine-tuning's action loss summed (flow: Σ (v̂ − u)²; selection: Σ KL per sample).
     pub action: f64,
     pub action_count: f64,
+    /// The `vq` stage: Σ |x̂ − x| and Σ codebook + β commitment terms.
+    pub recon: f64,
+    pub recon_count: f64,
+    pub quant: f64,
+    pub quant_count: f64,
 }
 
 impl LossSums {
@@ -70,6 +78,10 @@ impl LossSums {
         self.latent_count += o.latent_count;
         self.action += o.action;
         self.action_count += o.action_count;
+        self.recon += o.recon;
+        self.recon_count += o.recon_count;
+        self.quant += o.quant;
+        self.quant_count += o.quant_count;
     }
 
     /// From [`LossSums::to_vec`]'s layout.
@@ -88,6 +100,10 @@ impl LossSums {
             latent_count: at(9),
             action: at(10),
             action_count: at(11),
+            recon: at(12),
+            recon_count: at(13),
+            quant: at(14),
+            quant_count: at(15),
         }
     }
 
@@ -106,6 +122,10 @@ impl LossSums {
             self.latent_count,
             self.action,
             self.action_count,
+            self.recon,
+            self.recon_count,
+            self.quant,
+            self.quant_count,
         ]
     }
 
@@ -115,20 +135,24 @@ impl LossSums {
         let ce = div(self.weighted_ce, self.weight);
         let latent_mse = div(self.latent_sq, self.latent_count);
         let action = div(self.action, self.action_count);
+        let (recon, quant) = (div(self.recon, self.recon_count), div(self.quant, self.quant_count));
         LossTerms {
-            total: ce + lambda_latent * latent_mse + action,
+            total: ce + lambda_latent * latent_mse + action + recon + quant,
             ce,
             ce_language: div(self.ce_language, self.n_language),
             ce_vision: div(self.ce_vision, self.n_vision),
             ce_action: div(self.ce_action, self.n_action),
             latent_mse,
             action,
+            recon,
+            quant,
         }
     }
 }
 
-/// Loss terms as logged: `total = ce + λ · latent_mse + action`; the per-modality CEs are plain
-/// means over that modality's targets. Pre-training has no action term; co-fine-tuning no CE.
+/// Loss terms as logged: `total = ce + λ · latent_mse + action + recon + quant`; the
+/// per-modality CEs are plain means over that modality's targets. Each stage fills its own
+/// terms (pre-training CE and latent, co-fine-tuning action and latent, `vq` recon and quant).
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LossTerms {
     pub total: f64,
@@ -140,6 +164,11 @@ pub struct LossTerms {
     /// Co-fine-tuning's action loss: the flow MSE or the selection KL.
     #[serde(default)]
     pub action: f64,
+    /// The `vq` stage: mean |x̂ − x| and mean (codebook + β commitment).
+    #[serde(default)]
+    pub recon: f64,
+    #[serde(default)]
+    pub quant: f64,
 }
 
 /// A host batch moved to the device.

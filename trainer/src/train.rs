@@ -30,6 +30,7 @@ use crate::model::params::{
 };
 use crate::model::world_model::{WorldModel, WorldModelDims};
 use crate::objective::{Objective, PretrainObjective};
+use crate::vq_stage::VqObjective;
 use crate::optim::{AdamW, clip_coefficient, global_norm, learning_rate, moments_of_specs_to_disk};
 use crate::rng::Rng;
 use crate::step::{LossNorm, LossSums, LossTerms};
@@ -104,6 +105,9 @@ pub struct StepReport {
     pub latent_mse: f64,
     /// Co-fine-tuning's action loss (flow MSE or selection KL); 0 in pre-training.
     pub action_loss: f64,
+    /// The `vq` stage's mean L1 reconstruction and codebook + β commitment terms.
+    pub recon_loss: f64,
+    pub quant_loss: f64,
     pub lr: f64,
     pub grad_norm: f64,
     pub tokens_per_s: f64,
@@ -139,6 +143,8 @@ impl StepReport {
             ("loss/ce_vision", self.ce_vision),
             ("loss/latent_mse", self.latent_mse),
             ("loss/action", self.action_loss),
+            ("loss/recon", self.recon_loss),
+            ("loss/quant", self.quant_loss),
             ("optim/lr", self.lr),
             ("optim/grad_norm", self.grad_norm),
             ("perf/tokens_per_s", self.tokens_per_s),
@@ -170,6 +176,8 @@ impl StepReport {
             ce_action: self.ce_action,
             latent_mse: self.latent_mse,
             action: self.action_loss,
+            recon: self.recon_loss,
+            quant: self.quant_loss,
         }
     }
 }
@@ -231,6 +239,10 @@ pub fn train<B: AutodiffBackend>(
             }
             collective.barrier()?;
             let objective = CofinetuneObjective::new(cfg, &dataset, world_dims)?;
+            run::<B, _>(cfg, opts, device, collective, observer, &dataset, &train_ids, &objective)
+        }
+        Stage::Vq => {
+            let objective = VqObjective::new(cfg, &dataset, &train_ids)?;
             run::<B, _>(cfg, opts, device, collective, observer, &dataset, &train_ids, &objective)
         }
     }
@@ -390,11 +402,14 @@ fn run<B: AutodiffBackend, O: Objective<B>>(
         // Rank 0's stop/checkpoint requests ride along, so every rank acts on them at this step.
         let [mut stop_here, mut checkpoint_here] = control.take_flags(rank);
         if world > 1 {
-            // Weight sums are multiples of λ1-steps far below 2^24: exact in f32.
+            // Weight sums are multiples of λ1-steps, the counts integers, all far below 2^24:
+            // exact in f32.
             let mut totals = [
                 norm.weight_sum as f32,
                 norm.latent_count as f32,
                 norm.action_count as f32,
+                norm.recon_count as f32,
+                norm.quant_count as f32,
                 stop_here,
                 checkpoint_here,
             ];
@@ -403,8 +418,10 @@ fn run<B: AutodiffBackend, O: Objective<B>>(
                 weight_sum: totals[0] as f64,
                 latent_count: totals[1] as f64,
                 action_count: totals[2] as f64,
+                recon_count: totals[3] as f64,
+                quant_count: totals[4] as f64,
             };
-            [stop_here, checkpoint_here] = [totals[3], totals[4]];
+            [stop_here, checkpoint_here] = [totals[5], totals[6]];
         }
         let (stop_here, checkpoint_here) = (stop_here > 0.0, checkpoint_here > 0.0);
 
@@ -479,6 +496,8 @@ fn run<B: AutodiffBackend, O: Objective<B>>(
             ce_vision: terms.ce_vision,
             latent_mse: terms.latent_mse,
             action_loss: terms.action,
+            recon_loss: terms.recon,
+            quant_loss: terms.quant,
             lr,
             grad_norm,
             tokens_per_s: (tokens * world) as f64 / secs.max(1e-9),

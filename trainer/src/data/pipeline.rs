@@ -19,6 +19,7 @@ use crate::storage::Storage;
 use crate::tokenize::actions::{ActionNormalizer, cumulate, relative_deltas};
 use crate::tokenize::fast::FastTokenizer;
 use crate::tokenize::vocab::VocabLayout;
+use crate::tokenize::frames::FrameTokenizer;
 use crate::tokenize::vq::{VqCodebook, patch_features};
 use crate::tokenize::words::WordTokenizer;
 use crate::{Error, Result};
@@ -143,12 +144,26 @@ fn chunk_actions(deltas: &[[f32; 3]], start: usize, steps: usize, norm: &ActionN
     deltas[start..start + steps].iter().flat_map(|d| norm.normalize(*d)).collect()
 }
 
-/// Fit the tokenizers on `clips` and write shards, tokenizers and `index.json` (last) to `out`.
+/// Fit the tokenizers on `clips` and write shards, tokenizers and `index.json` (last) to `out`;
+/// the visual tokens come from the interim k-means codebook fitted here.
 pub fn tokenize(
     cfg: &JobConfig,
     clips: &[Clip],
     source: &str,
     out: &Storage,
+    progress: Progress<'_>,
+) -> Result<DatasetIndex> {
+    tokenize_with(cfg, clips, source, out, None, progress)
+}
+
+/// As [`tokenize`], with the visual tokens from `images` (a learned tokenizer of the `vq`
+/// stage) when given.
+pub fn tokenize_with(
+    cfg: &JobConfig,
+    clips: &[Clip],
+    source: &str,
+    out: &Storage,
+    images: Option<FrameTokenizer>,
     progress: Progress<'_>,
 ) -> Result<DatasetIndex> {
     let geo = Geometry::new(cfg);
@@ -185,15 +200,33 @@ pub fn tokenize(
     let fast =
         FastTokenizer::fit(&fast_chunks, geo.steps_per_chunk, 3, cfg.tokens.fast_scale, cfg.tokens.action_vocab)?;
     progress("fit FAST", 1, 1);
-    // Patch features of every frame, computed once: they fit the codebook and are then quantized.
-    let frame_features: Vec<Vec<Vec<f32>>> = clips
-        .iter()
-        .map(|c| (0..c.num_frames()).map(|f| patch_features(c.frame(f), h, w)).collect())
-        .collect::<Result<_>>()?;
-    let features: Vec<f32> = frame_features.iter().flatten().flatten().copied().collect();
-    progress("fit VQ codebook", 0, 1);
-    let vq = VqCodebook::fit(&features, cfg.tokens.visual_codebook as usize, cfg.tokens.vq_kmeans_iters, cfg.job.seed)?;
-    progress("fit VQ codebook", 1, 1);
+    let images = match images {
+        Some(t) => t,
+        None => {
+            // Patch features of every frame fit the interim codebook.
+            let mut features = Vec::new();
+            for c in clips {
+                for f in 0..c.num_frames() {
+                    features.extend(patch_features(c.frame(f), h, w)?);
+                }
+            }
+            progress("fit VQ codebook", 0, 1);
+            let vq = VqCodebook::fit(
+                &features,
+                cfg.tokens.visual_codebook as usize,
+                cfg.tokens.vq_kmeans_iters,
+                cfg.job.seed,
+            )?;
+            progress("fit VQ codebook", 1, 1);
+            FrameTokenizer::KMeans(vq)
+        }
+    };
+    if images.codebook_size() != cfg.tokens.visual_codebook as usize {
+        return Err(Error::config(
+            "tokens.visual_codebook",
+            format!("is {}, but the image tokenizer has {} codes", cfg.tokens.visual_codebook, images.codebook_size()),
+        ));
+    }
     let words = WordTokenizer::fit(COMMAND_TEXTS.iter().copied());
     if words.vocab_size() > cfg.tokens.language_vocab {
         return Err(Error::config(
@@ -202,8 +235,10 @@ pub fn tokenize(
         ));
     }
 
-    let codes_per_clip: Vec<Vec<Vec<u32>>> =
-        frame_features.iter().map(|frames| frames.iter().map(|x| vq.quantize(x)).collect()).collect();
+    let codes_per_clip: Vec<Vec<Vec<u32>>> = clips
+        .iter()
+        .map(|c| (0..c.num_frames()).map(|f| images.codes(c.frame(f), h, w)).collect())
+        .collect::<Result<_>>()?;
     let mut index = DatasetIndex {
         format: FORMAT.into(),
         seq_len: cfg.data.seq_len,
@@ -214,7 +249,7 @@ pub fn tokenize(
         num_samples: 0,
         shards: Vec::new(),
         tokenizer_file: TOKENIZER_FILE.into(),
-        vq_codebook_file: VQ_FILE.into(),
+        vq_codebook_file: images.file_name().into(),
         source: source.to_string(),
     };
     let builder = SampleBuilder { cfg, geo, layout, words: &words, fast: &fast, normalizer: &normalizer };
@@ -234,7 +269,7 @@ pub fn tokenize(
     }
     let tokenizers = Tokenizers { format: TOKENIZER_FORMAT.into(), words, fast, normalizer };
     out.put(TOKENIZER_FILE, serde_json::to_vec_pretty(&tokenizers).map_err(|e| Error::Invalid(e.to_string()))?)?;
-    out.put(VQ_FILE, vq.to_safetensors()?)?;
+    out.put(images.file_name(), images.to_safetensors()?)?;
     out.put(INDEX_FILE, serde_json::to_vec_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?)?;
     Ok(index)
 }
@@ -308,8 +343,8 @@ impl<'a> SampleBuilder<'a> {
     }
 }
 
-/// Read the tokenizers stored next to a dataset.
-pub fn read_tokenizers(dataset: &Storage) -> Result<(Tokenizers, VqCodebook)> {
+/// Read the tokenizers stored next to a dataset (the image tokenizer the index names).
+pub fn read_tokenizers(dataset: &Storage) -> Result<(Tokenizers, FrameTokenizer)> {
     let location = dataset.url_of(TOKENIZER_FILE);
     let tokenizers: Tokenizers =
         serde_json::from_slice(&dataset.get(TOKENIZER_FILE)?).map_err(|e| Error::format(&location, e.to_string()))?;
@@ -319,9 +354,12 @@ pub fn read_tokenizers(dataset: &Storage) -> Result<(Tokenizers, VqCodebook)> {
             format!("format is `{}`, expected `{TOKENIZER_FORMAT}`", tokenizers.format),
         ));
     }
-    let vq_bytes = dataset.get(VQ_FILE)?;
-    let vq = VqCodebook::from_safetensors(&vq_bytes, &dataset.url_of(VQ_FILE))?;
-    Ok((tokenizers, vq))
+    let index_location = dataset.url_of(INDEX_FILE);
+    let index: DatasetIndex =
+        serde_json::from_slice(&dataset.get(INDEX_FILE)?).map_err(|e| Error::format(&index_location, e.to_string()))?;
+    let file = &index.vq_codebook_file;
+    let images = FrameTokenizer::from_safetensors(file, &dataset.get(file)?, &dataset.url_of(file))?;
+    Ok((tokenizers, images))
 }
 
 /// Make sure the configured dataset exists: synthesize and tokenize it if it is missing and

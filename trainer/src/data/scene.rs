@@ -97,11 +97,10 @@ pub fn plan_poses(poses: &[f32]) -> Vec<Pose> {
     poses.chunks_exact(3).map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]).collect()
 }
 
-/// Progress (metres along the route) of a plan in a scene.
+/// Progress (metres along the route) of a plan in a scene, as the scorer measures it (on the
+/// tracked states).
 pub fn progress_of(scene: &Scene, plan: &[Pose]) -> f64 {
-    let end = plan.last().copied().unwrap_or([0.0; 3]);
-    (pdms::progress_along(&scene.centerline, [end[0], end[1]]) - pdms::progress_along(&scene.centerline, [0.0, 0.0]))
-        .max(0.0)
+    pdms::score(scene, plan, 0.0).progress
 }
 
 #[cfg(test)]

@@ -4,6 +4,8 @@
 pub mod actions;
 pub mod bpe;
 pub mod fast;
+pub mod frames;
 pub mod vocab;
 pub mod vq;
+pub mod vqgan;
 pub mod words;

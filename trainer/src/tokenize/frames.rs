@@ -1,0 +1,136 @@
+//! The image tokenizer a dataset's visual tokens come from: the learned VQGAN of the `vq` stage
+//! (`hyworld data tokenize --vq CKPT`), or the interim k-means codebook over 8×8 patch features
+//! that `data tokenize` fits when no learned tokenizer is given (the documented fallback).
+//! Stored next to the shards under the name the index records.
+
+use std::collections::BTreeMap;
+
+use crate::checkpoint::read_host_tensors;
+use crate::checkpoint::weights::{KeyMap, match_weights};
+use crate::model::params::{ParamTable, export_params, load_values};
+use crate::tensorfile::{NamedTensor, TensorFile, write_tensors};
+use crate::tokenize::vq::{VqCodebook, patch_features};
+use crate::tokenize::vqgan::{Vqgan, VqganDims, frames_to_tensor, tensor_to_frames};
+use crate::{Error, Result};
+
+/// File name of a learned tokenizer next to the shards.
+pub const VQGAN_FILE: &str = "vqgan.safetensors";
+pub const VQGAN_FORMAT: &str = "hyworld-vqgan-v1";
+
+type Cpu = burn::backend::NdArray<f32>;
+
+/// One of the two image tokenizers.
+pub enum FrameTokenizer {
+    KMeans(VqCodebook),
+    Learned(Box<Vqgan<Cpu>>, VqganDims),
+}
+
+impl FrameTokenizer {
+    /// A learned tokenizer from a `vq` stage checkpoint.
+    pub fn from_checkpoint(url: &str) -> Result<Self> {
+        let data = crate::checkpoint::load(url)?;
+        let dims = vqgan_dims(&data.model_config_json, url)?;
+        let model = crate::vq_stage::model_from_checkpoint::<Cpu>(url, &Default::default())?;
+        Ok(FrameTokenizer::Learned(Box::new(model), dims))
+    }
+
+    /// Codebook size.
+    pub fn codebook_size(&self) -> usize {
+        match self {
+            FrameTokenizer::KMeans(vq) => vq.size,
+            FrameTokenizer::Learned(_, d) => d.codebook,
+        }
+    }
+
+    /// The codes of one frame (row-major over the H/8 × W/8 grid).
+    pub fn codes(&self, frame: &[u8], height: usize, width: usize) -> Result<Vec<u32>> {
+        match self {
+            FrameTokenizer::KMeans(vq) => Ok(vq.quantize(&patch_features(frame, height, width)?)),
+            FrameTokenizer::Learned(m, _) => {
+                let x = frames_to_tensor::<Cpu>(&[frame], height, width, &Default::default());
+                let codes: Vec<i64> = m.tokenize(x).into_data().convert::<i64>().to_vec().unwrap_or_default();
+                Ok(codes.into_iter().map(|c| c as u32).collect())
+            }
+        }
+    }
+
+    /// A frame back from its codes.
+    pub fn decode(&self, codes: &[u32], height: usize, width: usize) -> Vec<u8> {
+        match self {
+            FrameTokenizer::KMeans(vq) => vq.decode_frame(codes, height, width),
+            FrameTokenizer::Learned(m, _) => {
+                let ids = crate::model::params::int_tensor::<Cpu, 2>(
+                    codes.iter().map(|&c| c as i64).collect(),
+                    [1, codes.len()],
+                    &Default::default(),
+                );
+                tensor_to_frames(m.decode_codes(ids, height / 8, width / 8)).pop().unwrap_or_default()
+            }
+        }
+    }
+
+    /// The file it is stored in next to the shards.
+    pub fn file_name(&self) -> &'static str {
+        match self {
+            FrameTokenizer::KMeans(_) => crate::data::pipeline::VQ_FILE,
+            FrameTokenizer::Learned(..) => VQGAN_FILE,
+        }
+    }
+
+    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        match self {
+            FrameTokenizer::KMeans(vq) => vq.to_safetensors(),
+            FrameTokenizer::Learned(m, dims) => {
+                let tensors: Vec<NamedTensor> = export_params(m.as_ref(), &ParamTable::of(m.as_ref()))
+                    .into_iter()
+                    .map(|t| NamedTensor::f32(t.name, t.shape, t.data))
+                    .collect();
+                let meta = BTreeMap::from([
+                    ("format".to_string(), VQGAN_FORMAT.to_string()),
+                    ("config".to_string(), crate::vq_stage::dims_json(dims)),
+                ]);
+                write_tensors(&tensors, &meta)
+            }
+        }
+    }
+
+    /// Read the tokenizer stored as `file_name` (`location` names it in errors).
+    pub fn from_safetensors(file_name: &str, bytes: &[u8], location: &str) -> Result<Self> {
+        if file_name != VQGAN_FILE {
+            return Ok(FrameTokenizer::KMeans(VqCodebook::from_safetensors(bytes, location)?));
+        }
+        let file = TensorFile::parse(bytes, location)?;
+        if file.meta("format")? != VQGAN_FORMAT {
+            return Err(Error::format(location, format!("metadata format is not {VQGAN_FORMAT:?}")));
+        }
+        let dims = vqgan_dims(file.meta("config")?, location)?;
+        let model = Vqgan::<Cpu>::new(&dims, 0, &Default::default());
+        let table = ParamTable::of(&model);
+        let (values, _) = match_weights(&table, &read_host_tensors(&file)?, &KeyMap::identity(), false, location)?;
+        Ok(FrameTokenizer::Learned(Box::new(load_values(model, values.into_iter().flatten().collect())), dims))
+    }
+}
+
+fn vqgan_dims(json: &str, location: &str) -> Result<VqganDims> {
+    let v: serde_json::Value = serde_json::from_str(json).map_err(|e| Error::format(location, e.to_string()))?;
+    serde_json::from_value(v.get("vqgan").cloned().unwrap_or_default())
+        .map_err(|_| Error::format(location, "not a VQ tokenizer (its model config has no `vqgan` entry)"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_learned_tokenizer_round_trips_through_its_file_and_codes_stay_in_range() {
+        let dims = VqganDims { channels: 4, code_dim: 3, codebook: 8 };
+        let t = FrameTokenizer::Learned(Box::new(Vqgan::new(&dims, 5, &Default::default())), dims);
+        let frame: Vec<u8> = (0..32 * 64 * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let codes = t.codes(&frame, 32, 64).unwrap();
+        assert_eq!(codes.len(), 32);
+        assert!(codes.iter().all(|&c| c < 8));
+        let back = FrameTokenizer::from_safetensors(VQGAN_FILE, &t.to_safetensors().unwrap(), "t").unwrap();
+        assert_eq!(back.codes(&frame, 32, 64).unwrap(), codes);
+        assert_eq!(back.decode(&codes, 32, 64), t.decode(&codes, 32, 64));
+    }
+}
