@@ -6,8 +6,8 @@
 //! (`exp_avg.<name>`, `exp_avg_sq.<name>`) so any process can resume it — unlike burn's
 //! records, which are keyed by in-process `ParamId`s.
 
-use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
+use burn::tensor::{FloatDType, Tensor};
 
 use crate::config::OptimConfig;
 use crate::model::params::{
@@ -28,11 +28,17 @@ pub fn learning_rate(cfg: &OptimConfig, step: u64, total: u64) -> f64 {
 }
 
 /// √(Σ g²) over all gradients, read back once.
+///
+/// The squares are summed in f32 whatever the backend's float type: a bf16 `sum()` on
+/// burn-cubecl 0.21 has no atomic add and takes the chained fallback reduce (2.4 s of a 2.9 s
+/// bf16 step on an H100), and f32 also keeps the sum of 284 M squares from losing its small
+/// terms. For f32 gradients the cast is a no-op, so the result is bit-identical to before.
 pub fn global_norm<B: Backend>(grads: &[Tensor<B, 1>]) -> f64 {
     if grads.is_empty() {
         return 0.0;
     }
-    let squares: Vec<Tensor<B, 1>> = grads.iter().map(|g| g.clone().powi_scalar(2).sum()).collect();
+    let squares: Vec<Tensor<B, 1>> =
+        grads.iter().map(|g| g.clone().cast(FloatDType::F32).powi_scalar(2).sum()).collect();
     let total: f64 = tensor_to_vec(Tensor::cat(squares, 0)).iter().map(|&x| x as f64).sum();
     total.sqrt()
 }
@@ -226,5 +232,21 @@ mod tests {
         let a = Tensor::<B, 1>::from_floats([3.0, 0.0], &device);
         let b = Tensor::<B, 1>::from_floats([4.0], &device);
         assert!((global_norm(&[a, b]) - 5.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn global_norm_of_f32_gradients_is_bit_identical_to_the_uncast_sum() {
+        let device = Default::default();
+        let grads: Vec<Tensor<B, 1>> = [1000usize, 37, 4096]
+            .iter()
+            .enumerate()
+            .map(|(k, &n)| {
+                let values: Vec<f32> = (0..n).map(|i| ((i * 7919 + k * 104_729) % 2003) as f32 / 997.0 - 1.0).collect();
+                Tensor::from_floats(values.as_slice(), &device)
+            })
+            .collect();
+        let squares: Vec<Tensor<B, 1>> = grads.iter().map(|g| g.clone().powi_scalar(2).sum()).collect();
+        let uncast = tensor_to_vec(Tensor::cat(squares, 0)).iter().map(|&x| x as f64).sum::<f64>().sqrt();
+        assert_eq!(global_norm(&grads).to_bits(), uncast.to_bits());
     }
 }
