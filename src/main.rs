@@ -411,7 +411,9 @@ fn run() -> Result<()> {
         Command::Bench { command: BenchCommand::Checkpoint(args) } => bench::checkpoint(&args),
         Command::Bench { command: BenchCommand::Step(args) } => bench::step(&args),
         Command::Data { command: DataCommand::Synth { config } } => commands::data_synth(&config),
-        Command::Data { command: DataCommand::Tokenize { config, vq } } => commands::data_tokenize(&config, vq.as_deref()),
+        Command::Data { command: DataCommand::Tokenize { config, vq } } => {
+            commands::data_tokenize(&config, vq.as_deref())
+        }
         Command::Data { command: DataCommand::Anchors { config, k, iters, out } } => {
             commands::data_anchors(&config, k, iters, out)
         }

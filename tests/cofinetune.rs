@@ -29,14 +29,7 @@ fn hyworld(args: &[String]) -> Output {
 }
 
 fn ok(args: &[String]) -> String {
-    let out = hyworld(args);
-    assert!(
-        out.status.success(),
-        "`hyworld {}` failed:\n{}",
-        args.join(" "),
-        String::from_utf8_lossy(&out.stderr).lines().rev().take(20).collect::<Vec<_>>().join("\n")
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
+    run_ok(BIN, args)
 }
 
 fn fails(args: &[String]) -> String {

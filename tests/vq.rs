@@ -6,21 +6,13 @@ mod common;
 use common::*;
 
 use std::path::Path;
-use std::process::Command;
 
 use serde_json::Value;
 
 const BIN: &str = env!("CARGO_BIN_EXE_hyworld");
 
 fn ok(args: &[String]) -> String {
-    let out = Command::new(BIN).args(args).env("RUST_BACKTRACE", "0").output().expect("start hyworld");
-    assert!(
-        out.status.success(),
-        "`hyworld {}` failed:\n{}",
-        args.join(" "),
-        String::from_utf8_lossy(&out.stderr).lines().rev().take(20).collect::<Vec<_>>().join("\n")
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
+    run_ok(BIN, args)
 }
 
 fn args(command: &[&str], root: &Path, data: &Path, extra: &[&str]) -> Vec<String> {
@@ -46,10 +38,14 @@ fn the_vq_stage_learns_a_tokenizer_that_reconstructs_held_out_frames_and_tokeniz
     let stdout = ok(&args(&["train"], &root, &data, &stage));
     assert!(stdout.contains("recon L1"), "{stdout}");
     let m = read_metrics(&root.join("runs/vq/metrics.jsonl"));
-    let mean = |r: std::ops::Range<usize>| m[r.clone()].iter().map(|l| number(l, "recon_loss")).sum::<f64>() / r.len() as f64;
+    let mean =
+        |r: std::ops::Range<usize>| m[r.clone()].iter().map(|l| number(l, "recon_loss")).sum::<f64>() / r.len() as f64;
     let (first, last) = (mean(0..5), mean(55..60));
     assert!(last < 0.7 * first, "reconstruction did not improve: {first:.4} → {last:.4}");
-    assert!(m.iter().all(|l| number(l, "quant_loss").is_finite() && number(l, "quant_loss") != 0.0 && number(l, "ce") == 0.0));
+    assert!(
+        m.iter()
+            .all(|l| number(l, "quant_loss").is_finite() && number(l, "quant_loss") != 0.0 && number(l, "ce") == 0.0)
+    );
 
     // Held-out frames: reconstruction PSNR and how much of the codebook is in use.
     let checkpoint = root.join("ckpt/vq/step-000000060");
@@ -68,5 +64,10 @@ fn the_vq_stage_learns_a_tokenizer_that_reconstructs_held_out_frames_and_tokeniz
     let index: Value = serde_json::from_slice(&std::fs::read(tokens.join("index.json")).unwrap()).unwrap();
     assert_eq!(index["vq_codebook_file"], "vqgan.safetensors");
     assert!(tokens.join("vqgan.safetensors").exists());
-    ok(&args(&["train"], &tmp.path().join("pt"), &data, &[&url, "job.name=pt", "train.steps=3", "checkpoint.every_steps=3"]));
+    ok(&args(
+        &["train"],
+        &tmp.path().join("pt"),
+        &data,
+        &[&url, "job.name=pt", "train.steps=3", "checkpoint.every_steps=3"],
+    ));
 }

@@ -107,3 +107,21 @@ pub fn dir_sets(root: &Path, data: &Path, extra: &[&str]) -> Vec<String> {
     kvs.extend(extra.iter().map(|s| s.to_string()));
     kvs.into_iter().flat_map(|kv| ["--set".to_string(), kv]).collect()
 }
+
+/// Runs the `hyworld` binary at `bin` and requires success; returns stdout (the stderr tail in
+/// the panic message otherwise).
+pub fn run_ok(bin: &str, args: &[String]) -> String {
+    let out = std::process::Command::new(bin)
+        .args(args)
+        .env("RUST_BACKTRACE", "0")
+        .env_remove("HYWORLD_TOKEN")
+        .output()
+        .unwrap_or_else(|e| panic!("cannot start {bin}: {e}"));
+    assert!(
+        out.status.success(),
+        "`hyworld {}` failed:\n{}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stderr).lines().rev().take(20).collect::<Vec<_>>().join("\n")
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}

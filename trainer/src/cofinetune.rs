@@ -203,6 +203,12 @@ impl CofinetuneObjective {
         load_pretrained_backbone(model, &self.dims.world, &self.cfg.init)
     }
 
+    /// The anchors' encoding [K, enc] on the device.
+    fn encoding_tensor<B: Backend>(&self, device: &B::Device) -> Tensor<B, 2> {
+        let k = self.dims.num_anchors.max(1);
+        float_tensor(self.encoding.clone(), [k, self.encoding.len() / k], device)
+    }
+
     fn is_selection(&self) -> bool {
         self.dims.head == ActionHead::Selection
     }
@@ -341,7 +347,7 @@ impl CofinetuneObjective {
         let state = float_tensor::<B, 2>(batch.state.clone(), [b, self.dims.expert.state_dim], device);
         let (action, action_count) = if self.is_selection() {
             let k = self.dims.num_anchors;
-            let encoding = float_tensor::<B, 2>(self.encoding.clone(), [k, self.encoding.len() / k.max(1)], device);
+            let encoding = self.encoding_tensor::<B>(device);
             let log_p = log_softmax(model.anchor_logits(&ctx, state, encoding), 1);
             let log_q = float_tensor::<B, 2>(batch.target_log_p.clone(), [b, k], device);
             (selection_kl(log_p, log_q, self.cfg.kl), b as f64)
@@ -380,7 +386,7 @@ impl CofinetuneObjective {
         let state = float_tensor::<B, 2>(batch.state.clone(), [b, self.dims.expert.state_dim], device);
         if let Some(anchors) = &self.anchors {
             let k = anchors.k;
-            let encoding = float_tensor::<B, 2>(self.encoding.clone(), [k, self.encoding.len() / k.max(1)], device);
+            let encoding = self.encoding_tensor::<B>(device);
             let logits = tensor_to_vec(model.anchor_logits(&ctx, state, encoding));
             return logits
                 .chunks(k)

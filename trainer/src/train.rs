@@ -30,7 +30,6 @@ use crate::model::params::{
 };
 use crate::model::world_model::{WorldModel, WorldModelDims};
 use crate::objective::{Objective, PretrainObjective};
-use crate::vq_stage::VqObjective;
 use crate::optim::{AdamW, clip_coefficient, global_norm, learning_rate, moments_of_specs_to_disk};
 use crate::rng::Rng;
 use crate::step::{LossNorm, LossSums, LossTerms};
@@ -38,6 +37,7 @@ use crate::storage::Storage;
 use crate::straggler::StragglerWatch;
 use crate::tfevents::EventWriter;
 use crate::tokenize::vocab::VocabLayout;
+use crate::vq_stage::VqObjective;
 use crate::{Error, Result};
 
 /// The CPU training backend (burn-ndarray with autodiff).

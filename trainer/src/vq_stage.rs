@@ -80,7 +80,8 @@ impl VqObjective {
 }
 
 fn origin_of(s: &Sample) -> Result<(u32, u32)> {
-    s.origin.ok_or_else(|| Error::Invalid("the vq stage needs shards that record each sample's clip; re-tokenize".into()))
+    s.origin
+        .ok_or_else(|| Error::Invalid("the vq stage needs shards that record each sample's clip; re-tokenize".into()))
 }
 
 /// The tokenizer's config as stored in its checkpoints.
@@ -149,7 +150,13 @@ impl<B: AutodiffBackend> Objective<B> for VqObjective {
         }
     }
 
-    fn loss(&self, model: &Vqgan<B>, batch: &FrameBatch, norm: LossNorm, device: &B::Device) -> (Tensor<B, 1>, LossSums) {
+    fn loss(
+        &self,
+        model: &Vqgan<B>,
+        batch: &FrameBatch,
+        norm: LossNorm,
+        device: &B::Device,
+    ) -> (Tensor<B, 1>, LossSums) {
         let refs: Vec<&[u8]> = batch.frames.iter().map(Vec::as_slice).collect();
         let x = frames_to_tensor::<B>(&refs, batch.height, batch.width, device);
         let quantized = model.quantize(model.encode(x.clone()));
@@ -203,7 +210,13 @@ pub struct VqReport {
     pub codebook_usage: f64,
 }
 
-pub fn evaluate<B: Backend>(model: &Vqgan<B>, frames: &[&[u8]], height: usize, width: usize, device: &B::Device) -> VqReport {
+pub fn evaluate<B: Backend>(
+    model: &Vqgan<B>,
+    frames: &[&[u8]],
+    height: usize,
+    width: usize,
+    device: &B::Device,
+) -> VqReport {
     let mut used = vec![false; model.codebook.val().dims()[0]];
     let (mut psnr_sum, mut n) = (0.0, 0);
     for chunk in frames.chunks(16) {

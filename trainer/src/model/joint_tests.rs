@@ -3,7 +3,7 @@
 //! differences through the joint attention, and the loss pieces' closed forms.
 
 use burn::backend::{Autodiff, NdArray};
-use burn::module::{Module, ModuleMapper, Param};
+use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::activation::log_softmax;
 use burn::tensor::backend::Backend;
@@ -14,6 +14,7 @@ use super::layers::{RotaryHalf, attend, repeat_kv};
 use super::params::{
     ParamTable, float_tensor, gradients_in_order, int_tensor, load_values, module_values, tensor_to_vec,
 };
+use super::tests::Perturb;
 use super::world_model::WorldModelDims;
 use crate::cofinetune::selection_kl;
 use crate::config::{ActionHead, CofinetuneConfig, ModelConfig, SelectionKl};
@@ -203,33 +204,6 @@ fn expert_tokens_see_each_other_but_not_the_backbone_padding() {
     padded.ids[11] = 13;
     let t3 = tensors::<Cpu>(&padded, 5, &device);
     assert_eq!(tensor_to_vec(velocity(&m, &padded, &t3)), base);
-}
-
-struct Perturb {
-    target: usize,
-    element: usize,
-    delta: f64,
-    seen: usize,
-}
-
-impl<B: Backend> ModuleMapper<B> for Perturb {
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
-        let index = self.seen;
-        self.seen += 1;
-        if index != self.target {
-            return param;
-        }
-        let (id, t, mapper) = param.consume();
-        let shape = t.shape();
-        let mut delta = vec![0.0f64; shape.num_elements()];
-        delta[self.element] = self.delta;
-        let device = t.device();
-        Param::from_mapped_value(
-            id,
-            t + Tensor::from_data(TensorData::new(delta, shape), (&device, super::params::float_dtype::<B>())),
-            mapper,
-        )
-    }
 }
 
 fn scalar(t: Tensor<Cpu64, 1>) -> f64 {

@@ -234,11 +234,12 @@ fn weighted_cross_entropy_matches_a_hand_computed_case() {
     assert!((t.total - (t.ce + 0.1 * 0.5)).abs() < 1e-12);
 }
 
-struct Perturb {
-    target: usize,
-    element: usize,
-    delta: f64,
-    seen: usize,
+/// Adds `delta` to one element of the `target`-th parameter in walk order (finite differences).
+pub(super) struct Perturb {
+    pub target: usize,
+    pub element: usize,
+    pub delta: f64,
+    pub seen: usize,
 }
 
 impl<B: Backend> ModuleMapper<B> for Perturb {

@@ -28,21 +28,30 @@ pub struct VqganDims {
 
 /// A conv with weights N(0, 1/fan_in) from `init` (burn's own initializer would draw from the
 /// backend's RNG).
-fn conv<B: Backend>(init: &mut Initializer, c_in: usize, c_out: usize, k: usize, stride: usize, device: &B::Device) -> Conv2d<B> {
+fn conv<B: Backend>(
+    init: &mut Initializer,
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    stride: usize,
+    device: &B::Device,
+) -> Conv2d<B> {
     let pad = k / 2;
     let mut c = Conv2dConfig::new([c_in, c_out], [k, k])
         .with_stride([stride, stride])
         .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
         .init::<B>(device);
     let std = (1.0 / (c_in * k * k) as f64).sqrt();
-    c.weight = Param::from_tensor(float_tensor(init.normal_std(c_out * c_in * k * k, std), [c_out, c_in, k, k], device));
+    c.weight =
+        Param::from_tensor(float_tensor(init.normal_std(c_out * c_in * k * k, std), [c_out, c_in, k, k], device));
     c.bias = Some(Param::from_tensor(float_zeros([c_out], device)));
     c
 }
 
 /// A stride-2 transposed conv (kernel 4, padding 1): exactly doubles height and width.
 fn up<B: Backend>(init: &mut Initializer, c_in: usize, c_out: usize, device: &B::Device) -> ConvTranspose2d<B> {
-    let mut c = ConvTranspose2dConfig::new([c_in, c_out], [4, 4]).with_stride([2, 2]).with_padding([1, 1]).init::<B>(device);
+    let mut c =
+        ConvTranspose2dConfig::new([c_in, c_out], [4, 4]).with_stride([2, 2]).with_padding([1, 1]).init::<B>(device);
     let std = (1.0 / (c_in * 4) as f64).sqrt();
     c.weight = Param::from_tensor(float_tensor(init.normal_std(c_in * c_out * 16, std), [c_in, c_out, 4, 4], device));
     c.bias = Some(Param::from_tensor(float_zeros([c_out], device)));
@@ -240,7 +249,11 @@ mod tests {
         let device = Default::default();
         let m = Vqgan::<Ad>::new(&dims(), 2, &device);
         let mut rng = crate::rng::Rng::new(3);
-        let x = float_tensor::<Ad, 4>((0..3 * 32 * 64).map(|_| rng.uniform() as f32 * 2.0 - 1.0).collect(), [1, 3, 32, 64], &device);
+        let x = float_tensor::<Ad, 4>(
+            (0..3 * 32 * 64).map(|_| rng.uniform() as f32 * 2.0 - 1.0).collect(),
+            [1, 3, 32, 64],
+            &device,
+        );
         let qz = m.quantize(m.encode(x));
         // Nearest code, checked on the host.
         let z: Vec<f32> = crate::model::params::tensor_to_vec(qz.z.clone().permute([0, 2, 3, 1]).reshape([32, 4]));
