@@ -276,7 +276,7 @@ fn eval_vq(checkpoint_url: &str, overrides: &[String]) -> Result<()> {
     let data = checkpoint::load(checkpoint_url)?;
     let cfg =
         JobConfig::from_toml_with_overrides(&data.config_toml, &format!("{checkpoint_url} (config.toml)"), overrides)?;
-    let model = trainer::vq_stage::model_from_checkpoint::<Cpu>(checkpoint_url, &Default::default())?;
+    let learned = trainer::tokenize::frames::FrameTokenizer::from_checkpoint(checkpoint_url)?;
     let clips = pipeline::read_raw(&Storage::open(&cfg.data.raw_url)?, &mut |_, _, _| {})?;
     let held = cfg.data.holdout_clips.min(clips.len());
     if held == 0 {
@@ -285,8 +285,19 @@ fn eval_vq(checkpoint_url: &str, overrides: &[String]) -> Result<()> {
     let frames: Vec<&[u8]> =
         clips[clips.len() - held..].iter().flat_map(|c| (0..c.num_frames()).map(move |f| c.frame(f))).collect();
     let (h, w) = (clips[0].height, clips[0].width);
-    let report = trainer::vq_stage::evaluate(&model, &frames, h, w, &Default::default());
-    println!("{}", serde_json::json!({ "checkpoint": checkpoint_url, "held_out_clips": held, "vq": report }));
+    let report = trainer::vq_stage::evaluate(&learned, &frames, h, w)?;
+    // The reference in the same run: the image tokenizer of the dataset the stage trained on.
+    let (_, interim) = pipeline::read_tokenizers(&Storage::open(&cfg.data.url)?)?;
+    let reference = trainer::vq_stage::evaluate(&interim, &frames, h, w)?;
+    println!(
+        "{}",
+        serde_json::json!({
+            "checkpoint": checkpoint_url,
+            "held_out_clips": held,
+            "vq": report,
+            "dataset_tokenizer": { "file": interim.file_name(), "report": reference },
+        })
+    );
     Ok(())
 }
 

@@ -19,7 +19,8 @@ use crate::objective::Objective;
 use crate::rng::Rng;
 use crate::step::{LossNorm, LossSums};
 use crate::storage::Storage;
-use crate::tokenize::vqgan::{Vqgan, VqganDims, frames_to_tensor, psnr, tensor_to_frames};
+use crate::tokenize::frames::FrameTokenizer;
+use crate::tokenize::vqgan::{Vqgan, VqganDims, frames_to_tensor, psnr};
 use crate::{Error, Result};
 
 /// Frames whose encodings seed the codebook (k-means), so no code starts dead.
@@ -210,30 +211,22 @@ pub struct VqReport {
     pub codebook_usage: f64,
 }
 
-pub fn evaluate<B: Backend>(
-    model: &Vqgan<B>,
-    frames: &[&[u8]],
-    height: usize,
-    width: usize,
-    device: &B::Device,
-) -> VqReport {
-    let mut used = vec![false; model.codebook.val().dims()[0]];
-    let (mut psnr_sum, mut n) = (0.0, 0);
-    for chunk in frames.chunks(16) {
-        let x = frames_to_tensor::<B>(chunk, height, width, device);
-        let quantized = model.quantize(model.encode(x));
-        let codes: Vec<i64> = quantized.codes.clone().into_data().convert::<i64>().to_vec().unwrap_or_default();
-        for c in codes {
-            used[c as usize] = true;
+/// PSNR and codebook use of an image tokenizer (learned or the interim k-means) on `frames`.
+pub fn evaluate(tokenizer: &FrameTokenizer, frames: &[&[u8]], height: usize, width: usize) -> Result<VqReport> {
+    let mut used = vec![false; tokenizer.codebook_size()];
+    let mut psnr_sum = 0.0;
+    for frame in frames {
+        let codes = tokenizer.codes(frame, height, width)?;
+        for &c in &codes {
+            if let Some(u) = used.get_mut(c as usize) {
+                *u = true;
+            }
         }
-        for (orig, rec) in chunk.iter().zip(tensor_to_frames(model.reconstruct(&quantized))) {
-            psnr_sum += psnr(orig, &rec);
-            n += 1;
-        }
+        psnr_sum += psnr(frame, &tokenizer.decode(&codes, height, width));
     }
-    VqReport {
-        frames: n,
-        psnr_db: psnr_sum / n.max(1) as f64,
+    Ok(VqReport {
+        frames: frames.len(),
+        psnr_db: psnr_sum / frames.len().max(1) as f64,
         codebook_usage: used.iter().filter(|&&u| u).count() as f64 / used.len().max(1) as f64,
-    }
+    })
 }
