@@ -456,21 +456,26 @@ mod tests {
         assert_eq!((s.nc, s.ttc), (1.0, 0.0), "{s:?}");
     }
 
-    #[test]
-    fn steady_braking_and_a_gentle_curve_are_comfortable() {
-        // Constant deceleration of 2 m/s² from 8 m/s: the spline keeps the jerk at zero and the
-        // tracker's feedforward keeps it so.
-        let (mut scene, mut x, mut v) = (road(vec![]), 0.0, 8.0);
-        scene.start_speed = 8.0;
-        let braking: Vec<Pose> = (1..=8)
+    /// Straight ahead from 8 m/s, slowing by 2 m/s² (1 m/s per 0.5 s step).
+    fn braking_from_8() -> Vec<Pose> {
+        let (mut x, mut v) = (0.0, 8.0);
+        (1..=8)
             .map(|_| {
                 let next = v - 1.0;
                 x += 0.25 * (v + next);
                 v = next;
                 [x, 0.0, 0.0]
             })
-            .collect();
-        assert_eq!(score(&scene, &braking, 20.0).c, 1.0);
+            .collect()
+    }
+
+    #[test]
+    fn steady_braking_and_a_gentle_curve_are_comfortable() {
+        // Constant deceleration of 2 m/s² from 8 m/s: the spline keeps the jerk at zero and the
+        // tracker's feedforward keeps it so.
+        let mut scene = road(vec![]);
+        scene.start_speed = 8.0;
+        assert_eq!(score(&scene, &braking_from_8(), 20.0).c, 1.0);
         // A constant-curvature arc at 6 m/s (yaw rate 0.1 rad/s).
         let arc: Vec<Pose> = (1..=8)
             .map(|t| {
@@ -556,15 +561,7 @@ mod tests {
     fn braking_from_a_logged_speed_off_the_plan_stays_comfortable() {
         // The 2 m/s² braking plan from 8 m/s, with the log 0.3 m/s faster: the tracker closes the
         // gap within the jerk bounds instead of starting with a speed step.
-        let (mut x, mut v) = (0.0, 8.0);
-        let braking: Vec<Pose> = (1..=8)
-            .map(|_| {
-                let next = v - 1.0;
-                x += 0.25 * (v + next);
-                v = next;
-                [x, 0.0, 0.0]
-            })
-            .collect();
+        let braking = braking_from_8();
         for start_speed in [8.0, 8.3, 7.7] {
             let mut scene = road(vec![]);
             scene.start_speed = start_speed;
