@@ -12,7 +12,7 @@ use burn::tensor::{Int, Tensor};
 
 use crate::checkpoint::weights::{HfModelConfig, KeyMap, match_weights};
 use crate::checkpoint::{self};
-use crate::config::{ActionHead, CofinetuneConfig, JobConfig, SelectionKl};
+use crate::config::{ActionHead, CofinetuneConfig, FlowTarget, JobConfig, SelectionKl};
 use crate::data::anchors::{Anchors, SUBSCORES};
 use crate::data::pipeline::{read_raw, read_tokenizers};
 use crate::data::shards::{Sample, TokenDataset};
@@ -67,10 +67,45 @@ pub struct CofinetuneObjective {
     pub cfg: CofinetuneConfig,
     pub seed: u64,
     pub normalizer: ActionNormalizer,
+    /// Flow head with `flow_target = "poses"`: the standardisation of the target poses.
+    pub pose_stats: Option<PoseStats>,
     /// Selection head: the anchors (with per-sample sub-scores) and their encoding [K, enc].
     pub anchors: Option<Anchors>,
     pub encoding: Vec<f32>,
     tau: TauSampling,
+}
+
+/// Mean and standard deviation of every (waypoint, coordinate) of the training samples' future
+/// poses: the flow head's pose-space target is standardised by them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PoseStats {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+impl PoseStats {
+    pub fn fit(dataset: &TokenDataset, indices: &[usize]) -> Result<Self> {
+        let n = dataset.index.future_steps * 3;
+        let (mut sum, mut sq) = (vec![0f64; n], vec![0f64; n]);
+        for &i in indices {
+            for (j, &v) in dataset.get(i)?.future_poses.iter().flatten().enumerate() {
+                sum[j] += v as f64;
+                sq[j] += (v as f64).powi(2);
+            }
+        }
+        let count = indices.len().max(1) as f64;
+        let mean: Vec<f64> = sum.iter().map(|s| s / count).collect();
+        let std = sq.iter().zip(&mean).map(|(q, m)| ((q / count - m * m).max(0.0).sqrt().max(1e-3)) as f32).collect();
+        Ok(PoseStats { mean: mean.into_iter().map(|m| m as f32).collect(), std })
+    }
+
+    pub fn normalize(&self, poses: &[f32]) -> Vec<f32> {
+        poses.iter().zip(self.mean.iter().zip(&self.std)).map(|(p, (m, s))| (p - m) / s).collect()
+    }
+
+    pub fn denormalize(&self, values: &[f32]) -> Vec<f32> {
+        values.iter().zip(self.mean.iter().zip(&self.std)).map(|(v, (m, s))| v * s + m).collect()
+    }
 }
 
 /// The anchors file of a job: (its directory, its name).
@@ -146,11 +181,17 @@ impl CofinetuneObjective {
         let k = anchors.as_ref().map_or(0, |a| a.k);
         let dims = CofinetuneDims::new(world, c, index.history_steps, index.future_steps, k);
         let encoding = anchors.as_ref().map_or(Vec::new(), |a| anchor_encoding(&a.poses, a.k, c.pe_frequencies));
+        let pose_stats = if c.head == ActionHead::Flow && c.flow_target == FlowTarget::Poses {
+            Some(PoseStats::fit(dataset, &crate::train::training_indices(cfg, dataset)?)?)
+        } else {
+            None
+        };
         Ok(CofinetuneObjective {
             dims,
             cfg: c.clone(),
             seed: cfg.job.seed,
             normalizer: tokenizers.normalizer,
+            pose_stats,
             anchors,
             encoding,
             tau: c.tau_sampling(),
@@ -320,7 +361,10 @@ impl CofinetuneObjective {
                 let target = self.target_log_p(indices[j], gt)?;
                 batch.target_log_p.extend(target);
             } else {
-                let actions: Vec<f32> = s.future.iter().flat_map(|d| self.normalizer.normalize(*d)).collect();
+                let actions: Vec<f32> = match &self.pose_stats {
+                    Some(p) => p.normalize(&batch.gt_poses[j * steps * 3..(j + 1) * steps * 3]),
+                    None => s.future.iter().flat_map(|d| self.normalizer.normalize(*d)).collect(),
+                };
                 let mut rng = Rng::derive(self.seed, "flow-noise", first_ordinal + j as u64);
                 let tau = self.tau.sample(&mut rng);
                 let noise: Vec<f32> = (0..actions.len()).map(|_| rng.normal() as f32).collect();
@@ -407,9 +451,13 @@ impl CofinetuneObjective {
         });
         deltas
             .chunks(steps * 3)
-            .map(|row| {
-                let d: Vec<[f32; 3]> = row.chunks(3).map(|c| self.normalizer.denormalize([c[0], c[1], c[2]])).collect();
-                cumulate(&d).into_iter().flatten().collect()
+            .map(|row| match &self.pose_stats {
+                Some(p) => p.denormalize(row),
+                None => {
+                    let d: Vec<[f32; 3]> =
+                        row.chunks(3).map(|c| self.normalizer.denormalize([c[0], c[1], c[2]])).collect();
+                    cumulate(&d).into_iter().flatten().collect()
+                }
             })
             .collect()
     }
@@ -561,4 +609,40 @@ pub fn constant_velocity(sample: &Sample, steps: usize) -> Vec<f32> {
     let last = sample.history.last().copied().unwrap_or([0.0; 3]);
     let step = (last[0].powi(2) + last[1].powi(2)).sqrt();
     (1..=steps).flat_map(|j| [step * j as f32, 0.0, 0.0]).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pose_standardisation_round_trips_and_the_log_softmax_is_normalised() {
+        let stats = PoseStats { mean: vec![1.0, -2.0, 0.5], std: vec![2.0, 0.5, 1e-3] };
+        let poses = [3.0f32, -1.0, 0.501];
+        let z = stats.normalize(&poses);
+        assert!((z[0] - 1.0).abs() < 1e-6 && (z[1] - 2.0).abs() < 1e-6 && (z[2] - 1.0).abs() < 1e-2);
+        let back = stats.denormalize(&z);
+        assert!(back.iter().zip(&poses).all(|(a, b)| (a - b).abs() < 1e-5));
+        let l = log_softmax_host(&[1.0, 2.0, 3.0]);
+        assert!((l.iter().map(|x| x.exp()).sum::<f64>() - 1.0).abs() < 1e-12);
+        assert!((l[2] - l[1] - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn ade_and_the_constant_velocity_baseline() {
+        assert!((ade(&[1.0, 0.0, 0.0, 2.0, 0.0, 0.0], &[1.0, 3.0, 0.0, 2.0, 4.0, 9.0]) - 3.5).abs() < 1e-12);
+        let sample = Sample {
+            input_ids: vec![],
+            modality: vec![],
+            q_pos: 0,
+            length: 0,
+            z2: vec![],
+            history: vec![[0.0; 3], [3.0, 4.0, 0.1]],
+            future: vec![],
+            future_poses: vec![],
+            command: 1,
+            origin: None,
+        };
+        assert_eq!(constant_velocity(&sample, 2), vec![5.0, 0.0, 0.0, 10.0, 0.0, 0.0]);
+    }
 }

@@ -445,6 +445,18 @@ pub enum TauDistribution {
     FlippedBeta,
 }
 
+/// What the flow head's trajectory values are.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FlowTarget {
+    /// The 8 SE(2) deltas, q01/q99-normalised (DriveVLA-W0); integrated into poses after sampling.
+    #[default]
+    Deltas,
+    /// The 8 poses in the ego frame, standardised per waypoint and coordinate over the
+    /// training samples: sampling noise is not integrated along the trajectory.
+    Poses,
+}
+
 /// Which KL the selection head minimises.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -475,6 +487,7 @@ pub struct CofinetuneConfig {
     /// Euler steps of flow sampling at inference.
     pub flow_steps: usize,
     pub tau_distribution: TauDistribution,
+    pub flow_target: FlowTarget,
     pub tau_alpha: f64,
     pub tau_beta: f64,
     /// Anchor trajectories (+ per-sample sub-scores) of the selection head, written by
@@ -508,6 +521,7 @@ impl Default for CofinetuneConfig {
             lambda_latent: 0.1,
             flow_steps: 10,
             tau_distribution: TauDistribution::Beta,
+            flow_target: FlowTarget::Deltas,
             tau_alpha: 1.5,
             tau_beta: 1.0,
             anchors_url: "runs/data/tiny-v1/anchors.safetensors".into(),
