@@ -154,6 +154,15 @@ pub fn data_anchors(args: &ConfigArgs, k: Option<usize>, iters: usize, out: Opti
     Ok(())
 }
 
+/// The job config a checkpoint stored, with `overrides` applied.
+fn checkpoint_config(
+    data: &checkpoint::CheckpointData,
+    checkpoint_url: &str,
+    overrides: &[String],
+) -> Result<JobConfig> {
+    Ok(JobConfig::from_toml_with_overrides(&data.config_toml, &format!("{checkpoint_url} (config.toml)"), overrides)?)
+}
+
 /// A co-fine-tuned policy with the job and data it came from.
 pub struct Policy {
     pub cfg: JobConfig,
@@ -167,13 +176,17 @@ pub type Cpu = burn::backend::NdArray<f32>;
 
 /// Load a co-fine-tuning checkpoint, its stored config (+ overrides) and its dataset.
 pub fn load_policy(checkpoint_url: &str, overrides: &[String]) -> Result<Policy> {
-    let data = checkpoint::load(checkpoint_url)?;
-    let mut cfg =
-        JobConfig::from_toml_with_overrides(&data.config_toml, &format!("{checkpoint_url} (config.toml)"), overrides)?;
-    let (model, dims) = trainer::cofinetune::model_from_checkpoint::<Cpu>(checkpoint_url, &Default::default())?;
+    policy_from(&checkpoint::load(checkpoint_url)?, checkpoint_url, overrides)
+}
+
+/// The same from a checkpoint already loaded.
+fn policy_from(data: &checkpoint::CheckpointData, checkpoint_url: &str, overrides: &[String]) -> Result<Policy> {
+    let mut cfg = checkpoint_config(data, checkpoint_url, overrides)?;
+    let (model, dims) = trainer::cofinetune::model_from_checkpoint::<Cpu>(data, checkpoint_url, &Default::default())?;
     let dataset = TokenDataset::open(Storage::open(&cfg.data.url)?)?;
     cfg.cofinetune.init.clear();
-    let objective = trainer::cofinetune::CofinetuneObjective::new(&cfg, &dataset, dims.world.clone())?;
+    let train_ids = trainer::train::training_indices(&cfg, &dataset)?;
+    let objective = trainer::cofinetune::CofinetuneObjective::new(&cfg, &dataset, dims.world.clone(), &train_ids)?;
     if objective.dims != dims {
         bail!("{checkpoint_url}: the model it holds does not match its own config (dataset or anchors changed?)");
     }
@@ -272,11 +285,9 @@ pub fn evaluate_policy(
 
 /// `hyworld eval` of a `vq` stage checkpoint: PSNR and codebook use on the held-out clips'
 /// frames (every frame of every held-out clip).
-fn eval_vq(checkpoint_url: &str, overrides: &[String]) -> Result<()> {
-    let data = checkpoint::load(checkpoint_url)?;
-    let cfg =
-        JobConfig::from_toml_with_overrides(&data.config_toml, &format!("{checkpoint_url} (config.toml)"), overrides)?;
-    let learned = trainer::tokenize::frames::FrameTokenizer::from_checkpoint(checkpoint_url)?;
+fn eval_vq(data: &checkpoint::CheckpointData, checkpoint_url: &str, overrides: &[String]) -> Result<()> {
+    let cfg = checkpoint_config(data, checkpoint_url, overrides)?;
+    let learned = trainer::tokenize::frames::FrameTokenizer::from_checkpoint_data(data, checkpoint_url)?;
     let clips = pipeline::read_raw(&Storage::open(&cfg.data.raw_url)?, &mut |_, _, _| {})?;
     let held = cfg.data.holdout_clips.min(clips.len());
     if held == 0 {
@@ -310,10 +321,11 @@ pub fn eval(
     overrides: &[String],
     out: Option<&Path>,
 ) -> Result<()> {
-    if checkpoint::load(checkpoint_url)?.model_config_json.contains("\"vqgan\"") {
-        return eval_vq(checkpoint_url, overrides);
+    let checkpoint = checkpoint::load(checkpoint_url)?;
+    if checkpoint.model_config_json.contains("\"vqgan\"") {
+        return eval_vq(&checkpoint, checkpoint_url, overrides);
     }
-    let policy = load_policy(checkpoint_url, overrides)?;
+    let policy = policy_from(&checkpoint, checkpoint_url, overrides)?;
     let indices = scene_indices(&policy, scenes)?;
     let data = scene_data(&policy)?;
     let (scores, per_scene) = evaluate_policy(&policy, &data, &indices, corrupt)?;

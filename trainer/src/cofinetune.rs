@@ -150,7 +150,8 @@ pub fn ensure_anchors(cfg: &JobConfig, dataset: &TokenDataset, progress: &mut dy
 
 impl CofinetuneObjective {
     /// Read what the stage needs from the dataset (and the anchors file for the selection head).
-    pub fn new(cfg: &JobConfig, dataset: &TokenDataset, world: WorldModelDims) -> Result<Self> {
+    /// `train_ids`: the dataset indices training draws from (the pose statistics come from them).
+    pub fn new(cfg: &JobConfig, dataset: &TokenDataset, world: WorldModelDims, train_ids: &[usize]) -> Result<Self> {
         let c = &cfg.cofinetune;
         let (tokenizers, _) = read_tokenizers(dataset.storage())?;
         let index = &dataset.index;
@@ -182,7 +183,7 @@ impl CofinetuneObjective {
         let dims = CofinetuneDims::new(world, c, index.history_steps, index.future_steps, k);
         let encoding = anchors.as_ref().map_or(Vec::new(), |a| anchor_encoding(&a.poses, a.k, c.pe_frequencies));
         let pose_stats = if c.head == ActionHead::Flow && c.flow_target == FlowTarget::Poses {
-            Some(PoseStats::fit(dataset, &crate::train::training_indices(cfg, dataset)?)?)
+            Some(PoseStats::fit(dataset, train_ids)?)
         } else {
             None
         };
@@ -520,12 +521,12 @@ impl<B: AutodiffBackend> Objective<B> for CofinetuneObjective {
     }
 }
 
-/// The co-fine-tuning model a checkpoint holds, and its dims.
+/// The co-fine-tuning model a loaded checkpoint (`url`, for errors) holds, and its dims.
 pub fn model_from_checkpoint<B: Backend>(
+    data: &checkpoint::CheckpointData,
     url: &str,
     device: &B::Device,
 ) -> Result<(CofinetuneModel<B>, CofinetuneDims)> {
-    let data = checkpoint::load(url)?;
     let dims = CofinetuneDims::from_json(&data.model_config_json).ok_or_else(|| {
         Error::format(url, "not a co-fine-tuning checkpoint (its model config has no `cofinetune` entry)")
     })?;

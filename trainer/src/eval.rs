@@ -68,8 +68,7 @@ const REFERENCE_SPEEDS: [f64; 6] = [0.0, 0.5, 0.75, 1.0, 1.15, 1.3];
 /// Returns its 2 Hz plan and its progress.
 pub fn reference_plan(scene: &Scene, steps: usize) -> (Vec<Pose>, f64) {
     let line = &scene.centerline;
-    let lateral = lateral_offset(line, [0.0, 0.0]);
-    let start = pdms::progress_along(line, [0.0, 0.0]);
+    let (start, lateral) = pdms::project(line, [0.0, 0.0]);
     let v0 = scene.start_speed.max(0.0);
     let candidates: Vec<Vec<Pose>> = REFERENCE_SPEEDS
         .iter()
@@ -107,24 +106,6 @@ fn advance(s: &mut f64, v: &mut f64, target: f64) {
         *v += (target - *v).clamp(-REFERENCE_DECEL * dt, REFERENCE_ACCEL * dt);
         *s += *v * dt;
     }
-}
-
-/// Signed lateral offset of `p` from the polyline (left positive).
-fn lateral_offset(line: &[[f64; 2]], p: [f64; 2]) -> f64 {
-    let mut best = (f64::INFINITY, 0.0);
-    for w in line.windows(2) {
-        let (a, b) = (w[0], w[1]);
-        let d = [b[0] - a[0], b[1] - a[1]];
-        let len2 = (d[0] * d[0] + d[1] * d[1]).max(1e-12);
-        let t = (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0);
-        let q = [a[0] + t * d[0], a[1] + t * d[1]];
-        let dist2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
-        if dist2 < best.0 {
-            let cross = d[0] * (p[1] - a[1]) - d[1] * (p[0] - a[0]);
-            best = (dist2, dist2.sqrt() * cross.signum());
-        }
-    }
-    best.1
 }
 
 /// The pose at arc length `s` along the polyline (extended past its end along the last

@@ -271,10 +271,11 @@ fn inside(p: [f64; 2], poly: &[[f64; 2]]) -> bool {
     hit
 }
 
-/// Arc length along the centerline of the point's projection.
-pub fn progress_along(centerline: &[[f64; 2]], p: [f64; 2]) -> f64 {
-    let (mut best, mut best_d, mut run) = (0.0, f64::INFINITY, 0.0);
-    for w in centerline.windows(2) {
+/// The point's projection onto a polyline: (arc length to its foot, signed distance, positive
+/// to the left of the driving direction).
+pub fn project(line: &[[f64; 2]], p: [f64; 2]) -> (f64, f64) {
+    let (mut best, mut best_d, mut run) = ((0.0, 0.0), f64::INFINITY, 0.0);
+    for w in line.windows(2) {
         let (a, b) = (w[0], w[1]);
         let seg = [b[0] - a[0], b[1] - a[1]];
         let len2 = seg[0] * seg[0] + seg[1] * seg[1];
@@ -283,11 +284,17 @@ pub fn progress_along(centerline: &[[f64; 2]], p: [f64; 2]) -> f64 {
         let q = [a[0] + t * seg[0], a[1] + t * seg[1]];
         let d = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
         if d < best_d {
-            (best_d, best) = (d, run + t * len2.sqrt());
+            let cross = seg[0] * (p[1] - a[1]) - seg[1] * (p[0] - a[0]);
+            (best_d, best) = (d, (run + t * len2.sqrt(), d.sqrt() * cross.signum()));
         }
         run += len2.sqrt();
     }
     best
+}
+
+/// Arc length along the centerline of the point's projection.
+pub fn progress_along(centerline: &[[f64; 2]], p: [f64; 2]) -> f64 {
+    project(centerline, p).0
 }
 
 /// Comfort: all six bounds at every state (finite differences at 10 Hz) of the tracked motion.

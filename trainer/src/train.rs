@@ -238,7 +238,7 @@ pub fn train<B: AutodiffBackend>(
                 ensure_anchors(cfg, &dataset, &mut |d, t| observer.on_data_progress("score anchors", d, t))?;
             }
             collective.barrier()?;
-            let objective = CofinetuneObjective::new(cfg, &dataset, world_dims)?;
+            let objective = CofinetuneObjective::new(cfg, &dataset, world_dims, &train_ids)?;
             run::<B, _>(cfg, opts, device, collective, observer, &dataset, &train_ids, &objective)
         }
         Stage::Vq => {

@@ -191,9 +191,12 @@ impl<B: AutodiffBackend> Objective<B> for VqObjective {
     }
 }
 
-/// The tokenizer a `vq` checkpoint holds.
-pub fn model_from_checkpoint<B: Backend>(url: &str, device: &B::Device) -> Result<Vqgan<B>> {
-    let data = checkpoint::load(url)?;
+/// The tokenizer a loaded `vq` checkpoint (`url`, for errors) holds.
+pub fn model_from_checkpoint<B: Backend>(
+    data: &checkpoint::CheckpointData,
+    url: &str,
+    device: &B::Device,
+) -> Result<Vqgan<B>> {
     let dims = dims_from_json(&data.model_config_json)
         .ok_or_else(|| Error::format(url, "not a VQ tokenizer checkpoint (no `vqgan` model config)"))?;
     let model = Vqgan::<B>::new(&dims, 0, device);

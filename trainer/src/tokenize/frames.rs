@@ -28,9 +28,13 @@ pub enum FrameTokenizer {
 impl FrameTokenizer {
     /// A learned tokenizer from a `vq` stage checkpoint.
     pub fn from_checkpoint(url: &str) -> Result<Self> {
-        let data = crate::checkpoint::load(url)?;
+        Self::from_checkpoint_data(&crate::checkpoint::load(url)?, url)
+    }
+
+    /// The same from a checkpoint already loaded (`url` names it in errors).
+    pub fn from_checkpoint_data(data: &crate::checkpoint::CheckpointData, url: &str) -> Result<Self> {
         let dims = vqgan_dims(&data.model_config_json, url)?;
-        let model = crate::vq_stage::model_from_checkpoint::<Cpu>(url, &Default::default())?;
+        let model = crate::vq_stage::model_from_checkpoint::<Cpu>(data, url, &Default::default())?;
         Ok(FrameTokenizer::Learned(Box::new(model), dims))
     }
 
