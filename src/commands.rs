@@ -180,7 +180,7 @@ pub fn load_policy(checkpoint_url: &str, overrides: &[String]) -> Result<Policy>
 }
 
 /// The same from a checkpoint already loaded.
-fn policy_from(data: &checkpoint::CheckpointData, checkpoint_url: &str, overrides: &[String]) -> Result<Policy> {
+pub fn policy_from(data: &checkpoint::CheckpointData, checkpoint_url: &str, overrides: &[String]) -> Result<Policy> {
     let mut cfg = checkpoint_config(data, checkpoint_url, overrides)?;
     let (model, dims) = trainer::cofinetune::model_from_checkpoint::<Cpu>(data, checkpoint_url, &Default::default())?;
     let dataset = TokenDataset::open(Storage::open(&cfg.data.url)?)?;
@@ -312,6 +312,141 @@ fn eval_vq(data: &checkpoint::CheckpointData, checkpoint_url: &str, overrides: &
     Ok(())
 }
 
+/// A pre-trained world model with the job and data it came from.
+pub struct WorldModelRun {
+    pub cfg: JobConfig,
+    pub dataset: TokenDataset,
+    pub layout: VocabLayout,
+    pub model: trainer::model::world_model::WorldModel<Cpu>,
+}
+
+/// Load a pre-training checkpoint already read from `checkpoint_url`.
+pub fn world_model_from(
+    data: &checkpoint::CheckpointData,
+    checkpoint_url: &str,
+    overrides: &[String],
+) -> Result<WorldModelRun> {
+    let cfg = checkpoint_config(data, checkpoint_url, overrides)?;
+    let (model, dims) = trainer::train::model_from_checkpoint_data::<Cpu>(data, checkpoint_url, &Default::default())?;
+    let dataset = TokenDataset::open(Storage::open(&cfg.data.url)?)?;
+    let layout = VocabLayout::new(&cfg.tokens);
+    if dims.vocab_size != layout.vocab_size() as usize || dims.latent_dim != dataset.index.latent_dim() {
+        bail!(
+            "{checkpoint_url}: the model has vocab {} and dim(z2) {}, its dataset {} needs {} and {}",
+            dims.vocab_size,
+            dims.latent_dim,
+            cfg.data.url,
+            layout.vocab_size(),
+            dataset.index.latent_dim()
+        );
+    }
+    Ok(WorldModelRun { cfg, dataset, layout, model })
+}
+
+/// Frames of a sample, as (frame index in its clip, logged VQ codes, imagined VQ codes) for the
+/// frames after the current one (t + 1 s … t + 4 s).
+pub struct ImaginedFrames {
+    pub sample: trainer::data::shards::Sample,
+    /// Every frame's logged codes, in chunk order.
+    pub logged: Vec<Vec<u32>>,
+    /// The imagined codes of frames `first..`.
+    pub imagined: Vec<Vec<u32>>,
+    pub first: usize,
+}
+
+/// The world model's greedy rollout of the future frames of dataset sample `index`.
+pub fn imagine(run: &WorldModelRun, index: usize) -> Result<ImaginedFrames> {
+    let sample = run.dataset.get(index)?;
+    let spans = trainer::imagine::frame_spans(&sample.input_ids[..sample.length]);
+    let start = run.layout.visual_start();
+    let logged = spans.iter().map(|r| sample.input_ids[r.clone()].iter().map(|&id| id - start).collect()).collect();
+    // Frames 0 and 1 are the history (t − 1 s, t); the rest is the future.
+    let first = 2;
+    let (_, imagined) = trainer::imagine::imagine_frames(&run.model, &run.layout, &sample, first, &Default::default())?;
+    Ok(ImaginedFrames { sample, logged, imagined, first })
+}
+
+/// `hyworld eval` of a pre-training checkpoint: next-token accuracy per modality, the CE terms
+/// and latent MSE on the held-out samples, and on the first scenes (or `--scene`s) the world
+/// model's imagined future frames against the logged ones (token accuracy, PSNR of both decoded).
+fn eval_world_model(
+    data: &checkpoint::CheckpointData,
+    checkpoint_url: &str,
+    scenes: &[usize],
+    overrides: &[String],
+) -> Result<()> {
+    /// Open-loop rollouts cost one forward pass per generated token.
+    const IMAGINED_SCENES: usize = 8;
+    let run = world_model_from(data, checkpoint_url, overrides)?;
+    let (_, held) = trainer::train::split_holdout(&run.cfg, &run.dataset)?;
+    if held.is_empty() && scenes.is_empty() {
+        bail!("the checkpoint's job holds out no clips (data.holdout_clips = 0): name scenes with --scene I");
+    }
+    if let Some(bad) = scenes.iter().find(|&&i| i >= run.dataset.len()) {
+        bail!("--scene {bad}: the dataset has {} samples", run.dataset.len());
+    }
+    let indices = if scenes.is_empty() { held.clone() } else { scenes.to_vec() };
+    let samples = indices.iter().map(|&i| run.dataset.get(i)).collect::<trainer::Result<Vec<_>>>()?;
+    let mut bar = DataBar::default();
+    let report = trainer::imagine::evaluate_world_model(
+        &run.model,
+        &run.layout,
+        &samples.iter().collect::<Vec<_>>(),
+        run.cfg.train.micro_batch,
+        &Default::default(),
+        &mut |d, t| bar.update("teacher-forced", d, t),
+    );
+    bar.finish();
+    let (_, images) = pipeline::read_tokenizers(run.dataset.storage())?;
+    let (h, w) = (run.cfg.data.image_height, run.cfg.data.image_width);
+    let rollout_scenes: Vec<usize> =
+        if scenes.is_empty() { indices.iter().copied().take(IMAGINED_SCENES).collect() } else { indices.clone() };
+    // The baseline in the same run: the current frame copied to every future one.
+    let (mut model_hits, mut copy_hits, mut total) = (0usize, 0usize, 0usize);
+    let (mut model_psnr, mut copy_psnr, mut frames) = (0.0f64, 0.0f64, 0usize);
+    for (k, &i) in rollout_scenes.iter().enumerate() {
+        let f = imagine(&run, i)?;
+        let current = &f.logged[f.first - 1];
+        for (logged, imagined) in f.logged[f.first..].iter().zip(&f.imagined) {
+            let hits = |guess: &[u32]| logged.iter().zip(guess).filter(|(a, b)| a == b).count();
+            model_hits += hits(imagined);
+            copy_hits += hits(current);
+            total += logged.len();
+            let truth = images.decode(logged, h, w);
+            model_psnr += trainer::tokenize::vqgan::psnr(&truth, &images.decode(imagined, h, w));
+            copy_psnr += trainer::tokenize::vqgan::psnr(&truth, &images.decode(current, h, w));
+            frames += 1;
+        }
+        bar.update("imagine future frames", k + 1, rollout_scenes.len());
+    }
+    bar.finish();
+    println!(
+        "{}",
+        serde_json::json!({
+            "checkpoint": checkpoint_url,
+            "samples": report.samples,
+            "next_token_accuracy": {
+                "language": report.language.rate(),
+                "vision": report.vision.rate(),
+                "action": report.action.rate(),
+            },
+            "ce": { "language": report.ce_language, "vision": report.ce_vision, "action": report.ce_action },
+            "latent_mse": report.latent_mse,
+            "imagined": {
+                "scenes": rollout_scenes.len(),
+                "frames": frames,
+                "token_accuracy": model_hits as f64 / total.max(1) as f64,
+                "psnr_vs_logged_tokens_db": model_psnr / frames.max(1) as f64,
+                "copy_current_frame": {
+                    "token_accuracy": copy_hits as f64 / total.max(1) as f64,
+                    "psnr_vs_logged_tokens_db": copy_psnr / frames.max(1) as f64,
+                },
+            },
+        })
+    );
+    Ok(())
+}
+
 /// `hyworld eval`: PDMS and its sub-scores of the policy and the baselines (or, for a `vq`
 /// stage checkpoint, the tokenizer's reconstruction quality).
 pub fn eval(
@@ -324,6 +459,9 @@ pub fn eval(
     let checkpoint = checkpoint::load(checkpoint_url)?;
     if checkpoint.model_config_json.contains("\"vqgan\"") {
         return eval_vq(&checkpoint, checkpoint_url, overrides);
+    }
+    if trainer::model::cofinetune::CofinetuneDims::from_json(&checkpoint.model_config_json).is_none() {
+        return eval_world_model(&checkpoint, checkpoint_url, scenes, overrides);
     }
     let policy = policy_from(&checkpoint, checkpoint_url, overrides)?;
     let indices = scene_indices(&policy, scenes)?;

@@ -162,6 +162,8 @@ enum Command {
     /// rebuilt from their raw clips, next to constant velocity, a reference planner and the
     /// human log; `--corrupt` re-tokenizes the scenes after fog, rain, darkening or blur. Given a
     /// `vq` stage checkpoint: reconstruction PSNR and codebook use on the held-out clips' frames.
+    /// Given a pre-training checkpoint: next-token accuracy per modality, CE and latent MSE on
+    /// the held-out samples, and the world model's imagined future frames against the log's.
     Eval {
         #[arg(long)]
         checkpoint: String,
@@ -177,9 +179,14 @@ enum Command {
     },
     /// Draw one scene to PNG: the front camera (and its VQ tokens decoded), and a bird's-eye
     /// view of the road, the other vehicles and the logged, predicted and baseline trajectories.
+    /// Given a pre-training checkpoint (as `--checkpoint`, or `--world-model` next to a policy):
+    /// the frames t … t + 4 s the world model imagines, next to the log's.
     Viz {
         #[arg(long)]
         checkpoint: String,
+        /// A pre-training checkpoint of the same data: adds its imagined future frames.
+        #[arg(long)]
+        world_model: Option<String>,
         /// Dataset sample index (default: the first held-out scene).
         #[arg(long)]
         scene: Option<usize>,
@@ -376,8 +383,8 @@ fn run() -> Result<()> {
         Command::Eval { checkpoint, scenes, corrupt, overrides, out } => {
             commands::eval(&checkpoint, &scenes, corrupt.as_deref(), &overrides, out.as_deref())
         }
-        Command::Viz { checkpoint, scene, corrupt, overrides, out } => {
-            viz::draw(&checkpoint, scene, corrupt.as_deref(), &overrides, &out)
+        Command::Viz { checkpoint, world_model, scene, corrupt, overrides, out } => {
+            viz::draw(&checkpoint, world_model.as_deref(), scene, corrupt.as_deref(), &overrides, &out)
         }
         Command::Predict { checkpoint, scenes, overrides, out } => {
             commands::predict(&checkpoint, &scenes, &overrides, out.as_deref())

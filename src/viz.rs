@@ -1,7 +1,10 @@
 //! `hyworld viz`: one scene as a PNG, like the paper's qualitative figures — the front camera
 //! the policy saw (corrupted if asked), the same frame decoded from its VQ tokens, and a
 //! bird's-eye view of the road, the other vehicles at t = 0 and the trajectories of the log, the
-//! policy and the baselines over 4 s.
+//! policy and the baselines over 4 s. With a pre-trained world model (`--world-model`, or as the
+//! checkpoint itself), a strip of the frames t … t + 4 s: the log's camera, its tokens decoded, and
+//! the frames the world model imagines from the history and the logged actions, decoded through
+//! the same image tokenizer.
 
 use std::path::Path;
 
@@ -9,19 +12,34 @@ use anyhow::{Context, Result, bail};
 use plotters::prelude::*;
 use trainer::data::scene::scene_at;
 
-use crate::commands::{evaluate_policy, load_policy, scene_data};
+use trainer::data::clip::Clip;
+use trainer::tokenize::frames::FrameTokenizer;
+
+use crate::commands::{
+    ImaginedFrames, WorldModelRun, evaluate_policy, imagine, policy_from, scene_data, world_model_from,
+};
 
 /// Pixels per camera pixel in the picture.
 const SCALE: u32 = 6;
+/// Pixels per camera pixel in the frame strip.
+const STRIP_SCALE: u32 = 3;
 
 pub fn draw(
     checkpoint: &str,
+    world_model: Option<&str>,
     scene: Option<usize>,
     corrupt: Option<&str>,
     overrides: &[String],
     out: &Path,
 ) -> Result<()> {
-    let policy = load_policy(checkpoint, overrides)?;
+    let loaded = trainer::checkpoint::load(checkpoint)?;
+    if trainer::model::cofinetune::CofinetuneDims::from_json(&loaded.model_config_json).is_none() {
+        if world_model.is_some() {
+            bail!("--world-model goes with a co-fine-tuned --checkpoint; {checkpoint} is not one");
+        }
+        return draw_world_model_only(&world_model_from(&loaded, checkpoint, overrides)?, checkpoint, scene, out);
+    }
+    let policy = policy_from(&loaded, checkpoint, overrides)?;
     let index = match scene {
         Some(i) => i,
         None => *trainer::train::split_holdout(&policy.cfg, &policy.dataset)?
@@ -42,27 +60,35 @@ pub fn draw(
     let camera = clip.frame(k).to_vec();
     let decoded = data.images.decode(&data.images.codes(&camera, h, w)?, h, w);
 
+    let imagined = match world_model {
+        Some(url) => {
+            let run = world_model_from(&trainer::checkpoint::load(url)?, url, &[])?;
+            if run.cfg.data.url != policy.cfg.data.url {
+                bail!("--world-model {url} trained on {}, the policy on {}", run.cfg.data.url, policy.cfg.data.url);
+            }
+            Some(imagine(&run, index)?)
+        }
+        None => None,
+    };
+
     crate::plot::register_font()?;
     let (cam_w, cam_h) = (w as u32 * SCALE, h as u32 * SCALE);
-    let root = BitMapBackend::new(out, (cam_w + 760, (2 * cam_h + 80).max(640))).into_drawing_area();
+    let top_h = (2 * cam_h + 80).max(640);
+    let strip_h = if imagined.is_some() { strip_height(h) } else { 0 };
+    let root = BitMapBackend::new(out, (cam_w + 760, top_h + strip_h)).into_drawing_area();
     root.fill(&WHITE)?;
-    let (left, right) = root.split_horizontally(cam_w + 20);
+    let (top, bottom) = root.split_vertically(top_h);
+    if let Some(f) = &imagined {
+        draw_strip(&bottom, f, &data.images, Some(&data.clips[ci]), frames_per_chunk(&policy.cfg), h, w)?;
+    }
+    let (left, right) = top.split_horizontally(cam_w + 20);
     let title = format!("clip {ci} frame {k}{}", corrupt.map(|c| format!(" ({c})")).unwrap_or_default());
     left.draw(&Text::new(title, (10, 8), ("sans-serif", 18)))?;
     for (panel, (image, label)) in [(&camera, "front camera"), (&decoded, "its VQ tokens, decoded")].iter().enumerate()
     {
         let top = 36 + panel as i32 * (cam_h as i32 + 30);
         left.draw(&Text::new(label.to_string(), (10, top - 2), ("sans-serif", 14)))?;
-        for y in 0..h {
-            for x in 0..w {
-                let p = &image[(y * w + x) * 3..][..3];
-                let (x0, y0) = (10 + (x as u32 * SCALE) as i32, top + 16 + (y as u32 * SCALE) as i32);
-                left.draw(&Rectangle::new(
-                    [(x0, y0), (x0 + SCALE as i32, y0 + SCALE as i32)],
-                    RGBColor(p[0], p[1], p[2]).filled(),
-                ))?;
-            }
-        }
+        draw_image(&left, image, h, w, (10, top + 16), SCALE)?;
     }
 
     // Bird's-eye view: x forward (up the picture), y to the left.
@@ -109,5 +135,121 @@ pub fn draw(
     root.present().with_context(|| format!("writing {}", out.display()))?;
     let policy_score = scores.first().map_or(0.0, |s| s.pdms);
     println!("wrote {} (scene {index}: policy PDMS {policy_score:.3})", out.display());
+    Ok(())
+}
+
+/// Pixels of an [h, w, 3] image at `scale`, top-left corner at `at`.
+fn draw_image<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    image: &[u8],
+    h: usize,
+    w: usize,
+    at: (i32, i32),
+    scale: u32,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let s = scale as i32;
+    for y in 0..h {
+        for x in 0..w {
+            let p = &image[(y * w + x) * 3..][..3];
+            let (x0, y0) = (at.0 + x as i32 * s, at.1 + y as i32 * s);
+            area.draw(&Rectangle::new([(x0, y0), (x0 + s, y0 + s)], RGBColor(p[0], p[1], p[2]).filled()))?;
+        }
+    }
+    Ok(())
+}
+
+/// Log frames between consecutive chunks' first frames.
+fn frames_per_chunk(cfg: &trainer::config::JobConfig) -> usize {
+    (cfg.data.chunk_seconds * cfg.data.hz).round() as usize
+}
+
+/// Rows of the strip: the camera (when the clip is known), the logged tokens, the imagined ones.
+const STRIP_ROWS: u32 = 3;
+
+fn strip_height(h: usize) -> u32 {
+    40 + STRIP_ROWS * (h as u32 * STRIP_SCALE + 24)
+}
+
+/// The frames t (the current one) to the last chunk's, one column each: the log's camera, its
+/// tokens decoded, and (from t + 1 s on) what the world model imagined, decoded.
+fn draw_strip<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    f: &ImaginedFrames,
+    images: &FrameTokenizer,
+    clip: Option<&Clip>,
+    frames_per_chunk: usize,
+    h: usize,
+    w: usize,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let (col_w, row_h) = ((w as u32 * STRIP_SCALE + 12) as i32, (h as u32 * STRIP_SCALE + 24) as i32);
+    area.draw(&Text::new(
+        "world model: camera, its tokens decoded, and the imagined frames (open loop, logged actions)".to_string(),
+        (10, 8),
+        ("sans-serif", 16),
+    ))?;
+    let current = f.first - 1;
+    for (col, j) in (current..f.logged.len()).enumerate() {
+        let x = 10 + col as i32 * col_w;
+        let label = if j == current { "t".to_string() } else { format!("t + {} s", j - current) };
+        let mut rows: Vec<(&str, Vec<u8>)> = Vec::new();
+        if let (Some(c), Some((_, k))) = (clip, f.sample.origin) {
+            let frame = k as usize + (j - current) * frames_per_chunk;
+            rows.push(("camera", if frame < c.num_frames() { c.frame(frame).to_vec() } else { vec![255; h * w * 3] }));
+        }
+        rows.push(("logged tokens", images.decode(&f.logged[j], h, w)));
+        if j >= f.first {
+            rows.push(("imagined", images.decode(&f.imagined[j - f.first], h, w)));
+        }
+        for (r, (name, image)) in rows.iter().enumerate() {
+            let y = 36 + r as i32 * row_h;
+            area.draw(&Text::new(format!("{label}: {name}"), (x, y), ("sans-serif", 12)))?;
+            draw_image(area, image, h, w, (x, y + 14), STRIP_SCALE)?;
+        }
+    }
+    Ok(())
+}
+
+/// `hyworld viz` of a pre-training checkpoint: the frame strip of one sample.
+fn draw_world_model_only(run: &WorldModelRun, checkpoint: &str, scene: Option<usize>, out: &Path) -> Result<()> {
+    let index = match scene {
+        Some(i) => i,
+        None => *trainer::train::split_holdout(&run.cfg, &run.dataset)?
+            .1
+            .first()
+            .context("no held-out scenes (data.holdout_clips = 0): pass --scene I")?,
+    };
+    if index >= run.dataset.len() {
+        bail!("--scene {index}: the dataset has {} samples", run.dataset.len());
+    }
+    let f = imagine(run, index)?;
+    let (_, images) = trainer::data::pipeline::read_tokenizers(run.dataset.storage())?;
+    let clip = match f.sample.origin {
+        Some((ci, _)) => {
+            let raw = trainer::storage::Storage::open(&run.cfg.data.raw_url)?;
+            trainer::data::pipeline::read_raw(&raw, &mut |_, _, _| {})?.into_iter().nth(ci as usize)
+        }
+        None => None,
+    };
+    let (h, w) = (run.cfg.data.image_height, run.cfg.data.image_width);
+    crate::plot::register_font()?;
+    let columns = (f.logged.len() - f.first + 1) as u32;
+    let width = 20 + columns * (w as u32 * STRIP_SCALE + 12);
+    let root = BitMapBackend::new(out, (width.max(640), strip_height(h))).into_drawing_area();
+    root.fill(&WHITE)?;
+    draw_strip(&root, &f, &images, clip.as_ref(), frames_per_chunk(&run.cfg), h, w)?;
+    root.present().with_context(|| format!("writing {}", out.display()))?;
+    let correct: usize =
+        f.logged[f.first..].iter().zip(&f.imagined).map(|(a, b)| a.iter().zip(b).filter(|(x, y)| x == y).count()).sum();
+    let total: usize = f.imagined.iter().map(Vec::len).sum();
+    println!(
+        "wrote {} (scene {index} of {checkpoint}: {correct}/{total} imagined tokens equal the log's)",
+        out.display()
+    );
     Ok(())
 }

@@ -1,7 +1,7 @@
 //! The co-fine-tuning stage end to end, with real processes and files: a short pre-training run,
 //! then the flow and the selection head started from its checkpoint with `--init`, resumed bit
 //! for bit, run under `hyworld launch` with 4 worker processes, and `hyworld predict`, `eval`
-//! (clean and corrupted) and `viz` on the held-out clips. Runs are tiny (12 clips, 3 held out) because CI has 2 cores.
+//! (clean and corrupted) and `viz` on the held-out clips, and `eval`/`viz` of the world model. Runs are tiny (12 clips, 3 held out) because CI has 2 cores.
 
 mod common;
 use common::*;
@@ -128,6 +128,33 @@ fn the_flow_head_trains_from_a_pretraining_checkpoint_resumes_bit_for_bit_and_pr
     let png = tmp.path().join("scene.png");
     ok(&strings(&["viz", "--checkpoint", checkpoint, "--corrupt", "rain", "--out", png.to_str().unwrap()]));
     assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
+
+    // The world model itself: teacher-forced accuracy and latent error on the held-out samples,
+    // its open-loop imagined frames against the log's and the copy-the-current-frame baseline.
+    let stdout = ok(&strings(&["eval", "--checkpoint", init]));
+    let report: Value =
+        serde_json::from_str(stdout.lines().last().unwrap()).unwrap_or_else(|e| panic!("{e}: {stdout}"));
+    assert_eq!(report["samples"].as_u64(), Some(scenes), "{report}");
+    for m in ["language", "vision", "action"] {
+        let a = report["next_token_accuracy"][m].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&a) && report["ce"][m].as_f64().unwrap() > 0.0, "{report}");
+    }
+    let imagined = &report["imagined"];
+    // Four future frames (t + 1 … t + 4 s) per rolled-out scene.
+    assert_eq!(imagined["frames"].as_u64(), Some(4 * imagined["scenes"].as_u64().unwrap()), "{report}");
+    assert!(imagined["copy_current_frame"]["token_accuracy"].as_f64().unwrap() > 0.0, "{report}");
+    let png_height = |p: &Path| {
+        let bytes = std::fs::read(p).unwrap();
+        assert_eq!(&bytes[..4], b"\x89PNG");
+        u32::from_be_bytes(bytes[20..24].try_into().unwrap())
+    };
+    let with_world = tmp.path().join("world.png");
+    ok(&strings(&["viz", "--checkpoint", checkpoint, "--world-model", init, "--out", with_world.to_str().unwrap()]));
+    assert!(png_height(&with_world) > png_height(&png), "the frame strip is missing");
+    let strip = tmp.path().join("strip.png");
+    let stdout = ok(&strings(&["viz", "--checkpoint", init, "--out", strip.to_str().unwrap()]));
+    assert!(stdout.contains("imagined tokens equal the log's"), "{stdout}");
+    assert!(png_height(&strip) < png_height(&with_world));
 
     // Wrong starting points are refused with the reason.
     let wrong_shape = fails(

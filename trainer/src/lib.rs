@@ -11,6 +11,7 @@ pub mod data;
 pub mod error;
 pub mod eval;
 pub mod flow;
+pub mod imagine;
 pub mod kmeans;
 pub mod model;
 pub mod objective;

@@ -657,7 +657,15 @@ pub fn model_from_checkpoint<B: burn::tensor::backend::Backend>(
     url: &str,
     device: &B::Device,
 ) -> Result<(WorldModel<B>, WorldModelDims)> {
-    let data = checkpoint::load(url)?;
+    model_from_checkpoint_data(&checkpoint::load(url)?, url, device)
+}
+
+/// The same from a checkpoint already loaded from `url`.
+pub fn model_from_checkpoint_data<B: burn::tensor::backend::Backend>(
+    data: &checkpoint::CheckpointData,
+    url: &str,
+    device: &B::Device,
+) -> Result<(WorldModel<B>, WorldModelDims)> {
     let dims = HfModelConfig::from_json(&data.model_config_json, url)?.dims();
     let model = WorldModel::<B>::new(&dims, 0, device);
     let table = ParamTable::of(&model);
