@@ -13,6 +13,7 @@ use clap::{Args, ValueEnum};
 use serde_json::{Value, json};
 use trainer::collective::Collective;
 use trainer::collective::local::LocalCollective;
+use trainer::collective::nccl::NcclCollective;
 use trainer::collective::tcp::{TcpCollective, TcpGroupConfig};
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
@@ -21,6 +22,9 @@ pub enum BenchBackend {
     Tcp,
     /// Threads in this process.
     Local,
+    /// One process per GPU of this host (rank r on GPU r), an NCCL communicator, buffers on the
+    /// device (a `--features cuda` build and libnccl on the loader path).
+    Nccl,
 }
 
 #[derive(Args, Debug)]
@@ -36,7 +40,8 @@ pub struct AllreduceArgs {
     pub iters: usize,
     #[arg(long, default_value_t = 2)]
     pub warmup: usize,
-    /// torch_allreduce_ref.py to run with `--backend gloo` in the same command.
+    /// torch_allreduce_ref.py to run in the same command (`--backend gloo`, or `nccl` for the
+    /// nccl backend).
     #[arg(long)]
     pub reference: Option<String>,
     /// Python interpreter for --reference.
@@ -50,6 +55,11 @@ pub struct RankArgs {
     pub rank: usize,
     #[arg(long, value_delimiter = ',')]
     pub peers: Vec<String>,
+    /// The NCCL unique id (hex) of an nccl-backend rank; its world size is `--world`.
+    #[arg(long)]
+    pub nccl_id: Option<String>,
+    #[arg(long, default_value_t = 0)]
+    pub world: usize,
     #[arg(long)]
     pub mib: usize,
     #[arg(long)]
@@ -96,11 +106,19 @@ fn figures(times: &[f64], ranks: usize, mib: usize, correct: bool) -> Value {
 
 /// One rank of the tcp benchmark: prints its figures as JSON (rank 0's are the result).
 pub fn allreduce_rank(args: &RankArgs) -> Result<()> {
+    if let Some(hex_id) = &args.nccl_id {
+        let id = hex::decode(hex_id).context("--nccl-id is not hex")?;
+        let mut c = NcclCollective::join(args.rank, args.world, &id, args.rank)?;
+        let (times, correct) = c.time_device_all_reduce(args.mib * (1 << 20) / 4, args.iters, args.warmup)?;
+        println!("{}", figures(&times, args.world, args.mib, correct));
+        return Ok(());
+    }
     let cfg = TcpGroupConfig {
         rank: args.rank,
         peers: args.peers.clone(),
         token: "bench".into(),
         generation: 0,
+        group_id: Vec::new(),
         timeout: Duration::from_secs(120),
         cancel: None,
     };
@@ -151,11 +169,23 @@ fn free_ports(n: usize) -> Result<Vec<String>> {
 
 fn run_tcp(args: &AllreduceArgs) -> Result<Value> {
     let peers = free_ports(args.ranks)?.join(",");
+    run_ranks(args, &["--peers", &peers])
+}
+
+fn run_nccl(args: &AllreduceArgs) -> Result<Value> {
+    // This process makes the id, so NCCL's bootstrap root lives here while the ranks join.
+    let id = trainer::collective::nccl::unique_id()?;
+    run_ranks(args, &["--nccl-id", &hex::encode(id), "--world", &args.ranks.to_string()])
+}
+
+/// One `bench allreduce-rank` process per rank with `extra` arguments; rank 0's figures.
+fn run_ranks(args: &AllreduceArgs, extra: &[&str]) -> Result<Value> {
     let exe = std::env::current_exe().context("locating the hyworld binary")?;
     let children: Vec<_> = (0..args.ranks)
         .map(|rank| {
             Command::new(&exe)
-                .args(["bench", "allreduce-rank", "--rank", &rank.to_string(), "--peers", &peers])
+                .args(["bench", "allreduce-rank", "--rank", &rank.to_string()])
+                .args(extra)
                 .args(["--mib", &args.mib.to_string(), "--iters", &args.iters.to_string()])
                 .args(["--warmup", &args.warmup.to_string()])
                 .stdout(Stdio::piped())
@@ -190,7 +220,8 @@ fn run_local(args: &AllreduceArgs) -> Result<Value> {
 
 fn run_reference(args: &AllreduceArgs, script: &str) -> Result<Value> {
     let out = Command::new(&args.python)
-        .args([script, "--backend", "gloo", "--ranks", &args.ranks.to_string(), "--mib", &args.mib.to_string()])
+        .args([script, "--backend", reference_backend(args), "--ranks", &args.ranks.to_string()])
+        .args(["--mib", &args.mib.to_string()])
         .args(["--iters", &args.iters.to_string(), "--warmup", &args.warmup.to_string()])
         .output()
         .with_context(|| format!("running {} {script}", args.python))?;
@@ -202,6 +233,11 @@ fn run_reference(args: &AllreduceArgs, script: &str) -> Result<Value> {
     serde_json::from_str(line).with_context(|| format!("{script} printed {text:?}"))
 }
 
+/// torch.distributed's counterpart of our backend.
+fn reference_backend(args: &AllreduceArgs) -> &'static str {
+    if args.backend == BenchBackend::Nccl { "nccl" } else { "gloo" }
+}
+
 pub fn allreduce(args: &AllreduceArgs) -> Result<()> {
     if args.ranks == 0 || args.iters == 0 || args.mib == 0 {
         bail!("--ranks, --iters and --mib must be positive");
@@ -209,6 +245,7 @@ pub fn allreduce(args: &AllreduceArgs) -> Result<()> {
     let mut result = match args.backend {
         BenchBackend::Tcp => run_tcp(args)?,
         BenchBackend::Local => run_local(args)?,
+        BenchBackend::Nccl => run_nccl(args)?,
     };
     let busbw = result["busbw_gbps"].as_f64().unwrap_or(0.0);
     let loopback = loopback_gbps(args.mib)?;
@@ -219,11 +256,13 @@ pub fn allreduce(args: &AllreduceArgs) -> Result<()> {
     result["loopback_tcp_gbps"] = json!((loopback * 1e3).round() / 1e3);
     result["busbw_vs_loopback"] = json!((busbw / loopback * 1e3).round() / 1e3);
     if let Some(script) = &args.reference {
-        let gloo = run_reference(args, script)?;
-        let gloo_busbw = gloo["busbw_gbps"].as_f64().unwrap_or(0.0);
-        result["gloo_busbw_gbps"] = json!(gloo_busbw);
-        result["busbw_vs_gloo"] = json!(if gloo_busbw > 0.0 { (busbw / gloo_busbw * 1e3).round() / 1e3 } else { 0.0 });
-        result["gloo"] = gloo;
+        let torch = run_reference(args, script)?;
+        let torch_busbw = torch["busbw_gbps"].as_f64().unwrap_or(0.0);
+        let name = reference_backend(args);
+        result[format!("{name}_busbw_gbps")] = json!(torch_busbw);
+        result[format!("busbw_vs_{name}")] =
+            json!(if torch_busbw > 0.0 { (busbw / torch_busbw * 1e3).round() / 1e3 } else { 0.0 });
+        result[name] = torch;
     }
     println!("{result}");
     if result["correct"] != json!(true) {

@@ -44,11 +44,11 @@ fn resume_from(resume: Option<String>) -> ResumeFrom {
     }
 }
 
-fn require_tcp(cfg: &JobConfig) -> Result<()> {
-    if cfg.cluster.collective != CollectiveBackend::Tcp {
+fn require_worker_collective(cfg: &JobConfig) -> Result<()> {
+    if cfg.cluster.collective == CollectiveBackend::Local {
         bail!(
             "cluster.collective is \"local\" (threads in one process); worker processes need \
-             cluster.collective = \"tcp\" (or run `hyworld train` for the in-process group)"
+             cluster.collective = \"tcp\" or \"nccl\" (or run `hyworld train` for the in-process group)"
         );
     }
     Ok(())
@@ -107,7 +107,7 @@ pub struct LaunchArgs {
 /// each restarted when it dies (as Slurm or Kubernetes restart policies would on a cluster).
 pub fn launch(args: &ConfigArgs, launch: &LaunchArgs) -> Result<()> {
     let cfg = load_config(args)?;
-    require_tcp(&cfg)?;
+    require_worker_collective(&cfg)?;
     let started = Instant::now();
     // The data first, so no worker waits at its first barrier while rank 0 synthesizes.
     let mut bar = DataBar::default();
@@ -273,7 +273,7 @@ pub struct CoordinatorArgs {
 /// `hyworld coordinator`: serve one job until it ends; exit status says how it ended.
 pub fn coordinator(args: &ConfigArgs, c: &CoordinatorArgs) -> Result<()> {
     let cfg = load_config(args)?;
-    require_tcp(&cfg)?;
+    require_worker_collective(&cfg)?;
     if c.token.is_empty() {
         bail!("the coordinator needs a job token: --token or HYWORLD_TOKEN");
     }

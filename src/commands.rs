@@ -58,6 +58,7 @@ pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>,
                 peers: ring.peers.clone(),
                 token: ring.token.clone(),
                 generation: 0,
+                group_id: Vec::new(),
                 timeout: cfg.cluster.collective_timeout(),
                 cancel: None,
             })?;
@@ -70,6 +71,11 @@ pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>,
         (_, CollectiveBackend::Tcp, None) => {
             bail!(
                 "cluster.collective = \"tcp\": start one process per rank with --rank R --peers host:port,… (or use \"local\")"
+            )
+        }
+        (_, CollectiveBackend::Nccl, _) => {
+            bail!(
+                "cluster.collective = \"nccl\": start the ranks with `hyworld launch` (one worker per GPU; the coordinator hands out the NCCL id)"
             )
         }
         (_, CollectiveBackend::Local, Some(_)) => {

@@ -100,6 +100,8 @@ struct Registration {
     worker_id: u64,
     slot: WorkerSlot,
     pid: u32,
+    /// The communicator group id the worker proposed.
+    group_id: Vec<u8>,
 }
 
 /// A worker of the running (or just ended) generation.
@@ -239,7 +241,7 @@ impl Job {
         }
         let worker_id = self.next_worker_id;
         self.next_worker_id += 1;
-        self.pending.push(Registration { worker_id, slot, pid: req.pid });
+        self.pending.push(Registration { worker_id, slot, pid: req.pid, group_id: req.group_id.clone() });
         self.message = format!("{} of {} workers registered", self.pending.len(), self.spec.world_size());
         Ok((worker_id, self.pending.len() == self.spec.world_size()))
     }
@@ -254,6 +256,9 @@ impl Job {
         let assignment =
             assign_ranks(&slots, self.spec.nodes, self.spec.workers_per_node).map_err(|e| e.to_string())?;
         let peers: Vec<String> = assignment.ring.iter().map(|&i| slots[i].address.clone()).collect();
+        // One proposal wins, so every rank joins the same communicator; rank 0's, as NCCL's
+        // ncclGetUniqueId is meant to be called by rank 0.
+        let group_id = self.pending[assignment.ring[0]].group_id.clone();
         let pending = std::mem::take(&mut self.pending);
         self.members = pending
             .into_iter()
@@ -285,6 +290,7 @@ impl Job {
                         resume_from: resume_from.clone().unwrap_or_default(),
                         heartbeat_interval_s: self.spec.heartbeat_interval.as_secs_f64(),
                         heartbeat_timeout_s: self.spec.heartbeat_timeout.as_secs_f64(),
+                        group_id: group_id.clone(),
                     },
                 )
             })
@@ -630,6 +636,7 @@ mod tests {
             ring_address: format!("{node}:{device}"),
             pid,
             reason: String::new(),
+            group_id: format!("proposed by {node}:{device} pid {pid}").into_bytes(),
         }
     }
 
@@ -665,6 +672,8 @@ mod tests {
         assert_eq!(job.phase(), Phase::Running);
         assert_eq!(a[0].peers, vec!["a:0", "a:1", "b:0", "b:1"]);
         assert!(a.iter().all(|x| x.world_size == 4 && x.generation == 0));
+        // Every rank gets rank 0's proposal (a:0 registered second, pid 101), not its own.
+        assert!(a.iter().all(|x| x.group_id == b"proposed by a:0 pid 101"), "{:?}", a[1].group_id);
     }
 
     #[test]

@@ -370,6 +370,9 @@ pub enum CollectiveBackend {
     Local,
     /// Ranks are processes joined by a TCP ring.
     Tcp,
+    /// Ranks are processes, one per GPU, joined by an NCCL communicator whose id the
+    /// coordinator hands out (needs `cluster.backend = "cuda"` and a `--features cuda` build).
+    Nccl,
 }
 
 /// The shape of the data-parallel job.
@@ -788,6 +791,12 @@ impl JobConfig {
         if self.job.name.contains('/') || self.job.name.contains("..") {
             return Err(Error::config("job.name", "must not contain '/' or '..'"));
         }
+        if self.cluster.collective == CollectiveBackend::Nccl && self.cluster.backend != Backend::Cuda {
+            return Err(Error::config(
+                "cluster.collective",
+                "\"nccl\" reduces on GPUs: it needs cluster.backend = \"cuda\"",
+            ));
+        }
         positive("cluster.nodes", self.cluster.nodes)?;
         positive("cluster.workers_per_node", self.cluster.workers_per_node)?;
         positive_f("cluster.bucket_mib", self.cluster.bucket_mib)?;
@@ -896,6 +905,17 @@ mod tests {
         assert_eq!(c.train.steps, 7);
         assert_eq!(c.job.name, "abc");
         assert_eq!(c.optim.lr, 1e-2);
+    }
+
+    #[test]
+    fn nccl_needs_the_cuda_backend() {
+        let set = |kv: &[&str]| {
+            JobConfig::from_toml_with_overrides("", "t", &kv.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+        };
+        let err = set(&["cluster.collective=nccl"]).unwrap_err().to_string();
+        assert!(err.starts_with("cluster.collective") && err.contains("cuda"), "{err}");
+        let c = set(&["cluster.collective=nccl", "cluster.backend=cuda"]).unwrap();
+        assert_eq!(c.cluster.collective, CollectiveBackend::Nccl);
     }
 
     #[test]

@@ -729,6 +729,33 @@ impl MetricsWriter {
 
 /// Single-process multi-worker mode: `cluster.world_size()` ranks as threads on the CPU backend,
 /// joined by the `local` collective. Rank 0 runs on the calling thread and reports to `observer`.
+/// [`train`] on the compute backend `cfg.cluster.backend` names: the CPU, or GPU
+/// `device_index` of this host (`cuda`, in a build with the feature).
+pub fn train_on_backend(
+    cfg: &JobConfig,
+    opts: &TrainOptions,
+    device_index: usize,
+    collective: &mut dyn Collective,
+    observer: &mut dyn TrainObserver,
+) -> Result<TrainSummary> {
+    match cfg.cluster.backend {
+        crate::config::Backend::Ndarray => train::<CpuBackend>(cfg, opts, &Default::default(), collective, observer),
+        #[cfg(feature = "cuda")]
+        crate::config::Backend::Cuda => train::<burn::backend::Autodiff<burn::backend::Cuda>>(
+            cfg,
+            opts,
+            &burn::backend::cuda::CudaDevice::new(device_index),
+            collective,
+            observer,
+        ),
+        #[cfg(not(feature = "cuda"))]
+        crate::config::Backend::Cuda => {
+            let _ = device_index;
+            Err(Error::config("cluster.backend", "\"cuda\" needs a binary built with `--features cuda`"))
+        }
+    }
+}
+
 pub fn train_local_group(
     cfg: &JobConfig,
     opts: &TrainOptions,

@@ -15,10 +15,12 @@ use coordinator::pb::coordinator_client::CoordinatorClient;
 use tonic::transport::Channel;
 use trainer::checkpoint;
 use trainer::checkpoint::commit::{Committed, Committer};
+use trainer::collective::Collective;
+use trainer::collective::nccl::NcclCollective;
 use trainer::collective::tcp::{TcpCollective, TcpGroupConfig};
-use trainer::config::JobConfig;
+use trainer::config::{CollectiveBackend, JobConfig};
 use trainer::control::RunControl;
-use trainer::train::{CpuBackend, Resume, RunInfo, StepReport, TrainObserver, TrainOptions, TrainSummary};
+use trainer::train::{Resume, RunInfo, StepReport, TrainObserver, TrainOptions, TrainSummary};
 
 use crate::Error;
 
@@ -179,6 +181,7 @@ pub fn run(opts: &WorkerOptions) -> Result<TrainSummary, Error> {
             ring_address: format!("{}:{port}", opts.ring_host),
             pid: std::process::id(),
             reason: std::mem::take(&mut reason),
+            group_id: trainer::collective::propose_group_id(),
         };
         let assignment = rt
             .block_on(client.clone().register(request))
@@ -229,7 +232,7 @@ pub fn run(opts: &WorkerOptions) -> Result<TrainSummary, Error> {
             &assignment,
             listener,
             (rt.handle(), &client),
-            &opts.node_id,
+            (&opts.node_id, opts.device_index as usize),
             &opts.token,
             &control,
             &progress,
@@ -340,7 +343,7 @@ fn train_generation(
     a: &pb::Assignment,
     listener: TcpListener,
     coordinator: (&tokio::runtime::Handle, &CoordinatorClient<Channel>),
-    node_id: &str,
+    (node_id, device_index): (&str, usize),
     token: &str,
     control: &Arc<RunControl>,
     progress: &Arc<Mutex<Progress>>,
@@ -356,17 +359,27 @@ fn train_generation(
     span.record("node", node_id);
     let _entered = span.enter();
     let cfg = JobConfig::from_toml_str(&a.config_toml, "the config sent by the coordinator")?;
-    let ring = TcpGroupConfig {
-        rank: a.rank as usize,
-        peers: a.peers.clone(),
-        token: token.into(),
-        generation: a.generation,
-        timeout: cfg.cluster.collective_timeout(),
-        cancel: Some(control.abort_flag()),
+    let mut collective: Box<dyn Collective> = match cfg.cluster.collective {
+        CollectiveBackend::Nccl => {
+            drop(listener);
+            Box::new(NcclCollective::join(a.rank as usize, a.world_size as usize, &a.group_id, device_index)?)
+        }
+        _ => {
+            let ring = TcpGroupConfig {
+                rank: a.rank as usize,
+                peers: a.peers.clone(),
+                token: token.into(),
+                generation: a.generation,
+                group_id: a.group_id.clone(),
+                timeout: cfg.cluster.collective_timeout(),
+                cancel: Some(control.abort_flag()),
+            };
+            let tcp = TcpCollective::connect_with(&ring, listener)?;
+            let handle = tcp.abort_handle();
+            control.on_abort(move || handle.abort());
+            Box::new(tcp)
+        }
     };
-    let mut tcp = TcpCollective::connect_with(&ring, listener)?;
-    let handle = tcp.abort_handle();
-    control.on_abort(move || handle.abort());
     let opts = TrainOptions {
         resume: (!a.resume_from.is_empty()).then(|| Resume::At(a.resume_from.clone())),
         stop_after: None,
@@ -380,7 +393,7 @@ fn train_generation(
         })),
     };
     let mut reporter = Reporter(progress.clone(), span.clone());
-    trainer::train::train::<CpuBackend>(&cfg, &opts, &Default::default(), &mut tcp, &mut reporter)
+    trainer::train::train_on_backend(&cfg, &opts, device_index, collective.as_mut(), &mut reporter)
 }
 
 /// Beat every interval; act on the replies; give up on a coordinator silent for the timeout.

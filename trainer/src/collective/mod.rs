@@ -6,6 +6,7 @@
 //! in exactly the same order and give bit-identical results.
 
 pub mod local;
+pub mod nccl;
 pub mod recorder;
 pub mod ring;
 pub mod tcp;
@@ -13,6 +14,31 @@ pub mod tcp;
 pub use recorder::{FlightRecorder, OpRecord};
 
 use crate::Result;
+
+/// The communicator group id this process proposes for its next generation (the coordinator
+/// hands rank 0's to every rank): an NCCL unique id where this build can make one — it must come
+/// from rank 0's own process, as NCCL's bootstrap listens there — else 16 random bytes, which
+/// is all the TCP ring needs (its handshake refuses a peer with another id).
+pub fn propose_group_id() -> Vec<u8> {
+    match nccl::unique_id() {
+        Ok(id) => id,
+        Err(e) => {
+            tracing::debug!(reason = %e, "no NCCL id; proposing a random group id");
+            use std::hash::{BuildHasher, Hasher};
+            let mut bytes = Vec::with_capacity(16);
+            for salt in 0..2u64 {
+                // RandomState is seeded from the OS per process; the clock separates calls.
+                let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+                h.write_u64(salt);
+                h.write_u128(
+                    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_nanos(),
+                );
+                bytes.extend_from_slice(&h.finish().to_le_bytes());
+            }
+            bytes
+        }
+    }
+}
 
 /// Collective operations of one rank of a group.
 pub trait Collective: Send {

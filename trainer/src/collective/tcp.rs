@@ -1,6 +1,6 @@
 //! The `tcp` backend: one process per rank on any hosts. Each rank connects to its ring
-//! successor and accepts its predecessor, after a handshake (job token, generation, rank, world)
-//! that refuses strangers and stale generations. A writer thread sends while the caller receives
+//! successor and accepts its predecessor, after a handshake (job token, generation, rank, world,
+//! and the group id the coordinator handed out) that refuses strangers and stale generations. A writer thread sends while the caller receives
 //! and adds, and every read and write has a timeout, so a dead peer is an error naming its rank
 //! and address, never a hang.
 
@@ -16,7 +16,7 @@ use super::{Collective, FlightRecorder};
 use crate::{Error, Result};
 
 const MAGIC: &[u8; 4] = b"HYWR";
-const VERSION: u32 = 1;
+const VERSION: u32 = 2;
 
 /// How to join a TCP group.
 #[derive(Clone, Debug)]
@@ -28,6 +28,9 @@ pub struct TcpGroupConfig {
     pub token: String,
     /// Job generation; a peer from another generation is refused.
     pub generation: u64,
+    /// The group id every rank got from the coordinator (rank 0's proposal, see
+    /// [`super::propose_group_id`]); a peer presenting another is refused. Empty outside a job.
+    pub group_id: Vec<u8>,
     /// Connect deadline and per-read/write timeout.
     pub timeout: Duration,
     /// Set from another thread to give up connecting (the generation ended meanwhile).
@@ -65,6 +68,8 @@ fn write_hello(s: &mut TcpStream, cfg: &TcpGroupConfig) -> std::io::Result<()> {
     msg.extend_from_slice(&cfg.generation.to_le_bytes());
     msg.extend_from_slice(&(cfg.token.len() as u32).to_le_bytes());
     msg.extend_from_slice(cfg.token.as_bytes());
+    msg.extend_from_slice(&(cfg.group_id.len() as u32).to_le_bytes());
+    msg.extend_from_slice(&cfg.group_id);
     s.write_all(&msg)
 }
 
@@ -73,6 +78,7 @@ struct Hello {
     world: usize,
     generation: u64,
     token: String,
+    group_id: Vec<u8>,
 }
 
 fn read_u32(s: &mut TcpStream) -> std::io::Result<u32> {
@@ -101,7 +107,19 @@ fn read_hello(s: &mut TcpStream) -> std::io::Result<std::result::Result<Hello, S
     }
     let mut token = vec![0u8; len];
     s.read_exact(&mut token)?;
-    Ok(Ok(Hello { rank, world, generation: u64::from_le_bytes(g), token: String::from_utf8_lossy(&token).into() }))
+    let id_len = read_u32(s)? as usize;
+    if id_len > 4096 {
+        return Ok(Err("group id too long".into()));
+    }
+    let mut group_id = vec![0u8; id_len];
+    s.read_exact(&mut group_id)?;
+    Ok(Ok(Hello {
+        rank,
+        world,
+        generation: u64::from_le_bytes(g),
+        token: String::from_utf8_lossy(&token).into(),
+        group_id,
+    }))
 }
 
 fn write_verdict(s: &mut TcpStream, verdict: Verdict, reason: &str) -> std::io::Result<()> {
@@ -136,6 +154,9 @@ fn accept_predecessor(listener: TcpListener, cfg: &TcpGroupConfig, deadline: Ins
                         Some(format!("generation {} is not the current generation {}", h.generation, cfg.generation))
                     }
                     Ok(h) if h.world != world => Some(format!("world size {} differs from {world}", h.world)),
+                    Ok(h) if h.group_id != cfg.group_id => {
+                        Some("another communicator group (its group id is not the one the coordinator gave)".into())
+                    }
                     Ok(h) if h.rank != prev => Some(format!("rank {} is not my predecessor {prev}", h.rank)),
                     Ok(_) => None,
                 };

@@ -45,6 +45,7 @@ fn tcp_configs(world: usize, token: &str, timeout: Duration) -> Vec<(TcpGroupCon
                     peers: peers.clone(),
                     token: token.into(),
                     generation: 3,
+                    group_id: b"group of 3".to_vec(),
                     timeout,
                     cancel: None,
                 },
@@ -152,13 +153,13 @@ fn a_killed_peer_is_a_prompt_error_naming_it() {
 }
 
 #[test]
-fn a_wrong_token_or_a_stale_generation_is_refused() {
-    for bad in ["token", "generation"] {
+fn a_wrong_token_a_stale_generation_or_another_group_is_refused() {
+    for bad in ["token", "generation", "group"] {
         let mut cfgs = tcp_configs(2, "secret", Duration::from_secs(2));
-        if bad == "token" {
-            cfgs[1].0.token = "guess".into();
-        } else {
-            cfgs[1].0.generation = 2;
+        match bad {
+            "token" => cfgs[1].0.token = "guess".into(),
+            "generation" => cfgs[1].0.generation = 2,
+            _ => cfgs[1].0.group_id = b"another group".to_vec(),
         }
         let handles: Vec<_> = cfgs
             .into_iter()
@@ -166,7 +167,11 @@ fn a_wrong_token_or_a_stale_generation_is_refused() {
             .collect();
         let results: Vec<_> = handles.into_iter().map(|h| h.join().unwrap()).collect();
         let err = results[1].as_ref().expect_err("the stranger must be refused").to_string();
-        let expect = if bad == "token" { "wrong job token" } else { "generation 2 is not the current generation 3" };
+        let expect = match bad {
+            "token" => "wrong job token",
+            "generation" => "generation 2 is not the current generation 3",
+            _ => "another communicator group",
+        };
         assert!(err.contains("refused") && err.contains(expect), "{err}");
         assert!(results[0].is_err(), "rank 0 never got a valid predecessor");
     }
