@@ -87,6 +87,22 @@ pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>,
         return Ok(());
     }
     if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last())
+        && cfg.job.stage == trainer::config::Stage::Vae
+    {
+        println!(
+            "trained steps {}..{} in {:.1}s: loss {:.4} -> {:.4} (recon L1 {:.4} -> {:.4}, KL {:.2}, GAN generator {:.4}, discriminator {:.4})",
+            first.step,
+            last.step,
+            started.elapsed().as_secs_f64(),
+            first.loss,
+            last.loss,
+            first.recon_loss,
+            last.recon_loss,
+            last.kl_loss,
+            last.gan_g_loss,
+            last.gan_d_loss
+        );
+    } else if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last())
         && cfg.job.stage == trainer::config::Stage::Vq
     {
         println!(
@@ -252,12 +268,14 @@ pub struct SceneData {
     pub clips: Vec<trainer::data::clip::Clip>,
     pub tokenizers: pipeline::Tokenizers,
     pub images: trainer::tokenize::frames::FrameTokenizer,
+    pub latent: Option<trainer::vae_stage::VideoLatentEncoder>,
 }
 
 pub fn scene_data(policy: &Policy) -> Result<SceneData> {
     let clips = pipeline::read_raw(&Storage::open(&policy.cfg.data.raw_url)?, &mut |_, _, _| {})?;
     let (tokenizers, images) = pipeline::read_tokenizers(policy.dataset.storage())?;
-    Ok(SceneData { clips, tokenizers, images })
+    let latent = pipeline::read_latent_encoder(policy.dataset.storage())?;
+    Ok(SceneData { clips, tokenizers, images, latent })
 }
 
 /// Score the policy and the baselines on `indices`.
@@ -274,6 +292,7 @@ pub fn evaluate_policy(
         clips: &data.clips,
         tokenizers: &data.tokenizers,
         images: &data.images,
+        latent: data.latent.as_ref(),
         corruption,
     };
     let mut bar = DataBar::default();
@@ -453,6 +472,38 @@ fn eval_world_model(
     Ok(())
 }
 
+/// `hyworld eval` of a `vae` stage checkpoint: reconstruction PSNR (through the z2 posterior
+/// mean) of the held-out clips' samples' future frames, next to the PSNR of the interim z2
+/// encoding of the same frames.
+fn eval_vae(data: &checkpoint::CheckpointData, checkpoint_url: &str, overrides: &[String]) -> Result<()> {
+    let cfg = checkpoint_config(data, checkpoint_url, overrides)?;
+    let encoder = trainer::vae_stage::VideoLatentEncoder::from_checkpoint_data(data, checkpoint_url)?;
+    if cfg.data.holdout_clips == 0 {
+        bail!("the checkpoint's job holds out no clips (data.holdout_clips = 0)");
+    }
+    let clips = pipeline::read_raw(&Storage::open(&cfg.data.raw_url)?, &mut |_, _, _| {})?;
+    let dataset = TokenDataset::open(Storage::open(&cfg.data.url)?)?;
+    let (_, held) = trainer::train::split_holdout(&cfg, &dataset)?;
+    let t = cfg.data.latent_frames;
+    let mut videos = Vec::with_capacity(held.len());
+    for i in held {
+        let (ci, k) = dataset.get(i)?.origin.context("a held-out sample without its clip")?;
+        let (clip, k) = (&clips[ci as usize], k as usize);
+        let frames: Vec<&[u8]> = (k + 1..=k + t).map(|f| clip.frame(f)).collect();
+        videos.push((frames, trainer::vae_stage::scene_text(clip, k)));
+    }
+    let (h, w) = (clips[0].height, clips[0].width);
+    let mut bar = DataBar::default();
+    bar.update("reconstruct held-out clips", 0, videos.len());
+    let report = trainer::vae_stage::evaluate(&encoder, &videos, h, w)?;
+    bar.finish();
+    println!(
+        "{}",
+        serde_json::json!({ "checkpoint": checkpoint_url, "held_out_clips": cfg.data.holdout_clips, "vae": report })
+    );
+    Ok(())
+}
+
 /// `hyworld eval`: PDMS and its sub-scores of the policy and the baselines (or, for a `vq`
 /// stage checkpoint, the tokenizer's reconstruction quality).
 pub fn eval(
@@ -465,6 +516,9 @@ pub fn eval(
     let checkpoint = checkpoint::load(checkpoint_url)?;
     if checkpoint.model_config_json.contains("\"vqgan\"") {
         return eval_vq(&checkpoint, checkpoint_url, overrides);
+    }
+    if trainer::vae_stage::is_vae_config(&checkpoint.model_config_json) {
+        return eval_vae(&checkpoint, checkpoint_url, overrides);
     }
     if trainer::model::cofinetune::CofinetuneDims::from_json(&checkpoint.model_config_json).is_none() {
         return eval_world_model(&checkpoint, checkpoint_url, scenes, overrides);
@@ -499,14 +553,17 @@ pub fn data_synth(args: &ConfigArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn data_tokenize(args: &ConfigArgs, vq: Option<&str>) -> Result<()> {
+pub fn data_tokenize(args: &ConfigArgs, vq: Option<&str>, vae: Option<&str>) -> Result<()> {
     let cfg = load_config(args)?;
     let raw = Storage::open(&cfg.data.raw_url)?;
     let out = Storage::open(&cfg.data.url)?;
     let images = vq.map(trainer::tokenize::frames::FrameTokenizer::from_checkpoint).transpose()?;
+    let latent = vae.map(trainer::vae_stage::VideoLatentEncoder::from_checkpoint).transpose()?;
     let mut bar = DataBar::default();
     let clips = pipeline::read_raw(&raw, &mut |s, d, t| bar.update(s, d, t))?;
-    let index = pipeline::tokenize_with(&cfg, &clips, raw.url(), &out, images, &mut |s, d, t| bar.update(s, d, t))?;
+    let index = pipeline::tokenize_with(&cfg, &clips, raw.url(), &out, images, latent.as_ref(), &mut |s, d, t| {
+        bar.update(s, d, t)
+    })?;
     bar.finish();
     println!("wrote {} samples in {} shards to {}", index.num_samples, index.shards.len(), out.url());
     Ok(())

@@ -161,7 +161,8 @@ enum Command {
     /// Score a co-fine-tuned policy NAVSIM-style (NC, DAC, TTC, C, EP, PDMS) on held-out scenes
     /// rebuilt from their raw clips, next to constant velocity, a reference planner and the
     /// human log; `--corrupt` re-tokenizes the scenes after fog, rain, darkening or blur. Given a
-    /// `vq` stage checkpoint: reconstruction PSNR and codebook use on the held-out clips' frames.
+    /// `vq` stage checkpoint: reconstruction PSNR and codebook use on the held-out clips' frames;
+    /// given a `vae` stage checkpoint: reconstruction PSNR of the held-out samples' future clips.
     /// Given a pre-training checkpoint: next-token accuracy per modality, CE and latent MSE on
     /// the held-out samples, and the world model's imagined future frames against the log's.
     Eval {
@@ -289,6 +290,10 @@ enum DataCommand {
         /// instead of fitting the interim k-means codebook.
         #[arg(long)]
         vq: Option<String>,
+        /// Take z2 from this `vae` stage checkpoint (the video VAE's posterior mean of the
+        /// future frames) instead of the interim encoding.
+        #[arg(long)]
+        vae: Option<String>,
     },
     /// Fit the selection head's K anchor trajectories (k-means over the training samples'
     /// future trajectories), score every anchor in every sample's scene (NC, DAC, TTC, C, EP
@@ -418,8 +423,8 @@ fn run() -> Result<()> {
         Command::Bench { command: BenchCommand::Checkpoint(args) } => bench::checkpoint(&args),
         Command::Bench { command: BenchCommand::Step(args) } => bench::step(&args),
         Command::Data { command: DataCommand::Synth { config } } => commands::data_synth(&config),
-        Command::Data { command: DataCommand::Tokenize { config, vq } } => {
-            commands::data_tokenize(&config, vq.as_deref())
+        Command::Data { command: DataCommand::Tokenize { config, vq, vae } } => {
+            commands::data_tokenize(&config, vq.as_deref(), vae.as_deref())
         }
         Command::Data { command: DataCommand::Anchors { config, k, iters, out } } => {
             commands::data_anchors(&config, k, iters, out)

@@ -23,6 +23,13 @@ impl BarObserver {
 }
 
 fn step_line(r: &StepReport) -> String {
+    if r.kl_loss != 0.0 {
+        // The vae stage.
+        return format!(
+            "loss {:.4} | recon {:.4} kl {:.1} G {:.3} D {:.3} | lr {:.2e} | gn {:.2}",
+            r.loss, r.recon_loss, r.kl_loss, r.gan_g_loss, r.gan_d_loss, r.lr, r.grad_norm
+        );
+    }
     if r.recon_loss != 0.0 {
         // The vq stage.
         return format!(

@@ -488,7 +488,7 @@ impl<B: AutodiffBackend> Objective<B> for CofinetuneObjective {
         }
     }
 
-    fn batch(&self, samples: &[&Sample], indices: &[usize], first_ordinal: u64) -> Result<CofinetuneBatch> {
+    fn batch(&self, samples: &[&Sample], indices: &[usize], first_ordinal: u64, _step: u64) -> Result<CofinetuneBatch> {
         self.make_batch(samples, indices, first_ordinal)
     }
 

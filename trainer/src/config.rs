@@ -23,6 +23,7 @@ pub struct JobConfig {
     pub cluster: ClusterConfig,
     pub cofinetune: CofinetuneConfig,
     pub vq: VqConfig,
+    pub vae: VaeConfig,
 }
 
 /// Which training stage a job runs.
@@ -38,6 +39,9 @@ pub enum Stage {
     /// The learned image tokenizer (VQGAN-style, `[vq]`): L1 reconstruction + codebook +
     /// β commitment, on the clips' frames.
     Vq,
+    /// The video VAE that supplies z2 (`[vae]`): L1 reconstruction + λ_KL KL + λ_GAN hinge GAN
+    /// (after `vae.gan_start_step`), on each sample's `data.latent_frames` future frames.
+    Vae,
 }
 
 /// Identity of the job.
@@ -597,6 +601,68 @@ impl Default for VqConfig {
     }
 }
 
+/// The `vae` stage's video VAE (its latent channels are `data.latent_channels`, its clip
+/// length `data.latent_frames`) and loss weights (SPEC §1: λ_GAN 0.5 on after a configured
+/// step, λ_KL 1e-6).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VaeConfig {
+    /// Width c of the spatial encoder's first level (levels are c·[1, 2, 2]; the decoder mirrors).
+    pub channels: usize,
+    /// Width of the temporal encoder and decoder (3D ResNet blocks).
+    pub temporal_channels: usize,
+    /// Width of the learned text embeddings (keys and values of every cross-attention).
+    pub text_dim: usize,
+    /// Heads of every text cross-attention; must divide `text_dim`.
+    pub text_heads: usize,
+    /// Text positions (command words + the clip's description; longer texts are cut).
+    pub text_tokens: usize,
+    /// Width of the 3D PatchGAN discriminator's first layer (then ×2, ×4).
+    pub disc_channels: usize,
+    /// λ_KL: weight of KL(q(z2) ‖ N(0, I)) (summed per sample) against the L1 reconstruction
+    /// (summed per sample), as VideoVAE+ weighs them.
+    pub lambda_kl: f64,
+    /// λ_GAN: fixed weight of the generator's hinge term (VideoVAE+'s adaptive d_weight is not
+    /// reproduced).
+    pub lambda_gan: f64,
+    /// Optimizer steps before the GAN terms (generator and discriminator) switch on (the
+    /// paper: 50K of 100K steps; the tiny default: half of the tiny 200-step run).
+    pub gan_start_step: u64,
+}
+
+impl Default for VaeConfig {
+    fn default() -> Self {
+        VaeConfig {
+            channels: 8,
+            temporal_channels: 16,
+            text_dim: 16,
+            text_heads: 2,
+            text_tokens: 24,
+            disc_channels: 8,
+            lambda_kl: 1e-6,
+            lambda_gan: 0.5,
+            gan_start_step: 100,
+        }
+    }
+}
+
+impl VaeConfig {
+    fn validate(&self) -> Result<()> {
+        positive("vae.channels", self.channels)?;
+        positive("vae.temporal_channels", self.temporal_channels)?;
+        positive("vae.text_dim", self.text_dim)?;
+        positive("vae.text_heads", self.text_heads)?;
+        if self.text_dim % self.text_heads != 0 {
+            return Err(Error::config("vae.text_heads", format!("must divide vae.text_dim ({})", self.text_dim)));
+        }
+        positive("vae.text_tokens", self.text_tokens)?;
+        positive("vae.disc_channels", self.disc_channels)?;
+        non_negative_f("vae.lambda_kl", self.lambda_kl)?;
+        non_negative_f("vae.lambda_gan", self.lambda_gan)?;
+        Ok(())
+    }
+}
+
 impl ClusterConfig {
     /// Total number of data-parallel workers.
     pub fn world_size(&self) -> usize {
@@ -763,6 +829,7 @@ impl JobConfig {
         non_negative_f("vq.beta", self.vq.beta)?;
         non_negative_f("vq.entropy_weight", self.vq.entropy_weight)?;
         positive_f("vq.entropy_temperature", self.vq.entropy_temperature)?;
+        self.vae.validate()?;
 
         let o = &self.optim;
         positive_f("optim.lr", o.lr)?;
@@ -969,6 +1036,9 @@ mod tests {
             ("cofinetune.flow_steps=0", "cofinetune.flow_steps"),
             ("cofinetune.tau_alpha=-1", "cofinetune.tau_alpha"),
             ("data.holdout_clips=48", "data.holdout_clips"),
+            ("vae.text_heads=3", "vae.text_heads"),
+            ("vae.lambda_kl=-1", "vae.lambda_kl"),
+            ("vae.channels=0", "vae.channels"),
         ] {
             let err = JobConfig::from_toml_with_overrides("", "t", &[kv.into()]).unwrap_err().to_string();
             assert!(err.starts_with(field), "{kv}: {err}");

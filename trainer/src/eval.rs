@@ -134,6 +134,8 @@ pub struct EvalInputs<'a> {
     pub clips: &'a [Clip],
     pub tokenizers: &'a Tokenizers,
     pub images: &'a FrameTokenizer,
+    /// The dataset's video VAE (z2 of re-tokenized scenes); `None`: the interim encoding.
+    pub latent: Option<&'a crate::vae_stage::VideoLatentEncoder>,
     pub corruption: Option<Corruption>,
 }
 
@@ -157,7 +159,7 @@ pub fn evaluate<B: Backend>(
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(Vec<PlannerScore>, Vec<SceneEval>)> {
     let steps = objective.dims.action_steps;
-    let builder = SampleBuilder::new(inputs.cfg, inputs.tokenizers);
+    let builder = SampleBuilder::new(inputs.cfg, inputs.tokenizers).with_latent(inputs.latent);
     let mut totals: Vec<PlannerScore> =
         PLANNERS.iter().map(|p| PlannerScore { planner: p.to_string(), ..PlannerScore::default() }).collect();
     let mut scenes = Vec::with_capacity(indices.len());

@@ -25,6 +25,7 @@ pub mod tensorfile;
 pub mod tfevents;
 pub mod tokenize;
 pub mod train;
+pub mod vae_stage;
 pub mod vq_stage;
 
 pub use error::{Error, Result};

@@ -28,8 +28,10 @@ pub trait Objective<B: AutodiffBackend> {
     fn check_saved_config(&self, json: &str, url: &str) -> Result<()>;
     /// A micro-batch from samples (at dataset `indices`); `first_ordinal` is the first sample's
     /// position in the global sample stream (random draws per sample derive from it, so they do
-    /// not depend on how the global batch is split over ranks and micro-batches).
-    fn batch(&self, samples: &[&Sample], indices: &[usize], first_ordinal: u64) -> Result<Self::Batch>;
+    /// not depend on how the global batch is split over ranks and micro-batches); `step` is the
+    /// 0-based optimizer step the batch is for (a loss that changes over training, as the `vae`
+    /// stage's GAN term switching on, reads it).
+    fn batch(&self, samples: &[&Sample], indices: &[usize], first_ordinal: u64, step: u64) -> Result<Self::Batch>;
     /// The denominators of this rank's micro-batches (summed over ranks by the loop).
     fn norm(&self, batches: &[Self::Batch]) -> LossNorm;
     /// Differentiable loss of one micro-batch under the global normaliser, and its sums.
@@ -74,7 +76,7 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
         Ok(())
     }
 
-    fn batch(&self, samples: &[&Sample], _indices: &[usize], _first_ordinal: u64) -> Result<PretrainBatch> {
+    fn batch(&self, samples: &[&Sample], _indices: &[usize], _first_ordinal: u64, _step: u64) -> Result<PretrainBatch> {
         Ok(PretrainBatch::from_samples(samples, &self.layout, self.lambda_vision))
     }
 

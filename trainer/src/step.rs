@@ -25,7 +25,8 @@ pub struct LossNorm {
     /// What the action loss is averaged over in the global batch (co-fine-tuning: waypoint
     /// values for the flow head, samples for the selection head; 0 in pre-training).
     pub action_count: f64,
-    /// The `vq` stage: pixel values reconstructed, and code values quantized.
+    /// The `vq` stage: pixel values reconstructed, and code values quantized (the `vae` stage:
+    /// pixel values of the videos reconstructed).
     pub recon_count: f64,
     pub quant_count: f64,
 }
@@ -57,11 +58,23 @@ pub struct LossSums {
     /// Co-fine-tuning's action loss summed (flow: Σ (v̂ − u)²; selection: Σ KL per sample).
     pub action: f64,
     pub action_count: f64,
-    /// The `vq` stage: Σ |x̂ − x| and Σ codebook + β commitment terms.
+    /// The `vq` stage: Σ |x̂ − x| and Σ codebook + β commitment terms (the `vae` stage: Σ |x̂ − x|).
     pub recon: f64,
     pub recon_count: f64,
     pub quant: f64,
     pub quant_count: f64,
+    /// The `vae` stage: Σ KL(q(z2) ‖ N(0, I)) per sample over samples.
+    pub kl: f64,
+    pub kl_count: f64,
+    /// The `vae` stage: the generator's and the discriminator's hinge terms, each a mean over
+    /// patch logits, summed weighted by the samples of the micro-batch (0 before the GAN starts).
+    pub gan_generator: f64,
+    pub gan_discriminator: f64,
+    pub gan_count: f64,
+    /// The `vae` stage: λ_KL · KL + λ_GAN · generator + discriminator as they enter the loss
+    /// (already normalised over the global batch, so the sum over micro-batches and ranks is
+    /// their share of the total).
+    pub weighted_kl_gan: f64,
 }
 
 impl LossSums {
@@ -82,6 +95,12 @@ impl LossSums {
         self.recon_count += o.recon_count;
         self.quant += o.quant;
         self.quant_count += o.quant_count;
+        self.kl += o.kl;
+        self.kl_count += o.kl_count;
+        self.gan_generator += o.gan_generator;
+        self.gan_discriminator += o.gan_discriminator;
+        self.gan_count += o.gan_count;
+        self.weighted_kl_gan += o.weighted_kl_gan;
     }
 
     /// From [`LossSums::to_vec`]'s layout.
@@ -104,6 +123,12 @@ impl LossSums {
             recon_count: at(13),
             quant: at(14),
             quant_count: at(15),
+            kl: at(16),
+            kl_count: at(17),
+            gan_generator: at(18),
+            gan_discriminator: at(19),
+            gan_count: at(20),
+            weighted_kl_gan: at(21),
         }
     }
 
@@ -126,6 +151,12 @@ impl LossSums {
             self.recon_count,
             self.quant,
             self.quant_count,
+            self.kl,
+            self.kl_count,
+            self.gan_generator,
+            self.gan_discriminator,
+            self.gan_count,
+            self.weighted_kl_gan,
         ]
     }
 
@@ -137,7 +168,7 @@ impl LossSums {
         let action = div(self.action, self.action_count);
         let (recon, quant) = (div(self.recon, self.recon_count), div(self.quant, self.quant_count));
         LossTerms {
-            total: ce + lambda_latent * latent_mse + action + recon + quant,
+            total: ce + lambda_latent * latent_mse + action + recon + quant + self.weighted_kl_gan,
             ce,
             ce_language: div(self.ce_language, self.n_language),
             ce_vision: div(self.ce_vision, self.n_vision),
@@ -146,13 +177,17 @@ impl LossSums {
             action,
             recon,
             quant,
+            kl: div(self.kl, self.kl_count),
+            gan_generator: div(self.gan_generator, self.gan_count),
+            gan_discriminator: div(self.gan_discriminator, self.gan_count),
         }
     }
 }
 
-/// Loss terms as logged: `total = ce + λ · latent_mse + action + recon + quant`; the
-/// per-modality CEs are plain means over that modality's targets. Each stage fills its own
-/// terms (pre-training CE and latent, co-fine-tuning action and latent, `vq` recon and quant).
+/// Loss terms as logged: `total = ce + λ · latent_mse + action + recon + quant` (+ the `vae`
+/// stage's λ_KL · kl + λ_GAN · gan_generator + gan_discriminator); the per-modality CEs are
+/// plain means over that modality's targets. Each stage fills its own terms (pre-training CE
+/// and latent, co-fine-tuning action and latent, `vq` recon and quant, `vae` recon, kl, gan).
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LossTerms {
     pub total: f64,
@@ -169,6 +204,14 @@ pub struct LossTerms {
     pub recon: f64,
     #[serde(default)]
     pub quant: f64,
+    /// The `vae` stage: mean KL per sample (unweighted), and the generator's and the
+    /// discriminator's hinge terms (unweighted; 0 before `vae.gan_start_step`).
+    #[serde(default)]
+    pub kl: f64,
+    #[serde(default)]
+    pub gan_generator: f64,
+    #[serde(default)]
+    pub gan_discriminator: f64,
 }
 
 /// A host batch moved to the device.

@@ -37,6 +37,7 @@ use crate::storage::Storage;
 use crate::straggler::StragglerWatch;
 use crate::tfevents::EventWriter;
 use crate::tokenize::vocab::VocabLayout;
+use crate::vae_stage::VaeObjective;
 use crate::vq_stage::VqObjective;
 use crate::{Error, Result};
 
@@ -108,6 +109,11 @@ pub struct StepReport {
     /// The `vq` stage's mean L1 reconstruction and codebook + β commitment terms.
     pub recon_loss: f64,
     pub quant_loss: f64,
+    /// The `vae` stage's mean KL per sample and the generator's and the discriminator's hinge
+    /// terms (unweighted).
+    pub kl_loss: f64,
+    pub gan_g_loss: f64,
+    pub gan_d_loss: f64,
     pub lr: f64,
     pub grad_norm: f64,
     pub tokens_per_s: f64,
@@ -145,6 +151,9 @@ impl StepReport {
             ("loss/action", self.action_loss),
             ("loss/recon", self.recon_loss),
             ("loss/quant", self.quant_loss),
+            ("loss/kl", self.kl_loss),
+            ("loss/gan_g", self.gan_g_loss),
+            ("loss/gan_d", self.gan_d_loss),
             ("optim/lr", self.lr),
             ("optim/grad_norm", self.grad_norm),
             ("perf/tokens_per_s", self.tokens_per_s),
@@ -178,6 +187,9 @@ impl StepReport {
             action: self.action_loss,
             recon: self.recon_loss,
             quant: self.quant_loss,
+            kl: self.kl_loss,
+            gan_generator: self.gan_g_loss,
+            gan_discriminator: self.gan_d_loss,
         }
     }
 }
@@ -243,6 +255,10 @@ pub fn train<B: AutodiffBackend>(
         }
         Stage::Vq => {
             let objective = VqObjective::new(cfg, &dataset, &train_ids)?;
+            run::<B, _>(cfg, opts, device, collective, observer, &dataset, &train_ids, &objective)
+        }
+        Stage::Vae => {
+            let objective = VaeObjective::new(cfg, &train_ids, &dataset)?;
             run::<B, _>(cfg, opts, device, collective, observer, &dataset, &train_ids, &objective)
         }
     }
@@ -395,7 +411,7 @@ fn run<B: AutodiffBackend, O: Objective<B>>(
             .enumerate()
             .map(|(j, (c, ids))| {
                 let ordinal = first_ordinal + (rank * share + j * micro) as u64;
-                objective.batch(&c.iter().collect::<Vec<_>>(), ids, ordinal)
+                objective.batch(&c.iter().collect::<Vec<_>>(), ids, ordinal, step)
             })
             .collect::<Result<Vec<_>>>()?;
         let mut norm = objective.norm(&batches);
@@ -498,6 +514,9 @@ fn run<B: AutodiffBackend, O: Objective<B>>(
             action_loss: terms.action,
             recon_loss: terms.recon,
             quant_loss: terms.quant,
+            kl_loss: terms.kl,
+            gan_g_loss: terms.gan_generator,
+            gan_d_loss: terms.gan_discriminator,
             lr,
             grad_norm,
             tokens_per_s: (tokens * world) as f64 / secs.max(1e-9),

@@ -136,7 +136,7 @@ impl<B: AutodiffBackend> Objective<B> for VqObjective {
         }
     }
 
-    fn batch(&self, samples: &[&Sample], _indices: &[usize], _first_ordinal: u64) -> Result<FrameBatch> {
+    fn batch(&self, samples: &[&Sample], _indices: &[usize], _first_ordinal: u64, _step: u64) -> Result<FrameBatch> {
         let frames = samples.iter().map(|s| Ok(self.frame(origin_of(s)?)?.to_vec())).collect::<Result<Vec<_>>>()?;
         Ok(FrameBatch { frames, height: self.clips[0].height, width: self.clips[0].width })
     }

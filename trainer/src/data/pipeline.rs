@@ -4,7 +4,9 @@
 //! Sample geometry (frame indices at `data.hz`): for the current frame k, chunk j starts at
 //! `k + (j − H/chunk)·steps_per_chunk`; its L is the command there, its V that frame's VQ
 //! codes, its A the FAST tokens of the next `steps_per_chunk` normalised SE(2) deltas. z2
-//! encodes frames k+1 … k+latent_frames. The history (3 deltas) and the future
+//! encodes frames k+1 … k+latent_frames: the posterior mean of a trained video VAE
+//! (`data tokenize --vae CKPT`, stored next to the shards) or, without one, the interim
+//! encoding of `data/latent.rs` (the documented fallback). The history (3 deltas) and the future
 //! (T·hz deltas) are stored raw for co-fine-tuning.
 
 use serde::{Deserialize, Serialize};
@@ -22,6 +24,7 @@ use crate::tokenize::frames::FrameTokenizer;
 use crate::tokenize::vocab::VocabLayout;
 use crate::tokenize::vq::{VqCodebook, patch_features};
 use crate::tokenize::words::WordTokenizer;
+use crate::vae_stage::{VAE_FILE, VideoLatentEncoder, scene_text};
 use crate::{Error, Result};
 
 /// Past deltas stored per sample (DriveVLA-W0's 3 past steps).
@@ -153,17 +156,18 @@ pub fn tokenize(
     out: &Storage,
     progress: Progress<'_>,
 ) -> Result<DatasetIndex> {
-    tokenize_with(cfg, clips, source, out, None, progress)
+    tokenize_with(cfg, clips, source, out, None, None, progress)
 }
 
 /// As [`tokenize`], with the visual tokens from `images` (a learned tokenizer of the `vq`
-/// stage) when given.
+/// stage) and z2 from `latent` (a video VAE of the `vae` stage) when given.
 pub fn tokenize_with(
     cfg: &JobConfig,
     clips: &[Clip],
     source: &str,
     out: &Storage,
     images: Option<FrameTokenizer>,
+    latent: Option<&VideoLatentEncoder>,
     progress: Progress<'_>,
 ) -> Result<DatasetIndex> {
     let geo = Geometry::new(cfg);
@@ -235,6 +239,14 @@ pub fn tokenize_with(
         ));
     }
 
+    if let Some(vae) = latent
+        && vae.dims.latent_channels != cfg.data.latent_channels
+    {
+        return Err(Error::config(
+            "data.latent_channels",
+            format!("is {}, but the video VAE's latent has {} channels", cfg.data.latent_channels, vae.dims.latent_channels),
+        ));
+    }
     let codes_per_clip: Vec<Vec<Vec<u32>>> = clips
         .iter()
         .map(|c| (0..c.num_frames()).map(|f| images.codes(c.frame(f), h, w)).collect())
@@ -251,8 +263,9 @@ pub fn tokenize_with(
         tokenizer_file: TOKENIZER_FILE.into(),
         vq_codebook_file: images.file_name().into(),
         source: source.to_string(),
+        latent_file: latent.map(|_| VAE_FILE.to_string()),
     };
-    let builder = SampleBuilder { cfg, geo, layout, words: &words, fast: &fast, normalizer: &normalizer };
+    let builder = SampleBuilder { cfg, geo, layout, words: &words, fast: &fast, normalizer: &normalizer, latent };
     let mut pending = Vec::with_capacity(cfg.data.shard_samples);
     for (n, &(ci, k)) in windows.iter().enumerate() {
         pending.push(builder.build(&clips[ci], ci, k, &deltas[ci], &|f| Ok(codes_per_clip[ci][f].clone()))?);
@@ -270,6 +283,9 @@ pub fn tokenize_with(
     let tokenizers = Tokenizers { format: TOKENIZER_FORMAT.into(), words, fast, normalizer };
     out.put(TOKENIZER_FILE, serde_json::to_vec_pretty(&tokenizers).map_err(|e| Error::Invalid(e.to_string()))?)?;
     out.put(images.file_name(), images.to_safetensors()?)?;
+    if let Some(vae) = latent {
+        out.put(VAE_FILE, vae.to_safetensors()?)?;
+    }
     out.put(INDEX_FILE, serde_json::to_vec_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?)?;
     Ok(index)
 }
@@ -283,10 +299,13 @@ pub struct SampleBuilder<'a> {
     words: &'a WordTokenizer,
     fast: &'a FastTokenizer,
     normalizer: &'a ActionNormalizer,
+    /// z2 from this VAE; the interim encoding when `None`.
+    latent: Option<&'a VideoLatentEncoder>,
 }
 
 impl<'a> SampleBuilder<'a> {
-    /// With a dataset's tokenizers (see [`read_tokenizers`]).
+    /// With a dataset's tokenizers (see [`read_tokenizers`]); z2 is the interim encoding unless
+    /// [`SampleBuilder::with_latent`] gives the dataset's VAE ([`read_latent_encoder`]).
     pub fn new(cfg: &'a JobConfig, tokenizers: &'a Tokenizers) -> Self {
         SampleBuilder {
             cfg,
@@ -295,7 +314,13 @@ impl<'a> SampleBuilder<'a> {
             words: &tokenizers.words,
             fast: &tokenizers.fast,
             normalizer: &tokenizers.normalizer,
+            latent: None,
         }
+    }
+
+    /// z2 from `latent` (a video VAE) instead of the interim encoding.
+    pub fn with_latent(self, latent: Option<&'a VideoLatentEncoder>) -> Self {
+        SampleBuilder { latent, ..self }
     }
 
     /// Current-frame indices of every sample a clip of `frames` frames holds.
@@ -328,12 +353,16 @@ impl<'a> SampleBuilder<'a> {
         let seq = build_pretrain_sequence(&self.layout, &chunks, geo.history_chunks, self.cfg.data.seq_len)?;
         let future_frames: Vec<&[u8]> = (k + 1..=k + geo.latent_frames).map(|f| clip.frame(f)).collect();
         let future = d[k..k + geo.future_steps].to_vec();
+        let z2 = match self.latent {
+            Some(vae) => vae.latent(&future_frames, &scene_text(clip, k), clip.height, clip.width)?,
+            None => encode_future_frames(&future_frames, clip.height, clip.width)?,
+        };
         Ok(Sample {
             input_ids: seq.input_ids,
             modality: seq.modality,
             q_pos: seq.q_pos,
             length: seq.length,
-            z2: encode_future_frames(&future_frames, clip.height, clip.width)?,
+            z2,
             history: d[k - HISTORY_DELTAS..k].to_vec(),
             future_poses: cumulate(&future),
             future,
@@ -360,6 +389,17 @@ pub fn read_tokenizers(dataset: &Storage) -> Result<(Tokenizers, FrameTokenizer)
     let file = &index.vq_codebook_file;
     let images = FrameTokenizer::from_safetensors(file, &dataset.get(file)?, &dataset.url_of(file))?;
     Ok((tokenizers, images))
+}
+
+/// The video VAE whose posterior means a dataset's z2 are (`None`: the interim encoding).
+pub fn read_latent_encoder(dataset: &Storage) -> Result<Option<VideoLatentEncoder>> {
+    let location = dataset.url_of(INDEX_FILE);
+    let index: DatasetIndex =
+        serde_json::from_slice(&dataset.get(INDEX_FILE)?).map_err(|e| Error::format(&location, e.to_string()))?;
+    match &index.latent_file {
+        None => Ok(None),
+        Some(file) => Ok(Some(VideoLatentEncoder::from_safetensors(&dataset.get(file)?, &dataset.url_of(file))?)),
+    }
 }
 
 /// Make sure the configured dataset exists: synthesize and tokenize it if it is missing and

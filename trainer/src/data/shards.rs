@@ -46,6 +46,10 @@ pub struct DatasetIndex {
     pub vq_codebook_file: String,
     /// Where the raw clips came from.
     pub source: String,
+    /// The video VAE (next to the index) whose posterior means the z2 are; absent: the
+    /// interim encoding of `data/latent.rs`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latent_file: Option<String>,
 }
 
 impl DatasetIndex {

@@ -1,5 +1,5 @@
 //! Tokenizers: the shared vocabulary layout, words, FAST actions (DCT + BPE), the VQ image
-//! codebook, and the SE(2) action conventions they share.
+//! codebook, the video VAE, and the SE(2) action conventions they share.
 
 pub mod actions;
 pub mod bpe;
@@ -7,5 +7,6 @@ pub mod fast;
 pub mod frames;
 pub mod vocab;
 pub mod vq;
+pub mod video_vae;
 pub mod vqgan;
 pub mod words;
