@@ -622,8 +622,8 @@ pub struct VaeConfig {
     /// λ_KL: weight of KL(q(z2) ‖ N(0, I)) (summed per sample) against the L1 reconstruction
     /// (summed per sample), as VideoVAE+ weighs them.
     pub lambda_kl: f64,
-    /// λ_GAN: fixed weight of the generator's hinge term (VideoVAE+'s adaptive d_weight is not
-    /// reproduced).
+    /// λ_GAN: weight of the generator's hinge term, times VideoVAE+'s adaptive weight
+    /// ‖∇ rec‖ / ‖∇ G‖ at the decoder's last layer.
     pub lambda_gan: f64,
     /// Optimizer steps before the GAN terms (generator and discriminator) switch on (the
     /// paper: 50K of 100K steps; the tiny default: half of the tiny 200-step run).

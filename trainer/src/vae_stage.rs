@@ -5,15 +5,15 @@
 //! description); `data.holdout_clips` holds clips out here too.
 //!
 //! Loss of a global batch (SPEC §1, VideoVAE+ weighting):
-//! `[Σ|x̂ − x| + λ_KL Σ KL(q(z2) ‖ N(0,I))] / pixels + [λ_GAN·G + D]` once
-//! `step ≥ vae.gan_start_step`, with the generator term `G = −mean D(x̂)` and the discriminator's
+//! `[Σ|x̂ − x| + λ_KL Σ KL(q(z2) ‖ N(0,I))] / pixels + [λ_GAN·w·G + D]` once
+//! `step ≥ vae.gan_start_step`, with the generator term `G = −mean D(x̂)`, VideoVAE+'s adaptive
+//! weight w (last-layer gradient norms, [`adaptive_gan_weight`]) and the discriminator's
 //! hinge loss `D = ½[mean relu(1 − D(x)) + mean relu(1 + D(sg(x̂)))]`. Both parts go through the
 //! loop's one backward and one AdamW: G is computed through a copy of the discriminator whose
 //! parameters do not require gradients (so G trains only the VAE), and D on the detached
 //! reconstruction (so D trains only the discriminator). Not reproduced from VideoVAE+: LPIPS
-//! (no pretrained VGG here), the learned output log-variance, the adaptive `d_weight`
-//! (λ_GAN is fixed) and the separate Adam(β 0.5, 0.9) optimisers — both parts share the job's
-//! AdamW. Before the GAN starts the discriminator gets zero gradients, so AdamW only decays it.
+//! (no pretrained VGG here), the learned output log-variance, and the separate Adam(β 0.5, 0.9)
+//! optimisers — both parts share the job's AdamW; w is computed per micro-batch (per rank). Before the GAN starts the discriminator gets zero gradients, so AdamW only decays it.
 //!
 //! Posterior noise (z1 and z2 are sampled in training) comes from the job seed and the sample's
 //! position in the global sample stream, so runs and resumed runs are bit-identical.
@@ -38,8 +38,8 @@ use crate::step::{LossNorm, LossSums};
 use crate::storage::Storage;
 use crate::tensorfile::{NamedTensor, TensorFile, write_tensors};
 use crate::tokenize::video_vae::{
-    PatchDiscriminator, VideoVae, VideoVaeDims, hinge_discriminator_loss, tensor_to_videos, text_tensor,
-    videos_to_tensor,
+    PatchDiscriminator, VideoVae, VideoVaeDims, conv_padding, hinge_discriminator_loss, im2col, tensor_to_videos,
+    text_tensor, videos_to_tensor,
 };
 use crate::tokenize::vqgan::psnr;
 use crate::tokenize::words::WordTokenizer;
@@ -240,14 +240,16 @@ impl<B: AutodiffBackend> Objective<B> for VaeObjective {
         let share = n as f64 * batch.pixels_per_sample() as f64 / pixels;
         let mut loss = (recon.clone() + kl.clone() * self.lambda_kl) / pixels;
         let mut parts = vec![recon, kl];
+        let mut d_weight = 0.0;
         if batch.gan {
             let frozen = model.discriminator.clone().no_grad();
+            d_weight = adaptive_gan_weight(model, &frozen, &out.reconstruction, &x, &out.last_features, pixels, share);
             let generator = frozen.forward(out.reconstruction.clone()).mean().neg();
             let discriminator = hinge_discriminator_loss(
                 model.discriminator.forward(x),
                 model.discriminator.forward(out.reconstruction.detach()),
             );
-            loss = loss + (generator.clone() * self.lambda_gan + discriminator.clone()) * share;
+            loss = loss + (generator.clone() * (self.lambda_gan * d_weight) + discriminator.clone()) * share;
             parts.extend([generator, discriminator]);
         }
         let v: Vec<f64> = tensor_to_vec(Tensor::cat(parts, 0)).into_iter().map(f64::from).collect();
@@ -261,7 +263,7 @@ impl<B: AutodiffBackend> Objective<B> for VaeObjective {
             gan_generator: g * n as f64,
             gan_discriminator: d * n as f64,
             gan_count,
-            weighted_kl_gan: self.lambda_kl * v[1] / pixels + (self.lambda_gan * g + d) * share,
+            weighted_kl_gan: self.lambda_kl * v[1] / pixels + (self.lambda_gan * d_weight * g + d) * share,
             ..LossSums::default()
         };
         (loss, sums)
@@ -274,6 +276,40 @@ impl<B: AutodiffBackend> Objective<B> for VaeObjective {
     fn tokens(&self, batch: &VideoBatch) -> usize {
         batch.videos.len() * batch.frames * (batch.height / 8) * (batch.width / 8)
     }
+}
+
+/// VideoVAE+'s adaptive GAN weight `‖∇_W rec‖ / (‖∇_W G‖ + 1e-4)`, clamped to [0, 1e4], with W
+/// the decoder's last conv weight, rec = Σ|x̂ − x| / pixels and G = share · (−mean D(x̂)) as they
+/// enter the loss: the weighted generator term then pulls on the last layer as hard as
+/// λ_GAN × the reconstruction. Both gradients are taken without touching the loss's graph:
+/// ∂rec/∂x̂ = sign(x̂ − x)/pixels in closed form, ∂G/∂x̂ through the frozen discriminator on a
+/// fresh leaf, and ∇_W = Σ δ ⊗ im2col(input of the last conv). A constant of the step (as the
+/// `.detach()` in VideoVAE+).
+fn adaptive_gan_weight<B: AutodiffBackend>(
+    model: &VaeModel<B>,
+    frozen: &PatchDiscriminator<B>,
+    x_hat: &Tensor<B, 5>,
+    x: &Tensor<B, 5>,
+    last_features: &Tensor<B, 5>,
+    pixels: f64,
+    share: f64,
+) -> f64 {
+    let x_hat = x_hat.clone().inner();
+    let rec_grad = (x_hat.clone() - x.clone().inner()).sign() / pixels;
+    let leaf = Tensor::<B, 5>::from_inner(x_hat).require_grad();
+    let grads = (frozen.forward(leaf.clone()).mean().neg() * share).backward();
+    let Some(g_grad) = leaf.grad(&grads) else { return 0.0 };
+    let conv = &model.vae.spatial_decoder.conv_out;
+    let [_, _, kt, kh, kw] = conv.weight.dims();
+    let (cols, _) = im2col(last_features.clone().inner(), [kt, kh, kw], conv.stride, conv_padding(conv));
+    let cols = cols.swap_dims(1, 2); // [b, P, c·K]
+    let weight_grad_norm = |delta: Tensor<B::InnerBackend, 5>| {
+        let [b, c, t, h, w] = delta.dims();
+        let g = delta.reshape([b, c, t * h * w]).matmul(cols.clone()).sum_dim(0); // [1, 3, c·K]
+        f64::from(tensor_to_vec(g.powi_scalar(2).sum().sqrt())[0])
+    };
+    let ratio = weight_grad_norm(rec_grad) / (weight_grad_norm(g_grad) + 1e-4);
+    ratio.clamp(0.0, 1e4)
 }
 
 type Cpu = burn::backend::NdArray<f32>;
@@ -451,6 +487,44 @@ mod tests {
         let back = VideoLatentEncoder::from_safetensors(&e.to_safetensors().unwrap(), "t").unwrap();
         assert_eq!(back.latent(&refs, "go left a road", 32, 64).unwrap(), z);
         assert!(e.latent(&refs[..3], "x", 32, 64).is_err());
+    }
+
+    #[test]
+    fn the_adaptive_gan_weight_is_the_ratio_of_last_layer_gradient_norms_from_autodiff() {
+        use burn::optim::GradientsParams;
+        type Ad = burn::backend::Autodiff<Cpu>;
+        let device = Default::default();
+        let dims = VideoVaeDims {
+            channels: 4,
+            temporal_channels: 8,
+            latent_channels: 4,
+            text_dim: 8,
+            text_heads: 2,
+            text_vocab: 5,
+            text_len: 4,
+            disc_channels: 4,
+        };
+        let model = VaeModel::<Ad>::new(&dims, 11, &device);
+        let mut rng = Rng::new(2);
+        let frames: Vec<Vec<u8>> = (0..8).map(|_| (0..16 * 16 * 3).map(|_| rng.below(256) as u8).collect()).collect();
+        let video: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
+        let x = videos_to_tensor::<Ad>(&[video], 16, 16, &device);
+        let text = model.vae.text_context(text_tensor(&[vec![1, 2]], 4, &device));
+        let (pixels, share) = (3.0 * 8.0 * 256.0 * 2.0, 0.5);
+        let frozen = model.discriminator.clone().no_grad();
+        let weight_grad_norm = |loss: Tensor<Ad, 1>| {
+            let params = GradientsParams::from_grads(loss.backward(), &model);
+            let g = params.get::<Cpu, 5>(model.vae.spatial_decoder.conv_out.weight.id).unwrap();
+            (tensor_to_vec(g).iter().map(|v| (*v as f64).powi(2)).sum::<f64>()).sqrt()
+        };
+        let out = model.vae.forward(x.clone(), &text, None);
+        let rec = weight_grad_norm((out.reconstruction - x.clone()).abs().sum() / pixels);
+        let out = model.vae.forward(x.clone(), &text, None);
+        let generator = weight_grad_norm(frozen.forward(out.reconstruction).mean().neg() * share);
+        let out = model.vae.forward(x.clone(), &text, None);
+        let w = adaptive_gan_weight(&model, &frozen, &out.reconstruction, &x, &out.last_features, pixels, share);
+        let expected = rec / (generator + 1e-4);
+        assert!(w > 0.0 && (w - expected).abs() < 1e-3 * expected, "{w} vs {expected}");
     }
 
     #[test]

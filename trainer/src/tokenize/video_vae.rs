@@ -127,6 +127,114 @@ fn upsample<B: Backend>(x: Tensor<B, 5>, factor: [usize; 3]) -> Tensor<B, 5> {
     x.reshape([b * c * t, h, 1, w, 1]).expand([b * c * t, h, fh, w, fw]).reshape([b, c, t, h * fh, w * fw])
 }
 
+/// Zero padding of `before` and `after` positions along `dim`.
+fn pad_dim<B: Backend>(x: Tensor<B, 5>, dim: usize, before: usize, after: usize) -> Tensor<B, 5> {
+    if before == 0 && after == 0 {
+        return x;
+    }
+    let mut parts = Vec::with_capacity(3);
+    let zeros = |n: usize| {
+        let mut shape = x.dims();
+        shape[dim] = n;
+        Tensor::<B, 5>::zeros(shape, &x.device())
+    };
+    if before > 0 {
+        parts.push(zeros(before));
+    }
+    let tail = (after > 0).then(|| zeros(after));
+    parts.push(x);
+    parts.extend(tail);
+    Tensor::cat(parts, dim)
+}
+
+/// Elements `start, start + stride, …` (`count` of them) along `dim`, stride 1 or 2 — without
+/// stepped slicing (whose backward burn 0.21 lacks): a stride-2 dim is split into (L/2, 2) and
+/// one phase is taken.
+fn take<B: Backend>(x: Tensor<B, 5>, dim: usize, start: usize, count: usize, stride: usize) -> Tensor<B, 5> {
+    let dims = x.dims();
+    let full = |d: [usize; 5]| d.map(|n| 0..n);
+    if stride == 1 {
+        let mut r = full(dims);
+        r[dim] = start..start + count;
+        return x.slice(r);
+    }
+    assert_eq!(stride, 2, "strides 1 and 2 only");
+    let x = if dims[dim] % 2 == 1 { pad_dim(x, dim, 0, 1) } else { x };
+    let dims = x.dims();
+    let mut split = [0usize; 6];
+    let mut ranges: [std::ops::Range<usize>; 6] = std::array::from_fn(|_| 0..0);
+    for i in 0..6 {
+        let (n, r) = match i.cmp(&dim) {
+            std::cmp::Ordering::Less => (dims[i], 0..dims[i]),
+            std::cmp::Ordering::Equal => (dims[dim] / 2, start / 2..start / 2 + count),
+            std::cmp::Ordering::Greater if i == dim + 1 => (2, start % 2..start % 2 + 1),
+            std::cmp::Ordering::Greater => (dims[i - 1], 0..dims[i - 1]),
+        };
+        split[i] = n;
+        ranges[i] = r;
+    }
+    let mut out = dims;
+    out[dim] = count;
+    x.reshape(split).slice(ranges).reshape(out)
+}
+
+/// The im2col matrix of x [b, c_in, t, h, w] for a kernel `k` with `stride` (1 or 2) and zero
+/// `pad`: [b, c_in·kt·kh·kw, t′·h′·w′] (rows c_in-major, then kernel offsets), and (t′, h′, w′).
+pub fn im2col<B: Backend>(
+    x: Tensor<B, 5>,
+    k: [usize; 3],
+    stride: [usize; 3],
+    pad: [usize; 3],
+) -> (Tensor<B, 3>, [usize; 3]) {
+    let mut x = x;
+    for d in 0..3 {
+        x = pad_dim(x, d + 2, pad[d], pad[d]);
+    }
+    let [b, c_in, tp, hp, wp] = x.dims();
+    let s = stride;
+    let out = [(tp - k[0]) / s[0] + 1, (hp - k[1]) / s[1] + 1, (wp - k[2]) / s[2] + 1];
+    let p = out.iter().product::<usize>();
+    let mut cols = Vec::with_capacity(k.iter().product());
+    for dt in 0..k[0] {
+        let xt = take(x.clone(), 2, dt, out[0], s[0]);
+        for dy in 0..k[1] {
+            let xy = take(xt.clone(), 3, dy, out[1], s[1]);
+            for dx in 0..k[2] {
+                cols.push(take(xy.clone(), 4, dx, out[2], s[2]).reshape([b, c_in, 1, p]));
+            }
+        }
+    }
+    let n = k.iter().product::<usize>();
+    let cols = if n == 1 { cols.remove(0) } else { Tensor::cat(cols, 2) }.reshape([b, c_in * n, p]);
+    (cols, out)
+}
+
+/// Explicit padding of a conv built by this module.
+pub fn conv_padding<B: Backend>(conv: &Conv3d<B>) -> [usize; 3] {
+    match conv.padding {
+        PaddingConfig3d::Explicit(a, b, c) => [a, b, c],
+        _ => [0, 0, 0],
+    }
+}
+
+/// A 3D convolution as im2col + one matmul (burn-ndarray's direct conv3d loops, and their
+/// backward above all, are far slower at these sizes). Same weights and semantics as
+/// `Conv3d::forward` with explicit padding and strides 1 or 2.
+fn conv3d<B: Backend>(conv: &Conv3d<B>, x: Tensor<B, 5>) -> Tensor<B, 5> {
+    // x: [b, c_in, t, h, w]; weight: [c_out, c_in, kt, kh, kw]
+    let weight = conv.weight.val();
+    let [c_out, c_in, kt, kh, kw] = weight.dims();
+    let b = x.dims()[0];
+    let (cols, out) = im2col(x, [kt, kh, kw], conv.stride, conv_padding(conv));
+    let n = kt * kh * kw;
+    let w = weight.reshape([1, c_out, c_in * n]).expand([b, c_out, c_in * n]);
+    let mut y = w.matmul(cols); // [b, c_out, p]
+    if let Some(bias) = &conv.bias {
+        y = y + bias.val().reshape([1, c_out, 1]);
+    }
+    y.reshape([b, c_out, out[0], out[1], out[2]])
+}
+
 /// A residual block: GroupNorm → SiLU → conv, twice. Spatial blocks (2+1D) use (1,3,3) convs,
 /// each followed by a zero-initialised residual temporal conv (3,1,1); temporal-stage blocks
 /// use full (3,3,3) convs.
@@ -159,16 +267,16 @@ impl<B: Backend> ResBlock<B> {
 
     pub fn forward(&self, x: Tensor<B, 5>) -> Tensor<B, 5> {
         // x: [b, c_in, t, h, w]
-        let mut h = self.conv1.forward(silu(self.norm1.forward(x.clone())));
+        let mut h = conv3d(&self.conv1, silu(self.norm1.forward(x.clone())));
         if let Some(t) = &self.temporal1 {
-            h = h.clone() + t.forward(h);
+            h = h.clone() + conv3d(t, h);
         }
-        h = self.conv2.forward(silu(self.norm2.forward(h)));
+        h = conv3d(&self.conv2, silu(self.norm2.forward(h)));
         if let Some(t) = &self.temporal2 {
-            h = h.clone() + t.forward(h);
+            h = h.clone() + conv3d(t, h);
         }
         let skip = match &self.skip {
-            Some(s) => s.forward(x),
+            Some(s) => conv3d(s, x),
             None => x,
         };
         skip + h
@@ -329,6 +437,9 @@ pub struct VaeOutput<B: Backend> {
     pub reconstruction: Tensor<B, 5>,
     /// The z2 posterior [b, c′, T/4, H/8, W/8].
     pub posterior: Posterior<B>,
+    /// The input of the decoder's last conv (`spatial_decoder.conv_out`) [b, c, T, H, W]: what
+    /// the adaptive GAN weight needs.
+    pub last_features: Tensor<B, 5>,
 }
 
 impl<B: Backend> VideoVae<B> {
@@ -423,40 +534,46 @@ impl<B: Backend> VideoVae<B> {
     /// The z1 posterior of video x [b, 3, T, H, W] in [-1, 1].
     pub fn encode_spatial(&self, x: Tensor<B, 5>, text: &TextContext<B>) -> Posterior<B> {
         let e = &self.spatial_encoder;
-        let mut h = e.conv_in.forward(x);
+        let mut h = conv3d(&e.conv_in, x);
         for level in &e.levels {
-            h = level.resample.forward(level.text.forward(level.block.forward(h), text));
+            h = conv3d(&level.resample, level.text.forward(level.block.forward(h), text));
         }
         h = e.mid_text.forward(e.mid.forward(h), text);
-        Posterior::from_moments(e.conv_out.forward(silu(e.norm_out.forward(h))))
+        Posterior::from_moments(conv3d(&e.conv_out, silu(e.norm_out.forward(h))))
     }
 
     /// The z2 posterior of z1 [b, c′, T, h, w].
     pub fn encode_temporal(&self, z1: Tensor<B, 5>, text: &TextContext<B>) -> Posterior<B> {
         let e = &self.temporal_encoder;
-        let mut h = e.conv_in.forward(z1);
+        let mut h = conv3d(&e.conv_in, z1);
         for level in &e.levels {
-            h = level.text.forward(level.block.forward(level.resample.forward(h)), text);
+            h = level.text.forward(level.block.forward(conv3d(&level.resample, h)), text);
         }
-        Posterior::from_moments(e.conv_out.forward(silu(e.norm_out.forward(h))))
+        Posterior::from_moments(conv3d(&e.conv_out, silu(e.norm_out.forward(h))))
     }
 
     /// Video [b, 3, T, H, W] from z2 [b, c′, T/4, H/8, W/8].
     pub fn decode(&self, z2: Tensor<B, 5>, text: &TextContext<B>) -> Tensor<B, 5> {
+        self.decode_with_features(z2, text).0
+    }
+
+    /// The video and the input of the last conv.
+    fn decode_with_features(&self, z2: Tensor<B, 5>, text: &TextContext<B>) -> (Tensor<B, 5>, Tensor<B, 5>) {
         let d = &self.temporal_decoder;
-        let mut h = d.conv_in.forward(z2);
+        let mut h = conv3d(&d.conv_in, z2);
         for level in &d.levels {
             h = level.text.forward(level.block.forward(h), text);
-            h = level.resample.forward(upsample(h, [2, 1, 1]));
+            h = conv3d(&level.resample, upsample(h, [2, 1, 1]));
         }
-        let z1 = d.conv_out.forward(silu(d.norm_out.forward(h)));
+        let z1 = conv3d(&d.conv_out, silu(d.norm_out.forward(h)));
         let d = &self.spatial_decoder;
-        let mut h = d.mid_text.forward(d.mid.forward(d.conv_in.forward(z1)), text);
+        let mut h = d.mid_text.forward(d.mid.forward(conv3d(&d.conv_in, z1)), text);
         for level in &d.levels {
             h = level.text.forward(level.block.forward(h), text);
-            h = level.resample.forward(upsample(h, [1, 2, 2]));
+            h = conv3d(&level.resample, upsample(h, [1, 2, 2]));
         }
-        d.conv_out.forward(silu(d.norm_out.forward(h)))
+        let features = silu(d.norm_out.forward(h));
+        (conv3d(&d.conv_out, features.clone()), features)
     }
 
     /// Training pass: z1 and z2 are sampled with the given noise (ε₁ [b, c′, T, h, w],
@@ -477,7 +594,8 @@ impl<B: Backend> VideoVae<B> {
             Some(n2) => posterior.sample(n2),
             None => posterior.mean.clone(),
         };
-        VaeOutput { reconstruction: self.decode(z2, text), posterior }
+        let (reconstruction, last_features) = self.decode_with_features(z2, text);
+        VaeOutput { reconstruction, posterior, last_features }
     }
 
     /// z2 for the world model: the posterior mean [b, c′, T/4, H/8, W/8] (z1 at its mean too).
@@ -524,9 +642,9 @@ impl<B: Backend> PatchDiscriminator<B> {
     pub fn forward(&self, x: Tensor<B, 5>) -> Tensor<B, 5> {
         let mut h = x;
         for layer in &self.layers {
-            h = leaky_relu(layer.forward(h), 0.2);
+            h = leaky_relu(conv3d(layer, h), 0.2);
         }
-        self.conv_out.forward(h)
+        conv3d(&self.conv_out, h)
     }
 }
 
@@ -736,6 +854,30 @@ mod tests {
             };
             let fd = (with(eps) - with(-eps)) / (2.0 * eps as f64);
             assert!((fd - g[i] as f64).abs() < 1e-3 + 0.05 * fd.abs(), "param {i}: fd {fd} vs grad {}", g[i]);
+        }
+    }
+
+    #[test]
+    fn the_im2col_conv_equals_burns_conv3d() {
+        let device = Default::default();
+        let mut init = Initializer::new(1, 1.0);
+        for (k, stride, shape) in [
+            (SPATIAL, ONE, [2, 3, 4, 6, 10]),
+            (SPATIAL, [1, 2, 2], [1, 3, 3, 8, 6]),
+            (FULL, [2, 1, 1], [2, 2, 8, 3, 4]),
+            ([3, 4, 4], [2, 2, 2], [1, 3, 8, 8, 12]),
+            ([3, 1, 1], ONE, [1, 2, 5, 2, 3]),
+        ] {
+            let mut c = conv::<Cpu>(&mut init, shape[1], 4, k, stride, 1.0, &device);
+            c.bias = Some(Param::from_tensor(float_tensor(vec![0.1, -0.2, 0.3, 0.0], [4], &device)));
+            if k == [3, 4, 4] {
+                c.padding = PaddingConfig3d::Explicit(1, 1, 1);
+            }
+            let x = noise_video::<Cpu>(shape, 9, &device);
+            let (a, b) = (conv3d(&c, x.clone()), c.forward(x));
+            assert_eq!(a.dims(), b.dims(), "{k:?} {stride:?}");
+            let diff = tensor_to_vec((a - b).abs().max());
+            assert!(diff[0] < 1e-4, "{k:?} {stride:?}: {diff:?}");
         }
     }
 
