@@ -178,7 +178,9 @@ impl<B: AutodiffBackend> Objective<B> for VaeObjective {
     fn check_saved_config(&self, json: &str, url: &str) -> Result<()> {
         match config_from_json(json, url) {
             Ok((d, w)) if d == self.dims && w == self.words => Ok(()),
-            _ => Err(Error::Invalid(format!("{url}: not a video VAE checkpoint of this job's shape and text vocabulary"))),
+            _ => Err(Error::Invalid(format!(
+                "{url}: not a video VAE checkpoint of this job's shape and text vocabulary"
+            ))),
         }
     }
 
@@ -337,7 +339,13 @@ impl VideoLatentEncoder {
         Ok(VideoLatentEncoder { model: model.vae, dims, words })
     }
 
-    fn inputs(&self, frames: &[&[u8]], text: &str, height: usize, width: usize) -> Result<(Tensor<Cpu, 5>, Tensor<Cpu, 2, burn::tensor::Int>)> {
+    fn inputs(
+        &self,
+        frames: &[&[u8]],
+        text: &str,
+        height: usize,
+        width: usize,
+    ) -> Result<(Tensor<Cpu, 5>, Tensor<Cpu, 2, burn::tensor::Int>)> {
         if frames.is_empty() || frames.len() % 4 != 0 || height % 8 != 0 || width % 8 != 0 {
             return Err(Error::Invalid(format!(
                 "the video VAE needs a multiple of 4 frames with sides multiple of 8, got {} of {height}×{width}",
@@ -480,7 +488,8 @@ mod tests {
             disc_channels: 4,
         };
         let e = VideoLatentEncoder { model: VideoVae::new(&dims, 3, &Default::default()), dims, words };
-        let frames: Vec<Vec<u8>> = (0..8).map(|f| (0..32 * 64 * 3).map(|i| ((i * 5 + f * 31) % 256) as u8).collect()).collect();
+        let frames: Vec<Vec<u8>> =
+            (0..8).map(|f| (0..32 * 64 * 3).map(|i| ((i * 5 + f * 31) % 256) as u8).collect()).collect();
         let refs: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
         let z = e.latent(&refs, "go left a road", 32, 64).unwrap();
         assert_eq!(z.len(), 4 * 2 * 4 * 8);

@@ -244,7 +244,10 @@ pub fn tokenize_with(
     {
         return Err(Error::config(
             "data.latent_channels",
-            format!("is {}, but the video VAE's latent has {} channels", cfg.data.latent_channels, vae.dims.latent_channels),
+            format!(
+                "is {}, but the video VAE's latent has {} channels",
+                cfg.data.latent_channels, vae.dims.latent_channels
+            ),
         ));
     }
     let codes_per_clip: Vec<Vec<Vec<u32>>> = clips

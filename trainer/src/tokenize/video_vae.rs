@@ -99,7 +99,8 @@ fn conv<B: Backend>(
 
 /// A linear layer N(0, gain²/d_in) (zero when `gain` is 0), bias zero.
 fn linear<B: Backend>(init: &mut Initializer, d_in: usize, d_out: usize, gain: f64, device: &B::Device) -> Linear<B> {
-    let w = if gain == 0.0 { vec![0.0; d_in * d_out] } else { init.normal_std(d_in * d_out, gain / (d_in as f64).sqrt()) };
+    let w =
+        if gain == 0.0 { vec![0.0; d_in * d_out] } else { init.normal_std(d_in * d_out, gain / (d_in as f64).sqrt()) };
     Linear {
         weight: Param::from_tensor(float_tensor(w, [d_in, d_out], device)),
         bias: Some(Param::from_tensor(float_zeros([d_out], device))),
@@ -780,7 +781,10 @@ mod tests {
             assert!((kl[s] as f64 - expected).abs() < 1e-5, "sample {s}: {} vs {expected}", kl[s]);
         }
         // N(0, I) itself has KL 0.
-        let zero = Posterior::<Cpu> { mean: float_zeros([1, 2, 1, 1, 1], &device), logvar: float_zeros([1, 2, 1, 1, 1], &device) };
+        let zero = Posterior::<Cpu> {
+            mean: float_zeros([1, 2, 1, 1, 1], &device),
+            logvar: float_zeros([1, 2, 1, 1, 1], &device),
+        };
         assert_eq!(tensor_to_vec(zero.kl()), vec![0.0]);
     }
 
@@ -895,7 +899,8 @@ mod tests {
     #[test]
     fn videos_round_trip_through_tensors() {
         let device = Default::default();
-        let frames: Vec<Vec<u8>> = (0..4).map(|f| (0..8 * 16 * 3).map(|i| ((i * 7 + f * 13) % 256) as u8).collect()).collect();
+        let frames: Vec<Vec<u8>> =
+            (0..4).map(|f| (0..8 * 16 * 3).map(|i| ((i * 7 + f * 13) % 256) as u8).collect()).collect();
         let video: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
         let x = videos_to_tensor::<Cpu>(&[video], 8, 16, &device);
         assert_eq!(x.dims(), [1, 3, 4, 8, 16]);
