@@ -193,8 +193,8 @@ pub struct DataConfig {
 impl Default for DataConfig {
     fn default() -> Self {
         DataConfig {
-            url: "runs/data/tiny-v1/tokens".into(),
-            raw_url: "runs/data/tiny-v1/raw".into(),
+            url: "runs/data/tiny-v2/tokens".into(),
+            raw_url: "runs/data/tiny-v2/raw".into(),
             synthesize_if_missing: true,
             num_clips: 48,
             clip_seconds: 12.0,
@@ -524,7 +524,7 @@ impl Default for CofinetuneConfig {
             flow_target: FlowTarget::Deltas,
             tau_alpha: 1.5,
             tau_beta: 1.0,
-            anchors_url: "runs/data/tiny-v1/anchors.safetensors".into(),
+            anchors_url: "runs/data/tiny-v2/anchors.safetensors".into(),
             num_anchors: 64,
             selection_queries: 8,
             selection_heads: 4,

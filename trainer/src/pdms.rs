@@ -241,8 +241,8 @@ fn corners(p: Pose, f: Footprint) -> [[f64; 2]; 4] {
     [(hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw)].map(|(dx, dy)| [p[0] + c * dx - s * dy, p[1] + s * dx + c * dy])
 }
 
-/// Separating-axis test of two oriented boxes.
-fn boxes_overlap(a: Pose, fa: Footprint, b: Pose, fb: Footprint) -> bool {
+/// Separating-axis test of two oriented boxes (centred on the poses).
+pub fn boxes_overlap(a: Pose, fa: Footprint, b: Pose, fb: Footprint) -> bool {
     let (ca, cb) = (corners(a, fa), corners(b, fb));
     for h in [a[2], a[2] + std::f64::consts::FRAC_PI_2, b[2], b[2] + std::f64::consts::FRAC_PI_2] {
         let axis = [h.cos(), h.sin()];

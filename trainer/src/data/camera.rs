@@ -1,11 +1,12 @@
 //! Front-camera rasteriser for the procedural world: a pinhole camera on the ego car, one ray per
-//! pixel against the ground plane (road, lane markings, grass) and the agents' boxes.
+//! pixel against the ground plane (road, lane markings, junction cross streets, grass) and the
+//! agents' boxes.
 //!
 //! Frames only need to carry what a driving policy uses (road shape, lanes, other vehicles), at
 //! tiny resolutions, so this favours speed and determinism over realism: no lighting model, no
 //! textures beyond a position hash, and line anti-aliasing by an analytic pixel-footprint estimate.
 
-use super::clip::Road;
+use super::clip::{Road, Strip};
 
 /// Pinhole camera rigidly mounted on the ego, looking forward.
 #[derive(Clone, Debug, PartialEq)]
@@ -39,6 +40,11 @@ const GRASS: [f32; 3] = [62.0, 128.0, 52.0];
 const LINE_WIDTH: f32 = 0.15;
 const DASH_LENGTH: f32 = 3.0;
 const DASH_PERIOD: f32 = 9.0;
+/// Gap between the two lines of the double centre line (m).
+const DOUBLE_LINE_GAP: f32 = 0.2;
+/// Two surfaces whose directions differ by more than this (cos) meet at a junction, where
+/// neither paints its lines.
+const CROSSING_COS: f32 = 0.7;
 /// Distinct, saturated body colours so agents separate from road and from each other.
 const AGENT_COLOURS: [[f32; 3]; 8] = [
     [200.0, 40.0, 40.0],
@@ -88,6 +94,15 @@ pub fn render_front(
 
     let stations = road.stations();
     let window = road_window(road, &stations, [origin[0], origin[1]], camera.far);
+    let reach = camera.far + 10.0;
+    let strips: Vec<&Strip> = road
+        .strips
+        .iter()
+        .filter(|strip| {
+            let (t, l) = strip.local([origin[0], origin[1]]);
+            t > -reach && t < strip.length() + reach && l.abs() < reach + 30.0
+        })
+        .collect();
     let boxes: Vec<BoxTarget> = agents
         .iter()
         .enumerate()
@@ -125,7 +140,7 @@ pub fn render_front(
                     nearest = t;
                     let point = [origin[0] + t * dir[0], origin[1] + t * dir[1]];
                     let footprint = t * pixel_angle;
-                    colour = ground_colour(road, &stations, window.clone(), point, footprint);
+                    colour = ground_colour(road, &stations, window.clone(), &strips, point, footprint);
                     colour = fog(colour, sky, t / camera.far);
                 }
             }
@@ -183,35 +198,107 @@ fn cell_noise(x: f32, y: f32, cell: f32) -> f32 {
     (h & 0xFFFF) as f32 / 65536.0
 }
 
+/// Where a ground point lies on one road surface (the route or a strip): along-axis distance and
+/// lateral offset (left positive) from its axis, the lateral offset of the line between its two
+/// directions, its lanes right and left of that line, and its axis direction.
+struct OnSurface {
+    along: f32,
+    lateral: f32,
+    divider: f32,
+    lanes_right: u32,
+    lanes_left: u32,
+    direction: [f32; 2],
+}
+
+impl OnSurface {
+    fn right(&self, lane_width: f32) -> f32 {
+        self.divider - self.lanes_right as f32 * lane_width
+    }
+
+    fn left(&self, lane_width: f32) -> f32 {
+        self.divider + self.lanes_left as f32 * lane_width
+    }
+
+    fn covers(&self, lane_width: f32, margin: f32) -> bool {
+        self.lateral >= self.right(lane_width) - margin && self.lateral <= self.left(lane_width) + margin
+    }
+}
+
 fn ground_colour(
     road: &Road,
     stations: &[f32],
     window: std::ops::Range<usize>,
+    strips: &[&Strip],
     point: [f32; 2],
     footprint: f32,
 ) -> [f32; 3] {
-    let half_width = road.half_width();
-    let Some(proj) = road.project(stations, point, window) else {
-        return GRASS;
-    };
-    let lateral = proj.lateral;
-    if lateral.abs() > half_width + 0.5 * LINE_WIDTH.max(footprint) {
+    let reach = 0.5 * LINE_WIDTH.max(footprint);
+    let w = road.lane_width;
+    let mut surfaces: Vec<OnSurface> = Vec::with_capacity(1 + strips.len());
+    if let Some(proj) = road.project(stations, point, window) {
+        let (a, b) = (road.centerline[proj.segment], road.centerline[proj.segment + 1]);
+        let len = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt().max(1e-6);
+        // The centerline is the centre of the ego-direction lanes; the centre line between the
+        // directions is their left edge.
+        let on = OnSurface {
+            along: proj.station,
+            lateral: proj.lateral,
+            divider: road.half_width(),
+            lanes_right: road.num_lanes,
+            lanes_left: road.oncoming_lanes,
+            direction: [(b[0] - a[0]) / len, (b[1] - a[1]) / len],
+        };
+        if on.covers(w, reach) {
+            surfaces.push(on);
+        }
+    }
+    for strip in strips {
+        let (along, lateral) = strip.local(point);
+        if along < 0.0 || along > strip.length() {
+            continue;
+        }
+        let len = strip.length().max(1e-6);
+        let on = OnSurface {
+            along,
+            lateral,
+            divider: 0.0,
+            lanes_right: strip.lanes_right,
+            lanes_left: strip.lanes_left,
+            direction: [(strip.to[0] - strip.from[0]) / len, (strip.to[1] - strip.from[1]) / len],
+        };
+        if on.covers(w, reach) {
+            surfaces.push(on);
+        }
+    }
+    if surfaces.is_empty() {
         let k = 0.8 + 0.4 * cell_noise(point[0], point[1], 1.0);
         return GRASS.map(|c| c * k);
     }
     let k = 0.95 + 0.1 * cell_noise(point[0], point[1], 0.7);
-    let mut colour = ASPHALT.map(|c| c * k);
-    // A line thinner than the pixel still shows, as a partial blend, instead of flickering.
-    let coverage = (LINE_WIDTH / footprint).min(1.0);
-    let reach = 0.5 * LINE_WIDTH.max(footprint);
-    let edge = (lateral.abs() - half_width).abs() < reach;
-    let separator = (1..road.num_lanes).any(|lane| {
-        let offset = -half_width + lane as f32 * road.lane_width;
-        (lateral - offset).abs() < reach
+    let colour = ASPHALT.map(|c| c * k);
+    // Inside a junction box (two surfaces crossing) nothing is painted.
+    for (i, a) in surfaces.iter().enumerate() {
+        for b in &surfaces[i + 1..] {
+            let cos = (a.direction[0] * b.direction[0] + a.direction[1] * b.direction[1]).abs();
+            if cos < CROSSING_COS && a.covers(w, -reach) && b.covers(w, -reach) {
+                return colour;
+            }
+        }
+    }
+    let near = |offset: f32, lateral: f32| (lateral - offset).abs() < reach;
+    let painted = surfaces.iter().any(|on| {
+        let edge = near(on.right(w), on.lateral) || near(on.left(w), on.lateral);
+        let double = on.lanes_right > 0
+            && on.lanes_left > 0
+            && (near(on.divider - DOUBLE_LINE_GAP, on.lateral) || near(on.divider + DOUBLE_LINE_GAP, on.lateral));
+        let separator = (1..on.lanes_right).any(|k| near(on.divider - k as f32 * w, on.lateral))
+            || (1..on.lanes_left).any(|k| near(on.divider + k as f32 * w, on.lateral));
+        let dashed_on = on.along.rem_euclid(DASH_PERIOD) < DASH_LENGTH;
+        edge || double || (separator && dashed_on)
     });
-    let dashed_on = proj.station.rem_euclid(DASH_PERIOD) < DASH_LENGTH;
-    if edge || (separator && dashed_on) {
-        colour = lerp(colour, PAINT, coverage);
+    if painted {
+        // A line thinner than the pixel still shows, as a partial blend, instead of flickering.
+        return lerp(colour, PAINT, (LINE_WIDTH / footprint).min(1.0));
     }
     colour
 }
@@ -257,7 +344,14 @@ mod tests {
     const W: usize = 64;
 
     fn straight_road() -> Road {
-        Road { centerline: (0..200).map(|i| [i as f32, 0.0]).collect(), lane_width: 3.5, num_lanes: 2 }
+        Road {
+            centerline: (0..200).map(|i| [i as f32, 0.0]).collect(),
+            lane_width: 3.5,
+            num_lanes: 2,
+            oncoming_lanes: 0,
+            junctions: Vec::new(),
+            strips: Vec::new(),
+        }
     }
 
     fn pixel(image: &[u8], row: usize, col: usize) -> [u8; 3] {

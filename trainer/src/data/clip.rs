@@ -1,5 +1,6 @@
 //! The raw driving clip: what a simulator (or a converter from a real driving log) hands to the
-//! tokenizer, and its on-disk safetensors form ("hyworld-raw-clip-v1", see docs/data-format.md).
+//! tokenizer, and its on-disk safetensors form ("hyworld-raw-clip-v2", see docs/data-format.md;
+//! "hyworld-raw-clip-v1" files, without oncoming lanes, junctions and agent kinds, still read).
 //!
 //! The reader is strict on purpose: clips are written by other programs, and a shape or dtype
 //! mistake should fail loudly here, naming the file and tensor, rather than surface later as a
@@ -23,18 +24,86 @@ pub const COMMAND_UNKNOWN: u8 = 3;
 /// Text prompt for each command, indexed by the command value.
 pub const COMMAND_TEXTS: [&str; 4] = ["go left", "go straight", "go right", "unknown"];
 
-/// The `format` metadata value every raw clip file carries.
-pub const RAW_CLIP_FORMAT: &str = "hyworld-raw-clip-v1";
+/// The `format` metadata value every raw clip file written now carries.
+pub const RAW_CLIP_FORMAT: &str = "hyworld-raw-clip-v2";
+/// The previous format, still read: no oncoming lanes, junctions or agent kinds.
+pub const RAW_CLIP_FORMAT_V1: &str = "hyworld-raw-clip-v1";
 
-/// Road geometry of a clip, enough to rasterise and (later) to score driving.
+/// Agent kinds (`agent_kinds` tensor): a vehicle driving in the ego's direction.
+pub const AGENT_MOVING: u8 = 0;
+/// A vehicle driving the other way, in an oncoming lane.
+pub const AGENT_ONCOMING: u8 = 1;
+/// A parked or broken-down vehicle (zero speed all clip), on the shoulder or in a lane.
+pub const AGENT_PARKED: u8 = 2;
+
+/// Road geometry of a clip, enough to rasterise and to score driving: the ego's route (a road
+/// with `num_lanes` lanes in its direction and `oncoming_lanes` the other way, left of them)
+/// and, at junctions, the cross streets as straight strips.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Road {
-    /// Dense polyline of the road's centre, ~1 m spacing, world frame, in driving direction.
+    /// Dense polyline of the centre of the ego-direction lanes, ~1 m spacing, world frame, in
+    /// driving direction; it follows the route through junction turns.
     pub centerline: Vec<[f32; 2]>,
     /// Width of one lane in metres.
     pub lane_width: f32,
-    /// Lanes, all in the ego's direction, counted from the right edge.
+    /// Lanes in the ego's direction, counted from the right edge.
     pub num_lanes: u32,
+    /// Lanes in the opposite direction, left of the ego's lanes behind a double centre line
+    /// (0 in v1 files: a one-way road).
+    pub oncoming_lanes: u32,
+    /// Junctions along the route, in route order.
+    pub junctions: Vec<Junction>,
+    /// Straight pieces of road beyond the route at junctions (cross streets, the road the
+    /// route turns off); drivable and rendered like the route.
+    pub strips: Vec<Strip>,
+}
+
+/// A junction on the route.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Junction {
+    /// Where the route's and the cross street's axes meet (world frame).
+    pub centre: [f32; 2],
+    /// Arc length along the centerline nearest to `centre`.
+    pub station: f32,
+    /// What the route does there: `COMMAND_LEFT`, `COMMAND_STRAIGHT` or `COMMAND_RIGHT`.
+    pub turn: u8,
+}
+
+/// A straight two-way road piece along the axis `from` → `to` (the line between its two
+/// directions), `lanes_right` lanes right of the axis (driving from → to) and `lanes_left`
+/// left of it, each `Road::lane_width` wide.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Strip {
+    pub from: [f32; 2],
+    pub to: [f32; 2],
+    pub lanes_right: u32,
+    pub lanes_left: u32,
+}
+
+impl Strip {
+    /// (distance along the axis from `from`, signed distance left of it) of `p`; the first is
+    /// not clamped, so a point beyond the ends gives a value outside `[0, length]`.
+    pub fn local(&self, p: [f32; 2]) -> (f32, f32) {
+        let (dx, dy) = (self.to[0] - self.from[0], self.to[1] - self.from[1]);
+        let len = (dx * dx + dy * dy).sqrt().max(1e-6);
+        let (ux, uy) = (dx / len, dy / len);
+        let (px, py) = (p[0] - self.from[0], p[1] - self.from[1]);
+        (px * ux + py * uy, -px * uy + py * ux)
+    }
+
+    pub fn length(&self) -> f32 {
+        ((self.to[0] - self.from[0]).powi(2) + (self.to[1] - self.from[1]).powi(2)).sqrt()
+    }
+
+    /// The four corners (from-right, to-right, to-left, from-left) of its asphalt.
+    pub fn corners(&self, lane_width: f32) -> [[f32; 2]; 4] {
+        let (dx, dy) = (self.to[0] - self.from[0], self.to[1] - self.from[1]);
+        let len = (dx * dx + dy * dy).sqrt().max(1e-6);
+        let normal = [-dy / len, dx / len];
+        let (right, left) = (-(self.lanes_right as f32) * lane_width, self.lanes_left as f32 * lane_width);
+        let at = |p: [f32; 2], lateral: f32| [p[0] + lateral * normal[0], p[1] + lateral * normal[1]];
+        [at(self.from, right), at(self.to, right), at(self.to, left), at(self.from, left)]
+    }
 }
 
 /// Where a point lies relative to a road's centerline.
@@ -49,9 +118,20 @@ pub struct RoadProjection {
 }
 
 impl Road {
-    /// Distance from the centerline to either road edge.
+    /// Distance from the centerline to either edge of the ego-direction lanes (the right road
+    /// edge; the double centre line when there are oncoming lanes).
     pub fn half_width(&self) -> f32 {
         0.5 * self.lane_width * self.num_lanes as f32
+    }
+
+    /// Distance from the centerline to the left road edge, beyond the oncoming lanes.
+    pub fn left_extent(&self) -> f32 {
+        self.half_width() + self.lane_width * self.oncoming_lanes as f32
+    }
+
+    /// Signed lateral offset of the centre of oncoming lane `lane` (0 = next to the centre line).
+    pub fn oncoming_lane_offset(&self, lane: u32) -> f32 {
+        self.half_width() + (lane as f32 + 0.5) * self.lane_width
     }
 
     /// Signed lateral offset of the centre of `lane` (0 = rightmost) from the centerline.
@@ -120,6 +200,8 @@ pub struct Clip {
     /// `[num_frames * num_agents]` (x, y, yaw, length, width), world frame, footprint centre.
     pub agents: Vec<[f32; 5]>,
     pub num_agents: usize,
+    /// `[num_agents]` `AGENT_*` (all `AGENT_MOVING` in v1 files).
+    pub agent_kinds: Vec<u8>,
     pub road: Road,
     /// One short sentence describing the scene.
     pub description: String,
@@ -205,10 +287,32 @@ impl Clip {
         if road.num_lanes == 0 {
             return Err(bad("num_lanes", "must be at least 1".into()));
         }
+        if self.agent_kinds.len() != self.num_agents {
+            return Err(bad("agent_kinds", format!("{} kinds for {} agents", self.agent_kinds.len(), self.num_agents)));
+        }
+        if let Some(k) = self.agent_kinds.iter().find(|&&k| k > AGENT_PARKED) {
+            return Err(bad("agent_kinds", format!("unknown kind {k} (must be 0..=2)")));
+        }
+        for j in &road.junctions {
+            if j.centre.iter().chain([&j.station]).any(|v| !v.is_finite()) {
+                return Err(bad("junctions", "non-finite value".into()));
+            }
+            if j.turn > COMMAND_RIGHT {
+                return Err(bad("junction_turns", format!("turn {} is not a left/straight/right command", j.turn)));
+            }
+        }
+        for strip in &road.strips {
+            if strip.from.iter().chain(&strip.to).any(|v| !v.is_finite()) {
+                return Err(bad("road_strips", "non-finite value".into()));
+            }
+            if strip.lanes_left + strip.lanes_right == 0 {
+                return Err(bad("road_strips", "a strip needs at least one lane".into()));
+            }
+        }
         Ok(())
     }
 
-    /// The clip as a "hyworld-raw-clip-v1" safetensors file.
+    /// The clip as a "hyworld-raw-clip-v2" safetensors file.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
         self.validate(&format!("clip {}", self.id))?;
         let frames = self.num_frames();
@@ -216,6 +320,18 @@ impl Clip {
         let speeds = f32_bytes(self.speeds.iter());
         let agents = f32_bytes(self.agents.iter().flatten());
         let centerline = f32_bytes(self.road.centerline.iter().flatten());
+        let junctions = f32_bytes(
+            self.road.junctions.iter().flat_map(|j| [j.centre[0], j.centre[1], j.station]).collect::<Vec<_>>().iter(),
+        );
+        let turns: Vec<u8> = self.road.junctions.iter().map(|j| j.turn).collect();
+        let strips = f32_bytes(
+            self.road
+                .strips
+                .iter()
+                .flat_map(|s| [s.from[0], s.from[1], s.to[0], s.to[1], s.lanes_right as f32, s.lanes_left as f32])
+                .collect::<Vec<_>>()
+                .iter(),
+        );
         let view = |name: &'static str, dtype, shape: Vec<usize>, data| {
             TensorView::new(dtype, shape, data)
                 .map(|v| (name, v))
@@ -228,6 +344,10 @@ impl Clip {
             view("commands", Dtype::U8, vec![frames], &self.commands)?,
             view("agents", Dtype::F32, vec![frames, self.num_agents, 5], &agents)?,
             view("road_centerline", Dtype::F32, vec![self.road.centerline.len(), 2], &centerline)?,
+            view("agent_kinds", Dtype::U8, vec![self.num_agents], &self.agent_kinds)?,
+            view("junctions", Dtype::F32, vec![self.road.junctions.len(), 3], &junctions)?,
+            view("junction_turns", Dtype::U8, vec![self.road.junctions.len()], &turns)?,
+            view("road_strips", Dtype::F32, vec![self.road.strips.len(), 6], &strips)?,
         ];
         let metadata: HashMap<String, String> = [
             ("format", RAW_CLIP_FORMAT.to_string()),
@@ -236,6 +356,7 @@ impl Clip {
             ("hz", self.hz.to_string()),
             ("lane_width", self.road.lane_width.to_string()),
             ("num_lanes", self.road.num_lanes.to_string()),
+            ("oncoming_lanes", self.road.oncoming_lanes.to_string()),
             ("description", self.description.clone()),
         ]
         .into_iter()
@@ -245,8 +366,9 @@ impl Clip {
             .map_err(|e| Error::format(format!("clip {}", self.id), e.to_string()))
     }
 
-    /// Parses and validates a "hyworld-raw-clip-v1" file; `location` (a path or URL) is named in
-    /// every error together with the offending tensor or metadata key.
+    /// Parses and validates a "hyworld-raw-clip-v2" (or v1) file; `location` (a path or URL) is
+    /// named in every error together with the offending tensor or metadata key. A v1 file reads
+    /// as a one-way road without junctions whose agents all drive in the ego's direction.
     pub fn from_safetensors(bytes: &[u8], location: &str) -> Result<Clip> {
         let not_safetensors =
             |e: safetensors::SafeTensorError| Error::format(location, format!("not a safetensors file: {e}"));
@@ -261,12 +383,18 @@ impl Clip {
                 .ok_or_else(|| Error::format(location, format!("metadata key `{key}` is missing")))
         };
         let format = meta("format")?;
-        if format != RAW_CLIP_FORMAT {
-            return Err(Error::format(
-                location,
-                format!("metadata `format` is {format:?}, expected {RAW_CLIP_FORMAT:?}"),
-            ));
-        }
+        let v2 = match format {
+            RAW_CLIP_FORMAT => true,
+            RAW_CLIP_FORMAT_V1 => false,
+            _ => {
+                return Err(Error::format(
+                    location,
+                    format!(
+                        "metadata `format` is {format:?}, expected {RAW_CLIP_FORMAT:?} (or {RAW_CLIP_FORMAT_V1:?})"
+                    ),
+                ));
+            }
+        };
         let parse_meta = |key: &str| -> Result<f64> {
             let text = meta(key)?;
             text.trim()
@@ -280,11 +408,14 @@ impl Clip {
             .map_err(|_| Error::format(location, format!("metadata `seed` = {seed_text:?} is not a u64")))?;
         let hz = parse_meta("hz")? as f32;
         let lane_width = parse_meta("lane_width")? as f32;
-        let lanes_text = meta("num_lanes")?;
-        let num_lanes = lanes_text
-            .trim()
-            .parse::<u32>()
-            .map_err(|_| Error::format(location, format!("metadata `num_lanes` = {lanes_text:?} is not a u32")))?;
+        let parse_u32 = |key: &str| -> Result<u32> {
+            let text = meta(key)?;
+            text.trim()
+                .parse::<u32>()
+                .map_err(|_| Error::format(location, format!("metadata `{key}` = {text:?} is not a u32")))
+        };
+        let num_lanes = parse_u32("num_lanes")?;
+        let oncoming_lanes = if v2 { parse_u32("oncoming_lanes")? } else { 0 };
 
         let frames_t = tensor(&file, location, "frames", Dtype::U8, 4)?;
         let (num_frames, height, width) = (frames_t.shape[0], frames_t.shape[1], frames_t.shape[2]);
@@ -313,6 +444,52 @@ impl Clip {
             return Err(shape_error(location, "road_centerline", &road_t.shape, "[P, 2]"));
         }
 
+        let (agent_kinds, junctions, strips) = if v2 {
+            let kinds_t = tensor(&file, location, "agent_kinds", Dtype::U8, 1)?;
+            if kinds_t.shape != [num_agents] {
+                return Err(shape_error(location, "agent_kinds", &kinds_t.shape, "[A] (A from `agents`)"));
+            }
+            let junctions_t = tensor(&file, location, "junctions", Dtype::F32, 2)?;
+            if junctions_t.shape[1] != 3 {
+                return Err(shape_error(location, "junctions", &junctions_t.shape, "[J, 3]"));
+            }
+            let turns_t = tensor(&file, location, "junction_turns", Dtype::U8, 1)?;
+            if turns_t.shape != [junctions_t.shape[0]] {
+                return Err(shape_error(location, "junction_turns", &turns_t.shape, "[J] (J from `junctions`)"));
+            }
+            let strips_t = tensor(&file, location, "road_strips", Dtype::F32, 2)?;
+            if strips_t.shape[1] != 6 {
+                return Err(shape_error(location, "road_strips", &strips_t.shape, "[S, 6]"));
+            }
+            let junctions: Vec<Junction> = f32_arrays::<3>(junctions_t.data)
+                .into_iter()
+                .zip(turns_t.data)
+                .map(|([x, y, station], &turn)| Junction { centre: [x, y], station, turn })
+                .collect();
+            let mut strips = Vec::with_capacity(strips_t.shape[0]);
+            for [x0, y0, x1, y1, right, left] in f32_arrays::<6>(strips_t.data) {
+                let lanes = |v: f32| -> Result<u32> {
+                    if v.is_finite() && v >= 0.0 && v.fract() == 0.0 && v <= 64.0 {
+                        Ok(v as u32)
+                    } else {
+                        Err(Error::format(
+                            format!("{location}: road_strips"),
+                            format!("lane count {v} is not a whole number in 0..=64"),
+                        ))
+                    }
+                };
+                strips.push(Strip {
+                    from: [x0, y0],
+                    to: [x1, y1],
+                    lanes_right: lanes(right)?,
+                    lanes_left: lanes(left)?,
+                });
+            }
+            (kinds_t.data.to_vec(), junctions, strips)
+        } else {
+            (vec![AGENT_MOVING; num_agents], Vec::new(), Vec::new())
+        };
+
         let clip = Clip {
             id: meta("id")?.to_string(),
             seed,
@@ -325,7 +502,15 @@ impl Clip {
             commands: commands_t.data.to_vec(),
             agents: f32_arrays(agents_t.data),
             num_agents,
-            road: Road { centerline: f32_arrays(road_t.data), lane_width, num_lanes },
+            agent_kinds,
+            road: Road {
+                centerline: f32_arrays(road_t.data),
+                lane_width,
+                num_lanes,
+                oncoming_lanes,
+                junctions,
+                strips,
+            },
             description: meta("description")?.to_string(),
         };
         clip.validate(location)?;
@@ -402,7 +587,15 @@ mod tests {
             commands: vec![COMMAND_LEFT, COMMAND_STRAIGHT, COMMAND_UNKNOWN],
             agents: (0..f * a).map(|i| [i as f32, 1.0, 0.0, 4.5, 1.9]).collect(),
             num_agents: a,
-            road: Road { centerline: (0..10).map(|i| [i as f32, 0.0]).collect(), lane_width: 3.5, num_lanes: 2 },
+            agent_kinds: vec![AGENT_MOVING, AGENT_PARKED],
+            road: Road {
+                centerline: (0..10).map(|i| [i as f32, 0.0]).collect(),
+                lane_width: 3.5,
+                num_lanes: 2,
+                oncoming_lanes: 1,
+                junctions: vec![Junction { centre: [5.0, 0.0], station: 5.0, turn: COMMAND_STRAIGHT }],
+                strips: vec![Strip { from: [5.0, -20.0], to: [5.0, 20.0], lanes_right: 1, lanes_left: 1 }],
+            },
             description: "two-lane road going straight, light traffic".into(),
         }
     }
@@ -447,6 +640,7 @@ mod tests {
     fn clip_without_agents_round_trips_as_zero_size_tensor() {
         let mut clip = small_clip();
         clip.agents.clear();
+        clip.agent_kinds.clear();
         clip.num_agents = 0;
         let back = Clip::from_safetensors(&clip.to_safetensors().unwrap(), "mem").unwrap();
         assert_eq!(back, clip);
@@ -474,6 +668,57 @@ mod tests {
         let bytes = rewrite(&clip, Some(("commands", Dtype::U8, vec![2], vec![1, 1])), None, None);
         let err = Clip::from_safetensors(&bytes, "c").unwrap_err().to_string();
         assert!(err.contains("commands") && err.contains("shape"), "{err}");
+    }
+
+    /// `clip` written as a v1 file: no v2 tensors or metadata, the v1 format tag.
+    fn as_v1(clip: &Clip) -> Vec<u8> {
+        let bytes = clip.to_safetensors().unwrap();
+        let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
+        let file = SafeTensors::deserialize(&bytes).unwrap();
+        let mut metadata = header.metadata().clone().unwrap();
+        metadata.insert("format".into(), RAW_CLIP_FORMAT_V1.into());
+        metadata.remove("oncoming_lanes");
+        let v2_only = ["agent_kinds", "junctions", "junction_turns", "road_strips"];
+        let tensors: Vec<(String, TensorView)> =
+            file.tensors().into_iter().filter(|(name, _)| !v2_only.contains(&name.as_str())).collect();
+        safetensors::serialize(tensors, Some(metadata)).unwrap()
+    }
+
+    #[test]
+    fn v1_files_still_read_as_a_one_way_road_without_junctions() {
+        let clip = small_clip();
+        let back = Clip::from_safetensors(&as_v1(&clip), "v1.safetensors").unwrap();
+        assert_eq!(back.road.oncoming_lanes, 0);
+        assert!(back.road.junctions.is_empty() && back.road.strips.is_empty());
+        assert_eq!(back.agent_kinds, vec![AGENT_MOVING; clip.num_agents]);
+        let expected = Clip {
+            agent_kinds: vec![AGENT_MOVING; clip.num_agents],
+            road: Road { oncoming_lanes: 0, junctions: Vec::new(), strips: Vec::new(), ..clip.road.clone() },
+            ..clip
+        };
+        assert_eq!(back, expected);
+    }
+
+    #[test]
+    fn v2_files_without_the_v2_parts_are_rejected_by_name() {
+        for name in ["agent_kinds", "junctions", "junction_turns", "road_strips"] {
+            let bytes = rewrite(&small_clip(), None, Some(name), None);
+            let err = Clip::from_safetensors(&bytes, "g").unwrap_err().to_string();
+            assert!(err.contains(name) && err.contains("missing"), "{err}");
+        }
+        let bytes = rewrite(&small_clip(), None, None, Some(("oncoming_lanes", "two")));
+        let err = Clip::from_safetensors(&bytes, "h").unwrap_err().to_string();
+        assert!(err.contains("oncoming_lanes"), "{err}");
+        let bad_kinds = rewrite(&small_clip(), Some(("agent_kinds", Dtype::U8, vec![2], vec![0, 7])), None, None);
+        let err = Clip::from_safetensors(&bad_kinds, "i").unwrap_err().to_string();
+        assert!(err.contains("agent_kinds") && err.contains('7'), "{err}");
+        let strip = [5.0f32, -20.0, 5.0, 20.0, 1.5, 1.0].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let bad_strip = rewrite(&small_clip(), Some(("road_strips", Dtype::F32, vec![1, 6], strip)), None, None);
+        let err = Clip::from_safetensors(&bad_strip, "j").unwrap_err().to_string();
+        assert!(err.contains("road_strips") && err.contains("1.5"), "{err}");
+        let bad_turns = rewrite(&small_clip(), Some(("junction_turns", Dtype::U8, vec![2], vec![0, 1])), None, None);
+        let err = Clip::from_safetensors(&bad_turns, "k").unwrap_err().to_string();
+        assert!(err.contains("junction_turns") && err.contains("shape"), "{err}");
     }
 
     #[test]

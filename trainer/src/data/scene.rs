@@ -1,5 +1,7 @@
-//! A logged clip at one frame, as the PDM scorer sees it: the road strip as the drivable area,
-//! the road centreline as the route, the other vehicles' boxes at 10 Hz over the horizon, all in
+//! A logged clip at one frame, as the PDM scorer sees it: the road (the ego-direction and the
+//! oncoming lanes: all of it is road, as in NAVSIM's drivable area) and the junctions' cross
+//! streets as the drivable area, the road centreline (the route, through junction turns) as the
+//! route, the other vehicles' boxes at 10 Hz over the horizon, all in
 //! the ego frame of that frame. Used to score anchor trajectories for the selection head's
 //! target and to evaluate plans.
 //!
@@ -40,18 +42,29 @@ pub fn scene_at(clip: &Clip, k: usize, steps: usize) -> Result<Scene> {
         .map(|(p, _)| [p[0], p[1], 0.0])
         .collect();
     let centre: Vec<[f64; 2]> = to_frame(origin, &near).iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
-    let half = road.half_width() as f64;
+    let (half_right, half_left) = (road.half_width() as f64, road.left_extent() as f64);
     let (mut left, mut right) = (Vec::with_capacity(centre.len()), Vec::with_capacity(centre.len()));
     for i in 0..centre.len() {
         let (a, b) = (centre[i.saturating_sub(1)], centre[(i + 1).min(centre.len() - 1)]);
         let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
         let len = (dx * dx + dy * dy).sqrt().max(1e-9);
         let normal = [-dy / len, dx / len];
-        left.push([centre[i][0] + half * normal[0], centre[i][1] + half * normal[1]]);
-        right.push([centre[i][0] - half * normal[0], centre[i][1] - half * normal[1]]);
+        left.push([centre[i][0] + half_left * normal[0], centre[i][1] + half_left * normal[1]]);
+        right.push([centre[i][0] - half_right * normal[0], centre[i][1] - half_right * normal[1]]);
     }
     right.reverse();
     left.extend(right);
+    let mut drivable = vec![left];
+    // Cross streets within reach, as rectangles.
+    for strip in &road.strips {
+        let corners: Vec<[f32; 3]> = strip.corners(road.lane_width).iter().map(|c| [c[0], c[1], 0.0]).collect();
+        let local: Vec<[f64; 2]> = to_frame(origin, &corners).iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
+        let middle = [(local[0][0] + local[2][0]) / 2.0, (local[0][1] + local[2][1]) / 2.0];
+        let half_diagonal = (local[2][0] - local[0][0]).hypot(local[2][1] - local[0][1]) / 2.0;
+        if middle[0].hypot(middle[1]) < ROAD_AHEAD_M as f64 + half_diagonal {
+            drivable.push(local);
+        }
+    }
 
     // Agents at every 10 Hz state over the horizon.
     let states = steps * (pdms::PLAN_DT / pdms::DT).round() as usize + 1;
@@ -81,7 +94,7 @@ pub fn scene_at(clip: &Clip, k: usize, steps: usize) -> Result<Scene> {
     Ok(Scene {
         ego: Footprint { length: super::world::VEHICLE_LENGTH, width: super::world::VEHICLE_WIDTH },
         start_speed: clip.speeds[k] as f64,
-        drivable: vec![left],
+        drivable,
         centerline: centre,
         objects,
     })
