@@ -948,15 +948,25 @@ fn describe(geometry: &RoadGeometry, start: f64, end: f64, agents: &[Agent], ego
     }];
     // A junction counts once the ego is into its turn (or at the crossroads' near edge).
     let reached = |j: &&Junction| (start..end + JUNCTION_REACHED).contains(&(j.station as f64));
+    // Consecutive crossroads are counted ("going straight over two crossroads").
+    let mut crossings = 0;
     for junction in road.junctions.iter().filter(reached) {
-        parts.push(
-            match junction.turn {
-                COMMAND_LEFT => "turning left at a junction",
-                COMMAND_RIGHT => "turning right at a junction",
-                _ => "going straight over a crossroads",
+        match junction.turn {
+            COMMAND_LEFT => parts.push("turning left at a junction".to_string()),
+            COMMAND_RIGHT => parts.push("turning right at a junction".to_string()),
+            _ => {
+                crossings += 1;
+                if crossings > 1 {
+                    parts.pop(); // the previous crossroads phrase
+                }
+                parts.push(match crossings {
+                    1 => "going straight over a crossroads".to_string(),
+                    n => format!("going straight over {} crossroads", count_word(n)),
+                });
+                continue;
             }
-            .to_string(),
-        );
+        }
+        crossings = 0;
     }
     if let Some(parked) = agents.iter().find(|a| a.kind == AGENT_PARKED) {
         let on_shoulder = parked.lateral < -(road.half_width() as f64);
@@ -1261,6 +1271,8 @@ mod tests {
             obstacles += clip.agent_kinds.contains(&AGENT_PARKED) as usize;
             passes += d.contains("changing lanes") as usize;
             assert_eq!(clip.road.oncoming_lanes > 0, d.contains("oncoming lane"), "{d}");
+            let parts: Vec<&str> = d.split(", ").collect();
+            assert!(parts.iter().enumerate().all(|(i, p)| !parts[..i].contains(p)), "repeats: {d}");
         }
         for (what, count) in
             [("turns", turns), ("crossings", crossings), ("oncoming", oncoming), ("obstacles", obstacles)]
