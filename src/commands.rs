@@ -86,63 +86,34 @@ pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>,
     if ring.rank.unwrap_or(0) != 0 {
         return Ok(());
     }
-    if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last())
-        && cfg.job.stage == trainer::config::Stage::Vae
-    {
+    if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last()) {
+        use trainer::config::Stage;
+        // The terms that say how this stage's run went.
+        let detail = match cfg.job.stage {
+            Stage::Vae => format!(
+                "recon L1 {:.4} -> {:.4}, KL {:.2}, GAN generator {:.4}, discriminator {:.4}",
+                first.recon_loss, last.recon_loss, last.kl_loss, last.gan_g_loss, last.gan_d_loss
+            ),
+            Stage::Vq => format!(
+                "recon L1 {:.4} -> {:.4}, codebook + commitment + entropy {:.4}",
+                first.recon_loss, last.recon_loss, last.quant_loss
+            ),
+            Stage::Cofinetune => format!(
+                "{:?} head: action loss {:.4} -> {:.4}, latent_mse {:.4}",
+                cfg.cofinetune.head, first.action_loss, last.action_loss, last.latent_mse
+            ),
+            Stage::Pretrain => format!(
+                "ce_language {:.3}, ce_action {:.3}, ce_vision {:.3}, latent_mse {:.4}",
+                last.ce_language, last.ce_action, last.ce_vision, last.latent_mse
+            ),
+        };
         println!(
-            "trained steps {}..{} in {:.1}s: loss {:.4} -> {:.4} (recon L1 {:.4} -> {:.4}, KL {:.2}, GAN generator {:.4}, discriminator {:.4})",
+            "trained steps {}..{} in {:.1}s: loss {:.4} -> {:.4} ({detail})",
             first.step,
             last.step,
             started.elapsed().as_secs_f64(),
             first.loss,
-            last.loss,
-            first.recon_loss,
-            last.recon_loss,
-            last.kl_loss,
-            last.gan_g_loss,
-            last.gan_d_loss
-        );
-    } else if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last())
-        && cfg.job.stage == trainer::config::Stage::Vq
-    {
-        println!(
-            "trained steps {}..{} in {:.1}s: loss {:.4} -> {:.4} (recon L1 {:.4} -> {:.4}, codebook + commitment + entropy {:.4})",
-            first.step,
-            last.step,
-            started.elapsed().as_secs_f64(),
-            first.loss,
-            last.loss,
-            first.recon_loss,
-            last.recon_loss,
-            last.quant_loss
-        );
-    } else if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last())
-        && cfg.job.stage == trainer::config::Stage::Cofinetune
-    {
-        println!(
-            "trained steps {}..{} in {:.1}s: loss {:.4} -> {:.4} ({:?} head: action loss {:.4} -> {:.4}, latent_mse {:.4})",
-            first.step,
-            last.step,
-            started.elapsed().as_secs_f64(),
-            first.loss,
-            last.loss,
-            cfg.cofinetune.head,
-            first.action_loss,
-            last.action_loss,
-            last.latent_mse
-        );
-    } else if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last()) {
-        println!(
-            "trained steps {}..{} in {:.1}s: loss {:.4} -> {:.4} (ce_language {:.3}, ce_action {:.3}, ce_vision {:.3}, latent_mse {:.4})",
-            first.step,
-            last.step,
-            started.elapsed().as_secs_f64(),
-            first.loss,
-            last.loss,
-            last.ce_language,
-            last.ce_action,
-            last.ce_vision,
-            last.latent_mse
+            last.loss
         );
     }
     println!("metrics: {}", summary.metrics_path.display());
