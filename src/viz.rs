@@ -10,9 +10,8 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use plotters::prelude::*;
-use trainer::data::scene::scene_at;
-
 use trainer::data::clip::Clip;
+use trainer::data::scene::scene_at;
 use trainer::tokenize::frames::FrameTokenizer;
 
 use crate::commands::{

@@ -167,8 +167,22 @@ pub struct DataConfig {
     pub image_height: usize,
     /// Camera frame width in pixels (multiple of 8).
     pub image_width: usize,
-    /// Other vehicles per synthetic clip (at most).
+    /// Other vehicles per synthetic clip (at most), driving in the ego's direction.
     pub max_agents: usize,
+    /// Vehicles in the oncoming lanes (at most).
+    pub max_oncoming_agents: usize,
+    /// Probability that a road piece after the first is a junction (else a straight or curve).
+    pub junction_prob: f32,
+    /// Probability that the route turns (left or right, equally) at a junction.
+    pub turn_prob: f32,
+    /// Probability that a clip's road has oncoming lanes.
+    pub oncoming_prob: f32,
+    /// Oncoming lanes of a road that has them: 1 to this many.
+    pub max_oncoming_lanes: u32,
+    /// Probability of a parked or broken-down vehicle ahead of the ego.
+    pub obstacle_prob: f32,
+    /// Probability that such a vehicle stands in a lane rather than on the shoulder.
+    pub obstacle_in_lane_prob: f32,
     /// Fixed length every token sequence is padded to.
     pub seq_len: usize,
     /// History H in seconds.
@@ -196,6 +210,8 @@ pub struct DataConfig {
 
 impl Default for DataConfig {
     fn default() -> Self {
+        // The world generator's own defaults are the mix's single source.
+        let world = crate::data::world::WorldConfig::default();
         DataConfig {
             url: "runs/data/tiny-v2/tokens".into(),
             raw_url: "runs/data/tiny-v2/raw".into(),
@@ -205,6 +221,13 @@ impl Default for DataConfig {
             image_height: 32,
             image_width: 64,
             max_agents: 4,
+            max_oncoming_agents: world.max_oncoming_agents,
+            junction_prob: world.junction_prob,
+            turn_prob: world.turn_prob,
+            oncoming_prob: world.oncoming_prob,
+            max_oncoming_lanes: world.max_oncoming_lanes,
+            obstacle_prob: world.obstacle_prob,
+            obstacle_in_lane_prob: world.obstacle_in_lane_prob,
             seq_len: 256,
             history_seconds: 1.0,
             future_seconds: 4.0,
@@ -780,6 +803,7 @@ impl JobConfig {
                 return Err(Error::config(field, format!("must be a positive multiple of 8, got {v}")));
             }
         }
+        crate::data::pipeline::world_config(self).validate("data")?;
         positive("data.num_clips", d.num_clips)?;
         positive("data.seq_len", d.seq_len)?;
         positive("data.shard_samples", d.shard_samples)?;
@@ -972,6 +996,18 @@ mod tests {
         assert_eq!(c.train.steps, 7);
         assert_eq!(c.job.name, "abc");
         assert_eq!(c.optim.lr, 1e-2);
+    }
+
+    #[test]
+    fn the_world_mix_is_checked_by_name() {
+        for (kv, field) in
+            [("data.junction_prob=1.5", "data.junction_prob"), ("data.max_oncoming_lanes=0", "data.max_oncoming_lanes")]
+        {
+            let err = JobConfig::from_toml_with_overrides("", "t", &[kv.to_string()]).unwrap_err().to_string();
+            assert!(err.starts_with(field), "{kv}: {err}");
+        }
+        let c = JobConfig::from_toml_with_overrides("", "t", &["data.obstacle_prob=0".to_string()]).unwrap();
+        assert_eq!(crate::data::pipeline::world_config(&c).obstacle_prob, 0.0);
     }
 
     #[test]
