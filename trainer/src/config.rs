@@ -169,20 +169,6 @@ pub struct DataConfig {
     pub image_width: usize,
     /// Other vehicles per synthetic clip (at most), driving in the ego's direction.
     pub max_agents: usize,
-    /// Vehicles in the oncoming lanes (at most).
-    pub max_oncoming_agents: usize,
-    /// Probability that a road piece after the first is a junction (else a straight or curve).
-    pub junction_prob: f32,
-    /// Probability that the route turns (left or right, equally) at a junction.
-    pub turn_prob: f32,
-    /// Probability that a clip's road has oncoming lanes.
-    pub oncoming_prob: f32,
-    /// Oncoming lanes of a road that has them: 1 to this many.
-    pub max_oncoming_lanes: u32,
-    /// Probability of a parked or broken-down vehicle ahead of the ego.
-    pub obstacle_prob: f32,
-    /// Probability that such a vehicle stands in a lane rather than on the shoulder.
-    pub obstacle_in_lane_prob: f32,
     /// Fixed length every token sequence is padded to.
     pub seq_len: usize,
     /// History H in seconds.
@@ -203,6 +189,8 @@ pub struct DataConfig {
     pub latent_frames: usize,
     /// Samples per tokenized shard file.
     pub shard_samples: usize,
+    /// The synthetic world's mix of junctions, oncoming traffic and obstacles (`[data.world]`).
+    pub world: crate::data::world::WorldMix,
     /// The last this-many clips are held out of training in every stage (evaluation and
     /// `hyworld predict` read them).
     pub holdout_clips: usize,
@@ -210,8 +198,6 @@ pub struct DataConfig {
 
 impl Default for DataConfig {
     fn default() -> Self {
-        // The world generator's own defaults are the mix's single source.
-        let world = crate::data::world::WorldConfig::default();
         DataConfig {
             url: "runs/data/tiny-v2/tokens".into(),
             raw_url: "runs/data/tiny-v2/raw".into(),
@@ -221,13 +207,6 @@ impl Default for DataConfig {
             image_height: 32,
             image_width: 64,
             max_agents: 4,
-            max_oncoming_agents: world.max_oncoming_agents,
-            junction_prob: world.junction_prob,
-            turn_prob: world.turn_prob,
-            oncoming_prob: world.oncoming_prob,
-            max_oncoming_lanes: world.max_oncoming_lanes,
-            obstacle_prob: world.obstacle_prob,
-            obstacle_in_lane_prob: world.obstacle_in_lane_prob,
             seq_len: 256,
             history_seconds: 1.0,
             future_seconds: 4.0,
@@ -238,6 +217,7 @@ impl Default for DataConfig {
             latent_channels: 4,
             latent_frames: 8,
             shard_samples: 256,
+            world: Default::default(),
             holdout_clips: 0,
         }
     }
@@ -803,7 +783,7 @@ impl JobConfig {
                 return Err(Error::config(field, format!("must be a positive multiple of 8, got {v}")));
             }
         }
-        crate::data::pipeline::world_config(self).validate("data")?;
+        d.world.validate("data.world")?;
         positive("data.num_clips", d.num_clips)?;
         positive("data.seq_len", d.seq_len)?;
         positive("data.shard_samples", d.shard_samples)?;
@@ -925,19 +905,24 @@ fn non_empty(field: &str, v: &str) -> Result<()> {
     if v.trim().is_empty() { Err(Error::config(field, "must not be empty")) } else { Ok(()) }
 }
 
-/// Apply one `a.b.c=value` override to a TOML document, refusing keys the config does not have.
+/// Apply one `section.field=value` (or `section.table.field=value`) override to a TOML
+/// document, refusing keys the config does not have.
 fn apply_override(doc: &mut toml::Table, known: &toml::Table, item: &str) -> Result<()> {
     let (key, raw) = item.split_once('=').ok_or_else(|| Error::Invalid(format!("--set {item}: expected key=value")))?;
     let key = key.trim();
     let parts: Vec<&str> = key.split('.').collect();
-    if parts.len() != 2 || parts.iter().any(|p| p.is_empty()) {
+    if parts.len() < 2 || parts.iter().any(|p| p.is_empty()) {
         return Err(Error::config(key, "is not of the form section.field (overrides are section.field=value)"));
     }
-    let known_section = known
-        .get(parts[0])
-        .and_then(|v| v.as_table())
-        .ok_or_else(|| Error::config(key, format!("is not a config key: there is no section `{}`", parts[0])))?;
-    if !known_section.contains_key(parts[1]) {
+    let (field, tables) = parts.split_last().expect("two parts or more");
+    let mut known_table = known;
+    for (depth, name) in tables.iter().enumerate() {
+        known_table = known_table.get(*name).and_then(|v| v.as_table()).ok_or_else(|| {
+            let what = if depth == 0 { "section" } else { "table" };
+            Error::config(key, format!("is not a config key: there is no {what} `{}`", tables[..=depth].join(".")))
+        })?;
+    }
+    if !known_table.contains_key(*field) {
         return Err(Error::config(key, "is not a config key"));
     }
     let raw = raw.trim();
@@ -945,12 +930,15 @@ fn apply_override(doc: &mut toml::Table, known: &toml::Table, item: &str) -> Res
         .ok()
         .and_then(|mut t| t.remove("v"))
         .unwrap_or_else(|| toml::Value::String(raw.to_string()));
-    let section = doc
-        .entry(parts[0].to_string())
-        .or_insert_with(|| toml::Value::Table(toml::Table::new()))
-        .as_table_mut()
-        .ok_or_else(|| Error::config(parts[0], "must be a table"))?;
-    section.insert(parts[1].to_string(), value);
+    let mut table = doc;
+    for (depth, name) in tables.iter().enumerate() {
+        table = table
+            .entry(name.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .ok_or_else(|| Error::config(tables[..=depth].join("."), "must be a table"))?;
+    }
+    table.insert(field.to_string(), value);
     Ok(())
 }
 
@@ -1006,8 +994,8 @@ mod tests {
             let err = JobConfig::from_toml_with_overrides("", "t", &[kv.to_string()]).unwrap_err().to_string();
             assert!(err.starts_with(field), "{kv}: {err}");
         }
-        let c = JobConfig::from_toml_with_overrides("", "t", &["data.obstacle_prob=0".to_string()]).unwrap();
-        assert_eq!(crate::data::pipeline::world_config(&c).obstacle_prob, 0.0);
+        let c = JobConfig::from_toml_with_overrides("", "t", &["data.world.obstacle_prob=0".to_string()]).unwrap();
+        assert_eq!(crate::data::pipeline::world_config(&c).mix.obstacle_prob, 0.0);
     }
 
     #[test]

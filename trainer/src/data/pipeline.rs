@@ -63,13 +63,7 @@ pub fn world_config(cfg: &JobConfig) -> WorldConfig {
         seconds: cfg.data.clip_seconds,
         hz: cfg.data.hz,
         max_agents: cfg.data.max_agents,
-        max_oncoming_agents: cfg.data.max_oncoming_agents,
-        junction_prob: cfg.data.junction_prob,
-        turn_prob: cfg.data.turn_prob,
-        oncoming_prob: cfg.data.oncoming_prob,
-        max_oncoming_lanes: cfg.data.max_oncoming_lanes,
-        obstacle_prob: cfg.data.obstacle_prob,
-        obstacle_in_lane_prob: cfg.data.obstacle_in_lane_prob,
+        mix: cfg.data.world.clone(),
         ..WorldConfig::default()
     }
 }

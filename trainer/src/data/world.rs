@@ -97,6 +97,14 @@ pub struct WorldConfig {
     pub sim_hz: f32,
     /// Upper bound on vehicles driving in the ego's direction.
     pub max_agents: usize,
+    /// How often each road element and kind of traffic appears (`[data.world]` of a job).
+    pub mix: WorldMix,
+}
+
+/// The world's mix of road elements and traffic.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorldMix {
     /// Upper bound on vehicles in the oncoming lanes.
     pub max_oncoming_agents: usize,
     /// Probability that each road piece after the first is a junction (else a straight or curve).
@@ -122,6 +130,14 @@ impl Default for WorldConfig {
             hz: 2.0,
             sim_hz: 10.0,
             max_agents: 4,
+            mix: WorldMix::default(),
+        }
+    }
+}
+
+impl Default for WorldMix {
+    fn default() -> Self {
+        WorldMix {
             max_oncoming_agents: 3,
             junction_prob: 0.45,
             turn_prob: 0.6,
@@ -130,6 +146,31 @@ impl Default for WorldConfig {
             obstacle_prob: 0.35,
             obstacle_in_lane_prob: 0.6,
         }
+    }
+}
+
+impl WorldMix {
+    /// Checks ranges; `prefix` is the dotted path of this table in the config file.
+    pub fn validate(&self, prefix: &str) -> Result<()> {
+        let field = |name: &str| format!("{prefix}.{name}");
+        for (name, p) in [
+            ("junction_prob", self.junction_prob),
+            ("turn_prob", self.turn_prob),
+            ("oncoming_prob", self.oncoming_prob),
+            ("obstacle_prob", self.obstacle_prob),
+            ("obstacle_in_lane_prob", self.obstacle_in_lane_prob),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                return Err(Error::config(field(name), format!("is a probability, got {p}")));
+            }
+        }
+        if self.junction_prob > 0.9 {
+            return Err(Error::config(field("junction_prob"), "at most 0.9, so roads also have curves and straights"));
+        }
+        if !(1..=4).contains(&self.max_oncoming_lanes) {
+            return Err(Error::config(field("max_oncoming_lanes"), "must be in 1..=4"));
+        }
+        Ok(())
     }
 }
 
@@ -150,24 +191,7 @@ impl WorldConfig {
         if !(ratio.is_finite() && ratio >= 1.0 && (ratio - ratio.round()).abs() < 1e-3) {
             return Err(Error::config(field("sim_hz"), "must be a whole multiple of hz"));
         }
-        for (name, p) in [
-            ("junction_prob", self.junction_prob),
-            ("turn_prob", self.turn_prob),
-            ("oncoming_prob", self.oncoming_prob),
-            ("obstacle_prob", self.obstacle_prob),
-            ("obstacle_in_lane_prob", self.obstacle_in_lane_prob),
-        ] {
-            if !(0.0..=1.0).contains(&p) {
-                return Err(Error::config(field(name), format!("is a probability, got {p}")));
-            }
-        }
-        if self.junction_prob > 0.9 {
-            return Err(Error::config(field("junction_prob"), "at most 0.9, so roads also have curves and straights"));
-        }
-        if !(1..=4).contains(&self.max_oncoming_lanes) {
-            return Err(Error::config(field("max_oncoming_lanes"), "must be in 1..=4"));
-        }
-        Ok(())
+        self.mix.validate(prefix)
     }
 
     /// Number of logged frames in a clip.
@@ -263,8 +287,8 @@ struct RoadGeometry {
 impl RoadGeometry {
     fn generate(cfg: &WorldConfig, rng: &mut Rng, min_length: f64) -> RoadGeometry {
         let num_lanes = 2 + rng.below(2) as u32;
-        let oncoming_lanes = if rng.uniform() < cfg.oncoming_prob as f64 {
-            1 + rng.below(cfg.max_oncoming_lanes.max(1) as u64) as u32
+        let oncoming_lanes = if rng.uniform() < cfg.mix.oncoming_prob as f64 {
+            1 + rng.below(cfg.mix.max_oncoming_lanes.max(1) as u64) as u32
         } else {
             0
         };
@@ -278,12 +302,12 @@ impl RoadGeometry {
         let mut net_turn = 0.0;
         while total < min_length {
             let mut pieces = Vec::new();
-            if rng.uniform() < cfg.junction_prob as f64 {
+            if rng.uniform() < cfg.mix.junction_prob as f64 {
                 // Room to slow down from the top speed before the first junction.
                 let approach = rng.range(20.0, 40.0).max(START_STATION + FIRST_JUNCTION_AHEAD - total);
                 pieces.push(Segment::straight(approach));
                 let mut turn = COMMAND_STRAIGHT;
-                if rng.uniform() < cfg.turn_prob as f64 {
+                if rng.uniform() < cfg.mix.turn_prob as f64 {
                     let mut sign: f64 = if rng.uniform() < 0.5 { 1.0 } else { -1.0 };
                     // Capping the accumulated turn keeps the road from spiralling back onto itself,
                     // which would confuse nearest-segment projection.
@@ -653,7 +677,7 @@ pub fn synth_clip(cfg: &WorldConfig, seed: u64, id: &str) -> Clip {
 
     let mut agents = spawn_obstacle(cfg, &mut obstacle_rng, &geometry, &ego);
     agents.extend(spawn_agents(&mut agent_rng, cfg.max_agents, road, &ego, &agents));
-    agents.extend(spawn_oncoming(&mut oncoming_rng, cfg.max_oncoming_agents, road, &ego));
+    agents.extend(spawn_oncoming(&mut oncoming_rng, cfg.mix.max_oncoming_agents, road, &ego));
     // Report order: same direction, oncoming, parked.
     agents.sort_by_key(|a| a.kind);
     let camera = Camera::default();
@@ -723,11 +747,11 @@ pub fn synth_clip(cfg: &WorldConfig, seed: u64, id: &str) -> Clip {
 /// At most one parked or broken-down vehicle ahead of the ego, on a straight stretch away from
 /// junctions: in a lane (blocking it) or on the right shoulder.
 fn spawn_obstacle(cfg: &WorldConfig, rng: &mut Rng, geometry: &RoadGeometry, ego: &Ego) -> Vec<Agent> {
-    if rng.uniform() >= cfg.obstacle_prob as f64 {
+    if rng.uniform() >= cfg.mix.obstacle_prob as f64 {
         return Vec::new();
     }
     let road = &geometry.road;
-    let in_lane = rng.uniform() < cfg.obstacle_in_lane_prob as f64;
+    let in_lane = rng.uniform() < cfg.mix.obstacle_in_lane_prob as f64;
     let lateral = if in_lane {
         road.lane_offset(rng.below(road.num_lanes as u64) as u32) as f64
     } else {
@@ -1172,14 +1196,16 @@ mod tests {
         let err = bad.validate("data.world").unwrap_err().to_string();
         assert!(err.contains("data.world.sim_hz"), "{err}");
         WorldConfig::default().validate("data.world").unwrap();
-        for (bad, name) in [
-            (WorldConfig { junction_prob: 1.5, ..cfg() }, "junction_prob"),
-            (WorldConfig { turn_prob: -0.1, ..cfg() }, "turn_prob"),
-            (WorldConfig { oncoming_prob: f32::NAN, ..cfg() }, "oncoming_prob"),
-            (WorldConfig { obstacle_prob: 2.0, ..cfg() }, "obstacle_prob"),
-            (WorldConfig { obstacle_in_lane_prob: 2.0, ..cfg() }, "obstacle_in_lane_prob"),
-            (WorldConfig { max_oncoming_lanes: 0, ..cfg() }, "max_oncoming_lanes"),
+        let mix = WorldMix::default;
+        for (mix, name) in [
+            (WorldMix { junction_prob: 1.5, ..mix() }, "junction_prob"),
+            (WorldMix { turn_prob: -0.1, ..mix() }, "turn_prob"),
+            (WorldMix { oncoming_prob: f32::NAN, ..mix() }, "oncoming_prob"),
+            (WorldMix { obstacle_prob: 2.0, ..mix() }, "obstacle_prob"),
+            (WorldMix { obstacle_in_lane_prob: 2.0, ..mix() }, "obstacle_in_lane_prob"),
+            (WorldMix { max_oncoming_lanes: 0, ..mix() }, "max_oncoming_lanes"),
         ] {
+            let bad = WorldConfig { mix, ..cfg() };
             let err = bad.validate("data.world").unwrap_err().to_string();
             assert!(err.contains(&format!("data.world.{name}")), "{err}");
         }
