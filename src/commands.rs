@@ -339,27 +339,9 @@ pub fn world_model_from(
     Ok(WorldModelRun { cfg, dataset, layout, model })
 }
 
-/// Frames of a sample, as (frame index in its clip, logged VQ codes, imagined VQ codes) for the
-/// frames after the current one (t + 1 s … t + 4 s).
-pub struct ImaginedFrames {
-    pub sample: trainer::data::shards::Sample,
-    /// Every frame's logged codes, in chunk order.
-    pub logged: Vec<Vec<u32>>,
-    /// The imagined codes of frames `first..`.
-    pub imagined: Vec<Vec<u32>>,
-    pub first: usize,
-}
-
 /// The world model's greedy rollout of the future frames of dataset sample `index`.
-pub fn imagine(run: &WorldModelRun, index: usize) -> Result<ImaginedFrames> {
-    let sample = run.dataset.get(index)?;
-    let spans = trainer::imagine::frame_spans(&sample.input_ids[..sample.length]);
-    let start = run.layout.visual_start();
-    let logged = spans.iter().map(|r| sample.input_ids[r.clone()].iter().map(|&id| id - start).collect()).collect();
-    // Frames 0 and 1 are the history (t − 1 s, t); the rest is the future.
-    let first = 2;
-    let (_, imagined) = trainer::imagine::imagine_frames(&run.model, &run.layout, &sample, first, &Default::default())?;
-    Ok(ImaginedFrames { sample, logged, imagined, first })
+pub fn imagine(run: &WorldModelRun, index: usize) -> Result<trainer::imagine::ImaginedFrames> {
+    Ok(trainer::imagine::imagine_future(&run.model, &run.layout, run.dataset.get(index)?, &Default::default())?)
 }
 
 /// `hyworld eval` of a pre-training checkpoint: next-token accuracy per modality, the CE terms

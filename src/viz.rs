@@ -12,11 +12,10 @@ use anyhow::{Context, Result, bail};
 use plotters::prelude::*;
 use trainer::data::clip::Clip;
 use trainer::data::scene::scene_at;
+use trainer::imagine::ImaginedFrames;
 use trainer::tokenize::frames::FrameTokenizer;
 
-use crate::commands::{
-    ImaginedFrames, WorldModelRun, evaluate_policy, imagine, policy_from, scene_data, world_model_from,
-};
+use crate::commands::{WorldModelRun, evaluate_policy, imagine, policy_from, scene_data, world_model_from};
 
 /// Pixels per camera pixel in the picture.
 const SCALE: u32 = 6;

@@ -72,6 +72,35 @@ pub fn imagine_frames<B: Backend>(
     Ok((ids, frames))
 }
 
+/// A sample's frames as VQ codes: every frame as logged, and the frames from `first` on as the
+/// world model imagined them.
+pub struct ImaginedFrames {
+    pub sample: Sample,
+    /// Every frame's logged codes, in chunk order.
+    pub logged: Vec<Vec<u32>>,
+    /// The imagined codes of frames `first..`.
+    pub imagined: Vec<Vec<u32>>,
+    pub first: usize,
+}
+
+/// The future frames of `sample` (t + 1 s on; frames 0 and 1 are the history t − 1 s and t)
+/// imagined by [`imagine_frames`], next to the logged ones.
+pub fn imagine_future<B: Backend>(
+    model: &WorldModel<B>,
+    layout: &VocabLayout,
+    sample: Sample,
+    device: &B::Device,
+) -> Result<ImaginedFrames> {
+    let first = 2;
+    let start = layout.visual_start();
+    let logged = frame_spans(&sample.input_ids[..sample.length])
+        .into_iter()
+        .map(|r| sample.input_ids[r].iter().map(|&id| id - start).collect())
+        .collect();
+    let (_, imagined) = imagine_frames(model, layout, &sample, first, device)?;
+    Ok(ImaginedFrames { sample, logged, imagined, first })
+}
+
 /// Next-token logits after `prefix` (Q at `q_pos` takes the latent query, as in training).
 fn last_logits<B: Backend>(model: &WorldModel<B>, prefix: &[u32], q_pos: usize, device: &B::Device) -> Vec<f32> {
     let n = prefix.len();
@@ -292,6 +321,10 @@ mod tests {
         }
         // Deterministic.
         assert_eq!(imagine_frames(&m, &l, &s, 1, &device).unwrap().1, frames);
+        // The future frames (from the third on) next to the logged codes of every frame.
+        let f = imagine_future(&m, &l, s.clone(), &device).unwrap();
+        assert_eq!(f.logged, vec![vec![0, 1, 2], vec![1, 2, 3], vec![2, 3, 4]]);
+        assert_eq!(f.imagined, imagine_frames(&m, &l, &s, 2, &device).unwrap().1);
         assert!(imagine_frames(&m, &l, &s, 3, &device).unwrap_err().to_string().contains("3 frames"));
     }
 

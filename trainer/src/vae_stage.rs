@@ -477,16 +477,7 @@ mod tests {
     #[test]
     fn an_encoder_round_trips_through_its_file_and_gives_z2_of_the_interim_shape() {
         let words = WordTokenizer::fit(["go left", "a road"]);
-        let dims = VideoVaeDims {
-            channels: 4,
-            temporal_channels: 8,
-            latent_channels: 4,
-            text_dim: 8,
-            text_heads: 2,
-            text_vocab: words.vocab_size() as usize + 1,
-            text_len: 6,
-            disc_channels: 4,
-        };
+        let dims = crate::tokenize::video_vae::tiny_dims(words.vocab_size() as usize + 1, 6);
         let e = VideoLatentEncoder { model: VideoVae::new(&dims, 3, &Default::default()), dims, words };
         let frames: Vec<Vec<u8>> =
             (0..8).map(|f| (0..32 * 64 * 3).map(|i| ((i * 5 + f * 31) % 256) as u8).collect()).collect();
@@ -503,16 +494,7 @@ mod tests {
         use burn::optim::GradientsParams;
         type Ad = burn::backend::Autodiff<Cpu>;
         let device = Default::default();
-        let dims = VideoVaeDims {
-            channels: 4,
-            temporal_channels: 8,
-            latent_channels: 4,
-            text_dim: 8,
-            text_heads: 2,
-            text_vocab: 5,
-            text_len: 4,
-            disc_channels: 4,
-        };
+        let dims = crate::tokenize::video_vae::tiny_dims(5, 4);
         let model = VaeModel::<Ad>::new(&dims, 11, &device);
         let mut rng = Rng::new(2);
         let frames: Vec<Vec<u8>> = (0..8).map(|_| (0..16 * 16 * 3).map(|_| rng.below(256) as u8).collect()).collect();

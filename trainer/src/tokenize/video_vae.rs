@@ -712,6 +712,22 @@ pub fn tensor_to_videos<B: Backend>(x: Tensor<B, 5>) -> Vec<Vec<Vec<u8>>> {
         .collect()
 }
 
+/// A VAE small enough for unit tests, with a text table of `text_vocab` words and `text_len`
+/// text positions.
+#[cfg(test)]
+pub(crate) fn tiny_dims(text_vocab: usize, text_len: usize) -> VideoVaeDims {
+    VideoVaeDims {
+        channels: 4,
+        temporal_channels: 8,
+        latent_channels: 4,
+        text_dim: 8,
+        text_heads: 2,
+        text_vocab,
+        text_len,
+        disc_channels: 4,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -723,16 +739,7 @@ mod tests {
     type Ad = Autodiff<Cpu>;
 
     fn dims() -> VideoVaeDims {
-        VideoVaeDims {
-            channels: 4,
-            temporal_channels: 8,
-            latent_channels: 4,
-            text_dim: 8,
-            text_heads: 2,
-            text_vocab: 10,
-            text_len: 6,
-            disc_channels: 4,
-        }
+        tiny_dims(10, 6)
     }
 
     fn noise_video<B: Backend>(shape: [usize; 5], seed: u64, device: &B::Device) -> Tensor<B, 5> {
