@@ -386,8 +386,9 @@ pub struct StepArgs {
     /// Dense peak TFLOP/s for MFU (H100 SXM bf16 datasheet: 989).
     #[arg(long, default_value_t = 989.0)]
     pub peak_tflops: f64,
-    /// Float type of the whole step: parameters, activations, gradients and Adam state alike
-    /// (`bf16` has no f32 master weights; cuda only, burn-ndarray has no bf16 kernels).
+    /// Float type of the model: parameters, activations and gradients. `bf16` keeps f32 master
+    /// weights and Adam moments in the optimizer and computes the loss in f32 (cuda only:
+    /// burn-ndarray has no bf16 kernels).
     #[arg(long, value_enum, default_value = "f32")]
     pub dtype: StepDtype,
     /// Also time the step's phases (forward, backward, gradient norm, optimizer), with a device
@@ -429,13 +430,14 @@ pub fn step(args: &StepArgs) -> Result<()> {
                     "f32 params/activations (tf32 matmuls where cubecl picks them)",
                     Some(local_rank),
                 ),
-                // Pure bf16: the device's default float type is set by the first backend that
-                // touches it, here this one, so every tensor the model makes is bf16 too.
+                // The device's default float type is set by the first backend that touches it,
+                // here this one, so every tensor the model makes is bf16; the optimizer widens
+                // its own state to f32 (trainer::optim).
                 StepDtype::Bf16 => step_on::<burn::backend::Autodiff<burn::backend::Cuda<burn::tensor::bf16, i32>>>(
                     &cfg,
                     args,
                     &device,
-                    "bf16 params+activations+grads+Adam state, no f32 master weights",
+                    "bf16 params+activations+grads; f32 master weights, Adam moments, loss and grad norm",
                     Some(local_rank),
                 ),
             }

@@ -678,22 +678,25 @@ pub fn ckpt_inspect(url: &str) -> Result<()> {
 /// One process on one GPU (`LOCAL_RANK` picks it), single rank for now.
 #[cfg(feature = "cuda")]
 fn train_cuda(cfg: &JobConfig, resume: Option<String>, stop_after: Option<u64>) -> Result<()> {
-    type Gpu = burn::backend::Autodiff<burn::backend::Cuda>;
     if cfg.cluster.world_size() != 1 {
         bail!("cluster.backend = \"cuda\" runs one GPU per process; multi-GPU jobs come with the NCCL collective");
     }
     let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
-    let device = burn::backend::cuda::CudaDevice::new(local_rank);
     let resume = resume.map(|r| if r == "latest" { Resume::Latest } else { Resume::At(r) });
     let opts = TrainOptions { resume, stop_after, ..Default::default() };
     let mut observer = BarObserver::new(cfg.train.log_every);
-    let summary =
-        trainer::train::train::<Gpu>(cfg, &opts, &device, &mut trainer::collective::Solo::default(), &mut observer)?;
+    let summary = trainer::train::train_on_backend(
+        cfg,
+        &opts,
+        local_rank,
+        &mut trainer::collective::Solo::default(),
+        &mut observer,
+    )?;
     observer.finish();
     if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last()) {
         println!(
-            "trained steps {}..{} on cuda:{local_rank}: loss {:.4} -> {:.4}, last step {:.1} ms, {:.0} tok/s",
-            first.step, last.step, first.loss, last.loss, last.step_ms, last.tokens_per_s
+            "trained steps {}..{} on cuda:{local_rank} ({:?}): loss {:.4} -> {:.4}, last step {:.1} ms, {:.0} tok/s",
+            first.step, last.step, cfg.cluster.precision, first.loss, last.loss, last.step_ms, last.tokens_per_s
         );
     }
     println!("metrics: {}", summary.metrics_path.display());

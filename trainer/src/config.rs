@@ -368,6 +368,18 @@ pub enum Backend {
     Cuda,
 }
 
+/// Float type a worker's model computes in.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// Parameters, activations, gradients and optimizer state in f32.
+    #[default]
+    F32,
+    /// Parameters, activations and gradients in bf16; f32 master weights, Adam moments, loss
+    /// and gradient norm (what checkpoints hold). GPU only: burn-ndarray has no bf16 kernels.
+    Bf16,
+}
+
 /// How data-parallel ranks exchange gradients.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -388,6 +400,8 @@ pub enum CollectiveBackend {
 pub struct ClusterConfig {
     /// Compute backend.
     pub backend: Backend,
+    /// Float type of the model on that backend (`bf16` needs `backend = "cuda"`).
+    pub precision: Precision,
     /// Nodes in the job.
     pub nodes: usize,
     /// Worker processes (one per accelerator) on each node.
@@ -418,6 +432,7 @@ impl Default for ClusterConfig {
     fn default() -> Self {
         ClusterConfig {
             backend: Backend::Ndarray,
+            precision: Precision::F32,
             nodes: 1,
             workers_per_node: 1,
             collective: CollectiveBackend::Local,
@@ -868,6 +883,12 @@ impl JobConfig {
                 "\"nccl\" reduces on GPUs: it needs cluster.backend = \"cuda\"",
             ));
         }
+        if self.cluster.precision == Precision::Bf16 && self.cluster.backend != Backend::Cuda {
+            return Err(Error::config(
+                "cluster.precision",
+                "\"bf16\" needs cluster.backend = \"cuda\" (burn-ndarray has no bf16 kernels)",
+            ));
+        }
         positive("cluster.nodes", self.cluster.nodes)?;
         positive("cluster.workers_per_node", self.cluster.workers_per_node)?;
         positive_f("cluster.bucket_mib", self.cluster.bucket_mib)?;
@@ -1007,6 +1028,19 @@ mod tests {
         assert!(err.starts_with("cluster.collective") && err.contains("cuda"), "{err}");
         let c = set(&["cluster.collective=nccl", "cluster.backend=cuda"]).unwrap();
         assert_eq!(c.cluster.collective, CollectiveBackend::Nccl);
+    }
+
+    #[test]
+    fn bf16_needs_the_cuda_backend() {
+        let set = |kv: &[&str]| {
+            JobConfig::from_toml_with_overrides("", "t", &kv.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+        };
+        let err = set(&["cluster.precision=bf16"]).unwrap_err().to_string();
+        assert!(err.starts_with("cluster.precision") && err.contains("cuda"), "{err}");
+        let err = set(&["cluster.precision=fp8"]).unwrap_err().to_string();
+        assert!(err.contains("precision"), "{err}");
+        let c = set(&["cluster.precision=bf16", "cluster.backend=cuda"]).unwrap();
+        assert_eq!(c.cluster.precision, Precision::Bf16);
     }
 
     #[test]

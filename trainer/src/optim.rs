@@ -5,14 +5,18 @@
 //! all-reduce hands back), and its state is exported by parameter *name*
 //! (`exp_avg.<name>`, `exp_avg_sq.<name>`) so any process can resume it — unlike burn's
 //! records, which are keyed by in-process `ParamId`s.
+//!
+//! On a half-precision backend (bf16) the moments and a master copy of every parameter are
+//! kept in f32 ([`wide_dtype`]): the update is computed in f32 on the master and only its
+//! rounded copy goes back into the model, so updates smaller than a bf16 ulp still accumulate.
 
 use burn::tensor::backend::Backend;
-use burn::tensor::{FloatDType, Tensor};
+use burn::tensor::{DType, FloatDType, Tensor, TensorData};
 
 use crate::config::OptimConfig;
 use crate::model::params::{
-    HostTensor, ParamTable, float_tensor, float_zeros, from_disk_layout, shared_tensor_to_vec, tensor_to_vec,
-    to_disk_layout,
+    HostTensor, ParamTable, float_dtype, from_disk_layout, shared_tensor_to_vec, tensor_to_vec, to_disk_layout,
+    wide_dtype,
 };
 use crate::{Error, Result};
 
@@ -60,6 +64,23 @@ pub struct AdamW<B: Backend> {
     pub step: u64,
     moments: Vec<Moments<B>>,
     decay: Vec<bool>,
+    /// f32 master weights of a half-precision model (walk order), taken from the model at the
+    /// first update; empty while the parameters are already in the state's float type.
+    master: Vec<Tensor<B, 1>>,
+}
+
+/// The optimizer state's float type on backend `B` (f32 for a bf16 model).
+fn state_dtype<B: Backend>() -> DType {
+    wide_dtype(float_dtype::<B>())
+}
+
+fn state_tensor<B: Backend>(values: Vec<f32>, device: &B::Device) -> Tensor<B, 1> {
+    let n = values.len();
+    let data = match state_dtype::<B>() {
+        DType::F32 => TensorData::new(values, [n]),
+        _ => TensorData::new(values, [n]).convert::<B::FloatElem>(),
+    };
+    Tensor::from_data(data, (device, state_dtype::<B>()))
 }
 
 impl<B: Backend> AdamW<B> {
@@ -69,11 +90,17 @@ impl<B: Backend> AdamW<B> {
             .specs
             .iter()
             .map(|s| Moments {
-                exp_avg: float_zeros([s.numel()], device),
-                exp_avg_sq: float_zeros([s.numel()], device),
+                exp_avg: Tensor::zeros([s.numel()], (device, state_dtype::<B>())),
+                exp_avg_sq: Tensor::zeros([s.numel()], (device, state_dtype::<B>())),
             })
             .collect();
-        AdamW { cfg: cfg.clone(), step: 0, moments, decay: table.specs.iter().map(|s| s.decay).collect() }
+        AdamW {
+            cfg: cfg.clone(),
+            step: 0,
+            moments,
+            decay: table.specs.iter().map(|s| s.decay).collect(),
+            master: Vec::new(),
+        }
     }
 
     /// One AdamW update: returns the new parameter values. `grads` must already be averaged
@@ -83,11 +110,19 @@ impl<B: Backend> AdamW<B> {
         let (b1, b2, eps, wd) = (self.cfg.beta1, self.cfg.beta2, self.cfg.eps, self.cfg.weight_decay);
         let bias1 = 1.0 - b1.powi(self.step as i32);
         let bias2 = 1.0 - b2.powi(self.step as i32);
-        params
+        let state = state_dtype::<B>();
+        let param_dtype = params.first().map(|p| p.dtype()).unwrap_or(state);
+        let half = param_dtype != state;
+        if half && self.master.len() != params.len() {
+            self.master = params.iter().map(|p| p.clone().cast(state)).collect();
+        }
+        let masters = if half { std::mem::take(&mut self.master) } else { params };
+        let updated: Vec<Tensor<B, 1>> = masters
             .into_iter()
             .zip(grads)
             .zip(self.moments.iter_mut().zip(&self.decay))
             .map(|((p, g), (mom, &decay))| {
+                let g = if half { g.cast(state) } else { g };
                 mom.exp_avg = mom.exp_avg.clone() * b1 + g.clone() * (1.0 - b1);
                 mom.exp_avg_sq = mom.exp_avg_sq.clone() * b2 + g.powi_scalar(2) * (1.0 - b2);
                 let denom = (mom.exp_avg_sq.clone() / bias2).sqrt() + eps;
@@ -95,7 +130,12 @@ impl<B: Backend> AdamW<B> {
                 let p = if decay && wd > 0.0 { p * (1.0 - lr * wd) } else { p };
                 p - step
             })
-            .collect()
+            .collect();
+        if !half {
+            return updated;
+        }
+        self.master = updated;
+        self.master.iter().map(|m| m.clone().cast(param_dtype)).collect()
     }
 
     /// The state as named host tensors in file layout (`exp_avg.<name>`, `exp_avg_sq.<name>`).
@@ -122,6 +162,23 @@ impl<B: Backend> AdamW<B> {
             .collect()
     }
 
+    /// The f32 master weights of the parameters with `keep[i]` (walk order, burn layout), for
+    /// a checkpoint of a half-precision model; `None` when the model's own values are exact.
+    pub fn master_values_where(&self, keep: &[bool]) -> Option<Vec<Vec<f32>>> {
+        if self.master.is_empty() {
+            return None;
+        }
+        Some(self.master.iter().zip(keep).filter(|(_, k)| **k).map(|(m, _)| shared_tensor_to_vec(m.clone())).collect())
+    }
+
+    /// Master weights from checkpointed values (walk order) when the model is half precision,
+    /// so a resumed run updates the exact f32 weights; a no-op for an f32 model.
+    pub fn set_master(&mut self, values: Vec<Vec<f32>>, device: &B::Device) {
+        if state_dtype::<B>() != float_dtype::<B>() {
+            self.master = values.into_iter().map(|v| state_tensor::<B>(v, device)).collect();
+        }
+    }
+
     /// Restore state saved by [`AdamW::export`]; every parameter must be present.
     pub fn import(
         cfg: &OptimConfig,
@@ -143,11 +200,17 @@ impl<B: Backend> AdamW<B> {
                 let mut renamed = (*t).clone();
                 renamed.name = spec.name.clone();
                 let values = from_disk_layout(spec, &renamed, location)?;
-                Ok(float_tensor(values, [spec.numel()], device))
+                Ok(state_tensor::<B>(values, device))
             };
             moments.push(Moments { exp_avg: get("exp_avg")?, exp_avg_sq: get("exp_avg_sq")? });
         }
-        Ok(AdamW { cfg: cfg.clone(), step, moments, decay: table.specs.iter().map(|s| s.decay).collect() })
+        Ok(AdamW {
+            cfg: cfg.clone(),
+            step,
+            moments,
+            decay: table.specs.iter().map(|s| s.decay).collect(),
+            master: Vec::new(),
+        })
     }
 }
 

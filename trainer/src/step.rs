@@ -11,7 +11,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Int, Tensor};
 
 use crate::data::batch::PretrainBatch;
-use crate::model::params::{float_tensor, int_tensor, tensor_to_vec};
+use crate::model::params::{float_tensor, int_tensor, tensor_to_vec, widen};
 use crate::model::world_model::WorldModel;
 use crate::tokenize::vocab::Modality;
 
@@ -281,9 +281,10 @@ impl<B: Backend> PretrainLoss<B> {
 }
 
 /// −log softmax(logits)[target] at every position. logits: [b, s, vocab], targets: [b, s].
+/// Computed in f32 when the logits are bf16 ([`widen`]), as autocast does.
 pub fn token_cross_entropy<B: Backend>(logits: Tensor<B, 3>, targets: Tensor<B, 2, Int>) -> Tensor<B, 2> {
     let [b, s, _] = logits.dims();
-    log_softmax(logits, 2).gather(2, targets.reshape([b, s, 1])).reshape([b, s]).neg()
+    log_softmax(widen(logits), 2).gather(2, targets.reshape([b, s, 1])).reshape([b, s]).neg()
 }
 
 /// The pre-training objective of one micro-batch.
@@ -297,17 +298,19 @@ pub fn pretrain_loss<B: Backend>(
     let hidden = model.hidden_states(batch.input_ids.clone(), batch.query_mask.clone()); // [b, s, d]
     let ce = token_cross_entropy(model.logits(hidden.clone()), batch.targets.clone()); // [b, s]
     let z_hat = model.latent(hidden, batch.q_positions.clone()); // [b, Z]
-    let sq = (z_hat - batch.z2.clone()).powi_scalar(2).sum();
+    // The loss and its sums are reduced in f32 on a bf16 model (`widen`; no-ops otherwise).
+    let sq = (widen(z_hat) - widen(batch.z2.clone())).powi_scalar(2).sum();
+    let mask = |m: &Tensor<B, 2>| widen(m.clone());
 
-    let weighted = (ce.clone() * batch.weights.clone()).sum();
+    let weighted = (ce.clone() * mask(&batch.weights)).sum();
     let loss =
         weighted.clone() / norm.weight_sum.max(1e-12) + sq.clone() * (lambda_latent / norm.latent_count.max(1.0));
     let sums = Tensor::cat(
         vec![
             weighted,
-            (ce.clone() * batch.language_mask.clone()).sum(),
-            (ce.clone() * batch.vision_mask.clone()).sum(),
-            (ce * batch.action_mask.clone()).sum(),
+            (ce.clone() * mask(&batch.language_mask)).sum(),
+            (ce.clone() * mask(&batch.vision_mask)).sum(),
+            (ce * mask(&batch.action_mask)).sum(),
             sq,
         ],
         0,

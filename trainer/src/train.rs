@@ -336,8 +336,11 @@ fn run<B: AutodiffBackend, O: Objective<B>>(
         let data = checkpoint::load(&url)?;
         objective.check_saved_config(&data.model_config_json, &url)?;
         let (values, _) = match_weights(&table, &data.model, &KeyMap::identity(), false, &url)?;
-        model = load_values(model, values.into_iter().flatten().collect());
+        let values: Vec<Vec<f32>> = values.into_iter().flatten().collect();
+        model = load_values(model, values.clone());
         optim = AdamW::import(&cfg.optim, &table, &data.optimizer, data.optimizer_step, &url, device)?;
+        // A bf16 model continues from the saved f32 master weights, not from their rounding.
+        optim.set_master(values, device);
         let state = data.states.first().ok_or_else(|| Error::format(&url, "no rank state"))?;
         sampler = Sampler::at(train_ids.len(), cfg.job.seed, state.sampler_position);
         rng = Rng::from_state(state.rng);
@@ -549,7 +552,9 @@ fn run<B: AutodiffBackend, O: Objective<B>>(
                 world_size: world,
                 last_loss: Some(terms),
             };
-            let (model_raw, moments_raw) = (module_values_where(&model, &owned), optim.export_raw_where(&owned));
+            // A bf16 model's checkpoint holds its f32 master weights.
+            let model_raw = optim.master_values_where(&owned).unwrap_or_else(|| module_values_where(&model, &owned));
+            let moments_raw = optim.export_raw_where(&owned);
             let (specs, job, optimizer_step) = (my_specs.clone(), cfg.job.name.clone(), optim.step);
             let (model_config_json, config_toml) = (objective.model_config_json(), (rank == 0).then(|| cfg.to_toml()));
             let build = move || ShardData {
@@ -760,13 +765,17 @@ pub fn train_on_backend(
     match cfg.cluster.backend {
         crate::config::Backend::Ndarray => train::<CpuBackend>(cfg, opts, &Default::default(), collective, observer),
         #[cfg(feature = "cuda")]
-        crate::config::Backend::Cuda => train::<burn::backend::Autodiff<burn::backend::Cuda>>(
-            cfg,
-            opts,
-            &burn::backend::cuda::CudaDevice::new(device_index),
-            collective,
-            observer,
-        ),
+        crate::config::Backend::Cuda => {
+            use burn::backend::{Autodiff, Cuda};
+            let device = burn::backend::cuda::CudaDevice::new(device_index);
+            match cfg.cluster.precision {
+                crate::config::Precision::F32 => train::<Autodiff<Cuda>>(cfg, opts, &device, collective, observer),
+                // The optimizer keeps f32 master weights and moments for this model (optim.rs).
+                crate::config::Precision::Bf16 => {
+                    train::<Autodiff<Cuda<burn::tensor::bf16, i32>>>(cfg, opts, &device, collective, observer)
+                }
+            }
+        }
         #[cfg(not(feature = "cuda"))]
         crate::config::Backend::Cuda => {
             let _ = device_index;

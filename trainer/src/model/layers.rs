@@ -82,6 +82,18 @@ impl<B: Backend> RotaryHalf<B> {
     }
 }
 
+/// `linear` applied to every token of x: [b, s, d_in] → [b, s, d_out], as one 2-D matmul.
+///
+/// burn's `Linear` on a 3-D input is a batched matmul against the broadcast weight, whose
+/// backward computes the weight gradient per batch element ([b, d_in, d_out]) and then sums
+/// over b; flattening the tokens gives one [d_in, b·s] × [b·s, d_out] product instead.
+pub fn token_linear<B: Backend>(linear: &Linear<B>, x: Tensor<B, 3>) -> Tensor<B, 3> {
+    let [b, s, d] = x.dims();
+    let y = linear.forward(x.reshape([b * s, d]));
+    let out = y.dims()[1];
+    y.reshape([b, s, out])
+}
+
 /// Causal mask for `len` positions: `true` where a query must not see a key (the future).
 pub fn causal_mask<B: Backend>(len: usize, device: &B::Device) -> Tensor<B, 2, Bool> {
     // burn's tril_mask is true strictly above the diagonal, i.e. exactly the blocked entries.
@@ -129,7 +141,7 @@ impl<B: Backend> Attention<B> {
     /// Queries [b, h, s, hd] of x: [b, s, d], rotated when `rope` is given.
     pub fn queries(&self, x: Tensor<B, 3>, rope: Option<&RotaryHalf<B>>) -> Tensor<B, 4> {
         let [b, s, _] = x.dims();
-        let q = self.q_proj.forward(x).reshape([b, s, self.num_heads, self.head_dim]).swap_dims(1, 2);
+        let q = token_linear(&self.q_proj, x).reshape([b, s, self.num_heads, self.head_dim]).swap_dims(1, 2);
         match rope {
             Some(r) => r.apply(q),
             None => q,
@@ -141,8 +153,8 @@ impl<B: Backend> Attention<B> {
     pub fn keys_values(&self, x: Tensor<B, 3>, rope: Option<&RotaryHalf<B>>) -> (Tensor<B, 4>, Tensor<B, 4>) {
         let [b, s, _] = x.dims();
         let (kv, hd) = (self.num_kv_heads, self.head_dim);
-        let k = self.k_proj.forward(x.clone()).reshape([b, s, kv, hd]).swap_dims(1, 2);
-        let v = self.v_proj.forward(x).reshape([b, s, kv, hd]).swap_dims(1, 2);
+        let k = token_linear(&self.k_proj, x.clone()).reshape([b, s, kv, hd]).swap_dims(1, 2);
+        let v = token_linear(&self.v_proj, x).reshape([b, s, kv, hd]).swap_dims(1, 2);
         match rope {
             Some(r) => (r.apply(k), v),
             None => (k, v),
@@ -161,7 +173,7 @@ impl<B: Backend> Attention<B> {
         let [b, h, sq, hd] = q.dims();
         let groups = self.num_heads / self.num_kv_heads;
         let out = attend(q, repeat_kv(k, groups), repeat_kv(v, groups), mask); // [b, h, sq, hd]
-        self.o_proj.forward(out.swap_dims(1, 2).reshape([b, sq, h * hd]))
+        token_linear(&self.o_proj, out.swap_dims(1, 2).reshape([b, sq, h * hd]))
     }
 
     /// Self-attention of x: [batch, seq, d]; mask: [seq, seq], true = blocked. Also returns
@@ -185,22 +197,26 @@ impl<B: Backend> Attention<B> {
 
 /// Scaled dot-product attention; q: [b, h, sq, hd], k/v: [b, h, sk, hd], mask: [b or 1, sq, sk].
 ///
-/// burn 0.21 has no fused attention backward, so this is the explicit form; masked logits are
-/// set to a large negative constant, so a masked key contributes exactly zero (changing a later
-/// token leaves earlier outputs bit-identical).
+/// burn 0.21 has no fused attention backward, so this is the explicit form. The scale goes on
+/// q (hd× fewer elements than the scores), and the mask is added as a constant bias rather than
+/// filled in: the backward of an add passes the gradient through, where `mask_fill` costs one
+/// more pass over the b × h × sq × sk scores. A masked logit is the score plus a large negative
+/// constant, whose exp is exactly zero, so a masked key still contributes exactly nothing
+/// (changing a later token leaves earlier outputs bit-identical).
 pub fn attend<B: Backend>(
     q: Tensor<B, 4>,
     k: Tensor<B, 4>,
     v: Tensor<B, 4>,
     mask: &Tensor<B, 3, Bool>,
 ) -> Tensor<B, 4> {
-    let [b, h, sq, hd] = q.dims();
-    let sk = k.dims()[2];
+    let hd = q.dims()[3];
     let scale = 1.0 / (hd as f64).sqrt();
-    let scores = q.matmul(k.swap_dims(2, 3)) * scale; // [b, h, sq, sk]
-    let mask4 = mask.clone().unsqueeze_dim::<4>(1).expand([b, h, sq, sk]);
-    let probs = softmax(scores.mask_fill(mask4, MASKED_LOGIT), 3);
-    probs.matmul(v)
+    // `Bool::float` takes the device's default float type (process-global), not q's.
+    let bias = mask.clone().float();
+    let bias = if bias.dtype() == q.dtype() { bias } else { bias.cast(q.dtype()) };
+    let bias = bias.mul_scalar(MASKED_LOGIT).unsqueeze_dim::<4>(1); // [b or 1, 1, sq, sk]
+    let scores = (q * scale).matmul(k.swap_dims(2, 3)) + bias; // [b, h, sq, sk]
+    softmax(scores, 3).matmul(v)
 }
 
 /// Repeat each key/value head `groups` times: [b, kv, s, hd] → [b, kv·groups, s, hd].
@@ -236,8 +252,8 @@ impl<B: Backend> Mlp<B> {
     }
 
     pub fn forward(&self, x: Tensor<B, 3>) -> Tensor<B, 3> {
-        let gate = silu(self.gate_proj.forward(x.clone()));
-        self.down_proj.forward(gate * self.up_proj.forward(x))
+        let gate = silu(token_linear(&self.gate_proj, x.clone()));
+        token_linear(&self.down_proj, gate * token_linear(&self.up_proj, x))
     }
 }
 

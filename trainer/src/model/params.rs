@@ -171,6 +171,23 @@ pub fn float_dtype<B: Backend>() -> burn::tensor::DType {
     <B::FloatElem as burn::tensor::Element>::dtype()
 }
 
+/// The float type arithmetic that must not lose small terms runs in: the backend's own, except
+/// that half-precision types (bf16, f16) widen to f32. The loss, its reductions and the
+/// optimizer's state and master weights use it; an f64 backend (finite-difference checks) stays f64.
+pub fn wide_dtype(dtype: burn::tensor::DType) -> burn::tensor::DType {
+    use burn::tensor::DType;
+    match dtype {
+        DType::BF16 | DType::F16 => DType::F32,
+        other => other,
+    }
+}
+
+/// `t` in [`wide_dtype`] of its own type; no op (and no autodiff node) when already wide.
+pub fn widen<B: Backend, const D: usize>(t: Tensor<B, D>) -> Tensor<B, D> {
+    let (from, to) = (t.dtype(), wide_dtype(t.dtype()));
+    if from == to { t } else { t.cast(to) }
+}
+
 /// Zeros in the backend's own float type.
 pub fn float_zeros<B: Backend, const D: usize>(shape: [usize; D], device: &B::Device) -> Tensor<B, D> {
     Tensor::zeros(shape, (device, float_dtype::<B>()))

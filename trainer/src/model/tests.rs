@@ -309,3 +309,45 @@ fn same_seed_same_weights_and_loss_is_finite() {
     // Near-uniform logits at init: CE ≈ ln(vocab).
     assert!((t.ce - (layout().vocab_size() as f64).ln()).abs() < 0.1, "{t:?}");
 }
+
+/// The vendored burn-autodiff computes softmax and log-softmax as single graph nodes with a
+/// closed-form backward (vendor/README.md); both must match finite differences of the forward.
+#[test]
+fn softmax_backward_is_the_closed_form() {
+    use burn::tensor::activation::{log_softmax, softmax};
+    // f64 explicitly: the device's default float type is process-global (params::float_tensor).
+    use burn::tensor::DType::F64;
+    let device = Default::default();
+    let mut rng = crate::rng::Rng::new(3);
+    let x: Vec<f64> = (0..24).map(|_| 3.0 * rng.normal()).collect();
+    let w: Vec<f64> = (0..24).map(|_| rng.normal()).collect();
+    let weights = Tensor::<Cpu64, 3>::from_data(TensorData::new(w, [2, 3, 4]), (&device, F64));
+    for (name, f) in [
+        ("softmax", (|t: Tensor<Cpu64, 3>, d| softmax(t, d)) as fn(Tensor<Cpu64, 3>, usize) -> Tensor<Cpu64, 3>),
+        ("log_softmax", |t, d| log_softmax(t, d)),
+    ] {
+        for dim in [1, 2] {
+            let loss_at = |values: Vec<f64>| {
+                let t =
+                    Tensor::<Cpu64, 3>::from_data(TensorData::new(values, [2, 3, 4]), (&device, F64)).require_grad();
+                (f(t.clone(), dim) * weights.clone()).sum().into_scalar()
+            };
+            let input =
+                Tensor::<Cpu64, 3>::from_data(TensorData::new(x.clone(), [2, 3, 4]), (&device, F64)).require_grad();
+            let grads = (f(input.clone(), dim) * weights.clone()).sum().backward();
+            let analytic = input.grad(&grads).unwrap().into_data().to_vec::<f64>().unwrap();
+            for i in 0..x.len() {
+                let eps = 1e-6;
+                let (mut plus, mut minus) = (x.clone(), x.clone());
+                plus[i] += eps;
+                minus[i] -= eps;
+                let fd = (loss_at(plus) - loss_at(minus)) / (2.0 * eps);
+                assert!(
+                    (fd - analytic[i]).abs() <= 1e-6 * (1.0 + fd.abs()),
+                    "{name} dim {dim} [{i}]: {fd} vs {}",
+                    analytic[i]
+                );
+            }
+        }
+    }
+}

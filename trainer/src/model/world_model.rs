@@ -10,7 +10,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Int, Tensor};
 
 use super::init::Initializer;
-use super::layers::{Attention, DecoderLayer, Mlp, RmsNorm, RotaryHalf, causal_mask};
+use super::layers::{Attention, DecoderLayer, Mlp, RmsNorm, RotaryHalf, causal_mask, token_linear};
 use crate::config::ModelConfig;
 
 /// Sizes the model is built from (the model config plus the data-derived dimensions).
@@ -138,7 +138,7 @@ impl<B: Backend> WorldModel<B> {
 
     /// Next-token logits: [batch, seq, d] → [batch, seq, vocab].
     pub fn logits(&self, hidden: Tensor<B, 3>) -> Tensor<B, 3> {
-        self.lm_head.forward(hidden)
+        token_linear(&self.lm_head, hidden)
     }
 
     /// ẑ2 from the hidden state at Q. hidden: [batch, seq, d]; q_positions: [batch].
