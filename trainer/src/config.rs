@@ -1019,11 +1019,14 @@ mod tests {
         assert_eq!(crate::data::pipeline::world_config(&c).mix.obstacle_prob, 0.0);
     }
 
+    /// The embedded defaults with `--set` overrides `kv`.
+    fn with_overrides(kv: &[&str]) -> Result<JobConfig> {
+        JobConfig::from_toml_with_overrides("", "t", &kv.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+    }
+
     #[test]
     fn nccl_needs_the_cuda_backend() {
-        let set = |kv: &[&str]| {
-            JobConfig::from_toml_with_overrides("", "t", &kv.iter().map(|s| s.to_string()).collect::<Vec<_>>())
-        };
+        let set = with_overrides;
         let err = set(&["cluster.collective=nccl"]).unwrap_err().to_string();
         assert!(err.starts_with("cluster.collective") && err.contains("cuda"), "{err}");
         let c = set(&["cluster.collective=nccl", "cluster.backend=cuda"]).unwrap();
@@ -1032,9 +1035,7 @@ mod tests {
 
     #[test]
     fn bf16_needs_the_cuda_backend() {
-        let set = |kv: &[&str]| {
-            JobConfig::from_toml_with_overrides("", "t", &kv.iter().map(|s| s.to_string()).collect::<Vec<_>>())
-        };
+        let set = with_overrides;
         let err = set(&["cluster.precision=bf16"]).unwrap_err().to_string();
         assert!(err.starts_with("cluster.precision") && err.contains("cuda"), "{err}");
         let err = set(&["cluster.precision=fp8"]).unwrap_err().to_string();
