@@ -290,6 +290,34 @@ mod tests {
     }
 
     #[test]
+    fn only_half_precision_gets_f32_state_and_master_weights() {
+        use crate::model::params::wide_dtype;
+        use burn::tensor::DType;
+        assert_eq!(wide_dtype(DType::BF16), DType::F32);
+        assert_eq!(wide_dtype(DType::F16), DType::F32);
+        assert_eq!(wide_dtype(DType::F32), DType::F32);
+        assert_eq!(wide_dtype(DType::F64), DType::F64);
+        // An f32 model is its own master: checkpoints read the model, resume sets nothing.
+        let device = Default::default();
+        let table = ParamTable {
+            specs: vec![crate::model::params::ParamSpec {
+                name: "w".into(),
+                shape: vec![2],
+                id: burn::module::ParamId::new(),
+                layout: crate::model::params::DiskLayout::Same,
+                decay: false,
+            }],
+        };
+        let mut opt = AdamW::<B>::new(&OptimConfig::default(), &table, &device);
+        let p = Tensor::<B, 1>::from_floats([1.0, 2.0], &device);
+        let g = Tensor::<B, 1>::from_floats([0.5, -0.5], &device);
+        opt.update(vec![p], vec![g], 0.1);
+        assert!(opt.master_values_where(&[true]).is_none());
+        opt.set_master(vec![vec![9.0, 9.0]], &device);
+        assert!(opt.master_values_where(&[true]).is_none());
+    }
+
+    #[test]
     fn global_norm_is_euclidean_over_all_tensors() {
         let device = Default::default();
         let a = Tensor::<B, 1>::from_floats([3.0, 0.0], &device);
