@@ -260,20 +260,25 @@ mod tests {
         assert_eq!(clip_coefficient(4.0, 0.0), 1.0);
     }
 
+    /// A table of one vector parameter `name` of `n` values.
+    fn one_param(name: &str, n: usize, decay: bool) -> ParamTable {
+        ParamTable {
+            specs: vec![crate::model::params::ParamSpec {
+                name: name.into(),
+                shape: vec![n],
+                id: burn::module::ParamId::new(),
+                layout: crate::model::params::DiskLayout::Same,
+                decay,
+            }],
+        }
+    }
+
     #[test]
     fn adamw_first_step_matches_closed_form() {
         // After one step m̂ = g and v̂ = g², so the update is lr·g/(|g| + eps) plus decay.
         let device = Default::default();
         let cfg = OptimConfig { weight_decay: 0.1, eps: 1e-8, ..OptimConfig::default() };
-        let table = ParamTable {
-            specs: vec![crate::model::params::ParamSpec {
-                name: "w".into(),
-                shape: vec![3],
-                id: burn::module::ParamId::new(),
-                layout: crate::model::params::DiskLayout::Same,
-                decay: true,
-            }],
-        };
+        let table = one_param("w", 3, true);
         let mut opt = AdamW::<B>::new(&cfg, &table, &device);
         let p = Tensor::<B, 1>::from_floats([1.0, -2.0, 0.5], &device);
         let g = Tensor::<B, 1>::from_floats([0.3, -0.1, 2.0], &device);
@@ -299,15 +304,7 @@ mod tests {
         assert_eq!(wide_dtype(DType::F64), DType::F64);
         // An f32 model is its own master: checkpoints read the model, resume sets nothing.
         let device = Default::default();
-        let table = ParamTable {
-            specs: vec![crate::model::params::ParamSpec {
-                name: "w".into(),
-                shape: vec![2],
-                id: burn::module::ParamId::new(),
-                layout: crate::model::params::DiskLayout::Same,
-                decay: false,
-            }],
-        };
+        let table = one_param("w", 2, false);
         let mut opt = AdamW::<B>::new(&OptimConfig::default(), &table, &device);
         let p = Tensor::<B, 1>::from_floats([1.0, 2.0], &device);
         let g = Tensor::<B, 1>::from_floats([0.5, -0.5], &device);
