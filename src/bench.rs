@@ -602,9 +602,6 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
             "mfu_vs_peak": (tflops / args.peak_tflops * 1e3).round() / 1e3,
             "dtype": format!("{:?}", args.dtype).to_lowercase(),
             "precision": precision,
-            // The vendored burn-cubecl's kernel switches (vendor/README.md), so a line says what ran.
-            "matmul_kernel": std::env::var("HYWORLD_MATMUL").unwrap_or_else(|_| "auto".into()),
-            "softmax_kernel": if std::env::var("HYWORLD_SOFTMAX").is_ok_and(|v| v == "fused") { "fused" } else { "composed" },
             "peak_memory_gib": peak_memory_gib,
             "peak_memory_source": gpu_index.map(|_| "nvidia-smi memory.used after the timed steps (cubecl pools keep their blocks)"),
             "phase_ms_median": phase_ms,

@@ -721,9 +721,4 @@ fn bench_step_reports_a_timed_training_step() {
         assert!(v[key].as_f64().is_some_and(|x| x > 0.0), "{key} missing in {v}");
     }
     assert_eq!(v["tokens_per_step"].as_f64(), Some(2.0 * 256.0), "{v}");
-    // Which kernels ran is part of the figure (burn-cubecl's switches, inherited from here).
-    let matmul = std::env::var("HYWORLD_MATMUL").unwrap_or_else(|_| "auto".into());
-    let fused = std::env::var("HYWORLD_SOFTMAX").is_ok_and(|v| v == "fused");
-    assert_eq!(v["matmul_kernel"].as_str(), Some(matmul.as_str()), "{v}");
-    assert_eq!(v["softmax_kernel"].as_str(), Some(if fused { "fused" } else { "composed" }), "{v}");
 }

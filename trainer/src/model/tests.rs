@@ -310,8 +310,8 @@ fn same_seed_same_weights_and_loss_is_finite() {
     assert!((t.ce - (layout().vocab_size() as f64).ln()).abs() < 0.1, "{t:?}");
 }
 
-/// The vendored burn-autodiff computes softmax and log-softmax as single graph nodes with a
-/// closed-form backward (vendor/README.md); both must match finite differences of the forward.
+/// The attention's softmax and the CE's log-softmax: burn's backward of both must match finite
+/// differences of the forward (along an inner and the last dimension).
 #[test]
 fn softmax_backward_is_the_closed_form() {
     use burn::tensor::activation::{log_softmax, softmax};
