@@ -602,6 +602,7 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
             "mfu_vs_peak": (tflops / args.peak_tflops * 1e3).round() / 1e3,
             "dtype": format!("{:?}", args.dtype).to_lowercase(),
             "precision": precision,
+            "matmul_kernel": trainer::model::matmul::kernel_name(),
             "peak_memory_gib": peak_memory_gib,
             "peak_memory_source": gpu_index.map(|_| "nvidia-smi memory.used after the timed steps (cubecl pools keep their blocks)"),
             "phase_ms_median": phase_ms,

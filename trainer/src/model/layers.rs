@@ -11,6 +11,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Bool, Tensor};
 
 use super::init::Initializer;
+use super::matmul::matmul;
 use super::params::{float_tensor, float_zeros};
 
 /// Value written into masked attention logits before the softmax.
@@ -89,7 +90,7 @@ impl<B: Backend> RotaryHalf<B> {
 /// over b; flattening the tokens gives one [d_in, b·s] × [b·s, d_out] product instead.
 pub fn token_linear<B: Backend>(linear: &Linear<B>, x: Tensor<B, 3>) -> Tensor<B, 3> {
     let [b, s, d] = x.dims();
-    let y = linear.forward(x.reshape([b * s, d]));
+    let y = super::matmul::linear(linear, x.reshape([b * s, d]));
     let out = y.dims()[1];
     y.reshape([b, s, out])
 }
@@ -215,8 +216,8 @@ pub fn attend<B: Backend>(
     let bias = mask.clone().float();
     let bias = if bias.dtype() == q.dtype() { bias } else { bias.cast(q.dtype()) };
     let bias = bias.mul_scalar(MASKED_LOGIT).unsqueeze_dim::<4>(1); // [b or 1, 1, sq, sk]
-    let scores = (q * scale).matmul(k.swap_dims(2, 3)) + bias; // [b, h, sq, sk]
-    softmax(scores, 3).matmul(v)
+    let scores = matmul(q * scale, k.swap_dims(2, 3)) + bias; // [b, h, sq, sk]
+    matmul(softmax(scores, 3), v)
 }
 
 /// Repeat each key/value head `groups` times: [b, kv, s, hd] → [b, kv·groups, s, hd].

@@ -6,6 +6,7 @@ pub mod action_expert;
 pub mod cofinetune;
 pub mod init;
 pub mod layers;
+pub mod matmul;
 pub mod params;
 pub mod world_model;
 
