@@ -4,14 +4,14 @@
 //! Field names are the HF Llama names so that parameter paths (`self_attn.q_proj.weight`, …)
 //! come out of a module walk exactly as HF checkpoints spell them.
 
+use super::kernels::softmax;
 use burn::module::{Module, Param};
 use burn::nn::Linear;
-use burn::tensor::activation::softmax;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Bool, Tensor};
 
 use super::init::Initializer;
-use super::matmul::matmul;
+use super::kernels::matmul;
 use super::params::{float_tensor, float_zeros};
 
 /// Value written into masked attention logits before the softmax.
@@ -90,7 +90,7 @@ impl<B: Backend> RotaryHalf<B> {
 /// over b; flattening the tokens gives one [d_in, b·s] × [b·s, d_out] product instead.
 pub fn token_linear<B: Backend>(linear: &Linear<B>, x: Tensor<B, 3>) -> Tensor<B, 3> {
     let [b, s, d] = x.dims();
-    let y = super::matmul::linear(linear, x.reshape([b * s, d]));
+    let y = super::kernels::linear(linear, x.reshape([b * s, d]));
     let out = y.dims()[1];
     y.reshape([b, s, out])
 }
@@ -217,7 +217,7 @@ pub fn attend<B: Backend>(
     let bias = if bias.dtype() == q.dtype() { bias } else { bias.cast(q.dtype()) };
     let bias = bias.mul_scalar(MASKED_LOGIT).unsqueeze_dim::<4>(1); // [b or 1, 1, sq, sk]
     let scores = matmul(q * scale, k.swap_dims(2, 3)) + bias; // [b, h, sq, sk]
-    matmul(softmax(scores, 3), v)
+    matmul(softmax(scores), v)
 }
 
 /// Repeat each key/value head `groups` times: [b, kv, s, hd] → [b, kv·groups, s, hd].

@@ -5,8 +5,8 @@
 pub mod action_expert;
 pub mod cofinetune;
 pub mod init;
+pub mod kernels;
 pub mod layers;
-pub mod matmul;
 pub mod params;
 pub mod world_model;
 

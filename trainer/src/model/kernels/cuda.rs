@@ -1,0 +1,247 @@
+//! The cuda side of the model's kernels: which concrete backend a generic tensor is on, the
+//! chosen cubek matmul, the fused softmax, and their burn-autodiff nodes.
+
+use std::any::Any;
+
+use burn::backend::Cuda;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, binary, unary};
+use burn::backend::autodiff::{Autodiff, NodeId};
+use burn::tensor::backend::Backend;
+use burn::tensor::ops::{FloatTensor, FloatTensorOps};
+use burn::tensor::{Tensor, TensorPrimitive, bf16};
+use burn_cubecl::kernel::matmul::init_matmul_output;
+use burn_cubecl::tensor::CubeTensor;
+use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
+use cubek::matmul::definition::{MatmulElems, MatmulGlobalElems};
+use cubek::matmul::launch::Strategy;
+use cubek::std::InputBinding;
+
+use super::softmax_rows;
+
+/// The cubek kernel `HYWORLD_MATMUL` names, read once per process; `None` keeps burn's.
+pub fn matmul_kernel() -> Option<&'static Strategy> {
+    use cubek::matmul::components::tile::TileMatmulKind::{Cmma, Mma};
+    use cubek::matmul::routines::{
+        BlueprintStrategy::Inferred, double_buffering::DoubleBufferingArgs,
+        ordered_double_buffering::OrderedSelectionArgs, simple::SimpleArgs,
+    };
+    static SELECTED: std::sync::OnceLock<Option<Strategy>> = std::sync::OnceLock::new();
+    SELECTED
+        .get_or_init(|| {
+            let name = std::env::var("HYWORLD_MATMUL").ok()?;
+            let simple = |tile_matmul, multi_rows| SimpleArgs { tile_matmul, multi_rows };
+            let double = |tile_matmul, specialized| DoubleBufferingArgs { tile_matmul, specialized };
+            let ordered = |tile_matmul, row_count| OrderedSelectionArgs {
+                tile_matmul,
+                partition_k: Some(2),
+                row_count: Some(row_count),
+                rows_per_plane: Some(2),
+            };
+            Some(match name.as_str() {
+                "" | "burn" => return None,
+                "auto" => Strategy::Auto,
+                "simple_cmma" => Strategy::SimpleCyclicCmma(Inferred(simple(Cmma, false))),
+                "simple_mma" => Strategy::SimpleCyclicMma(Inferred(simple(Mma, false))),
+                "simple_mma_rows" => Strategy::SimpleCyclicMma(Inferred(simple(Mma, true))),
+                "double_cmma" => Strategy::DoubleCyclicCmma(Inferred(double(Cmma, false))),
+                "double_mma" => Strategy::DoubleCyclicMma(Inferred(double(Mma, false))),
+                "double_mma_spec" => Strategy::DoubleCyclicMma(Inferred(double(Mma, true))),
+                "ordered_mma_4" => Strategy::OrderedDoubleMma(Inferred(ordered(Mma, 4))),
+                "ordered_mma_8" => Strategy::OrderedDoubleMma(Inferred(ordered(Mma, 8))),
+                "specialized_mma" => Strategy::SpecializedCyclicMma(Inferred(().into())),
+                "simple_tma_mma" => Strategy::SimpleTmaMma(Inferred(simple(Mma, false))),
+                "specialized_tma_mma" => Strategy::SpecializedTmaMma(Inferred(().into())),
+                other => panic!("HYWORLD_MATMUL={other}: no such matmul kernel (trainer/src/model/kernels/cuda.rs)"),
+            })
+        })
+        .as_ref()
+}
+
+fn fused_softmax() -> bool {
+    static ENABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ENABLED.get_or_init(|| super::softmax_kernel_name() == "fused")
+}
+
+/// The product on the chosen kernel when B is a cuda backend and the operands' batch
+/// dimensions agree (a broadcast product stays burn's); otherwise the operands back.
+pub fn matmul<B: Backend, const D: usize>(
+    lhs: Tensor<B, D>,
+    rhs: Tensor<B, D>,
+) -> Result<Tensor<B, D>, (Tensor<B, D>, Tensor<B, D>)> {
+    if matmul_kernel().is_none() || lhs.dims()[..D - 2] != rhs.dims()[..D - 2] {
+        return Err((lhs, rhs));
+    }
+    on_cuda::<KernelMatmul, B, D, 2>([lhs, rhs]).map_err(|[lhs, rhs]| (lhs, rhs))
+}
+
+/// The fused softmax over the last dimension when B is a cuda backend and it is switched on.
+pub fn softmax<B: Backend, const D: usize>(x: Tensor<B, D>) -> Result<Tensor<B, D>, Tensor<B, D>> {
+    if !fused_softmax() {
+        return Err(x);
+    }
+    on_cuda::<FusedSoftmax, B, D, 1>([x]).map_err(|[x]| x)
+}
+
+/// An op with a cube kernel, with and without autodiff.
+trait KernelOp<const N: usize> {
+    fn plain<C: CubeOps>(inputs: [FloatTensor<C>; N]) -> FloatTensor<C>;
+    fn tracked<C: CubeOps>(inputs: [FloatTensor<Autodiff<C>>; N]) -> FloatTensor<Autodiff<C>>;
+}
+
+/// `Op` on the cuda backend B is (bf16 or f32, with or without autodiff), or the inputs back
+/// when B is none of them. The model code is generic over any backend; this is the one place
+/// that asks which backend it is, so that the model needs no cuda-only trait bound.
+fn on_cuda<Op: KernelOp<N>, B: Backend, const D: usize, const N: usize>(
+    inputs: [Tensor<B, D>; N],
+) -> Result<Tensor<B, D>, [Tensor<B, D>; N]> {
+    type Bf16 = Cuda<bf16, i32>;
+    type F32 = Cuda<f32, i32>;
+    on::<Autodiff<Bf16>, B, D, N>(inputs, Op::tracked::<Bf16>)
+        .or_else(|inputs| on::<Autodiff<F32>, B, D, N>(inputs, Op::tracked::<F32>))
+        .or_else(|inputs| on::<Bf16, B, D, N>(inputs, Op::plain::<Bf16>))
+        .or_else(|inputs| on::<F32, B, D, N>(inputs, Op::plain::<F32>))
+}
+
+fn on<X: Backend, B: Backend, const D: usize, const N: usize>(
+    inputs: [Tensor<B, D>; N],
+    op: fn([FloatTensor<X>; N]) -> FloatTensor<X>,
+) -> Result<Tensor<B, D>, [Tensor<B, D>; N]> {
+    let inputs: [Tensor<X, D>; N] = same(inputs)?;
+    let out = op(inputs.map(|t| t.into_primitive().tensor()));
+    Ok(same(Tensor::<X, D>::from_primitive(TensorPrimitive::Float(out))).ok().expect("B is X"))
+}
+
+/// x as a U when T is U, else x back.
+fn same<T: 'static, U: 'static>(x: T) -> Result<U, T> {
+    let boxed: Box<dyn Any> = Box::new(x);
+    boxed.downcast::<U>().map(|u| *u).map_err(|b| *b.downcast::<T>().expect("a box of T"))
+}
+
+/// A cube backend's kernels.
+pub trait CubeOps: Backend {
+    fn kernel_matmul(lhs: FloatTensor<Self>, rhs: FloatTensor<Self>) -> FloatTensor<Self>;
+    fn fused_softmax(x: FloatTensor<Self>) -> FloatTensor<Self>;
+    fn fused_softmax_backward(y: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self>;
+}
+
+impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> CubeOps for CubeBackend<R, F, I, BT> {
+    fn kernel_matmul(lhs: CubeTensor<R>, rhs: CubeTensor<R>) -> CubeTensor<R> {
+        let strategy = matmul_kernel().expect("a kernel is chosen");
+        let out = init_matmul_output(&lhs, &rhs, lhs.dtype);
+        let mut dtypes = MatmulElems::from_globals(&MatmulGlobalElems {
+            lhs: lhs.dtype.into(),
+            rhs: rhs.dtype.into(),
+            out: out.dtype.into(),
+        });
+        let launched = cubek::matmul::launch::launch_ref(
+            strategy,
+            &out.client,
+            InputBinding::new(lhs.clone().binding(), lhs.dtype.into()),
+            InputBinding::new(rhs.clone().binding(), rhs.dtype.into()),
+            out.clone().binding(),
+            &mut dtypes,
+        );
+        match launched {
+            Ok(()) => out,
+            Err(error) => {
+                tracing::debug!(?error, "the chosen matmul kernel cannot take this product; burn's runs it");
+                Self::float_matmul(lhs, rhs)
+            }
+        }
+    }
+
+    fn fused_softmax(x: CubeTensor<R>) -> CubeTensor<R> {
+        if softmax_rows::supported(&x) {
+            softmax_rows::forward(x)
+        } else {
+            let dim = x.meta.num_dims() - 1;
+            let max = Self::float_max_dim(x.clone(), dim);
+            let exp = Self::float_exp(Self::float_sub(x, max));
+            let sum = Self::float_sum_dim(exp.clone(), dim);
+            Self::float_div(exp, sum)
+        }
+    }
+
+    fn fused_softmax_backward(y: CubeTensor<R>, grad: CubeTensor<R>) -> CubeTensor<R> {
+        if softmax_rows::supported(&y) {
+            softmax_rows::backward(y, grad)
+        } else {
+            let dim = y.meta.num_dims() - 1;
+            let dot = Self::float_sum_dim(Self::float_mul(grad.clone(), y.clone()), dim);
+            Self::float_mul(y, Self::float_sub(grad, dot))
+        }
+    }
+}
+
+/// burn-autodiff's matmul node with the chosen kernel: the same saved operands and the same
+/// two backward products (grad · rhsᵀ, lhsᵀ · grad), none of them broadcast.
+#[derive(Debug)]
+struct KernelMatmul;
+
+impl<C: CubeOps> Backward<C, 2> for KernelMatmul {
+    type State = (Option<NodeId>, Option<NodeId>);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
+        let (lhs, rhs) = ops.state;
+        let lhs: Option<FloatTensor<C>> = lhs.map(|id| checkpointer.retrieve_node_output(id));
+        let rhs: Option<FloatTensor<C>> = rhs.map(|id| checkpointer.retrieve_node_output(id));
+        binary::<C, _, _>(
+            ops.parents,
+            ops.node,
+            grads,
+            |grad| C::kernel_matmul(grad, C::float_transpose(rhs.expect("rhs saved for lhs's gradient"))),
+            |grad| C::kernel_matmul(C::float_transpose(lhs.expect("lhs saved for rhs's gradient")), grad),
+        );
+    }
+}
+
+impl KernelOp<2> for KernelMatmul {
+    fn plain<C: CubeOps>([lhs, rhs]: [FloatTensor<C>; 2]) -> FloatTensor<C> {
+        C::kernel_matmul(lhs, rhs)
+    }
+
+    fn tracked<C: CubeOps>([lhs, rhs]: [FloatTensor<Autodiff<C>>; 2]) -> FloatTensor<Autodiff<C>> {
+        let (lhs_tracked, rhs_tracked) = (lhs.is_tracked(), rhs.is_tracked());
+        let prep = KernelMatmul.prepare::<NoCheckpointing>([lhs.node.clone(), rhs.node.clone()]);
+        match prep.compute_bound().stateful() {
+            OpsKind::Tracked(mut prep) => {
+                let lhs_state = rhs_tracked.then(|| prep.checkpoint(&lhs));
+                let rhs_state = lhs_tracked.then(|| prep.checkpoint(&rhs));
+                prep.finish((lhs_state, rhs_state), C::kernel_matmul(lhs.primitive, rhs.primitive))
+            }
+            OpsKind::UnTracked(prep) => prep.finish(C::kernel_matmul(lhs.primitive, rhs.primitive)),
+        }
+    }
+}
+
+/// Softmax as one autodiff node that keeps only its output y: the backward needs nothing else.
+#[derive(Debug)]
+struct FusedSoftmax;
+
+impl<C: CubeOps> Backward<C, 1> for FusedSoftmax {
+    type State = FloatTensor<C>;
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let y = ops.state;
+        unary::<C, _>(ops.parents, ops.node, grads, |grad| C::fused_softmax_backward(y, grad));
+    }
+}
+
+impl KernelOp<1> for FusedSoftmax {
+    fn plain<C: CubeOps>([x]: [FloatTensor<C>; 1]) -> FloatTensor<C> {
+        C::fused_softmax(x)
+    }
+
+    fn tracked<C: CubeOps>([x]: [FloatTensor<Autodiff<C>>; 1]) -> FloatTensor<Autodiff<C>> {
+        match FusedSoftmax.prepare::<NoCheckpointing>([x.node.clone()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let y = C::fused_softmax(x.primitive);
+                prep.finish(y.clone(), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(C::fused_softmax(x.primitive)),
+        }
+    }
+}

@@ -1,0 +1,97 @@
+//! The model's heavy kernels, in one place so that the cuda build can choose them: the matrix
+//! products (projections, attention scores, attention-weighted values) and the attention
+//! softmax.
+//!
+//! - **Matmul.** Without burn's `autotune` feature, burn-cubecl 0.21 runs every cuda matmul
+//!   through cubek's `Strategy::Auto` (SimpleCyclicCmma with its default blueprint): ~10× slower
+//!   than cuBLAS on an H100 for the trainer's GEMMs (docs/perf.md, round 9), and its autotune
+//!   spends 10–25 s per shape at every start (round 8). `HYWORLD_MATMUL=<kernel>` makes the cuda
+//!   build launch that cubek kernel family itself, in the forward and in both products of the
+//!   backward; a product the kernel cannot take falls back to burn's.
+//! - **Softmax.** burn composes it from max, sub, exp, sum and div, five passes over the
+//!   b × h × s² scores whose two broadcast ones ran at a third of the copy bandwidth, and its
+//!   autodiff keeps several of them for the backward. `HYWORLD_SOFTMAX=fused` runs one kernel
+//!   forward and one backward (`y ⊙ (g − Σ g ⊙ y)`), keeping only the output.
+//!
+//! On the CPU backend, and on cuda without the variables, every op is burn's, bit for bit.
+
+use burn::nn::Linear;
+use burn::tensor::{Tensor, backend::Backend};
+
+#[cfg(feature = "cuda")]
+mod cuda;
+#[cfg(feature = "cuda")]
+mod softmax_rows;
+
+/// `lhs · rhs` over the last two dimensions, batched over the rest.
+pub fn matmul<B: Backend, const D: usize>(lhs: Tensor<B, D>, rhs: Tensor<B, D>) -> Tensor<B, D> {
+    #[cfg(feature = "cuda")]
+    let (lhs, rhs) = match cuda::matmul(lhs, rhs) {
+        Ok(product) => return product,
+        Err(operands) => operands,
+    };
+    lhs.matmul(rhs)
+}
+
+/// `linear` on the rows of x: [n, d_in] → [n, d_out].
+pub fn linear<B: Backend>(linear: &Linear<B>, x: Tensor<B, 2>) -> Tensor<B, 2> {
+    #[cfg(feature = "cuda")]
+    if cuda::matmul_kernel().is_some() {
+        let y = matmul(x, linear.weight.val());
+        return match &linear.bias {
+            Some(bias) => y + bias.val().unsqueeze_dim(0),
+            None => y,
+        };
+    }
+    linear.forward(x)
+}
+
+/// Softmax along the last dimension.
+pub fn softmax<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
+    #[cfg(feature = "cuda")]
+    let x = match cuda::softmax(x) {
+        Ok(y) => return y,
+        Err(x) => x,
+    };
+    burn::tensor::activation::softmax(x, D - 1)
+}
+
+/// The name of the matmul kernel `HYWORLD_MATMUL` chose, `"burn"` when unset (burn's own).
+pub fn matmul_kernel_name() -> String {
+    std::env::var("HYWORLD_MATMUL").unwrap_or_else(|_| "burn".into())
+}
+
+/// `"fused"` when `HYWORLD_SOFTMAX=fused` chose the fused softmax kernels, else `"burn"`.
+pub fn softmax_kernel_name() -> &'static str {
+    if std::env::var("HYWORLD_SOFTMAX").is_ok_and(|v| v == "fused") { "fused" } else { "burn" }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::backend::NdArray;
+    use burn::module::Param;
+    use burn::tensor::{Tensor, TensorData};
+
+    type B = NdArray<f32>;
+
+    fn tensor<const D: usize>(values: &[f32], shape: [usize; D]) -> Tensor<B, D> {
+        Tensor::from_data(TensorData::new(values.to_vec(), shape), &Default::default())
+    }
+
+    /// Batched products with strided (transposed) operands, as the attention takes them, and a
+    /// linear with bias, against products worked by hand.
+    #[test]
+    fn products_match_hand_computed_ones() {
+        let a = tensor(&[1., 2., 3., 4., 5., 6., 7., 8.], [2, 2, 2]);
+        let b = tensor(&[1., 0., 2., 1., -1., 1., 0., 3.], [2, 2, 2]).swap_dims(1, 2);
+        // batch 0: [[1,2],[3,4]]·[[1,2],[0,1]]; batch 1: [[5,6],[7,8]]·[[-1,0],[1,3]]
+        let expected = [1., 4., 3., 10., 1., 18., 1., 24.];
+        assert_eq!(super::matmul(a, b).into_data().to_vec::<f32>().unwrap(), expected);
+
+        let mut linear = burn::nn::LinearConfig::new(2, 3).init::<B>(&Default::default());
+        linear.weight = Param::from_tensor(tensor(&[1., 0., 2., -1., 1., 0.], [2, 3]));
+        linear.bias = Some(Param::from_tensor(tensor(&[0.5, 0., -1.], [3])));
+        let y = super::linear(&linear, tensor(&[1., 2., 3., -1.], [2, 2]));
+        assert_eq!(y.into_data().to_vec::<f32>().unwrap(), [-0.5, 2., 1., 4.5, -1., 5.]);
+    }
+}

@@ -1,0 +1,156 @@
+//! Softmax over the last dimension in one cube kernel. burn's default composes it from
+//! max/sub/exp/sum/div, five passes whose two broadcast ones (sub, div: the row statistic
+//! against every element) ran at a third of the copy bandwidth on an H100; here one plane
+//! (warp) owns a row, reduces its max and sum with plane operations in f32, and
+//! writes the normalised exponentials: the row is read three times (from L1/L2 after the first)
+//! and written once. The backward (`y ⊙ (g − Σ g ⊙ y)`) is one kernel of the same shape,
+//! where burn-autodiff's closed form takes four (one of them a broadcast).
+
+use burn_cubecl::CubeRuntime;
+use burn_cubecl::kernel::into_contiguous;
+use burn_cubecl::ops::numeric::empty_device_dtype;
+use burn_cubecl::tensor::CubeTensor;
+use cubecl::features::Plane;
+use cubecl::prelude::*;
+
+/// Rows handled by one cube (one plane each).
+const ROWS_PER_CUBE: u32 = 8;
+
+#[cube(launch, address_type = "dynamic")]
+fn softmax_rows_kernel<E: Float>(input: &Tensor<E>, output: &mut Tensor<E>, #[define(E)] _dtype: StorageType) {
+    let cols = input.shape(input.rank() - 1);
+    let rows = input.len() / cols;
+    let row = CUBE_POS as usize * CUBE_DIM_Y as usize + UNIT_POS_Y as usize;
+    if row >= rows {
+        terminate!();
+    }
+    let base = row * cols;
+    let lane = UNIT_POS_X as usize;
+    let step = CUBE_DIM_X as usize;
+    let per_lane = cols.div_ceil(step);
+
+    let mut max = f32::min_value();
+    for j in 0..per_lane {
+        let i = lane + j * step;
+        if i < cols {
+            max = f32::max(max, f32::cast_from(input[base + i]));
+        }
+    }
+    let max = plane_max(max);
+
+    let mut sum = f32::new(0.0);
+    for j in 0..per_lane {
+        let i = lane + j * step;
+        if i < cols {
+            sum += f32::exp(f32::cast_from(input[base + i]) - max);
+        }
+    }
+    let sum = plane_sum(sum);
+
+    for j in 0..per_lane {
+        let i = lane + j * step;
+        if i < cols {
+            output[base + i] = E::cast_from(f32::exp(f32::cast_from(input[base + i]) - max) / sum);
+        }
+    }
+}
+
+#[cube(launch, address_type = "dynamic")]
+fn softmax_rows_backward_kernel<E: Float>(
+    output: &Tensor<E>,
+    grad: &Tensor<E>,
+    input_grad: &mut Tensor<E>,
+    #[define(E)] _dtype: StorageType,
+) {
+    let cols = output.shape(output.rank() - 1);
+    let rows = output.len() / cols;
+    let row = CUBE_POS as usize * CUBE_DIM_Y as usize + UNIT_POS_Y as usize;
+    if row >= rows {
+        terminate!();
+    }
+    let base = row * cols;
+    let lane = UNIT_POS_X as usize;
+    let step = CUBE_DIM_X as usize;
+    let per_lane = cols.div_ceil(step);
+
+    let mut dot = f32::new(0.0);
+    for j in 0..per_lane {
+        let i = lane + j * step;
+        if i < cols {
+            dot += f32::cast_from(grad[base + i]) * f32::cast_from(output[base + i]);
+        }
+    }
+    let dot = plane_sum(dot);
+
+    for j in 0..per_lane {
+        let i = lane + j * step;
+        if i < cols {
+            let y = f32::cast_from(output[base + i]);
+            input_grad[base + i] = E::cast_from(y * (f32::cast_from(grad[base + i]) - dot));
+        }
+    }
+}
+
+/// Whether this client can run the kernels: they need plane (warp) operations of 32 lanes.
+pub fn supported<R: CubeRuntime>(tensor: &CubeTensor<R>) -> bool {
+    let properties = tensor.client.properties();
+    properties.features.plane.contains(Plane::Ops)
+        && properties.hardware.plane_size_max >= 32
+        && tensor.meta.num_dims() >= 1
+        && tensor.meta.shape()[tensor.meta.num_dims() - 1] > 0
+}
+
+/// One plane per row of `reference` (its last dimension): the cube shape and count.
+fn row_launch<R: CubeRuntime>(reference: &CubeTensor<R>) -> (CubeCount, CubeDim) {
+    let cols = reference.meta.shape()[reference.meta.num_dims() - 1];
+    let rows = reference.meta.num_elements() / cols;
+    let plane = reference.client.properties().hardware.plane_size_max.min(32);
+    let cubes = rows.div_ceil(ROWS_PER_CUBE as usize) as u32;
+    (CubeCount::Static(cubes, 1, 1), CubeDim::new_2d(plane, ROWS_PER_CUBE))
+}
+
+/// Softmax of `tensor` along its last dimension (made contiguous first).
+pub fn forward<R: CubeRuntime>(tensor: CubeTensor<R>) -> CubeTensor<R> {
+    let tensor = into_contiguous(tensor);
+    let output =
+        empty_device_dtype(tensor.client.clone(), tensor.device.clone(), tensor.meta.shape().clone(), tensor.dtype);
+    let (count, dim) = row_launch(&tensor);
+    let dtype = tensor.dtype;
+    softmax_rows_kernel::launch(
+        &output.client,
+        count,
+        dim,
+        address_type(&[&tensor, &output]),
+        tensor.into_tensor_arg(),
+        output.clone().into_tensor_arg(),
+        dtype.into(),
+    );
+    output
+}
+
+/// The input gradient of [`forward`], `y ⊙ (g − Σ g ⊙ y)` row by row, from its output
+/// `y` and the output gradient `g` (same shape and dtype; made contiguous first).
+pub fn backward<R: CubeRuntime>(output: CubeTensor<R>, grad: CubeTensor<R>) -> CubeTensor<R> {
+    let output = into_contiguous(output);
+    let grad = into_contiguous(grad);
+    let input_grad =
+        empty_device_dtype(output.client.clone(), output.device.clone(), output.meta.shape().clone(), output.dtype);
+    let (count, dim) = row_launch(&output);
+    let dtype = output.dtype;
+    softmax_rows_backward_kernel::launch(
+        &input_grad.client,
+        count,
+        dim,
+        address_type(&[&output, &grad, &input_grad]),
+        output.into_tensor_arg(),
+        grad.into_tensor_arg(),
+        input_grad.clone().into_tensor_arg(),
+        dtype.into(),
+    );
+    input_grad
+}
+
+/// The widest address type any of the tensors needs (burn-cubecl's own rule, per tensor).
+fn address_type<R: CubeRuntime>(tensors: &[&CubeTensor<R>]) -> AddressType {
+    tensors.iter().map(|t| t.required_address_type()).max().unwrap_or_default()
+}
