@@ -110,7 +110,12 @@ pub fn allreduce_rank(args: &RankArgs) -> Result<()> {
         let id = hex::decode(hex_id).context("--nccl-id is not hex")?;
         let mut c = NcclCollective::join(args.rank, args.world, &id, args.rank)?;
         let (times, correct) = c.time_device_all_reduce(args.mib * (1 << 20) / 4, args.iters, args.warmup)?;
-        println!("{}", figures(&times, args.world, args.mib, correct));
+        let mut result = figures(&times, args.world, args.mib, correct);
+        #[cfg(feature = "cuda")]
+        {
+            result["burn_gradients_correct"] = json!(burn_gradients_reduce(&mut c, args.rank, args.world)?);
+        }
+        println!("{result}");
         return Ok(());
     }
     let cfg = TcpGroupConfig {
@@ -126,6 +131,39 @@ pub fn allreduce_rank(args: &RankArgs) -> Result<()> {
     let (times, correct) = measure(&mut c, args.mib, args.iters, args.warmup)?;
     println!("{}", figures(&times, args.peers.len(), args.mib, correct));
     Ok(())
+}
+
+/// The training loop's device path (`collective::device`) on burn-cuda tensors: gradients of
+/// three sizes, in bf16 and in f32, each filled with rank + 1, must come back as the sum of
+/// 1..=world in every element and keep their dtype.
+#[cfg(feature = "cuda")]
+fn burn_gradients_reduce(c: &mut NcclCollective, rank: usize, world: usize) -> Result<bool> {
+    use burn::backend::cuda::CudaDevice;
+    use burn::tensor::{DType, Tensor};
+    use trainer::collective::device::all_reduce_on_device;
+    use trainer::cuda::{CudaBf16, CudaF32};
+
+    fn check<B: burn::tensor::backend::Backend>(
+        c: &mut NcclCollective,
+        device: &B::Device,
+        rank: usize,
+        world: usize,
+    ) -> Result<bool> {
+        let sizes = [1usize, 1000, 70_001];
+        let grads: Vec<Tensor<B, 1>> = sizes.iter().map(|&n| Tensor::full([n], (rank + 1) as f32, device)).collect();
+        let dtype = grads[0].dtype();
+        let Ok(reduced) = all_reduce_on_device(c, grads)? else {
+            anyhow::bail!("the nccl collective took the host path")
+        };
+        let want = (world * (world + 1) / 2) as f32;
+        Ok(reduced.into_iter().zip(sizes).all(|(g, n)| {
+            g.dtype() == dtype
+                && g.dims() == [n]
+                && g.cast(DType::F32).into_data().to_vec::<f32>().is_ok_and(|v| v.iter().all(|&x| x == want))
+        }))
+    }
+    let device = CudaDevice::new(rank);
+    Ok(check::<CudaBf16>(c, &device, rank, world)? && check::<CudaF32>(c, &device, rank, world)?)
 }
 
 /// Single-stream loopback TCP throughput in GB/s (the ceiling for one ring link).

@@ -7,6 +7,8 @@ pub mod cofinetune;
 pub mod collective;
 pub mod config;
 pub mod control;
+#[cfg(feature = "cuda")]
+pub mod cuda;
 pub mod data;
 pub mod error;
 pub mod eval;

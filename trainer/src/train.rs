@@ -624,13 +624,19 @@ fn checkpoint_done(
 }
 
 /// Sum gradients over the group in buckets, in parameter walk order (the same layout on every
-/// rank), and write them back as per-parameter tensors.
+/// rank), and write them back as per-parameter tensors. A cuda rank whose collective reduces
+/// device buffers (`nccl`) sums them on the GPU instead, in one buffer.
 fn all_reduce_gradients<B: burn::tensor::backend::Backend>(
     collective: &mut dyn Collective,
     grads: Vec<Tensor<B, 1>>,
     bucket_elems: usize,
     device: &B::Device,
 ) -> Result<Vec<Tensor<B, 1>>> {
+    #[cfg(feature = "cuda")]
+    let grads = match crate::collective::device::all_reduce_on_device(collective, grads)? {
+        Ok(reduced) => return Ok(reduced),
+        Err(grads) => grads,
+    };
     let sizes: Vec<usize> = grads.iter().map(|g| g.dims()[0]).collect();
     let mut flat = Vec::with_capacity(sizes.iter().sum());
     for g in grads {

@@ -5,6 +5,8 @@
 //! predecessor to receive from — so the `local` (threads) and `tcp` (processes) backends reduce
 //! in exactly the same order and give bit-identical results.
 
+#[cfg(feature = "cuda")]
+pub mod device;
 pub mod local;
 pub mod nccl;
 pub mod recorder;
@@ -72,6 +74,24 @@ pub trait Collective: Send {
     fn take_wait_seconds(&mut self) -> f64 {
         0.0
     }
+
+    /// The reduction over buffers in GPU memory, for a backend that has one (`nccl`); the
+    /// others reduce host slices only.
+    fn device_reduce(&mut self) -> Option<&mut dyn DeviceReduce> {
+        None
+    }
+}
+
+/// All-reduce of a buffer that lies in this rank's GPU memory (the CUDA primary context of its
+/// device, where burn-cuda allocates), without a copy through the host.
+pub trait DeviceReduce {
+    /// Sum the `len` f32 at device address `ptr` over all ranks, in place; returns once the
+    /// result is in memory.
+    ///
+    /// # Safety
+    /// `ptr` must address `len` f32 of this rank's GPU that nothing reads or writes until this
+    /// returns, with every kernel that wrote them finished.
+    unsafe fn all_reduce_sum_at(&mut self, ptr: u64, len: usize) -> Result<()>;
 }
 
 /// The group of one: every collective is the identity.

@@ -3,10 +3,10 @@
 //!
 //! The communicator is named by a 128-byte unique id that rank 0's process makes
 //! ([`unique_id`]; NCCL starts its bootstrap listener in that process) and the coordinator hands
-//! to every rank at registration. [`NcclCollective`] implements the trainer's [`Collective`] on
-//! host slices by staging them through one device buffer (the loop hands the collective its
-//! flattened gradient on the host, as it does for every backend), and offers
-//! [`NcclCollective::all_reduce_sum_device`] for buffers already on the GPU.
+//! to every rank at registration. [`NcclCollective`] reduces the gradient where it lies: a cuda
+//! rank's training loop hands it burn-cuda's device buffer by address ([`super::DeviceReduce`],
+//! `collective::device`), with no copy through host memory. Host slices (the loss sums, the
+//! barrier, a CPU rank) are staged through one reused device buffer.
 //!
 //! Built without the `cuda` feature, [`unique_id`] and [`NcclCollective::join`] return an error
 //! that says so; nothing else changes.
@@ -88,6 +88,20 @@ mod imp {
                 .all_reduce_in_place(data, &ReduceOp::Sum)
                 .map_err(|e| Error::Invalid(format!("nccl all-reduce of {} floats: {e:?}", data.len())))?;
             self.stream.synchronize().map_err(|e| Error::Invalid(format!("nccl all-reduce: {e:?}")))
+        }
+
+        /// See [`DeviceReduce::all_reduce_sum_at`].
+        pub(super) unsafe fn all_reduce_at(&mut self, ptr: u64, len: usize) -> Result<()> {
+            if len == 0 {
+                return Ok(());
+            }
+            // SAFETY (the caller's contract): `ptr` holds `len` f32 of this GPU that nobody
+            // touches meanwhile. The slice borrows them for the call and is leaked afterwards,
+            // so cudarc never frees memory burn-cuda owns.
+            let mut slice = unsafe { self.stream.upgrade_device_ptr::<f32>(ptr, len) };
+            let reduced = self.all_reduce_sum_device(&mut slice);
+            slice.leak();
+            reduced
         }
 
         /// Time `iters` device all-reduces (after `warmup`) of `floats` f32 filled with
@@ -234,6 +248,21 @@ impl Collective for NcclCollective {
     }
     fn recorder(&self) -> &FlightRecorder {
         &self.recorder
+    }
+    #[cfg(feature = "cuda")]
+    fn device_reduce(&mut self) -> Option<&mut dyn super::DeviceReduce> {
+        Some(self)
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl super::DeviceReduce for NcclCollective {
+    unsafe fn all_reduce_sum_at(&mut self, ptr: u64, len: usize) -> Result<()> {
+        let started = std::time::Instant::now();
+        // SAFETY: the caller's contract is this one's.
+        let out = unsafe { self.all_reduce_at(ptr, len) };
+        tracing::trace!(floats = len, ms = started.elapsed().as_secs_f64() * 1e3, "nccl device all-reduce");
+        out
     }
 }
 

@@ -1,9 +1,6 @@
 //! The cuda side of the model's kernels: which concrete backend a generic tensor is on, the
 //! chosen cubek matmul, the fused softmax, and their burn-autodiff nodes.
 
-use std::any::Any;
-
-use burn::backend::Cuda;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
@@ -11,7 +8,7 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, binary, unary};
 use burn::backend::autodiff::{Autodiff, NodeId};
 use burn::tensor::backend::Backend;
 use burn::tensor::ops::{FloatTensor, FloatTensorOps};
-use burn::tensor::{Tensor, TensorPrimitive, bf16};
+use burn::tensor::{Tensor, TensorPrimitive};
 use burn_cubecl::kernel::matmul::init_matmul_output;
 use burn_cubecl::tensor::CubeTensor;
 use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
@@ -20,6 +17,7 @@ use cubek::matmul::launch::Strategy;
 use cubek::std::InputBinding;
 
 use super::softmax_rows;
+use crate::cuda::{CudaBf16, CudaF32, same};
 
 /// The cubek kernel `HYWORLD_MATMUL` names, read once per process; `None` keeps burn's.
 pub fn matmul_kernel() -> Option<&'static Strategy> {
@@ -97,12 +95,10 @@ trait KernelOp<const N: usize> {
 fn on_cuda<Op: KernelOp<N>, B: Backend, const D: usize, const N: usize>(
     inputs: [Tensor<B, D>; N],
 ) -> Result<Tensor<B, D>, [Tensor<B, D>; N]> {
-    type Bf16 = Cuda<bf16, i32>;
-    type F32 = Cuda<f32, i32>;
-    on::<Autodiff<Bf16>, B, D, N>(inputs, Op::tracked::<Bf16>)
-        .or_else(|inputs| on::<Autodiff<F32>, B, D, N>(inputs, Op::tracked::<F32>))
-        .or_else(|inputs| on::<Bf16, B, D, N>(inputs, Op::plain::<Bf16>))
-        .or_else(|inputs| on::<F32, B, D, N>(inputs, Op::plain::<F32>))
+    on::<Autodiff<CudaBf16>, B, D, N>(inputs, Op::tracked::<CudaBf16>)
+        .or_else(|inputs| on::<Autodiff<CudaF32>, B, D, N>(inputs, Op::tracked::<CudaF32>))
+        .or_else(|inputs| on::<CudaBf16, B, D, N>(inputs, Op::plain::<CudaBf16>))
+        .or_else(|inputs| on::<CudaF32, B, D, N>(inputs, Op::plain::<CudaF32>))
 }
 
 fn on<X: Backend, B: Backend, const D: usize, const N: usize>(
@@ -112,12 +108,6 @@ fn on<X: Backend, B: Backend, const D: usize, const N: usize>(
     let inputs: [Tensor<X, D>; N] = same(inputs)?;
     let out = op(inputs.map(|t| t.into_primitive().tensor()));
     Ok(same(Tensor::<X, D>::from_primitive(TensorPrimitive::Float(out))).ok().expect("B is X"))
-}
-
-/// x as a U when T is U, else x back.
-fn same<T: 'static, U: 'static>(x: T) -> Result<U, T> {
-    let boxed: Box<dyn Any> = Box::new(x);
-    boxed.downcast::<U>().map(|u| *u).map_err(|b| *b.downcast::<T>().expect("a box of T"))
 }
 
 /// A cube backend's kernels.
