@@ -110,11 +110,13 @@ pub fn allreduce_rank(args: &RankArgs) -> Result<()> {
         let id = hex::decode(hex_id).context("--nccl-id is not hex")?;
         let mut c = NcclCollective::join(args.rank, args.world, &id, args.rank)?;
         let (times, correct) = c.time_device_all_reduce(args.mib * (1 << 20) / 4, args.iters, args.warmup)?;
-        let mut result = figures(&times, args.world, args.mib, correct);
+        let result = figures(&times, args.world, args.mib, correct);
         #[cfg(feature = "cuda")]
-        {
+        let result = {
+            let mut result = result;
             result["burn_gradients_correct"] = json!(burn_gradients_reduce(&mut c, args.rank, args.world)?);
-        }
+            result
+        };
         println!("{result}");
         return Ok(());
     }

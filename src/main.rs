@@ -2,6 +2,7 @@
 //! everything real lives in the `trainer` library.
 
 mod bench;
+mod bench_kernels;
 mod cluster;
 mod commands;
 mod plot;
@@ -270,6 +271,10 @@ enum BenchCommand {
     /// shape on synthetic tokens, timed like `shared/bench/torch_pretrain_ref.py`: one JSON line
     /// with step ms (median), tokens/s, model TFLOP/s and MFU.
     Step(bench::StepArgs),
+    /// The model's kernels (matmul, attention softmax) one at a time: output and input
+    /// gradients against an f64 host reference, forward + backward time against burn's own op
+    /// (on cuda, the kernels HYWORLD_MATMUL / HYWORLD_SOFTMAX chose).
+    Kernels(bench_kernels::KernelsArgs),
     /// One rank of `bench allreduce` (started by it).
     #[command(hide = true)]
     AllreduceRank(bench::RankArgs),
@@ -422,6 +427,7 @@ fn run() -> Result<()> {
         Command::Bench { command: BenchCommand::AllreduceRank(args) } => bench::allreduce_rank(&args),
         Command::Bench { command: BenchCommand::Checkpoint(args) } => bench::checkpoint(&args),
         Command::Bench { command: BenchCommand::Step(args) } => bench::step(&args),
+        Command::Bench { command: BenchCommand::Kernels(args) } => bench_kernels::kernels(&args),
         Command::Data { command: DataCommand::Synth { config } } => commands::data_synth(&config),
         Command::Data { command: DataCommand::Tokenize { config, vq, vae } } => {
             commands::data_tokenize(&config, vq.as_deref(), vae.as_deref())

@@ -712,6 +712,25 @@ fn resume_on_a_smaller_world_continues_the_data_order() {
     }
 }
 
+/// The kernels bench on the CPU: burn's ndarray ops against the f64 host reference, forward and
+/// gradients, at a non-square shape (so a transposed operand or a wrong reduction axis shows).
+#[test]
+fn bench_kernels_checks_outputs_and_gradients_against_an_f64_reference() {
+    let out = run(&strings(&[
+        "bench", "kernels", "--heads", "2", "--seq", "48", "--matmul", "40", "24", "56", "--iters", "2",
+    ]));
+    let line = out.lines().rev().find(|l| l.starts_with('{')).expect("a JSON line");
+    let v: Value = serde_json::from_str(line).unwrap();
+    for op in ["softmax", "matmul"] {
+        assert_eq!(v[op]["kernel"], "burn", "{v}");
+        for key in ["output_rel_err", "grad_rel_err"] {
+            assert!(v[op][key].as_f64().is_some_and(|e| (0.0..1e-5).contains(&e)), "{op}.{key} in {v}");
+        }
+        assert!(v[op]["fwd_bwd_ms"].as_f64().is_some_and(|t| t > 0.0), "{v}");
+    }
+    assert_eq!(v["matmul"]["mkn"], serde_json::json!([40, 24, 56]), "{v}");
+}
+
 #[test]
 fn bench_step_reports_a_timed_training_step() {
     let out = run(&strings(&["bench", "step", "--steps", "2", "--warmup", "1", "--set", "train.micro_batch=2"]));

@@ -1,0 +1,188 @@
+//! `hyworld bench kernels`: the model's kernels (`trainer::model::kernels`) one at a time,
+//! checked against an f64 host reference (the output and the input gradients of a weighted
+//! sum) and timed, forward + backward, against burn's own op on the same device in the same
+//! process. On cuda it checks the kernels `HYWORLD_MATMUL` and `HYWORLD_SOFTMAX` chose; on the
+//! CPU, the burn ops every CPU run takes.
+
+use std::time::Instant;
+
+use anyhow::{Result, bail};
+use burn::tensor::backend::AutodiffBackend;
+use burn::tensor::{DType, Tensor, TensorData};
+use clap::Args;
+use serde_json::{Value, json};
+use trainer::model::kernels;
+
+use crate::bench::StepDtype;
+
+#[derive(Args, Debug)]
+pub struct KernelsArgs {
+    /// `cpu` (ndarray) or `cuda` (a `--features cuda` build; LOCAL_RANK picks the GPU).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Float type of the tensors (bf16: cuda only).
+    #[arg(long, value_enum, default_value = "f32")]
+    pub dtype: StepDtype,
+    /// Softmax input [heads, seq, seq], as the attention scores of one sequence.
+    #[arg(long, default_value_t = 8)]
+    pub heads: usize,
+    #[arg(long, default_value_t = 256)]
+    pub seq: usize,
+    /// Matmul [m, k] × [k, n].
+    #[arg(long, num_args = 3, value_names = ["M", "K", "N"], default_values_t = [256, 128, 192])]
+    pub matmul: Vec<usize>,
+    /// Timed repetitions of each op (after one warm-up).
+    #[arg(long, default_value_t = 10)]
+    pub iters: usize,
+}
+
+pub fn kernels(args: &KernelsArgs) -> Result<()> {
+    let result = match (args.device.as_str(), args.dtype) {
+        ("cpu", StepDtype::F32) => {
+            check::<burn::backend::Autodiff<burn::backend::NdArray<f32>>>(args, &Default::default())?
+        }
+        ("cpu", StepDtype::Bf16) => bail!("--dtype bf16 --device cpu: burn-ndarray has no bf16 kernels"),
+        #[cfg(feature = "cuda")]
+        ("cuda", dtype) => {
+            let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+            let device = burn::backend::cuda::CudaDevice::new(local_rank);
+            match dtype {
+                StepDtype::F32 => check::<burn::backend::Autodiff<trainer::cuda::CudaF32>>(args, &device)?,
+                StepDtype::Bf16 => check::<burn::backend::Autodiff<trainer::cuda::CudaBf16>>(args, &device)?,
+            }
+        }
+        (other, _) => bail!("--device {other}: expected cpu or cuda (cuda needs a --features cuda build)"),
+    };
+    println!("{result}");
+    Ok(())
+}
+
+/// Deterministic values in [-scale, scale): the same on every run and device.
+fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
+    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            ((state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
+        })
+        .collect()
+}
+
+fn host<B: burn::tensor::backend::Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f64> {
+    t.cast(DType::F32).into_data().to_vec::<f32>().unwrap_or_default().into_iter().map(f64::from).collect()
+}
+
+/// ‖a − b‖ / ‖b‖.
+fn relative_error(a: &[f64], b: &[f64]) -> f64 {
+    let diff: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
+    let norm: f64 = b.iter().map(|y| y * y).sum();
+    (diff / norm.max(f64::MIN_POSITIVE)).sqrt()
+}
+
+/// Median seconds of `iters` runs of `f` (after one warm-up), each ended by a device sync.
+fn median_s<B: AutodiffBackend>(device: &B::Device, iters: usize, mut f: impl FnMut()) -> Result<f64> {
+    let mut times = Vec::with_capacity(iters);
+    for i in 0..=iters {
+        let t = Instant::now();
+        f();
+        B::sync(device).map_err(|e| anyhow::anyhow!("device sync: {e:?}"))?;
+        if i > 0 {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+fn ms(s: f64) -> f64 {
+    (s * 1e5).round() / 100.0
+}
+
+fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<Value> {
+    let [m, k, n] = <[usize; 3]>::try_from(args.matmul.as_slice())?;
+    let (h, s) = (args.heads, args.seq);
+    let tensor = |v: Vec<f32>, shape: Vec<usize>| Tensor::<B, 3>::from_data(TensorData::new(v, shape), device);
+
+    // Softmax of scores x, loss Σ w ⊙ softmax(x): reference y and ∂/∂x = y ⊙ (w − Σ_row w ⊙ y).
+    let x = tensor(values(h * s * s, 1, 8.0), vec![h, s, s]).require_grad();
+    let w = tensor(values(h * s * s, 2, 1.0), vec![h, s, s]);
+    let y = kernels::softmax(x.clone());
+    let gx = (y.clone() * w.clone()).sum().backward();
+    let gx = x.grad(&gx).map(host).unwrap_or_default();
+    let (xs, ws) = (host(x.clone()), host(w.clone()));
+    let (mut y_ref, mut gx_ref) = (vec![0.0; xs.len()], vec![0.0; xs.len()]);
+    for row in 0..h * s {
+        let r = row * s..(row + 1) * s;
+        let max = xs[r.clone()].iter().cloned().fold(f64::MIN, f64::max);
+        let sum: f64 = xs[r.clone()].iter().map(|v| (v - max).exp()).sum();
+        for i in r.clone() {
+            y_ref[i] = (xs[i] - max).exp() / sum;
+        }
+        let dot: f64 = r.clone().map(|i| ws[i] * y_ref[i]).sum();
+        for i in r {
+            gx_ref[i] = y_ref[i] * (ws[i] - dot);
+        }
+    }
+    let softmax_y_err = relative_error(&host(y), &y_ref);
+    let softmax_grad_err = relative_error(&gx, &gx_ref);
+    let run_softmax = |ours: bool| {
+        let y = if ours { kernels::softmax(x.clone()) } else { burn::tensor::activation::softmax(x.clone(), 2) };
+        let _ = (y * w.clone()).sum().backward();
+    };
+    let softmax_ms = median_s::<B>(device, args.iters, || run_softmax(true))?;
+    let softmax_burn_ms = median_s::<B>(device, args.iters, || run_softmax(false))?;
+
+    // Matmul a·b, loss Σ g ⊙ (a·b): reference c, ∂/∂a = g·bᵀ, ∂/∂b = aᵀ·g.
+    let a = tensor(values(m * k, 3, 1.0), vec![1, m, k]).require_grad();
+    let b = tensor(values(k * n, 4, 1.0), vec![1, k, n]).require_grad();
+    let g = tensor(values(m * n, 5, 1.0), vec![1, m, n]);
+    let c = kernels::matmul(a.clone(), b.clone());
+    let grads = (c.clone() * g.clone()).sum().backward();
+    let (ga, gb) = (a.grad(&grads).map(host).unwrap_or_default(), b.grad(&grads).map(host).unwrap_or_default());
+    let (av, bv, gv) = (host(a.clone()), host(b.clone()), host(g.clone()));
+    let mut c_ref = vec![0.0; m * n];
+    let (mut ga_ref, mut gb_ref) = (vec![0.0; m * k], vec![0.0; k * n]);
+    for i in 0..m {
+        for p in 0..k {
+            for j in 0..n {
+                c_ref[i * n + j] += av[i * k + p] * bv[p * n + j];
+                ga_ref[i * k + p] += gv[i * n + j] * bv[p * n + j];
+                gb_ref[p * n + j] += av[i * k + p] * gv[i * n + j];
+            }
+        }
+    }
+    let matmul_err = relative_error(&host(c), &c_ref);
+    let matmul_grad_err = relative_error(&ga, &ga_ref).max(relative_error(&gb, &gb_ref));
+    let run_matmul = |ours: bool| {
+        let c = if ours { kernels::matmul(a.clone(), b.clone()) } else { a.clone().matmul(b.clone()) };
+        let _ = (c * g.clone()).sum().backward();
+    };
+    let matmul_ms = median_s::<B>(device, args.iters, || run_matmul(true))?;
+    let matmul_burn_ms = median_s::<B>(device, args.iters, || run_matmul(false))?;
+    let flops = 3.0 * 2.0 * (m * k * n) as f64; // forward and the two backward products
+
+    Ok(json!({
+        "device": args.device,
+        "dtype": format!("{:?}", args.dtype).to_lowercase(),
+        "softmax": {
+            "kernel": kernels::softmax_kernel_name(),
+            "shape": [h, s, s],
+            "output_rel_err": softmax_y_err,
+            "grad_rel_err": softmax_grad_err,
+            "fwd_bwd_ms": ms(softmax_ms),
+            "burn_fwd_bwd_ms": ms(softmax_burn_ms),
+        },
+        "matmul": {
+            "kernel": kernels::matmul_kernel_name(),
+            "mkn": [m, k, n],
+            "output_rel_err": matmul_err,
+            "grad_rel_err": matmul_grad_err,
+            "fwd_bwd_ms": ms(matmul_ms),
+            "burn_fwd_bwd_ms": ms(matmul_burn_ms),
+            "tflops": (flops / matmul_ms / 1e12 * 100.0).round() / 100.0,
+            "burn_tflops": (flops / matmul_burn_ms / 1e12 * 100.0).round() / 100.0,
+        },
+    }))
+}
