@@ -90,7 +90,7 @@ mod imp {
             self.stream.synchronize().map_err(|e| Error::Invalid(format!("nccl all-reduce: {e:?}")))
         }
 
-        /// See [`DeviceReduce::all_reduce_sum_at`].
+        /// See [`crate::collective::DeviceReduce::all_reduce_sum_at`].
         pub(super) unsafe fn all_reduce_at(&mut self, ptr: u64, len: usize) -> Result<()> {
             if len == 0 {
                 return Ok(());

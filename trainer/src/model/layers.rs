@@ -4,14 +4,13 @@
 //! Field names are the HF Llama names so that parameter paths (`self_attn.q_proj.weight`, …)
 //! come out of a module walk exactly as HF checkpoints spell them.
 
-use super::kernels::softmax;
 use burn::module::{Module, Param};
 use burn::nn::Linear;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Bool, Tensor};
 
 use super::init::Initializer;
-use super::kernels::matmul;
+use super::kernels::{self, matmul, softmax};
 use super::params::{float_tensor, float_zeros};
 
 /// Value written into masked attention logits before the softmax.
@@ -90,7 +89,7 @@ impl<B: Backend> RotaryHalf<B> {
 /// over b; flattening the tokens gives one [d_in, b·s] × [b·s, d_out] product instead.
 pub fn token_linear<B: Backend>(linear: &Linear<B>, x: Tensor<B, 3>) -> Tensor<B, 3> {
     let [b, s, d] = x.dims();
-    let y = super::kernels::linear(linear, x.reshape([b * s, d]));
+    let y = kernels::linear(linear, x.reshape([b * s, d]));
     let out = y.dims()[1];
     y.reshape([b, s, out])
 }
