@@ -141,9 +141,10 @@ pub fn allreduce_rank(args: &RankArgs) -> Result<()> {
 #[cfg(feature = "cuda")]
 fn burn_gradients_reduce(c: &mut NcclCollective, rank: usize, world: usize) -> Result<bool> {
     use burn::backend::cuda::CudaDevice;
-    use burn::tensor::{DType, Tensor};
+    use burn::tensor::Tensor;
     use trainer::collective::device::all_reduce_on_device;
     use trainer::cuda::{CudaBf16, CudaF32};
+    use trainer::model::params::tensor_to_vec;
 
     fn check<B: burn::tensor::backend::Backend>(
         c: &mut NcclCollective,
@@ -158,11 +159,10 @@ fn burn_gradients_reduce(c: &mut NcclCollective, rank: usize, world: usize) -> R
             anyhow::bail!("the nccl collective took the host path")
         };
         let want = (world * (world + 1) / 2) as f32;
-        Ok(reduced.into_iter().zip(sizes).all(|(g, n)| {
-            g.dtype() == dtype
-                && g.dims() == [n]
-                && g.cast(DType::F32).into_data().to_vec::<f32>().is_ok_and(|v| v.iter().all(|&x| x == want))
-        }))
+        Ok(reduced
+            .into_iter()
+            .zip(sizes)
+            .all(|(g, n)| g.dtype() == dtype && g.dims() == [n] && tensor_to_vec(g).iter().all(|&x| x == want)))
     }
     let device = CudaDevice::new(rank);
     Ok(check::<CudaBf16>(c, &device, rank, world)? && check::<CudaF32>(c, &device, rank, world)?)
@@ -460,7 +460,7 @@ pub fn step(args: &StepArgs) -> Result<()> {
         }
         #[cfg(feature = "cuda")]
         ("cuda", dtype) => {
-            let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+            let local_rank = crate::commands::local_rank();
             let device = burn::backend::cuda::CudaDevice::new(local_rank);
             match dtype {
                 StepDtype::F32 => step_on::<burn::backend::Autodiff<burn::backend::Cuda>>(

@@ -8,10 +8,12 @@ use std::time::Instant;
 
 use anyhow::{Result, bail};
 use burn::tensor::backend::AutodiffBackend;
-use burn::tensor::{DType, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use clap::Args;
 use serde_json::{Value, json};
 use trainer::model::kernels;
+use trainer::model::params::tensor_to_vec;
+use trainer::rng::Rng;
 
 use crate::bench::StepDtype;
 
@@ -44,7 +46,7 @@ pub fn kernels(args: &KernelsArgs) -> Result<()> {
         ("cpu", StepDtype::Bf16) => bail!("--dtype bf16 --device cpu: burn-ndarray has no bf16 kernels"),
         #[cfg(feature = "cuda")]
         ("cuda", dtype) => {
-            let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+            let local_rank = crate::commands::local_rank();
             let device = burn::backend::cuda::CudaDevice::new(local_rank);
             match dtype {
                 StepDtype::F32 => check::<burn::backend::Autodiff<trainer::cuda::CudaF32>>(args, &device)?,
@@ -59,19 +61,12 @@ pub fn kernels(args: &KernelsArgs) -> Result<()> {
 
 /// Deterministic values in [-scale, scale): the same on every run and device.
 fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
-    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            ((state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
-        })
-        .collect()
+    let mut rng = Rng::new(seed);
+    (0..n).map(|_| rng.range(-scale as f64, scale as f64) as f32).collect()
 }
 
 fn host<B: burn::tensor::backend::Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f64> {
-    t.cast(DType::F32).into_data().to_vec::<f32>().unwrap_or_default().into_iter().map(f64::from).collect()
+    tensor_to_vec(t).into_iter().map(f64::from).collect()
 }
 
 /// ‖a − b‖ / ‖b‖.

@@ -19,6 +19,12 @@ use crate::progress::{BarObserver, DataBar};
 use crate::{ConfigArgs, RingArgs};
 
 /// The effective config: file (or embedded defaults) + overrides, validated.
+/// The GPU this process runs on: `LOCAL_RANK` as the launchers set it, else 0.
+#[cfg(feature = "cuda")]
+pub fn local_rank() -> usize {
+    std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0)
+}
+
 pub fn load_config(args: &ConfigArgs) -> Result<JobConfig> {
     let (text, location) = match &args.config {
         Some(path) => (
@@ -567,7 +573,7 @@ pub fn eval_loss(args: &ConfigArgs, checkpoint: &str, batch_path: &Path, device:
         "cpu" => eval_loss_on::<burn::backend::NdArray<f32>>(args, checkpoint, batch_path, &Default::default()),
         #[cfg(feature = "cuda")]
         "cuda" => {
-            let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+            let local_rank = local_rank();
             eval_loss_on::<burn::backend::Cuda>(
                 args,
                 checkpoint,
@@ -681,7 +687,7 @@ fn train_cuda(cfg: &JobConfig, resume: Option<String>, stop_after: Option<u64>) 
     if cfg.cluster.world_size() != 1 {
         bail!("cluster.backend = \"cuda\" runs one GPU per process; multi-GPU jobs come with the NCCL collective");
     }
-    let local_rank: usize = std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+    let local_rank = local_rank();
     let resume = resume.map(|r| if r == "latest" { Resume::Latest } else { Resume::At(r) });
     let opts = TrainOptions { resume, stop_after, ..Default::default() };
     let mut observer = BarObserver::new(cfg.train.log_every);

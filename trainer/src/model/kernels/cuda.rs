@@ -144,25 +144,11 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> CubeOps fo
     }
 
     fn fused_softmax(x: CubeTensor<R>) -> CubeTensor<R> {
-        if softmax_rows::supported(&x) {
-            softmax_rows::forward(x)
-        } else {
-            let dim = x.meta.num_dims() - 1;
-            let max = Self::float_max_dim(x.clone(), dim);
-            let exp = Self::float_exp(Self::float_sub(x, max));
-            let sum = Self::float_sum_dim(exp.clone(), dim);
-            Self::float_div(exp, sum)
-        }
+        softmax_rows::forward(x)
     }
 
     fn fused_softmax_backward(y: CubeTensor<R>, grad: CubeTensor<R>) -> CubeTensor<R> {
-        if softmax_rows::supported(&y) {
-            softmax_rows::backward(y, grad)
-        } else {
-            let dim = y.meta.num_dims() - 1;
-            let dot = Self::float_sum_dim(Self::float_mul(grad.clone(), y.clone()), dim);
-            Self::float_mul(y, Self::float_sub(grad, dot))
-        }
+        softmax_rows::backward(y, grad)
     }
 }
 

@@ -91,13 +91,14 @@ fn softmax_rows_backward_kernel<E: Float>(
     }
 }
 
-/// Whether this client can run the kernels: they need plane (warp) operations of 32 lanes.
-pub fn supported<R: CubeRuntime>(tensor: &CubeTensor<R>) -> bool {
+/// The kernels need plane (warp) operations of 32 lanes, which every CUDA device has; a
+/// runtime without them is refused with the reason rather than computed wrongly.
+fn check_support<R: CubeRuntime>(tensor: &CubeTensor<R>) {
     let properties = tensor.client.properties();
-    properties.features.plane.contains(Plane::Ops)
-        && properties.hardware.plane_size_max >= 32
-        && tensor.meta.num_dims() >= 1
-        && tensor.meta.shape()[tensor.meta.num_dims() - 1] > 0
+    assert!(
+        properties.features.plane.contains(Plane::Ops) && properties.hardware.plane_size_max >= 32,
+        "HYWORLD_SOFTMAX=fused needs plane operations of 32 lanes, which this device lacks; unset it"
+    );
 }
 
 /// One plane per row of `reference` (its last dimension): the cube shape and count.
@@ -111,6 +112,7 @@ fn row_launch<R: CubeRuntime>(reference: &CubeTensor<R>) -> (CubeCount, CubeDim)
 
 /// Softmax of `tensor` along its last dimension (made contiguous first).
 pub fn forward<R: CubeRuntime>(tensor: CubeTensor<R>) -> CubeTensor<R> {
+    check_support(&tensor);
     let tensor = into_contiguous(tensor);
     let output =
         empty_device_dtype(tensor.client.clone(), tensor.device.clone(), tensor.meta.shape().clone(), tensor.dtype);
@@ -131,6 +133,7 @@ pub fn forward<R: CubeRuntime>(tensor: CubeTensor<R>) -> CubeTensor<R> {
 /// The input gradient of [`forward`], `y ⊙ (g − Σ g ⊙ y)` row by row, from its output
 /// `y` and the output gradient `g` (same shape and dtype; made contiguous first).
 pub fn backward<R: CubeRuntime>(output: CubeTensor<R>, grad: CubeTensor<R>) -> CubeTensor<R> {
+    check_support(&output);
     let output = into_contiguous(output);
     let grad = into_contiguous(grad);
     let input_grad =
