@@ -4,8 +4,9 @@
 #      against an f64 host reference, and its time against burn's op, at the bench shapes;
 #   2. the bf16 bench step at batch 4: burn's kernels, then each cubek matmul family with the
 #      fused softmax (same weights and batch: first_loss must agree within bf16);
-#   3. the fastest at batch 8, the tiny job on it (its loss against the CPU run's 1.8324),
-#      torch.compile and eager on the same card, NCCL at world size 1 (device gradient path).
+#   3. the fastest (of those whose first loss agrees with burn's) at batch 8, torch.compile and
+#      eager on the same card, the tiny job on it (its loss against the CPU run's 1.8324), NCCL
+#      at world size 1 (device gradient path), and the phase times.
 # Usage, on the GPU machine, with a `--features cuda` binary:
 #   ops/gpu/kernel-sweep.sh path/to/hyworld OUT_DIR [TORCH_REF]
 # LIMIT (seconds, default 540) bounds the whole run; later steps are skipped when it runs out.
@@ -16,8 +17,9 @@ T0=$(date +%s); mkdir -p "$L"
 for c in /usr/local/cuda /opt/cuda /usr; do
   if [ -f "$c/include/cuda_runtime.h" ]; then export CUDA_PATH=$c; break; fi
 done
-NVRTC=$(ldconfig -p 2>/dev/null | grep -m1 -o '/[^ ]*libnvrtc.so[^ ]*' || find / -name 'libnvrtc.so*' 2>/dev/null | head -1)
-export LD_LIBRARY_PATH="$(dirname "$NVRTC"):${CUDA_PATH:-/usr/local/cuda}/lib64:${LD_LIBRARY_PATH:-}" RUST_LOG=${RUST_LOG:-error}
+# NVRTC compiles cubecl's kernels; cuBLAS serves HYWORLD_MATMUL=cublas.
+lib_dir() { dirname "$(ldconfig -p 2>/dev/null | grep -m1 -o "/[^ ]*$1[^ ]*" || find / -name "$1*" 2>/dev/null | head -1)"; }
+export LD_LIBRARY_PATH="$(lib_dir libnvrtc.so):$(lib_dir libcublas.so):${CUDA_PATH:-/usr/local/cuda}/lib64:${LD_LIBRARY_PATH:-}" RUST_LOG=${RUST_LOG:-error}
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 left() { echo $(( ${LIMIT:-540} - ($(date +%s) - T0) )); }
 # Each run prints one line: name, exit code, wall time and the JSON figures that matter.
@@ -29,7 +31,7 @@ run() {
     | grep -o '"\(step_ms_median\|tokens_per_s\|model_tflops\|mfu_vs_peak\|peak_memory_gib\|first_loss\|final_loss\|matmul_kernel\|softmax_kernel\)":[^,]*' | tr '\n' ' ')"
   [ $rc = 0 ] || grep -v '^\s*[0-9]*: \|^\s*at \|^note\|^stack\|^No backtrace\|^$' "$L/$name.log" | tail -2 | cut -c1-250
 }
-MATMULS=${MATMULS:-specialized_tma_mma double_mma ordered_mma_8 simple_tma_mma}
+MATMULS=${MATMULS:-cublas specialized_tma_mma double_mma ordered_mma_8}
 for M in $MATMULS; do
   HYWORLD_SOFTMAX=fused HYWORLD_MATMUL=$M run "kernels-$M" 50 "$BIN" bench kernels --device cuda --dtype bf16 \
     --heads 16 --seq 1024 --matmul 1024 1024 2048 --iters 10
@@ -40,26 +42,30 @@ run burn-b4 70 "$BIN" "${STEP[@]}" --set train.micro_batch=4 --steps 3 --warmup 
 for M in $MATMULS; do
   HYWORLD_SOFTMAX=fused HYWORLD_MATMUL=$M run "step-$M" 50 "$BIN" "${STEP[@]}" --set train.micro_batch=4 --steps 3 --warmup 1
 done
+# The fastest family whose first loss agrees with burn's kernels' within bf16 (2e-2 relative).
+first() { grep -E '^\{' "$1" | tail -1 | grep -o '"first_loss":[0-9.e+-]*' | cut -d: -f2; }
+REF=$(first "$L/burn-b4.log")
 BEST=$(for f in "$L"/step-*.log; do
-  ms=$(grep -E '^\{' "$f" | tail -1 | grep -o '"step_ms_median":[0-9.]*' | cut -d: -f2)
-  [ -n "$ms" ] && echo "$ms $(basename "$f" .log | cut -c6-)"
+  ms=$(grep -E '^\{' "$f" | tail -1 | grep -o '"step_ms_median":[0-9.]*' | cut -d: -f2); loss=$(first "$f")
+  [ -n "$ms" ] && [ -n "$loss" ] && { [ -z "$REF" ] || python3 -c "import sys; sys.exit(abs($loss-$REF) > 2e-2*abs($REF))"; } \
+    && echo "$ms $(basename "$f" .log | cut -c6-)"
 done | sort -n | head -1 | cut -d' ' -f2)
 echo "fastest matmul kernel: ${BEST:=burn}"
 export HYWORLD_MATMUL=$BEST
 HYWORLD_SOFTMAX=fused run best-b8 80 "$BIN" "${STEP[@]}" --set train.micro_batch=8 --steps 4 --warmup 1
+run torch-compile 110 python3 "$TORCH_REF" --config bench --compile --steps 10
+grep -E '^\{' "$L/torch-compile.log" | tail -1 | cut -c1-400
+run torch-eager 70 python3 "$TORCH_REF" --config bench --eager --steps 10
+grep -E '^\{' "$L/torch-eager.log" | tail -1 | cut -c1-400
 W=$(mktemp -d)
 HYWORLD_SOFTMAX=fused run tiny-bf16 60 "$BIN" train --set job.run_dir="$W/runs" --set checkpoint.url="$W/ckpt" \
   --set data.url="$W/data/tokens" --set data.raw_url="$W/data/raw" --set train.steps=50 \
   --set cluster.backend=cuda --set cluster.precision=bf16 --set job.name=tiny
 grep -h "trained steps" "$L/tiny-bf16.log"
-run torch-compile 110 python3 "$TORCH_REF" --config bench --compile --steps 10
-grep -E '^\{' "$L/torch-compile.log" | tail -1 | cut -c1-400
 NCCL=$(python3 -c 'import nvidia.nccl, os; print(os.path.join(list(nvidia.nccl.__path__)[0], "lib"))' 2>/dev/null)
 mkdir -p /tmp/ncclib && ln -sf "$(ls "$NCCL"/libnccl.so* | head -1)" /tmp/ncclib/libnccl.so
 LD_LIBRARY_PATH="/tmp/ncclib:$LD_LIBRARY_PATH" run nccl-1 40 "$BIN" bench allreduce --backend nccl --ranks 1 --mib 64 --iters 5
 grep -E '^\{' "$L/nccl-1.log" | tail -1 | cut -c1-400
-run torch-eager 70 python3 "$TORCH_REF" --config bench --eager --steps 10
-grep -E '^\{' "$L/torch-eager.log" | tail -1 | cut -c1-400
 HYWORLD_SOFTMAX=fused run best-b8-phases 60 "$BIN" "${STEP[@]}" --set train.micro_batch=8 --steps 3 --warmup 1 --phases
 grep -E '^\{' "$L/best-b8-phases.log" | tail -1 | grep -o '"phase_ms_median":{[^}]*}'
 echo "end $(( $(date +%s) - T0 ))s"

@@ -12,21 +12,28 @@ use burn::tensor::{Tensor, TensorPrimitive};
 use burn_cubecl::kernel::matmul::init_matmul_output;
 use burn_cubecl::tensor::CubeTensor;
 use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
+use cubecl::cuda::CudaRuntime;
 use cubek::matmul::definition::{MatmulElems, MatmulGlobalElems};
 use cubek::matmul::launch::Strategy;
 use cubek::std::InputBinding;
 
-use super::softmax_rows;
+use super::{cublas, softmax_rows};
 use crate::cuda::{CudaBf16, CudaF32, same};
 
-/// The cubek kernel `HYWORLD_MATMUL` names, read once per process; `None` keeps burn's.
-pub fn matmul_kernel() -> Option<&'static Strategy> {
+/// Where the model's products run when `HYWORLD_MATMUL` names a kernel.
+pub enum MatmulKernel {
+    Cubek(Strategy),
+    Cublas,
+}
+
+/// The kernel `HYWORLD_MATMUL` names, read once per process; `None` keeps burn's.
+pub fn matmul_kernel() -> Option<&'static MatmulKernel> {
     use cubek::matmul::components::tile::TileMatmulKind::{Cmma, Mma};
     use cubek::matmul::routines::{
         BlueprintStrategy::Inferred, double_buffering::DoubleBufferingArgs,
         ordered_double_buffering::OrderedSelectionArgs, simple::SimpleArgs,
     };
-    static SELECTED: std::sync::OnceLock<Option<Strategy>> = std::sync::OnceLock::new();
+    static SELECTED: std::sync::OnceLock<Option<MatmulKernel>> = std::sync::OnceLock::new();
     SELECTED
         .get_or_init(|| {
             let name = std::env::var("HYWORLD_MATMUL").ok()?;
@@ -38,8 +45,9 @@ pub fn matmul_kernel() -> Option<&'static Strategy> {
                 row_count: Some(row_count),
                 rows_per_plane: Some(2),
             };
-            Some(match name.as_str() {
+            Some(MatmulKernel::Cubek(match name.as_str() {
                 "" | "burn" => return None,
+                "cublas" => return Some(MatmulKernel::Cublas),
                 "auto" => Strategy::Auto,
                 "simple_cmma" => Strategy::SimpleCyclicCmma(Inferred(simple(Cmma, false))),
                 "simple_mma" => Strategy::SimpleCyclicMma(Inferred(simple(Mma, false))),
@@ -53,7 +61,7 @@ pub fn matmul_kernel() -> Option<&'static Strategy> {
                 "simple_tma_mma" => Strategy::SimpleTmaMma(Inferred(simple(Mma, false))),
                 "specialized_tma_mma" => Strategy::SpecializedTmaMma(Inferred(().into())),
                 other => panic!("HYWORLD_MATMUL={other}: no such matmul kernel (trainer/src/model/kernels/cuda.rs)"),
-            })
+            }))
         })
         .as_ref()
 }
@@ -119,7 +127,12 @@ pub trait CubeOps: Backend {
 
 impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> CubeOps for CubeBackend<R, F, I, BT> {
     fn kernel_matmul(lhs: CubeTensor<R>, rhs: CubeTensor<R>) -> CubeTensor<R> {
-        let strategy = matmul_kernel().expect("a kernel is chosen");
+        let strategy = match matmul_kernel().expect("a kernel is chosen") {
+            MatmulKernel::Cubek(strategy) => strategy,
+            MatmulKernel::Cublas => {
+                return cublas_matmul(lhs, rhs).unwrap_or_else(|(lhs, rhs)| Self::float_matmul(lhs, rhs));
+            }
+        };
         let out = init_matmul_output(&lhs, &rhs, lhs.dtype);
         let mut dtypes = MatmulElems::from_globals(&MatmulGlobalElems {
             lhs: lhs.dtype.into(),
@@ -149,6 +162,26 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> CubeOps fo
 
     fn fused_softmax_backward(y: CubeTensor<R>, grad: CubeTensor<R>) -> CubeTensor<R> {
         softmax_rows::backward(y, grad)
+    }
+}
+
+/// The product on cuBLAS when R is CUDA's runtime, else the operands back for burn's.
+fn cublas_matmul<R: CubeRuntime>(
+    lhs: CubeTensor<R>,
+    rhs: CubeTensor<R>,
+) -> Result<CubeTensor<R>, (CubeTensor<R>, CubeTensor<R>)> {
+    let back = |t: CubeTensor<CudaRuntime>| same::<_, CubeTensor<R>>(t).ok().expect("R is CudaRuntime");
+    let lhs = match same::<_, CubeTensor<CudaRuntime>>(lhs) {
+        Ok(lhs) => lhs,
+        Err(lhs) => return Err((lhs, rhs)),
+    };
+    let rhs = same::<_, CubeTensor<CudaRuntime>>(rhs).ok().expect("lhs and rhs share R");
+    match cublas::matmul(lhs, rhs) {
+        Ok(out) => Ok(back(out)),
+        Err((why, lhs, rhs)) => {
+            tracing::debug!(why, "cuBLAS cannot take this product; burn's runs it");
+            Err((back(lhs), back(rhs)))
+        }
     }
 }
 

@@ -7,7 +7,8 @@
 //!   than cuBLAS on an H100 for the trainer's GEMMs (docs/perf.md, round 9), and its autotune
 //!   spends 10–25 s per shape at every start (round 8). `HYWORLD_MATMUL=<kernel>` makes the cuda
 //!   build launch that cubek kernel family itself, in the forward and in both products of the
-//!   backward; a product the kernel cannot take falls back to burn's.
+//!   backward; a product the kernel cannot take falls back to burn's. `HYWORLD_MATMUL=cublas`
+//!   hands the same products to cuBLAS by device address (`cublas.rs`).
 //! - **Softmax.** burn composes it from max, sub, exp, sum and div, five passes over the
 //!   b × h × s² scores whose two broadcast ones ran at a third of the copy bandwidth, and its
 //!   autodiff keeps several of them for the backward. `HYWORLD_SOFTMAX=fused` runs one kernel
@@ -19,7 +20,11 @@ use burn::nn::Linear;
 use burn::tensor::{Tensor, backend::Backend};
 
 #[cfg(feature = "cuda")]
+mod cublas;
+#[cfg(feature = "cuda")]
 mod cuda;
+#[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+mod gemm_layout;
 #[cfg(feature = "cuda")]
 mod softmax_rows;
 
