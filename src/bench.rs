@@ -644,6 +644,7 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
             "precision": precision,
             "matmul_kernel": trainer::model::kernels::matmul_kernel_name(),
             "softmax_kernel": trainer::model::kernels::softmax_kernel_name(),
+            "cross_entropy_kernel": trainer::model::kernels::cross_entropy_kernel_name(),
             "peak_memory_gib": peak_memory_gib,
             "peak_memory_source": gpu_index.map(|_| "nvidia-smi memory.used after the timed steps (cubecl pools keep their blocks)"),
             "phase_ms_median": phase_ms,

@@ -1,8 +1,8 @@
 //! `hyworld bench kernels`: the model's kernels (`trainer::model::kernels`) one at a time,
 //! checked against an f64 host reference (the output and the input gradients of a weighted
 //! sum) and timed, forward + backward, against burn's own op on the same device in the same
-//! process. On cuda it checks the kernels `HYWORLD_MATMUL` and `HYWORLD_SOFTMAX` chose; on the
-//! CPU, the burn ops every CPU run takes.
+//! process. On cuda it checks the kernels `HYWORLD_MATMUL`, `HYWORLD_SOFTMAX` and `HYWORLD_CE`
+//! chose; on the CPU, the burn ops every CPU run takes.
 
 use std::time::Instant;
 
@@ -12,7 +12,7 @@ use burn::tensor::{Tensor, TensorData};
 use clap::Args;
 use serde_json::{Value, json};
 use trainer::model::kernels;
-use trainer::model::params::tensor_to_vec;
+use trainer::model::params::{int_tensor, tensor_to_vec};
 use trainer::rng::Rng;
 
 use crate::bench::StepDtype;
@@ -33,6 +33,9 @@ pub struct KernelsArgs {
     /// Matmul [m, k] × [k, n].
     #[arg(long, num_args = 3, value_names = ["M", "K", "N"], default_values_t = [256, 128, 192])]
     pub matmul: Vec<usize>,
+    /// Token cross-entropy over [tokens, vocab] logits.
+    #[arg(long, num_args = 2, value_names = ["TOKENS", "VOCAB"], default_values_t = [64, 1000])]
+    pub ce: Vec<usize>,
     /// Timed repetitions of each op (after one warm-up).
     #[arg(long, default_value_t = 10)]
     pub iters: usize,
@@ -158,6 +161,44 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
     let matmul_burn_ms = median_s::<B>(device, args.iters, || run_matmul(false))?;
     let flops = 3.0 * 2.0 * (m * k * n) as f64; // forward and the two backward products
 
+    // Cross-entropy ce_t = lse_t − x[t, target_t], loss Σ w ⊙ ce: ∂/∂x = w_t (softmax(x_t) − onehot).
+    let [tokens, vocab] = <[usize; 2]>::try_from(args.ce.as_slice())?;
+    let logits = tensor(values(tokens * vocab, 6, 8.0), vec![1, tokens, vocab]).require_grad();
+    let picks: Vec<i64> = values(tokens, 7, 1.0)
+        .iter()
+        .map(|u| (((u + 1.0) / 2.0 * vocab as f32) as i64).min(vocab as i64 - 1))
+        .collect();
+    let targets = int_tensor::<B, 2>(picks.clone(), [1, tokens], device);
+    let wt = Tensor::<B, 2>::from_data(TensorData::new(values(tokens, 8, 1.0), [1, tokens]), device);
+    let ce = kernels::token_cross_entropy(logits.clone(), targets.clone());
+    let grads = (ce.clone() * wt.clone()).sum().backward();
+    let gl = logits.grad(&grads).map(host).unwrap_or_default();
+    let (lv, wv) = (host(logits.clone()), host(wt.clone()));
+    let (mut ce_ref, mut gl_ref) = (vec![0.0; tokens], vec![0.0; tokens * vocab]);
+    for t in 0..tokens {
+        let row = &lv[t * vocab..(t + 1) * vocab];
+        let max = row.iter().cloned().fold(f64::MIN, f64::max);
+        let lse = max + row.iter().map(|v| (v - max).exp()).sum::<f64>().ln();
+        let target = picks[t] as usize;
+        ce_ref[t] = lse - row[target];
+        for (i, x) in row.iter().enumerate() {
+            let onehot = if i == target { 1.0 } else { 0.0 };
+            gl_ref[t * vocab + i] = wv[t] * ((x - lse).exp() - onehot);
+        }
+    }
+    let ce_err = relative_error(&host(ce), &ce_ref);
+    let ce_grad_err = relative_error(&gl, &gl_ref);
+    let run_ce = |ours: bool| {
+        let ce = if ours {
+            kernels::token_cross_entropy(logits.clone(), targets.clone())
+        } else {
+            kernels::burn_token_cross_entropy(logits.clone(), targets.clone())
+        };
+        let _ = (ce * wt.clone()).sum().backward();
+    };
+    let ce_ms = median_s::<B>(device, args.iters, || run_ce(true))?;
+    let ce_burn_ms = median_s::<B>(device, args.iters, || run_ce(false))?;
+
     Ok(json!({
         "device": args.device,
         "dtype": format!("{:?}", args.dtype).to_lowercase(),
@@ -178,6 +219,14 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
             "burn_fwd_bwd_ms": ms(matmul_burn_ms),
             "tflops": (flops / matmul_ms / 1e12 * 100.0).round() / 100.0,
             "burn_tflops": (flops / matmul_burn_ms / 1e12 * 100.0).round() / 100.0,
+        },
+        "cross_entropy": {
+            "kernel": kernels::cross_entropy_kernel_name(),
+            "tokens_vocab": [tokens, vocab],
+            "output_rel_err": ce_err,
+            "grad_rel_err": ce_grad_err,
+            "fwd_bwd_ms": ms(ce_ms),
+            "burn_fwd_bwd_ms": ms(ce_burn_ms),
         },
     }))
 }

@@ -717,11 +717,12 @@ fn resume_on_a_smaller_world_continues_the_data_order() {
 #[test]
 fn bench_kernels_checks_outputs_and_gradients_against_an_f64_reference() {
     let out = run(&strings(&[
-        "bench", "kernels", "--heads", "2", "--seq", "48", "--matmul", "40", "24", "56", "--iters", "2",
+        "bench", "kernels", "--heads", "2", "--seq", "48", "--matmul", "40", "24", "56", "--ce", "24", "300",
+        "--iters", "2",
     ]));
     let line = out.lines().rev().find(|l| l.starts_with('{')).expect("a JSON line");
     let v: Value = serde_json::from_str(line).unwrap();
-    for op in ["softmax", "matmul"] {
+    for op in ["softmax", "matmul", "cross_entropy"] {
         assert_eq!(v[op]["kernel"], "burn", "{v}");
         for key in ["output_rel_err", "grad_rel_err"] {
             assert!(v[op][key].as_f64().is_some_and(|e| (0.0..1e-5).contains(&e)), "{op}.{key} in {v}");

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One device call (issue 8) for the model's cuda kernels (trainer/src/model/kernels):
-#   1. `bench kernels` per matmul kernel with the fused softmax: each op's output and gradients
+#   1. `bench kernels` per matmul kernel with the fused softmax and cross-entropy (the latter is
+#      kept for the step runs only if its errors sit at bf16 level): each op's output and gradients
 #      against an f64 host reference, and its time against burn's op, at the bench shapes;
 #   2. the bf16 bench step at batch 4: burn's kernels, then each cubek matmul family with the
 #      fused softmax (same weights and batch: first_loss must agree within bf16);
@@ -28,15 +29,20 @@ run() {
   [ "$lim" -gt $((l - 5)) ] && lim=$((l - 5)); local t; t=$(date +%s)
   timeout "$lim" "$@" > "$L/$name.log" 2>&1; local rc=$?
   echo "== $name rc=$rc wall=$(( $(date +%s) - t ))s $(grep -E '^\{' "$L/$name.log" | tail -1 \
-    | grep -o '"\(step_ms_median\|tokens_per_s\|model_tflops\|mfu_vs_peak\|peak_memory_gib\|first_loss\|final_loss\|matmul_kernel\|softmax_kernel\)":[^,]*' | tr '\n' ' ')"
+    | grep -o '"\(step_ms_median\|tokens_per_s\|model_tflops\|mfu_vs_peak\|peak_memory_gib\|first_loss\|final_loss\|matmul_kernel\|softmax_kernel\|cross_entropy_kernel\)":[^,]*' | tr '\n' ' ')"
   [ $rc = 0 ] || grep -v '^\s*[0-9]*: \|^\s*at \|^note\|^stack\|^No backtrace\|^$' "$L/$name.log" | tail -2 | cut -c1-250
 }
 MATMULS=${MATMULS:-cublas specialized_tma_mma double_mma ordered_mma_8}
+CE_SHAPE=(4096 43008)  # the cross-entropy check at the bench vocabulary, with the first family only
 for M in $MATMULS; do
-  HYWORLD_SOFTMAX=fused HYWORLD_MATMUL=$M run "kernels-$M" 50 "$BIN" bench kernels --device cuda --dtype bf16 \
-    --heads 16 --seq 1024 --matmul 1024 1024 2048 --iters 10
-  grep -E '^\{' "$L/kernels-$M.log" | tail -1
+  HYWORLD_CE=fused HYWORLD_SOFTMAX=fused HYWORLD_MATMUL=$M run "kernels-$M" 50 "$BIN" bench kernels --device cuda --dtype bf16 \
+    --heads 16 --seq 1024 --matmul 1024 1024 2048 --ce "${CE_SHAPE[@]}" --iters 10
+  grep -E '^\{' "$L/kernels-$M.log" | tail -1; CE_SHAPE=(64 1000)
 done
+# The fused cross-entropy goes into the step runs only if its check held to bf16 level.
+CE_ERR=$(grep -hE '^\{' "$L"/kernels-*.log 2>/dev/null | head -1 | python3 -c 'import json,sys; c=json.load(sys.stdin)["cross_entropy"]; print(max(c["output_rel_err"], c["grad_rel_err"]))' 2>/dev/null)
+if [ -n "$CE_ERR" ] && python3 -c "import sys; sys.exit($CE_ERR > 2e-2)"; then export HYWORLD_CE=fused; fi
+echo "cross-entropy kernel: ${HYWORLD_CE:-burn} (check error ${CE_ERR:-none})"
 STEP=(bench step --config "$ROOT/configs/bench-h100.toml" --device cuda --dtype bf16)
 run burn-b4 70 "$BIN" "${STEP[@]}" --set train.micro_batch=4 --steps 3 --warmup 1
 for M in $MATMULS; do

@@ -6,11 +6,11 @@
 //! batch, so the gradients of micro-batches (and of data-parallel ranks) simply add up to the
 //! gradient of the whole batch.
 
-use burn::tensor::activation::log_softmax;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Int, Tensor};
 
 use crate::data::batch::PretrainBatch;
+use crate::model::kernels::token_cross_entropy;
 use crate::model::params::{float_tensor, int_tensor, tensor_to_vec, widen};
 use crate::model::world_model::WorldModel;
 use crate::tokenize::vocab::Modality;
@@ -278,13 +278,6 @@ impl<B: Backend> PretrainLoss<B> {
             ..self.counts
         }
     }
-}
-
-/// −log softmax(logits)[target] at every position. logits: [b, s, vocab], targets: [b, s].
-/// Computed in f32 when the logits are bf16 ([`widen`]), as autocast does.
-pub fn token_cross_entropy<B: Backend>(logits: Tensor<B, 3>, targets: Tensor<B, 2, Int>) -> Tensor<B, 2> {
-    let [b, s, _] = logits.dims();
-    log_softmax(widen(logits), 2).gather(2, targets.reshape([b, s, 1])).reshape([b, s]).neg()
 }
 
 /// The pre-training objective of one micro-batch.

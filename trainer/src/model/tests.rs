@@ -13,7 +13,8 @@ use super::params::{ParamTable, gradients_in_order, tensor_to_vec};
 use super::world_model::{WorldModel, WorldModelDims};
 use crate::config::ModelConfig;
 use crate::data::batch::PretrainBatch;
-use crate::step::{BatchTensors, LossNorm, LossSums, pretrain_loss, token_cross_entropy};
+use crate::model::kernels::token_cross_entropy;
+use crate::step::{BatchTensors, LossNorm, LossSums, pretrain_loss};
 use crate::tokenize::vocab::{self, VocabLayout};
 
 type Cpu = NdArray<f32>;

@@ -13,12 +13,20 @@
 //!   b × h × s² scores whose two broadcast ones ran at a third of the copy bandwidth, and its
 //!   autodiff keeps several of them for the backward. `HYWORLD_SOFTMAX=fused` runs one kernel
 //!   forward and one backward (`y ⊙ (g − Σ g ⊙ y)`), keeping only the output.
+//! - **Cross-entropy.** burn's log-softmax over the vocabulary widens the [tokens, vocab]
+//!   logits to f32 and takes six passes, keeping several for the backward.
+//!   `HYWORLD_CE=fused` reads them once forward and once backward (`ce_rows.rs`).
 //!
 //! On the CPU backend, and on cuda without the variables, every op is burn's, bit for bit.
 
 use burn::nn::Linear;
-use burn::tensor::{Tensor, backend::Backend};
+use burn::tensor::activation::log_softmax;
+use burn::tensor::{Int, Tensor, backend::Backend};
 
+use super::params::widen;
+
+#[cfg(feature = "cuda")]
+mod ce_rows;
 #[cfg(feature = "cuda")]
 mod cublas;
 #[cfg(feature = "cuda")]
@@ -61,6 +69,24 @@ pub fn softmax<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
     burn::tensor::activation::softmax(x, D - 1)
 }
 
+/// −log softmax(logits)[target] at every position, in f32 (bf16 logits are widened, as
+/// autocast does). logits: [b, s, vocab], targets: [b, s].
+pub fn token_cross_entropy<B: Backend>(logits: Tensor<B, 3>, targets: Tensor<B, 2, Int>) -> Tensor<B, 2> {
+    #[cfg(feature = "cuda")]
+    let (logits, targets) = match cuda::cross_entropy(logits, targets) {
+        Ok(ce) => return ce,
+        Err(inputs) => inputs,
+    };
+    burn_token_cross_entropy(logits, targets)
+}
+
+/// [`token_cross_entropy`] as burn's ops compose it: every CPU run, and the reference the
+/// fused kernel is timed against.
+pub fn burn_token_cross_entropy<B: Backend>(logits: Tensor<B, 3>, targets: Tensor<B, 2, Int>) -> Tensor<B, 2> {
+    let [b, s, _] = logits.dims();
+    log_softmax(widen(logits), 2).gather(2, targets.reshape([b, s, 1])).reshape([b, s]).neg()
+}
+
 /// The name of the matmul kernel `HYWORLD_MATMUL` chose, `"burn"` when unset (burn's own).
 pub fn matmul_kernel_name() -> String {
     std::env::var("HYWORLD_MATMUL").unwrap_or_else(|_| "burn".into())
@@ -69,6 +95,11 @@ pub fn matmul_kernel_name() -> String {
 /// `"fused"` when `HYWORLD_SOFTMAX=fused` chose the fused softmax kernels, else `"burn"`.
 pub fn softmax_kernel_name() -> &'static str {
     if std::env::var("HYWORLD_SOFTMAX").is_ok_and(|v| v == "fused") { "fused" } else { "burn" }
+}
+
+/// `"fused"` when `HYWORLD_CE=fused` chose the fused cross-entropy kernels, else `"burn"`.
+pub fn cross_entropy_kernel_name() -> &'static str {
+    if std::env::var("HYWORLD_CE").is_ok_and(|v| v == "fused") { "fused" } else { "burn" }
 }
 
 #[cfg(test)]

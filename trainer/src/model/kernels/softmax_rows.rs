@@ -93,16 +93,16 @@ fn softmax_rows_backward_kernel<E: Float>(
 
 /// The kernels need plane (warp) operations of 32 lanes, which every CUDA device has; a
 /// runtime without them is refused with the reason rather than computed wrongly.
-fn check_support<R: CubeRuntime>(tensor: &CubeTensor<R>) {
+pub(super) fn check_support<R: CubeRuntime>(tensor: &CubeTensor<R>) {
     let properties = tensor.client.properties();
     assert!(
         properties.features.plane.contains(Plane::Ops) && properties.hardware.plane_size_max >= 32,
-        "HYWORLD_SOFTMAX=fused needs plane operations of 32 lanes, which this device lacks; unset it"
+        "the fused kernels (HYWORLD_SOFTMAX=fused, HYWORLD_CE=fused) need plane operations of 32 lanes, which this device lacks; unset them"
     );
 }
 
 /// One plane per row of `reference` (its last dimension): the cube shape and count.
-fn row_launch<R: CubeRuntime>(reference: &CubeTensor<R>) -> (CubeCount, CubeDim) {
+pub(super) fn row_launch<R: CubeRuntime>(reference: &CubeTensor<R>) -> (CubeCount, CubeDim) {
     let cols = reference.meta.shape()[reference.meta.num_dims() - 1];
     let rows = reference.meta.num_elements() / cols;
     let plane = reference.client.properties().hardware.plane_size_max.min(32);
@@ -154,6 +154,6 @@ pub fn backward<R: CubeRuntime>(output: CubeTensor<R>, grad: CubeTensor<R>) -> C
 }
 
 /// The widest address type any of the tensors needs (burn-cubecl's own rule, per tensor).
-fn address_type<R: CubeRuntime>(tensors: &[&CubeTensor<R>]) -> AddressType {
+pub(super) fn address_type<R: CubeRuntime>(tensors: &[&CubeTensor<R>]) -> AddressType {
     tensors.iter().map(|t| t.required_address_type()).max().unwrap_or_default()
 }
