@@ -32,7 +32,7 @@ run() {
     | grep -o '"\(step_ms_median\|tokens_per_s\|model_tflops\|mfu_vs_peak\|peak_memory_gib\|first_loss\|final_loss\|matmul_kernel\|softmax_kernel\|cross_entropy_kernel\)":[^,]*' | tr '\n' ' ')"
   [ $rc = 0 ] || grep -v '^\s*[0-9]*: \|^\s*at \|^note\|^stack\|^No backtrace\|^$' "$L/$name.log" | tail -2 | cut -c1-250
 }
-MATMULS=${MATMULS:-cublas specialized_tma_mma double_mma ordered_mma_8}
+MATMULS=${MATMULS:-cublas double_mma specialized_tma_mma}
 CE_SHAPE=(4096 43008)  # the cross-entropy check at the bench vocabulary, with the first family only
 for M in $MATMULS; do
   HYWORLD_CE=fused HYWORLD_SOFTMAX=fused HYWORLD_MATMUL=$M run "kernels-$M" 50 "$BIN" bench kernels --device cuda --dtype bf16 \
