@@ -12,7 +12,7 @@ use burn_cubecl::ops::numeric::empty_device_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::prelude::*;
 
-use super::softmax_rows::{address_type, check_support, row_launch};
+use super::softmax_rows::{PlaneRow, address_type, check_support, plane_row, row_launch};
 
 #[cube(launch, address_type = "dynamic")]
 fn ce_rows_kernel<E: Float, I: Int>(
@@ -22,16 +22,10 @@ fn ce_rows_kernel<E: Float, I: Int>(
     lse: &mut Tensor<f32>,
     #[define(E, I)] _dtypes: [StorageType; 2],
 ) {
-    let cols = logits.shape(logits.rank() - 1);
-    let rows = logits.len() / cols;
-    let row = CUBE_POS as usize * CUBE_DIM_Y as usize + UNIT_POS_Y as usize;
+    let PlaneRow { row, rows, base, cols, lane, step, per_lane } = plane_row(logits);
     if row >= rows {
         terminate!();
     }
-    let base = row * cols;
-    let lane = UNIT_POS_X as usize;
-    let step = CUBE_DIM_X as usize;
-    let per_lane = cols.div_ceil(step);
 
     // Each lane's running max and sum of exp(x − max), rescaled when the max grows.
     let mut max = f32::min_value();
@@ -66,16 +60,10 @@ fn ce_rows_backward_kernel<E: Float, I: Int>(
     logits_grad: &mut Tensor<E>,
     #[define(E, I)] _dtypes: [StorageType; 2],
 ) {
-    let cols = logits.shape(logits.rank() - 1);
-    let rows = logits.len() / cols;
-    let row = CUBE_POS as usize * CUBE_DIM_Y as usize + UNIT_POS_Y as usize;
+    let PlaneRow { row, rows, base, cols, lane, step, per_lane } = plane_row(logits);
     if row >= rows {
         terminate!();
     }
-    let base = row * cols;
-    let lane = UNIT_POS_X as usize;
-    let step = CUBE_DIM_X as usize;
-    let per_lane = cols.div_ceil(step);
 
     let t = usize::cast_from(targets[row]);
     let g = grad[row];

@@ -16,18 +16,44 @@ use cubecl::prelude::*;
 /// Rows handled by one cube (one plane each).
 const ROWS_PER_CUBE: u32 = 8;
 
+/// The row of a [rows, cols] tensor (cols its last dimension) that this unit's plane owns when
+/// one plane takes each row, and how the plane's lanes stride it. The row may lie past the last
+/// one; the kernel then ends the whole plane before any plane operation.
+#[derive(CubeType, Clone, Copy)]
+pub(super) struct PlaneRow {
+    pub row: usize,
+    pub rows: usize,
+    /// Index of the row's first element.
+    pub base: usize,
+    pub cols: usize,
+    pub lane: usize,
+    /// Lanes in the plane: lane `l` takes elements l, l + step, …
+    pub step: usize,
+    pub per_lane: usize,
+}
+
+#[cube]
+pub(super) fn plane_row<E: CubePrimitive>(t: &Tensor<E>) -> PlaneRow {
+    let cols = t.shape(t.rank() - 1);
+    let row = CUBE_POS as usize * CUBE_DIM_Y as usize + UNIT_POS_Y as usize;
+    let step = CUBE_DIM_X as usize;
+    PlaneRow {
+        row,
+        rows: t.len() / cols,
+        base: row * cols,
+        cols,
+        lane: UNIT_POS_X as usize,
+        step,
+        per_lane: cols.div_ceil(step),
+    }
+}
+
 #[cube(launch, address_type = "dynamic")]
 fn softmax_rows_kernel<E: Float>(input: &Tensor<E>, output: &mut Tensor<E>, #[define(E)] _dtype: StorageType) {
-    let cols = input.shape(input.rank() - 1);
-    let rows = input.len() / cols;
-    let row = CUBE_POS as usize * CUBE_DIM_Y as usize + UNIT_POS_Y as usize;
+    let PlaneRow { row, rows, base, cols, lane, step, per_lane } = plane_row(input);
     if row >= rows {
         terminate!();
     }
-    let base = row * cols;
-    let lane = UNIT_POS_X as usize;
-    let step = CUBE_DIM_X as usize;
-    let per_lane = cols.div_ceil(step);
 
     let mut max = f32::min_value();
     for j in 0..per_lane {
@@ -62,16 +88,10 @@ fn softmax_rows_backward_kernel<E: Float>(
     input_grad: &mut Tensor<E>,
     #[define(E)] _dtype: StorageType,
 ) {
-    let cols = output.shape(output.rank() - 1);
-    let rows = output.len() / cols;
-    let row = CUBE_POS as usize * CUBE_DIM_Y as usize + UNIT_POS_Y as usize;
+    let PlaneRow { row, rows, base, cols, lane, step, per_lane } = plane_row(output);
     if row >= rows {
         terminate!();
     }
-    let base = row * cols;
-    let lane = UNIT_POS_X as usize;
-    let step = CUBE_DIM_X as usize;
-    let per_lane = cols.div_ceil(step);
 
     let mut dot = f32::new(0.0);
     for j in 0..per_lane {
