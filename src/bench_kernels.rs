@@ -72,6 +72,12 @@ fn host<B: burn::tensor::backend::Backend, const D: usize>(t: Tensor<B, D>) -> V
     tensor_to_vec(t).into_iter().map(f64::from).collect()
 }
 
+/// log Σ exp(row), shifted by the row's max so that no term overflows.
+fn log_sum_exp(row: &[f64]) -> f64 {
+    let max = row.iter().cloned().fold(f64::MIN, f64::max);
+    max + row.iter().map(|v| (v - max).exp()).sum::<f64>().ln()
+}
+
 /// ‖a − b‖ / ‖b‖.
 fn relative_error(a: &[f64], b: &[f64]) -> f64 {
     let diff: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
@@ -113,10 +119,9 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
     let (mut y_ref, mut gx_ref) = (vec![0.0; xs.len()], vec![0.0; xs.len()]);
     for row in 0..h * s {
         let r = row * s..(row + 1) * s;
-        let max = xs[r.clone()].iter().cloned().fold(f64::MIN, f64::max);
-        let sum: f64 = xs[r.clone()].iter().map(|v| (v - max).exp()).sum();
+        let lse = log_sum_exp(&xs[r.clone()]);
         for i in r.clone() {
-            y_ref[i] = (xs[i] - max).exp() / sum;
+            y_ref[i] = (xs[i] - lse).exp();
         }
         let dot: f64 = r.clone().map(|i| ws[i] * y_ref[i]).sum();
         for i in r {
@@ -177,8 +182,7 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
     let (mut ce_ref, mut gl_ref) = (vec![0.0; tokens], vec![0.0; tokens * vocab]);
     for t in 0..tokens {
         let row = &lv[t * vocab..(t + 1) * vocab];
-        let max = row.iter().cloned().fold(f64::MIN, f64::max);
-        let lse = max + row.iter().map(|v| (v - max).exp()).sum::<f64>().ln();
+        let lse = log_sum_exp(row);
         let target = picks[t] as usize;
         ce_ref[t] = lse - row[target];
         for (i, x) in row.iter().enumerate() {

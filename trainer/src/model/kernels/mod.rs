@@ -94,12 +94,16 @@ pub fn matmul_kernel_name() -> String {
 
 /// `"fused"` when `HYWORLD_SOFTMAX=fused` chose the fused softmax kernels, else `"burn"`.
 pub fn softmax_kernel_name() -> &'static str {
-    if std::env::var("HYWORLD_SOFTMAX").is_ok_and(|v| v == "fused") { "fused" } else { "burn" }
+    fused_or_burn("HYWORLD_SOFTMAX")
 }
 
 /// `"fused"` when `HYWORLD_CE=fused` chose the fused cross-entropy kernels, else `"burn"`.
 pub fn cross_entropy_kernel_name() -> &'static str {
-    if std::env::var("HYWORLD_CE").is_ok_and(|v| v == "fused") { "fused" } else { "burn" }
+    fused_or_burn("HYWORLD_CE")
+}
+
+fn fused_or_burn(variable: &str) -> &'static str {
+    if std::env::var(variable).is_ok_and(|v| v == "fused") { "fused" } else { "burn" }
 }
 
 #[cfg(test)]
