@@ -356,7 +356,8 @@ impl Job {
         }
         if state == pb::WorkerState::Failed {
             self.lose(i, format!("rank {rank} reported a failure: {}", beat.error), now);
-            return reply(pb::Action::AbortAndRejoin, self.generation, self.message.clone());
+            let action = if self.phase.is_terminal() { pb::Action::Exit } else { pb::Action::AbortAndRejoin };
+            return reply(action, self.generation, self.message.clone());
         }
         if self.members.iter().all(|m| m.state == pb::WorkerState::Finished) {
             self.phase = Phase::Succeeded;
@@ -504,6 +505,9 @@ impl Job {
     }
 
     fn lose_member(&mut self, i: usize, reason: String, silent: bool, now: Instant) {
+        if self.end_after_a_finished_rank(i, &reason, now) {
+            return;
+        }
         let m = &self.members[i];
         tracing::warn!(
             generation = self.generation,
@@ -542,6 +546,40 @@ impl Job {
         self.phase = Phase::Rendezvous;
         self.phase_since = now;
         self.message = format!("rank {rank} lost ({reason}); waiting for the world of generation {}", self.generation);
+    }
+
+    /// A rank lost once another has finished cannot be restarted: the finished workers have
+    /// exited, so a new generation's rendezvous would only time out. Ranks step in lockstep, so a
+    /// finished rank means every rank passed the last step; if that step's checkpoint committed,
+    /// the job's result is safe and it succeeded, otherwise it fails now, saying why.
+    fn end_after_a_finished_rank(&mut self, i: usize, reason: &str, now: Instant) -> bool {
+        let Some(done) = self
+            .members
+            .iter()
+            .filter(|m| m.state == pb::WorkerState::Finished)
+            .map(|m| m.beat.as_ref().map_or(0, |b| b.step))
+            .max()
+        else {
+            return false;
+        };
+        let rank = self.members[i].rank;
+        let (url, step) = self.last_checkpoint.clone();
+        if step >= done && !url.is_empty() {
+            tracing::warn!(rank, %reason, step, "a rank went silent after the final checkpoint; the job is done");
+            self.phase = Phase::Succeeded;
+            self.phase_since = now;
+            self.message = format!("trained to step {done} (rank {rank} lost after the final checkpoint: {reason})");
+        } else {
+            self.fail_with(
+                format!(
+                    "rank {rank} lost ({reason}) after other ranks finished step {done} and exited, \
+                     and step {done} has no committed checkpoint (the last is step {step}): \
+                     resume from the last checkpoint with --resume latest"
+                ),
+                now,
+            );
+        }
+        true
     }
 
     /// End the job as failed.
@@ -770,6 +808,41 @@ mod tests {
         }
         assert_eq!(job.phase(), Phase::Succeeded);
         assert!(job.tick(t + Duration::from_secs(60)).is_empty(), "finished workers are not lost");
+    }
+
+    #[test]
+    fn a_rank_lost_after_the_others_finished_ends_the_job_instead_of_a_hopeless_restart() {
+        let t = Instant::now();
+        let mut job = Job::new(spec(3), t);
+        let a = start(&mut job, t);
+        let mut last = beat(&a[0], pb::WorkerState::Training, 10);
+        (last.last_checkpoint, last.last_checkpoint_step) = ("file:///c/step-10".into(), 10);
+        job.heartbeat(&last, t);
+        for x in &a[1..] {
+            job.heartbeat(&beat(x, pb::WorkerState::Finished, 10), t);
+        }
+        let lost = job.tick(t + Duration::from_secs(60));
+        assert!(lost.is_empty(), "{lost:?}");
+        assert_eq!(job.phase(), Phase::Succeeded, "{}", job.message());
+        assert!(job.message().contains("rank 0 lost after the final checkpoint"), "{}", job.message());
+        assert_eq!((job.generation(), job.restarts()), (0, 0));
+
+        // Without a checkpoint of the last step, nothing can resume it here: fail at once.
+        let mut job = Job::new(spec(3), t);
+        let a = start(&mut job, t);
+        for x in &a[1..] {
+            job.heartbeat(&beat(x, pb::WorkerState::Finished, 10), t);
+        }
+        let mut failed = beat(&a[0], pb::WorkerState::Failed, 10);
+        failed.error = "disk full".into();
+        let r = job.heartbeat(&failed, t);
+        assert_eq!((job.phase(), r.action), (Phase::Failed, pb::Action::Exit as i32));
+        assert!(
+            job.message().contains("rank 0 lost (rank 0 reported a failure: disk full) after"),
+            "{}",
+            job.message()
+        );
+        assert!(job.message().contains("no committed checkpoint (the last is step 0)"), "{}", job.message());
     }
 
     #[test]
