@@ -565,7 +565,7 @@ impl Job {
         let rank = self.members[i].rank;
         let (url, step) = self.last_checkpoint.clone();
         if step >= done && !url.is_empty() {
-            tracing::warn!(rank, %reason, step, "a rank went silent after the final checkpoint; the job is done");
+            tracing::warn!(rank, %reason, step, "a rank was lost after the final checkpoint; the job is done");
             self.phase = Phase::Succeeded;
             self.phase_since = now;
             self.message = format!("trained to step {done} (rank {rank} lost after the final checkpoint: {reason})");
