@@ -18,13 +18,13 @@ use trainer::train::{CpuBackend, Resume, Silent, TrainOptions};
 use crate::progress::{BarObserver, DataBar};
 use crate::{ConfigArgs, RingArgs};
 
-/// The effective config: file (or embedded defaults) + overrides, validated.
 /// The GPU this process runs on: `LOCAL_RANK` as the launchers set it, else 0.
 #[cfg(feature = "cuda")]
 pub fn local_rank() -> usize {
     std::env::var("LOCAL_RANK").ok().and_then(|v| v.parse().ok()).unwrap_or(0)
 }
 
+/// The effective config: file (or embedded defaults) + overrides, validated.
 pub fn load_config(args: &ConfigArgs) -> Result<JobConfig> {
     let (text, location) = match &args.config {
         Some(path) => (

@@ -271,9 +271,10 @@ enum BenchCommand {
     /// shape on synthetic tokens, timed like `shared/bench/torch_pretrain_ref.py`: one JSON line
     /// with step ms (median), tokens/s, model TFLOP/s and MFU.
     Step(bench::StepArgs),
-    /// The model's kernels (matmul, attention softmax) one at a time: output and input
-    /// gradients against an f64 host reference, forward + backward time against burn's own op
-    /// (on cuda, the kernels HYWORLD_MATMUL / HYWORLD_SOFTMAX chose).
+    /// The model's kernels (matmul, attention softmax, token cross-entropy) one at a time:
+    /// output and input gradients against an f64 host reference, forward + backward time
+    /// against burn's own op (on cuda, the kernels HYWORLD_MATMUL / HYWORLD_SOFTMAX /
+    /// HYWORLD_CE chose).
     Kernels(bench_kernels::KernelsArgs),
     /// One rank of `bench allreduce` (started by it).
     #[command(hide = true)]
