@@ -375,6 +375,7 @@ pub fn checkpoint(args: &CheckpointArgs) -> Result<()> {
         }],
         config_toml: String::new(),
         config_hash: String::new(),
+        stage: Some(trainer::config::Stage::Pretrain),
     };
     let bytes: usize = data.model.iter().chain(&data.optimizer).map(|t| 4 * t.data.len()).sum();
     // The floor: one plain copy of the same bytes in host memory.
@@ -502,8 +503,8 @@ fn gpu_memory_used_gib(index: usize) -> Option<f64> {
 /// The synthetic batch of the torch reference: random ids, targets = ids rolled by one,
 /// weights 1 / λ1 / 1 over the first 10% / next 75% / last 15% of positions, Q at the middle.
 fn synthetic_batch(cfg: &trainer::config::JobConfig) -> trainer::data::batch::PretrainBatch {
-    use trainer::tokenize::vocab::{Modality, VocabLayout};
-    let layout = VocabLayout::new(&cfg.tokens);
+    use trainer::tokenize::vocab::Modality;
+    let layout = cfg.tokens.layout();
     let (b, s, z) = (cfg.train.micro_batch, cfg.data.seq_len, cfg.data.latent_dim());
     let mut rng = trainer::rng::Rng::new(0);
     let vocab = layout.vocab_size() as u64;
@@ -549,7 +550,7 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
     use trainer::model::params::{ParamTable, assign_in_order, gradients_in_order, values_in_order};
     use trainer::model::world_model::{WorldModel, WorldModelDims};
     use trainer::optim::{AdamW, clip_coefficient, global_norm};
-    use trainer::step::{BatchTensors, LossNorm, pretrain_loss};
+    use trainer::stages::pretrain::loss::{BatchTensors, PretrainNorm, pretrain_loss, total};
 
     let dims = WorldModelDims {
         model: cfg.model.clone(),
@@ -560,7 +561,7 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
     let table = ParamTable::of(&model);
     let mut optim = AdamW::<B::InnerBackend>::new(&cfg.optim, &table, device);
     let batch = synthetic_batch(cfg);
-    let norm = LossNorm::of(&[&batch]);
+    let norm = PretrainNorm::of(&[&batch]);
     let mut times = Vec::with_capacity(args.steps);
     let mut loss = 0.0;
     let mut first_loss = 0.0; // step 1, before any update: the same weights on every device/dtype
@@ -579,7 +580,7 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
         let mut since = t;
         let timed = |k: usize| (i >= args.warmup).then_some(k);
         let tensors = BatchTensors::<B>::new(&batch, device);
-        let out = pretrain_loss(&model, &batch, &tensors, norm, cfg.loss.lambda_latent);
+        let out = pretrain_loss(&model, &batch, &tensors, &norm, cfg.loss.lambda_latent);
         mark(timed(0), &mut since)?;
         let grads = gradients_in_order::<B, _>(&model, &GradientsParams::from_grads(out.loss.backward(), &model));
         mark(timed(1), &mut since)?;
@@ -589,7 +590,7 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
         let updated = optim.update(values_in_order::<B, _>(&model), grads, cfg.optim.lr);
         model = assign_in_order::<B, _>(model, updated);
         mark(timed(3), &mut since)?;
-        loss = out.sums().terms(cfg.loss.lambda_latent).total; // device → host: the step is done
+        loss = total(&out.sums(), cfg.loss.lambda_latent); // device → host: the step is done
         if !loss.is_finite() {
             // A failed device op (out of memory on burn-cuda 0.21 panics a server thread and the
             // step "finishes" with garbage) must not yield a timing.

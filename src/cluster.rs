@@ -32,6 +32,7 @@ fn job_spec(cfg: &JobConfig, token: &str) -> JobSpec {
         rendezvous_timeout: Duration::from_secs_f64(cfg.cluster.rendezvous_timeout_s),
         max_restarts: cfg.cluster.max_restarts,
         config_hash: cfg.hash(),
+        stage: cfg.job.stage,
         keep_last: cfg.checkpoint.keep_last,
     }
 }
@@ -235,18 +236,15 @@ fn report(cfg: &JobConfig, status: &pb::JobStatus, elapsed: Duration) -> Result<
     let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
     if let (Some(first), Some(last)) = (lines.first(), lines.last()) {
         let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+        let detail = trainer::stages::run_summary(cfg, &|k| f(first, k), &|k| f(last, k));
         println!(
-            "trained steps {}..{} in {:.1}s on {} workers: loss {:.4} -> {:.4} (ce_language {:.3}, ce_action {:.3}, ce_vision {:.3}, latent_mse {:.4})",
+            "trained steps {}..{} in {:.1}s on {} workers: loss {:.4} -> {:.4} ({detail})",
             f(first, "step"),
             f(last, "step"),
             elapsed.as_secs_f64(),
             status.world_size,
             f(first, "loss"),
             f(last, "loss"),
-            f(last, "ce_language"),
-            f(last, "ce_action"),
-            f(last, "ce_vision"),
-            f(last, "latent_mse")
         );
     }
     println!("metrics: {}", metrics_path.display());

@@ -22,31 +22,16 @@ impl BarObserver {
     }
 }
 
+/// The bar's message: the total, the stage's terms by name, lr, gradient norm, throughput.
 fn step_line(r: &StepReport) -> String {
-    if r.kl_loss != 0.0 {
-        // The vae stage.
-        return format!(
-            "loss {:.4} | recon {:.4} kl {:.1} G {:.3} D {:.3} | lr {:.2e} | gn {:.2}",
-            r.loss, r.recon_loss, r.kl_loss, r.gan_g_loss, r.gan_d_loss, r.lr, r.grad_norm
-        );
-    }
-    if r.recon_loss != 0.0 {
-        // The vq stage.
-        return format!(
-            "loss {:.4} | recon {:.4} quant {:.4} | lr {:.2e} | gn {:.2}",
-            r.loss, r.recon_loss, r.quant_loss, r.lr, r.grad_norm
-        );
-    }
-    if r.ce == 0.0 && r.action_loss != 0.0 {
-        // Co-fine-tuning: no CE, an action loss instead.
-        return format!(
-            "loss {:.4} | action {:.4} z {:.4} | lr {:.2e} | gn {:.2} | {:.0} tok/s",
-            r.loss, r.action_loss, r.latent_mse, r.lr, r.grad_norm, r.tokens_per_s
-        );
-    }
+    let terms: Vec<String> = r.terms.iter().map(|(k, v)| format!("{k} {v:.4}")).collect();
     format!(
-        "loss {:.4} | L {:.3} A {:.3} V {:.3} z {:.4} | lr {:.2e} | gn {:.2} | {:.0} tok/s",
-        r.loss, r.ce_language, r.ce_action, r.ce_vision, r.latent_mse, r.lr, r.grad_norm, r.tokens_per_s
+        "loss {:.4} | {} | lr {:.2e} | gn {:.2} | {:.0} tok/s",
+        r.loss,
+        terms.join(" "),
+        r.lr,
+        r.grad_norm,
+        r.tokens_per_s
     )
 }
 

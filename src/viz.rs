@@ -10,12 +10,14 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use plotters::prelude::*;
-use trainer::data::clip::Clip;
-use trainer::data::scene::scene_at;
-use trainer::imagine::ImaginedFrames;
+use trainer::config::Stage;
+use trainer::sim::clip::Clip;
+use trainer::sim::scene::scene_at;
+use trainer::stages::cofinetune::eval::{PLANNERS, corrupted_clip};
+use trainer::stages::cofinetune::policy::{Policy, SceneData};
+use trainer::stages::pretrain::WorldModelRun;
+use trainer::stages::pretrain::imagine::ImaginedFrames;
 use trainer::tokenize::frames::FrameTokenizer;
-
-use crate::commands::{WorldModelRun, evaluate_policy, imagine, policy_from, scene_data, world_model_from};
 
 /// Pixels per camera pixel in the picture.
 const SCALE: u32 = 6;
@@ -31,26 +33,32 @@ pub fn draw(
     out: &Path,
 ) -> Result<()> {
     let loaded = trainer::checkpoint::load(checkpoint)?;
-    if trainer::model::cofinetune::CofinetuneDims::from_json(&loaded.model_config_json).is_none() {
+    if loaded.stage(checkpoint)? != Stage::Cofinetune {
         if world_model.is_some() {
             bail!("--world-model goes with a co-fine-tuned --checkpoint; {checkpoint} is not one");
         }
-        return draw_world_model_only(&world_model_from(&loaded, checkpoint, overrides)?, checkpoint, scene, out);
+        return draw_world_model_only(
+            &WorldModelRun::from_checkpoint(&loaded, checkpoint, overrides)?,
+            checkpoint,
+            scene,
+            out,
+        );
     }
-    let policy = policy_from(&loaded, checkpoint, overrides)?;
+    let policy = Policy::from_checkpoint(&loaded, checkpoint, overrides)?;
     let index = match scene {
         Some(i) => i,
-        None => *trainer::train::split_holdout(&policy.cfg, &policy.dataset)?
-            .1
-            .first()
-            .context("no held-out scenes (data.holdout_clips = 0): pass --scene I")?,
+        None => *policy.scenes_or_held_out(&[])?.first().context("no held-out scenes: pass --scene I")?,
     };
-    let data = scene_data(&policy)?;
-    let (scores, scenes) = evaluate_policy(&policy, &data, &[index], corrupt)?;
+    let data = SceneData::of(&policy)?;
+    let corruption = corrupt.map(str::parse).transpose()?;
+    let mut bar = crate::progress::DataBar::default();
+    let (scores, scenes) =
+        policy.evaluate(&data, &[index], corruption, &mut |d, t| bar.update("evaluate scenes", d, t))?;
+    bar.finish();
     let Some(eval) = scenes.first() else { bail!("scene {index} was not evaluated") };
     let (ci, k) = (eval.origin.0 as usize, eval.origin.1 as usize);
-    let clip = match corrupt {
-        Some(kind) => trainer::eval::corrupted_clip(policy.cfg.job.seed, &data.clips[ci], ci, kind.parse()?),
+    let clip = match corruption {
+        Some(kind) => corrupted_clip(policy.cfg.job.seed, &data.clips[ci], ci, kind),
         None => data.clips[ci].clone(),
     };
     let geometry = scene_at(&clip, k, policy.objective.dims.action_steps)?;
@@ -60,11 +68,11 @@ pub fn draw(
 
     let imagined = match world_model {
         Some(url) => {
-            let run = world_model_from(&trainer::checkpoint::load(url)?, url, &[])?;
+            let run = WorldModelRun::from_checkpoint(&trainer::checkpoint::load(url)?, url, &[])?;
             if run.cfg.data.url != policy.cfg.data.url {
                 bail!("--world-model {url} trained on {}, the policy on {}", run.cfg.data.url, policy.cfg.data.url);
             }
-            Some(imagine(&run, index)?)
+            Some(run.imagine(index)?)
         }
         None => None,
     };
@@ -90,8 +98,7 @@ pub fn draw(
     }
 
     // Bird's-eye view: x forward (up the picture), y to the left.
-    let pdms: Vec<String> =
-        trainer::eval::PLANNERS.iter().zip(&eval.pdms).map(|(p, s)| format!("{p} {s:.2}")).collect();
+    let pdms: Vec<String> = PLANNERS.iter().zip(&eval.pdms).map(|(p, s)| format!("{p} {s:.2}")).collect();
     let mut chart = ChartBuilder::on(&right)
         .caption(format!("bird's-eye view, PDMS: {}", pdms.join(", ")), ("sans-serif", 15))
         .margin(10)
@@ -120,7 +127,7 @@ pub fn draw(
         chart.draw_series(LineSeries::new(corners, color.stroke_width(2)))?;
     }
     let colors = [RED, BLUE, RGBColor(230, 140, 0), RGBColor(0, 150, 0)];
-    for ((name, plan), color) in trainer::eval::PLANNERS.iter().zip(&eval.plans).zip(colors) {
+    for ((name, plan), color) in PLANNERS.iter().zip(&eval.plans).zip(colors) {
         let points: Vec<(f64, f64)> =
             std::iter::once((0.0, 0.0)).chain(plan.chunks(3).map(|p| (p[1] as f64, p[0] as f64))).collect();
         chart
@@ -131,7 +138,7 @@ pub fn draw(
     }
     chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
     root.present().with_context(|| format!("writing {}", out.display()))?;
-    let policy_score = scores.first().map_or(0.0, |s| s.pdms);
+    let policy_score = scores.first().map_or(0.0, |s| s.mean.pdms);
     println!("wrote {} (scene {index}: policy PDMS {policy_score:.3})", out.display());
     Ok(())
 }
@@ -217,20 +224,14 @@ where
 fn draw_world_model_only(run: &WorldModelRun, checkpoint: &str, scene: Option<usize>, out: &Path) -> Result<()> {
     let index = match scene {
         Some(i) => i,
-        None => *trainer::train::split_holdout(&run.cfg, &run.dataset)?
-            .1
-            .first()
-            .context("no held-out scenes (data.holdout_clips = 0): pass --scene I")?,
+        None => *run.scenes_or_held_out(&[])?.first().context("no held-out scenes: pass --scene I")?,
     };
-    if index >= run.dataset.len() {
-        bail!("--scene {index}: the dataset has {} samples", run.dataset.len());
-    }
-    let f = imagine(run, index)?;
+    let f = run.imagine(index)?;
     let (_, images) = trainer::data::pipeline::read_tokenizers(run.dataset.storage())?;
     let clip = match f.sample.origin {
         Some((ci, _)) => {
             let raw = trainer::storage::Storage::open(&run.cfg.data.raw_url)?;
-            trainer::data::pipeline::read_raw(&raw, &mut |_, _, _| {})?.into_iter().nth(ci as usize)
+            trainer::data::raw::read_raw(&raw, &mut |_, _, _| {})?.into_iter().nth(ci as usize)
         }
         None => None,
     };

@@ -32,6 +32,8 @@ pub struct JobSpec {
     pub max_restarts: u32,
     /// Written into checkpoint manifests.
     pub config_hash: String,
+    /// The training stage, written into checkpoint manifests.
+    pub stage: trainer::config::Stage,
     /// Committed checkpoints kept after each commit (0 keeps all).
     pub keep_last: usize,
 }
@@ -662,6 +664,7 @@ mod tests {
             rendezvous_timeout: Duration::from_secs(30),
             max_restarts,
             config_hash: "h".into(),
+            stage: trainer::config::Stage::Pretrain,
             keep_last: 0,
         }
     }

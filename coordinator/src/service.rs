@@ -169,6 +169,7 @@ impl Coordinator for Shared {
                         step,
                         world_size: spec.world_size(),
                         config_hash: spec.config_hash.clone(),
+                        stage: spec.stage,
                     };
                     (info, spec.keep_last)
                 };

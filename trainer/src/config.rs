@@ -6,6 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::tokenize::vocab::{MIN_SPECIALS, VocabLayout};
 use crate::{Error, Result};
 
 /// A whole job: what to train, on what data, how, and where to store it.
@@ -147,6 +148,16 @@ impl TokensConfig {
     pub fn vocab_size(&self) -> u32 {
         self.specials + self.language_vocab + self.visual_codebook + self.action_vocab
     }
+
+    /// The vocabulary layout these sizes describe.
+    pub fn layout(&self) -> VocabLayout {
+        VocabLayout {
+            specials: self.specials,
+            language: self.language_vocab,
+            visual: self.visual_codebook,
+            action: self.action_vocab,
+        }
+    }
 }
 
 /// The dataset: where it lives, and (for the synthetic world) how to generate it.
@@ -190,7 +201,7 @@ pub struct DataConfig {
     /// Samples per tokenized shard file.
     pub shard_samples: usize,
     /// The synthetic world's mix of junctions, oncoming traffic and obstacles (`[data.world]`).
-    pub world: crate::data::world::WorldMix,
+    pub world: crate::sim::world::WorldMix,
     /// The last this-many clips are held out of training in every stage (evaluation and
     /// `hyworld predict` read them).
     pub holdout_clips: usize,
@@ -774,11 +785,8 @@ impl JobConfig {
         positive_f("model.initializer_range", m.initializer_range)?;
 
         let t = &self.tokens;
-        if t.specials < crate::tokenize::vocab::MIN_SPECIALS {
-            return Err(Error::config(
-                "tokens.specials",
-                format!("must be at least {}", crate::tokenize::vocab::MIN_SPECIALS),
-            ));
+        if t.specials < MIN_SPECIALS {
+            return Err(Error::config("tokens.specials", format!("must be at least {}", MIN_SPECIALS)));
         }
         positive("tokens.language_vocab", t.language_vocab as usize)?;
         if t.visual_codebook < 2 {
@@ -1016,7 +1024,7 @@ mod tests {
             assert!(err.starts_with(field), "{kv}: {err}");
         }
         let c = JobConfig::from_toml_with_overrides("", "t", &["data.world.obstacle_prob=0".to_string()]).unwrap();
-        assert_eq!(crate::data::pipeline::world_config(&c).mix.obstacle_prob, 0.0);
+        assert_eq!(crate::data::raw::world_config(&c).mix.obstacle_prob, 0.0);
     }
 
     /// The embedded defaults with `--set` overrides `kv`.

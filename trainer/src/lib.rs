@@ -1,9 +1,13 @@
-//! hyworld's training library: config, data and tokenizers, the HyWorldVLA models, the training
-//! steps, the optimizer, checkpoints and storage. It knows nothing about gRPC; the coordinator and
+//! hyworld's training library: config, the driving simulator, data and tokenizers, the
+//! HyWorldVLA models, the training stages and the one loop that runs them, the optimizer,
+//! checkpoints, collectives and storage. It knows nothing about gRPC; the coordinator and
 //! worker processes are thin layers around it.
+//!
+//! Dependencies point one way: `sim` ← `tokenize` ← `data` ← `stages` ← `train` (with `model`,
+//! `checkpoint`, `collective`, `optim` and `metrics` beside them); data and the tokenizers never
+//! import a stage or the loop (`ops/check-layers.sh` checks it).
 
 pub mod checkpoint;
-pub mod cofinetune;
 pub mod collective;
 pub mod config;
 pub mod control;
@@ -11,23 +15,21 @@ pub mod control;
 pub mod cuda;
 pub mod data;
 pub mod error;
-pub mod eval;
 pub mod flow;
-pub mod imagine;
 pub mod kmeans;
+pub mod metrics;
 pub mod model;
-pub mod objective;
 pub mod optim;
-pub mod pdms;
 pub mod rng;
-pub mod step;
+pub mod sim;
+pub mod stages;
 pub mod storage;
 pub mod straggler;
 pub mod tensorfile;
 pub mod tfevents;
 pub mod tokenize;
 pub mod train;
-pub mod vae_stage;
-pub mod vq_stage;
 
 pub use error::{Error, Result};
+#[cfg(test)]
+mod layering;

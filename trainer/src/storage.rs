@@ -47,6 +47,12 @@ impl std::fmt::Debug for Storage {
     }
 }
 
+/// Hex SHA-256 of a byte string (how shard and checkpoint files are verified after a read).
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    hex::encode(sha2::Sha256::digest(bytes))
+}
+
 /// Turn a plain path (relative to the working directory) or URL into a URL.
 pub fn resolve_url(location: &str) -> Result<url::Url> {
     if location.contains("://") {

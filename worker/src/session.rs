@@ -71,10 +71,7 @@ impl Progress {
             step: last.map_or(0, |r| r.step),
             loss: last.map(|r| pb::LossTerms {
                 total: r.loss,
-                ce_language: r.ce_language,
-                ce_vision: r.ce_vision,
-                ce_action: r.ce_action,
-                latent_mse: r.latent_mse,
+                terms: r.terms.iter().map(|&(k, v)| (k.to_string(), v)).collect(),
             }),
             tokens_per_s: last.map_or(0.0, |r| r.tokens_per_s),
             step_ms: last.map_or(0.0, |r| r.step_ms),

@@ -10,6 +10,7 @@
 use std::time::{Duration, Instant};
 
 use super::{CommitInfo, FileEntry, MANIFEST, checkpoint_dir, commit, retain};
+use crate::config::Stage;
 use crate::storage::Storage;
 use crate::{Error, Result};
 
@@ -40,6 +41,7 @@ pub struct StorageCommitter {
     pub job: String,
     pub world_size: usize,
     pub config_hash: String,
+    pub stage: Stage,
     pub keep_last: usize,
     /// How long a rank waits for the others.
     pub timeout: Duration,
@@ -74,6 +76,7 @@ impl Committer for StorageCommitter {
             step,
             world_size: self.world_size,
             config_hash: self.config_hash.clone(),
+            stage: self.stage,
         };
         let deadline = Instant::now() + self.timeout;
         if self.world_size > 1 {
@@ -138,6 +141,7 @@ mod tests {
             job: "j".into(),
             world_size: world,
             config_hash: "h".into(),
+            stage: Stage::Pretrain,
             keep_last: 0,
             timeout,
         })

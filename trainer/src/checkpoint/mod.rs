@@ -18,10 +18,9 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::shards::sha256_hex;
+use crate::config::{JobConfig, Stage};
 use crate::model::params::HostTensor;
-use crate::step::LossTerms;
-use crate::storage::Storage;
+use crate::storage::{Storage, sha256_hex};
 use crate::tensorfile::{NamedTensor, TensorFile, write_tensors};
 use crate::{Error, Result};
 
@@ -79,8 +78,9 @@ pub struct TrainerState {
     pub rng: [u64; 4],
     pub rank: usize,
     pub world_size: usize,
-    /// Loss terms of the last completed step.
-    pub last_loss: Option<LossTerms>,
+    /// The loss of the last completed step: `loss` (the total) and the stage's terms, by their
+    /// metrics names.
+    pub last_loss: Option<BTreeMap<String, f64>>,
 }
 
 /// One file of a checkpoint.
@@ -99,6 +99,10 @@ pub struct CheckpointManifest {
     pub step: u64,
     pub world_size: usize,
     pub config_hash: String,
+    /// The training stage that wrote it (absent in manifests written before it was recorded:
+    /// then the stored config's `job.stage` says).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage: Option<Stage>,
     pub files: Vec<FileEntry>,
 }
 
@@ -117,6 +121,24 @@ pub struct CheckpointData {
     pub states: Vec<TrainerState>,
     pub config_toml: String,
     pub config_hash: String,
+    /// The stage its manifest records, if it records one.
+    pub stage: Option<Stage>,
+}
+
+impl CheckpointData {
+    /// The job config the checkpoint stored, with `overrides` applied (`url` names it in errors).
+    pub fn job_config(&self, url: &str, overrides: &[String]) -> Result<JobConfig> {
+        JobConfig::from_toml_with_overrides(&self.config_toml, &format!("{url} (config.toml)"), overrides)
+    }
+
+    /// The training stage that wrote it: the manifest's record, or for a checkpoint from before
+    /// manifests recorded it, its stored config's `job.stage`.
+    pub fn stage(&self, url: &str) -> Result<Stage> {
+        match self.stage {
+            Some(stage) => Ok(stage),
+            None => Ok(self.job_config(url, &[])?.job.stage),
+        }
+    }
 }
 
 fn tensors_file(tensors: &[HostTensor], meta: BTreeMap<String, String>) -> Result<Vec<u8>> {
@@ -193,6 +215,7 @@ pub struct CommitInfo {
     pub step: u64,
     pub world_size: usize,
     pub config_hash: String,
+    pub stage: Stage,
 }
 
 /// Write the manifest over every rank's reported files (rank order), making the checkpoint
@@ -218,6 +241,7 @@ pub fn commit(base: &Storage, info: &CommitInfo, files: Vec<FileEntry>) -> Resul
         step: info.step,
         world_size: world,
         config_hash: info.config_hash.clone(),
+        stage: Some(info.stage),
         files,
     };
     let json = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::Invalid(e.to_string()))?;
@@ -242,7 +266,15 @@ pub fn save(base: &Storage, step: u64, data: &CheckpointData) -> Result<String> 
         config_toml: Some(data.config_toml.clone()),
     };
     let files = save_shard(base, step, &shard)?;
-    let info = CommitInfo { job: data.job.clone(), step, world_size: 1, config_hash: data.config_hash.clone() };
+    let info = CommitInfo {
+        job: data.job.clone(),
+        step,
+        world_size: 1,
+        config_hash: data.config_hash.clone(),
+        stage: data
+            .stage
+            .ok_or_else(|| Error::Invalid(format!("checkpoint of job {}: no stage recorded", data.job)))?,
+    };
     commit(base, &info, files)
 }
 
@@ -318,6 +350,7 @@ pub fn load(url: &str) -> Result<CheckpointData> {
         states,
         config_toml,
         config_hash: manifest.config_hash,
+        stage: manifest.stage,
     })
 }
 
@@ -458,6 +491,7 @@ mod tests {
             }],
             config_toml: "x = 1\n".into(),
             config_hash: "abc".into(),
+            stage: Some(Stage::Vq),
         }
     }
 
@@ -485,6 +519,7 @@ mod tests {
             job: "r".into(),
             world_size: 1,
             config_hash: "abc".into(),
+            stage: Stage::Pretrain,
             keep_last: 2,
             timeout: std::time::Duration::from_secs(10),
         });

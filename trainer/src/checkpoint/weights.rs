@@ -4,8 +4,11 @@
 
 use serde::{Deserialize, Serialize};
 
+use burn::module::Module;
+use burn::tensor::backend::Backend;
+
 use crate::config::ModelConfig;
-use crate::model::params::{HostTensor, ParamTable, from_disk_layout};
+use crate::model::params::{HostTensor, ParamTable, from_disk_layout, load_values, module_values};
 use crate::model::world_model::WorldModelDims;
 use crate::{Error, Result};
 
@@ -103,6 +106,12 @@ impl KeyMap {
         }
     }
 
+    /// Files whose tensors carry a prefix our names lack (a sub-module saved inside a larger
+    /// model, say).
+    pub fn strip(prefix: &str) -> Self {
+        KeyMap { rules: vec![(prefix.to_string(), String::new())] }
+    }
+
     pub fn map(&self, name: &str) -> String {
         for (from, to) in &self.rules {
             if let Some(rest) = name.strip_prefix(from.as_str()) {
@@ -155,6 +164,35 @@ pub fn match_weights(
     report.unused = by_name.into_keys().collect();
     report.unused.sort();
     Ok((values, report))
+}
+
+/// What [`restore`] does with a parameter the tensors lack.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Missing {
+    /// Fail, naming it.
+    Refuse,
+    /// Keep its current value (a model whose new parts start fresh).
+    KeepCurrent,
+}
+
+/// Fill `model`'s parameters from file tensors (names through `keys`; file layout → burn's): the
+/// one path every load of weights takes — resuming, evaluating, tokenizing, initialising one
+/// stage from another's checkpoint.
+pub fn restore<B: Backend, M: Module<B>>(
+    model: M,
+    tensors: &[HostTensor],
+    keys: &KeyMap,
+    missing: Missing,
+    location: &str,
+) -> Result<(M, LoadReport)> {
+    let table = ParamTable::of(&model);
+    let (values, report) = match_weights(&table, tensors, keys, missing == Missing::KeepCurrent, location)?;
+    let values = if report.missing.is_empty() {
+        values.into_iter().flatten().collect()
+    } else {
+        values.into_iter().zip(module_values(&model)).map(|(v, current)| v.unwrap_or(current)).collect()
+    };
+    Ok((load_values(model, values), report))
 }
 
 #[cfg(test)]

@@ -5,6 +5,7 @@
 //! predecessor to receive from — so the `local` (threads) and `tcp` (processes) backends reduce
 //! in exactly the same order and give bit-identical results.
 
+pub mod ddp;
 #[cfg(feature = "cuda")]
 pub mod device;
 pub mod local;

@@ -1,5 +1,6 @@
-//! The two data commands: `synthesize` writes raw clips from the procedural world, `tokenize`
-//! fits the tokenizers on raw clips and writes the pre-tokenized shards training reads.
+//! The tokenizing pipeline: `tokenize` fits the tokenizers on raw clips and writes the
+//! pre-tokenized shards training reads; `ensure_dataset` makes a job's dataset exist
+//! (synthesizing the raw clips first when allowed).
 //!
 //! Sample geometry (frame indices at `data.hz`): for the current frame k, chunk j starts at
 //! `k + (j − H/chunk)·steps_per_chunk`; its L is the command there, its V that frame's VQ
@@ -11,40 +12,28 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::clip::{COMMAND_TEXTS, Clip};
+use super::Progress;
 use super::latent::encode_future_frames;
+use super::raw::{read_raw, synthesize};
 use super::sequence::{ChunkTokens, build_pretrain_sequence};
-use super::shards::{DatasetIndex, FORMAT, INDEX_FILE, Sample, ShardEntry, sha256_hex, write_shard};
-use super::world::{WorldConfig, synth_clip};
+use super::shards::{DatasetIndex, FORMAT, INDEX_FILE, Sample, ShardEntry, write_shard};
 use crate::config::JobConfig;
-use crate::storage::Storage;
+use crate::sim::clip::{COMMAND_TEXTS, Clip};
+use crate::storage::{Storage, sha256_hex};
 use crate::tokenize::actions::{ActionNormalizer, cumulate, relative_deltas};
 use crate::tokenize::fast::FastTokenizer;
 use crate::tokenize::frames::FrameTokenizer;
+use crate::tokenize::latent_encoder::{VAE_FILE, VideoLatentEncoder};
 use crate::tokenize::vocab::VocabLayout;
 use crate::tokenize::vq::{VqCodebook, patch_features};
 use crate::tokenize::words::WordTokenizer;
-use crate::vae_stage::{VAE_FILE, VideoLatentEncoder, scene_text};
 use crate::{Error, Result};
 
 /// Past deltas stored per sample (DriveVLA-W0's 3 past steps).
 pub const HISTORY_DELTAS: usize = 3;
-/// Format tag of the raw clip index.
-pub const RAW_INDEX_FORMAT: &str = "hyworld-raw-index-v1";
 /// Format tag of the tokenizer artefact.
 pub const TOKENIZER_FORMAT: &str = "hyworld-tokenizers-v1";
 pub const TOKENIZER_FILE: &str = "tokenizer.json";
-pub const VQ_FILE: &str = "vq_codebook.safetensors";
-
-/// Progress reports: (stage, done, total).
-pub type Progress<'a> = &'a mut dyn FnMut(&str, usize, usize);
-
-/// The raw dataset's `index.json`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RawIndex {
-    pub format: String,
-    pub clips: Vec<String>,
-}
 
 /// The fitted tokenizers, stored next to the shards.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -53,54 +42,6 @@ pub struct Tokenizers {
     pub words: WordTokenizer,
     pub fast: FastTokenizer,
     pub normalizer: ActionNormalizer,
-}
-
-/// The world generator's settings from the job config.
-pub fn world_config(cfg: &JobConfig) -> WorldConfig {
-    WorldConfig {
-        height: cfg.data.image_height,
-        width: cfg.data.image_width,
-        seconds: cfg.data.clip_seconds,
-        hz: cfg.data.hz,
-        max_agents: cfg.data.max_agents,
-        mix: cfg.data.world.clone(),
-        ..WorldConfig::default()
-    }
-}
-
-/// Generate `data.num_clips` clips into `raw` (clip files first, `index.json` last).
-pub fn synthesize(cfg: &JobConfig, raw: &Storage, progress: Progress<'_>) -> Result<RawIndex> {
-    let world = world_config(cfg);
-    world.validate("data")?;
-    let n = cfg.data.num_clips;
-    let mut clips = Vec::with_capacity(n);
-    for i in 0..n {
-        let id = format!("clip-{i:06}");
-        let clip = synth_clip(&world, crate::rng::Rng::derive(cfg.job.seed, "clip", i as u64).next_u64(), &id);
-        let file = format!("{id}.safetensors");
-        raw.put(&file, clip.to_safetensors()?)?;
-        clips.push(file);
-        progress("synthesize clips", i + 1, n);
-    }
-    let index = RawIndex { format: RAW_INDEX_FORMAT.into(), clips };
-    raw.put(INDEX_FILE, serde_json::to_vec_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?)?;
-    Ok(index)
-}
-
-/// Read the raw index and every clip.
-pub fn read_raw(raw: &Storage, progress: Progress<'_>) -> Result<Vec<Clip>> {
-    let location = raw.url_of(INDEX_FILE);
-    let index: RawIndex =
-        serde_json::from_slice(&raw.get(INDEX_FILE)?).map_err(|e| Error::format(&location, e.to_string()))?;
-    if index.format != RAW_INDEX_FORMAT {
-        return Err(Error::format(&location, format!("format is `{}`, expected `{RAW_INDEX_FORMAT}`", index.format)));
-    }
-    let mut clips = Vec::with_capacity(index.clips.len());
-    for (i, file) in index.clips.iter().enumerate() {
-        clips.push(Clip::from_safetensors(&raw.get(file)?, &raw.url_of(file))?);
-        progress("read clips", i + 1, index.clips.len());
-    }
-    Ok(clips)
 }
 
 /// Where samples sit in clips.
@@ -172,7 +113,7 @@ pub fn tokenize_with(
     progress: Progress<'_>,
 ) -> Result<DatasetIndex> {
     let geo = Geometry::new(cfg);
-    let layout = VocabLayout::new(&cfg.tokens);
+    let layout = cfg.tokens.layout();
     let (h, w) = (cfg.data.image_height, cfg.data.image_width);
     for (i, clip) in clips.iter().enumerate() {
         if clip.height != h || clip.width != w {
@@ -314,7 +255,7 @@ impl<'a> SampleBuilder<'a> {
         SampleBuilder {
             cfg,
             geo: Geometry::new(cfg),
-            layout: VocabLayout::new(&cfg.tokens),
+            layout: cfg.tokens.layout(),
             words: &tokenizers.words,
             fast: &tokenizers.fast,
             normalizer: &tokenizers.normalizer,
@@ -358,7 +299,7 @@ impl<'a> SampleBuilder<'a> {
         let future_frames: Vec<&[u8]> = (k + 1..=k + geo.latent_frames).map(|f| clip.frame(f)).collect();
         let future = d[k..k + geo.future_steps].to_vec();
         let z2 = match self.latent {
-            Some(vae) => vae.latent(&future_frames, &scene_text(clip, k), clip.height, clip.width)?,
+            Some(vae) => vae.latent(&future_frames, &clip.scene_text(k), clip.height, clip.width)?,
             None => encode_future_frames(&future_frames, clip.height, clip.width)?,
         };
         Ok(Sample {

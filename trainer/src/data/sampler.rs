@@ -24,6 +24,11 @@ impl Sampler {
         Sampler { position, ..Sampler::new(len, seed) }
     }
 
+    /// The same global order at a saved position.
+    pub fn moved_to(&self, position: u64) -> Self {
+        Sampler::at(self.len, self.seed, position)
+    }
+
     /// The permutation of epoch `e`.
     pub fn epoch_order(len: usize, seed: u64, epoch: u64) -> Vec<usize> {
         let mut order: Vec<usize> = (0..len).collect();

@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 
 use serde::{Deserialize, Serialize};
 
-use crate::storage::Storage;
+use crate::storage::{Storage, sha256_hex};
 use crate::tensorfile::{NamedTensor, TensorFile, write_tensors};
 use crate::tokenize::vocab::VocabLayout;
 use crate::{Error, Result};
@@ -89,12 +89,6 @@ fn triples(v: &[[f32; 3]]) -> Vec<f32> {
 
 fn untriples(v: &[f32]) -> Vec<[f32; 3]> {
     v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
-}
-
-/// Hex SHA-256 of a byte string.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    use sha2::Digest;
-    hex::encode(sha2::Sha256::digest(bytes))
 }
 
 /// Serialise samples (all of the index's shape) as one shard.

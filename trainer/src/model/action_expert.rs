@@ -17,6 +17,7 @@ use burn::tensor::{Bool, Tensor};
 use super::init::Initializer;
 use super::layers::{Attention, DecoderLayer, Mlp, RmsNorm};
 use super::params::{float_tensor, float_zeros};
+use crate::config::SelectionKl;
 
 /// Two linear layers with an activation between them.
 #[derive(Module, Debug)]
@@ -337,5 +338,15 @@ impl<B: Backend> SelectionHead<B> {
             x = block.forward(x, Some(&memory));
         }
         self.score.forward_relu(x).reshape([b, k])
+    }
+}
+
+/// Σ over rows of KL(p ‖ q) (or the symmetric ½[KL(q ‖ p) + KL(p ‖ q)]) from log-probabilities
+/// [b, K]: p the prediction, q the target.
+pub fn selection_kl<B: Backend>(log_p: Tensor<B, 2>, log_q: Tensor<B, 2>, kind: SelectionKl) -> Tensor<B, 1> {
+    let pred_gt = (log_p.clone().exp() * (log_p.clone() - log_q.clone())).sum();
+    match kind {
+        SelectionKl::PredGt => pred_gt,
+        SelectionKl::Symmetric => (pred_gt + (log_q.clone().exp() * (log_q - log_p)).sum()) * 0.5,
     }
 }

@@ -9,14 +9,14 @@ use burn::tensor::activation::log_softmax;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Bool, Int, Tensor, TensorData};
 
-use super::cofinetune::{CofinetuneDims, CofinetuneModel};
+use super::action_expert::selection_kl;
 use super::layers::{RotaryHalf, attend, repeat_kv};
 use super::params::{
     ParamTable, float_tensor, gradients_in_order, int_tensor, load_values, module_values, tensor_to_vec,
 };
 use super::tests::Perturb;
+use super::vla::{VlaDims, VlaModel};
 use super::world_model::WorldModelDims;
-use crate::cofinetune::selection_kl;
 use crate::config::{ActionHead, CofinetuneConfig, ModelConfig, SelectionKl};
 use crate::rng::Rng;
 
@@ -26,7 +26,7 @@ type Cpu64 = Autodiff<NdArray<f64>>;
 const VOCAB: usize = 20;
 const STEPS: usize = 8;
 
-fn dims(head: ActionHead) -> CofinetuneDims {
+fn dims(head: ActionHead) -> VlaDims {
     let world = WorldModelDims {
         model: ModelConfig {
             hidden_size: 8,
@@ -50,12 +50,12 @@ fn dims(head: ActionHead) -> CofinetuneDims {
         pe_frequencies: 2,
         ..CofinetuneConfig::default()
     };
-    CofinetuneDims::new(world, &cfg, 3, STEPS, if head == ActionHead::Selection { 4 } else { 0 })
+    VlaDims::new(world, &cfg, 3, STEPS, if head == ActionHead::Selection { 4 } else { 0 })
 }
 
 /// Every parameter redrawn from N(0, 0.3²) (the zero-initialised flow output layer would hide
 /// every upstream gradient).
-fn randomised<B: Backend>(model: CofinetuneModel<B>, seed: u64) -> CofinetuneModel<B> {
+fn randomised<B: Backend>(model: VlaModel<B>, seed: u64) -> VlaModel<B> {
     let mut rng = Rng::new(seed);
     let values =
         module_values(&model).into_iter().map(|v| v.iter().map(|_| (rng.normal() * 0.3) as f32).collect()).collect();
@@ -96,7 +96,7 @@ fn tensors<B: Backend>(x: &Inputs, seed: u64, device: &B::Device) -> Tensors<B> 
     }
 }
 
-fn velocity<B: Backend>(model: &CofinetuneModel<B>, x: &Inputs, t: &Tensors<B>) -> Tensor<B, 3> {
+fn velocity<B: Backend>(model: &VlaModel<B>, x: &Inputs, t: &Tensors<B>) -> Tensor<B, 3> {
     let ctx = model.backbone(t.ids.clone(), t.query_mask.clone(), t.q.clone(), x.lengths.clone());
     model.velocity(&ctx, t.state.clone(), t.x_tau.clone(), t.tau_emb.clone())
 }
@@ -119,7 +119,7 @@ fn joint_mask(lengths: &[usize], s: usize, a: usize) -> Vec<bool> {
 /// Both towers through one attention over the concatenated sequence per layer; returns
 /// (backbone final states, expert final states).
 fn joint_reference<B: Backend>(
-    m: &CofinetuneModel<B>,
+    m: &VlaModel<B>,
     x: &Inputs,
     t: &Tensors<B>,
     expert_tokens: Tensor<B, 3>,
@@ -158,7 +158,7 @@ fn max_abs_diff<B: Backend, const D: usize>(a: Tensor<B, D>, b: Tensor<B, D>) ->
 #[test]
 fn the_two_pass_expert_equals_one_joint_attention_and_expert_inputs_never_reach_the_backbone() {
     let device = Default::default();
-    let m = randomised(CofinetuneModel::<Cpu>::new(&dims(ActionHead::Flow), 1, &device), 2);
+    let m = randomised(VlaModel::<Cpu>::new(&dims(ActionHead::Flow), 1, &device), 2);
     let x = inputs();
     let t = tensors::<Cpu>(&x, 3, &device);
     let head = m.flow_head.as_ref().unwrap();
@@ -187,7 +187,7 @@ fn the_two_pass_expert_equals_one_joint_attention_and_expert_inputs_never_reach_
 #[test]
 fn expert_tokens_see_each_other_but_not_the_backbone_padding() {
     let device = Default::default();
-    let m = randomised(CofinetuneModel::<Cpu>::new(&dims(ActionHead::Flow), 1, &device), 4);
+    let m = randomised(VlaModel::<Cpu>::new(&dims(ActionHead::Flow), 1, &device), 4);
     let x = inputs();
     let t = tensors::<Cpu>(&x, 5, &device);
     let base = tensor_to_vec(velocity(&m, &x, &t));
@@ -212,7 +212,7 @@ fn scalar(t: Tensor<Cpu64, 1>) -> f64 {
 
 /// Flow loss with the latent term, un-normalised: Σ (v̂ − u)² + 0.1 Σ (ẑ − z)².
 fn flow_loss(
-    m: &CofinetuneModel<Cpu64>,
+    m: &VlaModel<Cpu64>,
     x: &Inputs,
     t: &Tensors<Cpu64>,
     u: &Tensor<Cpu64, 3>,
@@ -227,7 +227,7 @@ fn flow_loss(
 #[test]
 fn the_flow_loss_gradient_through_joint_attention_matches_finite_differences() {
     let device = Default::default();
-    let m = randomised(CofinetuneModel::<Cpu64>::new(&dims(ActionHead::Flow), 1, &device), 6);
+    let m = randomised(VlaModel::<Cpu64>::new(&dims(ActionHead::Flow), 1, &device), 6);
     let x = inputs();
     let t = tensors::<Cpu64>(&x, 7, &device);
     let mut rng = Rng::new(8);
@@ -284,7 +284,7 @@ fn the_flow_loss_gradient_through_joint_attention_matches_finite_differences() {
 fn the_selection_head_scores_every_anchor_and_its_gradient_reaches_the_backbone() {
     let device = Default::default();
     let d = dims(ActionHead::Selection);
-    let m = randomised(CofinetuneModel::<Cpu64>::new(&d, 1, &device), 9);
+    let m = randomised(VlaModel::<Cpu64>::new(&d, 1, &device), 9);
     let x = inputs();
     let t = tensors::<Cpu64>(&x, 10, &device);
     let anchors: Vec<f32> = (0..4 * STEPS * 3).map(|i| (i % 7) as f32 * 0.5).collect();
@@ -323,7 +323,7 @@ fn kl_of_a_distribution_with_itself_is_zero_and_a_hand_case_matches() {
 
 #[test]
 fn parameter_names_keep_the_backbone_and_name_the_expert() {
-    let m = CofinetuneModel::<Cpu>::new(&dims(ActionHead::Flow), 1, &Default::default());
+    let m = VlaModel::<Cpu>::new(&dims(ActionHead::Flow), 1, &Default::default());
     let names: Vec<String> = ParamTable::of(&m).specs.iter().map(|s| s.name.clone()).collect();
     for want in [
         "model.embed_tokens.weight",

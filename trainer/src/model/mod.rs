@@ -3,14 +3,14 @@
 //! and parameters by name.
 
 pub mod action_expert;
-pub mod cofinetune;
 pub mod init;
 pub mod kernels;
 pub mod layers;
 pub mod params;
+pub mod vla;
 pub mod world_model;
 
 #[cfg(test)]
 mod joint_tests;
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

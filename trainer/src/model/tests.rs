@@ -3,28 +3,25 @@
 //! weighted cross-entropy, and the HF parameter names.
 
 use burn::backend::{Autodiff, NdArray};
-use burn::module::{Module, ModuleMapper, Param};
-use burn::optim::GradientsParams;
+use burn::module::{ModuleMapper, Param};
 use burn::tensor::backend::Backend;
 use burn::tensor::{Int, Tensor, TensorData};
 
 use super::layers::{RotaryHalf, causal_mask};
-use super::params::{ParamTable, gradients_in_order, tensor_to_vec};
+use super::params::{ParamTable, tensor_to_vec};
 use super::world_model::{WorldModel, WorldModelDims};
 use crate::config::ModelConfig;
 use crate::data::batch::PretrainBatch;
-use crate::model::kernels::token_cross_entropy;
-use crate::step::{BatchTensors, LossNorm, LossSums, pretrain_loss};
 use crate::tokenize::vocab::{self, VocabLayout};
 
 type Cpu = NdArray<f32>;
 type Cpu64 = Autodiff<NdArray<f64>>;
 
-fn layout() -> VocabLayout {
+pub(crate) fn layout() -> VocabLayout {
     VocabLayout { specials: 8, language: 4, visual: 6, action: 6 }
 }
 
-fn dims(std: f64) -> WorldModelDims {
+pub(crate) fn dims(std: f64) -> WorldModelDims {
     WorldModelDims {
         model: ModelConfig {
             hidden_size: 8,
@@ -43,7 +40,7 @@ fn dims(std: f64) -> WorldModelDims {
 }
 
 /// Two rows of `[bos] L [boi] V V [eoi] Q [boa] A [eoa] pad`-shaped sequences.
-fn batch() -> PretrainBatch {
+pub(crate) fn batch() -> PretrainBatch {
     let l = layout();
     let row = |a: u32, v: u32| {
         vec![
@@ -66,7 +63,7 @@ fn batch() -> PretrainBatch {
     PretrainBatch::from_parts(2, 12, 5, ids, vec![6, 6], z2, &l, 0.5)
 }
 
-fn scalar64<B: Backend>(t: Tensor<B, 1>) -> f64 {
+pub(crate) fn scalar64<B: Backend>(t: Tensor<B, 1>) -> f64 {
     t.into_data().convert::<f64>().to_vec::<f64>().unwrap()[0]
 }
 
@@ -207,36 +204,8 @@ fn changing_a_later_token_leaves_earlier_logits_bit_identical() {
     assert_ne!(a[6 * v..7 * v], b[6 * v..7 * v], "the changed position itself must differ");
 }
 
-#[test]
-fn weighted_cross_entropy_matches_a_hand_computed_case() {
-    // Row logits [0, 0, ln 2] → softmax [1/4, 1/4, 1/2]: target 2 costs ln 2, target 0 costs ln 4.
-    let device = Default::default();
-    let ln2 = std::f32::consts::LN_2;
-    let logits = Tensor::<Cpu, 3>::from_data(TensorData::new(vec![0.0, 0.0, ln2, 0.0, 0.0, ln2], [1, 2, 3]), &device);
-    let targets = Tensor::<Cpu, 2, Int>::from_data(TensorData::new(vec![2i64, 0], [1, 2]), &device);
-    let ce = tensor_to_vec(token_cross_entropy(logits, targets));
-    assert!((ce[0] - ln2).abs() < 1e-6 && (ce[1] - 2.0 * ln2).abs() < 1e-6, "{ce:?}");
-    // Weights 1 (action) and 0.5 (vision): Σ w·ce / Σ w = (ln2 + 0.5·2ln2) / 1.5.
-    let sums = LossSums {
-        weighted_ce: (1.0 * ce[0] + 0.5 * ce[1]) as f64,
-        weight: 1.5,
-        ce_action: ce[0] as f64,
-        n_action: 1.0,
-        ce_vision: ce[1] as f64,
-        n_vision: 1.0,
-        latent_sq: 2.0,
-        latent_count: 4.0,
-        ..LossSums::default()
-    };
-    let t = sums.terms(0.1);
-    let ln2 = std::f64::consts::LN_2;
-    assert!((t.ce - 2.0 * ln2 / 1.5).abs() < 1e-6);
-    assert!((t.ce_vision - 2.0 * ln2).abs() < 1e-6 && (t.ce_action - ln2).abs() < 1e-6);
-    assert!((t.total - (t.ce + 0.1 * 0.5)).abs() < 1e-12);
-}
-
 /// Adds `delta` to one element of the `target`-th parameter in walk order (finite differences).
-pub(super) struct Perturb {
+pub(crate) struct Perturb {
     pub target: usize,
     pub element: usize,
     pub delta: f64,
@@ -261,54 +230,6 @@ impl<B: Backend> ModuleMapper<B> for Perturb {
             mapper,
         )
     }
-}
-
-#[test]
-fn whole_loss_gradient_matches_finite_differences() {
-    let device = Default::default();
-    let model = WorldModel::<Cpu64>::new(&dims(0.5), 11, &device);
-    let host = batch();
-    let tensors = BatchTensors::<Cpu64>::new(&host, &device);
-    let norm = LossNorm::of(&[&host]);
-    let loss_of = |m: &WorldModel<Cpu64>| scalar64(pretrain_loss(m, &host, &tensors, norm, 0.1).loss);
-    let loss = pretrain_loss(&model, &host, &tensors, norm, 0.1).loss;
-    let grads = gradients_in_order::<Cpu64, _>(&model, &GradientsParams::from_grads(loss.backward(), &model));
-    let table = ParamTable::of(&model);
-    let eps = 1e-5;
-    let mut checked = 0;
-    for (p, spec) in table.specs.iter().enumerate() {
-        let analytic: Vec<f64> = grads[p].clone().into_data().convert::<f64>().to_vec::<f64>().unwrap();
-        let n = spec.numel();
-        for element in [0, n / 3, n / 2, (2 * n) / 3, n - 1] {
-            let plus = loss_of(&model.clone().map(&mut Perturb { target: p, element, delta: eps, seen: 0 }));
-            let minus = loss_of(&model.clone().map(&mut Perturb { target: p, element, delta: -eps, seen: 0 }));
-            let fd = (plus - minus) / (2.0 * eps);
-            let an = analytic[element];
-            let tol = 1e-3 * fd.abs().max(an.abs()) + 1e-8;
-            assert!((fd - an).abs() <= tol, "{}[{element}]: finite difference {fd} vs autodiff {an}", spec.name);
-            checked += 1;
-        }
-    }
-    assert!(checked >= 100);
-    // The latent query and the latent head really receive gradient through the Q position.
-    let q = table.index_of("latent_query").unwrap();
-    let gq: Vec<f64> = grads[q].clone().into_data().convert::<f64>().to_vec::<f64>().unwrap();
-    assert!(gq.iter().any(|g| g.abs() > 1e-6));
-}
-
-#[test]
-fn same_seed_same_weights_and_loss_is_finite() {
-    let device = Default::default();
-    let a = WorldModel::<Cpu>::new(&dims(0.02), 5, &device);
-    let b = WorldModel::<Cpu>::new(&dims(0.02), 5, &device);
-    let c = WorldModel::<Cpu>::new(&dims(0.02), 6, &device);
-    let va = super::params::module_values(&a);
-    assert_eq!(va, super::params::module_values(&b));
-    assert_ne!(va, super::params::module_values(&c));
-    let host = batch();
-    let t = crate::step::evaluate_batch(&a, &host, 0.1, &device);
-    // Near-uniform logits at init: CE ≈ ln(vocab).
-    assert!((t.ce - (layout().vocab_size() as f64).ln()).abs() < 0.1, "{t:?}");
 }
 
 /// The attention's softmax and the CE's log-softmax: burn's backward of both must match finite

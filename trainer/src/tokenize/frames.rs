@@ -5,12 +5,12 @@
 
 use std::collections::BTreeMap;
 
-use crate::checkpoint::read_host_tensors;
-use crate::checkpoint::weights::{KeyMap, match_weights};
-use crate::model::params::{ParamTable, export_params, load_values};
+use crate::checkpoint::weights::{KeyMap, Missing, restore};
+use crate::checkpoint::{CheckpointData, read_host_tensors};
+use crate::model::params::{ParamTable, export_params};
 use crate::tensorfile::{NamedTensor, TensorFile, write_tensors};
-use crate::tokenize::vq::{VqCodebook, patch_features};
-use crate::tokenize::vqgan::{Vqgan, VqganDims, frames_to_tensor, tensor_to_frames};
+use crate::tokenize::vq::{VQ_FILE, VqCodebook, patch_features};
+use crate::tokenize::vqgan::{Vqgan, VqganDims, config_from_json, config_json, frames_to_tensor, tensor_to_frames};
 use crate::{Error, Result};
 
 /// File name of a learned tokenizer next to the shards.
@@ -32,9 +32,10 @@ impl FrameTokenizer {
     }
 
     /// The same from a checkpoint already loaded (`url` names it in errors).
-    pub fn from_checkpoint_data(data: &crate::checkpoint::CheckpointData, url: &str) -> Result<Self> {
-        let dims = vqgan_dims(&data.model_config_json, url)?;
-        let model = crate::vq_stage::model_from_checkpoint::<Cpu>(data, url, &Default::default())?;
+    pub fn from_checkpoint_data(data: &CheckpointData, url: &str) -> Result<Self> {
+        let dims = config_from_json(&data.model_config_json, url)?;
+        let fresh = Vqgan::<Cpu>::new(&dims, 0, &Default::default());
+        let (model, _) = restore(fresh, &data.model, &KeyMap::identity(), Missing::Refuse, url)?;
         Ok(FrameTokenizer::Learned(Box::new(model), dims))
     }
 
@@ -76,7 +77,7 @@ impl FrameTokenizer {
     /// The file it is stored in next to the shards.
     pub fn file_name(&self) -> &'static str {
         match self {
-            FrameTokenizer::KMeans(_) => crate::data::pipeline::VQ_FILE,
+            FrameTokenizer::KMeans(_) => VQ_FILE,
             FrameTokenizer::Learned(..) => VQGAN_FILE,
         }
     }
@@ -91,7 +92,7 @@ impl FrameTokenizer {
                     .collect();
                 let meta = BTreeMap::from([
                     ("format".to_string(), VQGAN_FORMAT.to_string()),
-                    ("config".to_string(), crate::vq_stage::dims_json(dims)),
+                    ("config".to_string(), config_json(dims)),
                 ]);
                 write_tensors(&tensors, &meta)
             }
@@ -107,18 +108,11 @@ impl FrameTokenizer {
         if file.meta("format")? != VQGAN_FORMAT {
             return Err(Error::format(location, format!("metadata format is not {VQGAN_FORMAT:?}")));
         }
-        let dims = vqgan_dims(file.meta("config")?, location)?;
-        let model = Vqgan::<Cpu>::new(&dims, 0, &Default::default());
-        let table = ParamTable::of(&model);
-        let (values, _) = match_weights(&table, &read_host_tensors(&file)?, &KeyMap::identity(), false, location)?;
-        Ok(FrameTokenizer::Learned(Box::new(load_values(model, values.into_iter().flatten().collect())), dims))
+        let dims = config_from_json(file.meta("config")?, location)?;
+        let fresh = Vqgan::<Cpu>::new(&dims, 0, &Default::default());
+        let (model, _) = restore(fresh, &read_host_tensors(&file)?, &KeyMap::identity(), Missing::Refuse, location)?;
+        Ok(FrameTokenizer::Learned(Box::new(model), dims))
     }
-}
-
-fn vqgan_dims(json: &str, location: &str) -> Result<VqganDims> {
-    let v: serde_json::Value = serde_json::from_str(json).map_err(|e| Error::format(location, e.to_string()))?;
-    serde_json::from_value(v.get("vqgan").cloned().unwrap_or_default())
-        .map_err(|_| Error::format(location, "not a VQ tokenizer (its model config has no `vqgan` entry)"))
 }
 
 #[cfg(test)]

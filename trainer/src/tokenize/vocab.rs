@@ -5,8 +5,6 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::TokensConfig;
-
 /// Padding (right padding; never a target).
 pub const PAD: u32 = 0;
 /// Start of sequence.
@@ -60,16 +58,6 @@ pub struct VocabLayout {
 }
 
 impl VocabLayout {
-    /// The layout a token config describes.
-    pub fn new(tokens: &TokensConfig) -> Self {
-        VocabLayout {
-            specials: tokens.specials,
-            language: tokens.language_vocab,
-            visual: tokens.visual_codebook,
-            action: tokens.action_vocab,
-        }
-    }
-
     pub fn language_start(&self) -> u32 {
         self.specials
     }

@@ -24,6 +24,9 @@ pub const PATCH: usize = 8;
 /// Values per patch feature: 2×2 cells × RGB.
 pub const FEATURE_DIM: usize = 12;
 
+/// File name of the codebook next to the shards whose visual tokens it gave.
+pub const VQ_FILE: &str = "vq_codebook.safetensors";
+
 const CELL: usize = PATCH / 2;
 const FORMAT: &str = "hyworld-vq-kmeans-v1";
 

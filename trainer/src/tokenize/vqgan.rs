@@ -14,6 +14,7 @@ use burn::tensor::{Int, Tensor};
 
 use crate::model::init::Initializer;
 use crate::model::params::{float_tensor, float_zeros};
+use crate::{Error, Result};
 
 /// Sizes of the tokenizer.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -24,6 +25,18 @@ pub struct VqganDims {
     pub code_dim: usize,
     /// Codebook size (the visual vocabulary).
     pub codebook: usize,
+}
+
+/// The tokenizer's config as its checkpoints and files store it.
+pub fn config_json(dims: &VqganDims) -> String {
+    serde_json::json!({ "architectures": ["HyWorldVQGAN"], "vqgan": dims }).to_string()
+}
+
+/// Read what [`config_json`] wrote (`location` names it in errors).
+pub fn config_from_json(json: &str, location: &str) -> Result<VqganDims> {
+    let v: serde_json::Value = serde_json::from_str(json).map_err(|e| Error::format(location, e.to_string()))?;
+    serde_json::from_value(v.get("vqgan").cloned().unwrap_or_default())
+        .map_err(|_| Error::format(location, "not a VQ tokenizer (its model config has no `vqgan` entry)"))
 }
 
 /// A conv with weights N(0, 1/fan_in) from `init` (burn's own initializer would draw from the

@@ -16,7 +16,7 @@ use crate::config::{ActionHead, CofinetuneConfig};
 
 /// Everything the co-fine-tuning model is built from (stored in its checkpoints).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct CofinetuneDims {
+pub struct VlaDims {
     pub world: WorldModelDims,
     pub expert: ExpertDims,
     pub head: ActionHead,
@@ -27,7 +27,7 @@ pub struct CofinetuneDims {
     pub selection: Option<SelectionDims>,
 }
 
-impl CofinetuneDims {
+impl VlaDims {
     /// From the job's co-fine-tuning section and the data-derived sizes.
     pub fn new(
         world: WorldModelDims,
@@ -55,7 +55,7 @@ impl CofinetuneDims {
             decoder_layers: cfg.selection_decoder_layers,
             encoding_dim: action_steps * 3 * 2 * cfg.pe_frequencies,
         });
-        CofinetuneDims {
+        VlaDims {
             world,
             expert,
             head: cfg.head,
@@ -75,7 +75,7 @@ impl CofinetuneDims {
         serde_json::json!({ "architectures": ["HyWorldVLACofinetune"], "cofinetune": self }).to_string()
     }
 
-    /// Read what [`CofinetuneDims::to_json`] wrote; `None` when the JSON is another model's.
+    /// Read what [`VlaDims::to_json`] wrote; `None` when the JSON is another model's.
     pub fn from_json(text: &str) -> Option<Self> {
         let v: serde_json::Value = serde_json::from_str(text).ok()?;
         serde_json::from_value(v.get("cofinetune")?.clone()).ok()
@@ -95,7 +95,7 @@ pub struct BackboneContext<B: Backend> {
 
 /// Backbone + latent head + action expert + one head.
 #[derive(Module, Debug)]
-pub struct CofinetuneModel<B: Backend> {
+pub struct VlaModel<B: Backend> {
     pub model: LlamaModel<B>,
     pub latent_query: Param<Tensor<B, 1>>,
     pub latent_head: LatentHead<B>,
@@ -106,10 +106,10 @@ pub struct CofinetuneModel<B: Backend> {
     head_dim: usize,
 }
 
-impl<B: Backend> CofinetuneModel<B> {
+impl<B: Backend> VlaModel<B> {
     /// Fresh weights: the backbone exactly as pre-training would initialise it from `seed`,
     /// the expert and head from their own stream.
-    pub fn new(dims: &CofinetuneDims, seed: u64, device: &B::Device) -> Self {
+    pub fn new(dims: &VlaDims, seed: u64, device: &B::Device) -> Self {
         let (model, _lm_head, latent_query, latent_head) = WorldModel::<B>::new(&dims.world, seed, device).into_parts();
         let mut init = Initializer::derived(seed, "init-action-expert", dims.world.model.initializer_range);
         let d = dims.expert.hidden_size;
@@ -117,7 +117,7 @@ impl<B: Backend> CofinetuneModel<B> {
         let flow_head = (dims.head == ActionHead::Flow).then(|| FlowHead::new(d, dims.action_steps, &mut init, device));
         let selection_head =
             dims.selection.as_ref().map(|s| SelectionHead::new(d, s, dims.expert.rms_norm_eps, &mut init, device));
-        CofinetuneModel {
+        VlaModel {
             model,
             latent_query,
             latent_head,

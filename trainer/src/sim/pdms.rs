@@ -23,7 +23,7 @@
 //! instead of Savitzky–Golay filters; and "at fault" collision types are not distinguished (any
 //! overlap counts).
 
-use crate::data::world::WHEELBASE;
+use crate::sim::world::WHEELBASE;
 
 /// x, y (metres) and heading (radians).
 pub type Pose = [f64; 3];
@@ -68,8 +68,8 @@ pub struct Scene {
     pub objects: Vec<Object>,
 }
 
-/// The sub-scores and the PDMS.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// The sub-scores and the PDMS (of one plan, or their means over scenes).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct Pdm {
     pub nc: f64,
     pub dac: f64,
@@ -77,8 +77,29 @@ pub struct Pdm {
     pub c: f64,
     pub ep: f64,
     pub pdms: f64,
-    /// Progress along the centerline of this plan, metres.
-    pub progress: f64,
+}
+
+impl Pdm {
+    /// Every score of `self` plus `other`'s (for means over scenes).
+    pub fn add(&mut self, other: &Pdm) {
+        for (s, o) in self.fields_mut().into_iter().zip(other.fields()) {
+            *s += o;
+        }
+    }
+
+    /// Every score divided by `n` (a sum over `n` scenes → their mean).
+    pub fn divided(mut self, n: f64) -> Pdm {
+        self.fields_mut().into_iter().for_each(|s| *s /= n);
+        self
+    }
+
+    fn fields(&self) -> [f64; 6] {
+        [self.nc, self.dac, self.ttc, self.c, self.ep, self.pdms]
+    }
+
+    fn fields_mut(&mut self) -> [&mut f64; 6] {
+        [&mut self.nc, &mut self.dac, &mut self.ttc, &mut self.c, &mut self.ep, &mut self.pdms]
+    }
 }
 
 pub const DT: f64 = 0.1;
@@ -153,7 +174,7 @@ const LATERAL_BANDWIDTH_MAX: f64 = 1.5;
 /// 8 m/s² is an ABS stop on dry asphalt (≈ 0.8 g). A plan asking more is not followed.
 pub const MAX_ACCEL: f64 = 4.0;
 pub const MAX_BRAKE: f64 = 8.0;
-/// Front-wheel angle limit (rad), as the data's own pure-pursuit driver (`data::world`): a
+/// Front-wheel angle limit (rad), as the data's own pure-pursuit driver (`sim::world`): a
 /// turning radius of L / tan 0.6 ≈ 4.2 m at the 2.9 m wheelbase.
 pub const MAX_STEER: f64 = 0.6;
 /// Front-wheel rate limit (rad/s): about 550°/s at the steering wheel with a 16:1 rack, a quick
@@ -335,6 +356,11 @@ fn comfortable(states: &[Pose]) -> bool {
 /// Score a 2 Hz plan; `reference_progress` is the reference planner's progress in the same
 /// scene (metres).
 pub fn score(scene: &Scene, plan: &[Pose], reference_progress: f64) -> Pdm {
+    score_with_progress(scene, plan, reference_progress).0
+}
+
+/// [`score`], and the plan's progress along the centerline (metres).
+pub fn score_with_progress(scene: &Scene, plan: &[Pose], reference_progress: f64) -> (Pdm, f64) {
     let states = track(plan, scene.start_speed);
     let mut nc: f64 = 1.0;
     let mut dac = 1.0;
@@ -370,7 +396,7 @@ pub fn score(scene: &Scene, plan: &[Pose], reference_progress: f64) -> Pdm {
     let best = progress.max(reference_progress);
     let ep = if best > 5.0 { progress / best } else { 1.0 };
     let pdms = nc * dac * (5.0 * ep + 5.0 * ttc + 2.0 * c) / 12.0;
-    Pdm { nc, dac, ttc, c, ep, pdms, progress }
+    (Pdm { nc, dac, ttc, c, ep, pdms }, progress)
 }
 
 #[cfg(test)]
@@ -397,9 +423,9 @@ mod tests {
 
     #[test]
     fn a_clean_cruise_scores_full_marks() {
-        let s = score(&road(vec![]), &cruise(5.0, 0.0), 20.0);
+        let (s, progress) = score_with_progress(&road(vec![]), &cruise(5.0, 0.0), 20.0);
         assert_eq!((s.nc, s.dac, s.ttc, s.c), (1.0, 1.0, 1.0, 1.0));
-        assert!((s.progress - 20.0).abs() < 1e-9 && (s.ep - 1.0).abs() < 1e-9 && (s.pdms - 1.0).abs() < 1e-9, "{s:?}");
+        assert!((progress - 20.0).abs() < 1e-9 && (s.ep - 1.0).abs() < 1e-9 && (s.pdms - 1.0).abs() < 1e-9, "{s:?}");
     }
 
     #[test]

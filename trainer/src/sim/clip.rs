@@ -6,11 +6,12 @@
 //! mistake should fail loudly here, naming the file and tensor, rather than surface later as a
 //! silently garbled training example.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::ops::Range;
 
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, SafeTensors};
 
+use crate::tensorfile::{NamedTensor, write_tensors};
 use crate::{Error, Result};
 
 /// Driver intent: turn left at the next opportunity / keep following the road.
@@ -208,6 +209,13 @@ pub struct Clip {
 }
 
 impl Clip {
+    /// The text of the scene at frame `k`: its command words and the clip's description (the
+    /// video VAE's text condition).
+    pub fn scene_text(&self, k: usize) -> String {
+        let command = COMMAND_TEXTS.get(self.commands[k] as usize).copied().unwrap_or("unknown");
+        format!("{command} {}", self.description)
+    }
+
     /// Number of logged frames (the length of `poses`).
     pub fn num_frames(&self) -> usize {
         self.poses.len()
@@ -316,40 +324,42 @@ impl Clip {
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
         self.validate(&format!("clip {}", self.id))?;
         let frames = self.num_frames();
-        let poses = f32_bytes(self.poses.iter().flatten());
-        let speeds = f32_bytes(self.speeds.iter());
-        let agents = f32_bytes(self.agents.iter().flatten());
-        let centerline = f32_bytes(self.road.centerline.iter().flatten());
-        let junctions = f32_bytes(
-            self.road.junctions.iter().flat_map(|j| [j.centre[0], j.centre[1], j.station]).collect::<Vec<_>>().iter(),
-        );
-        let turns: Vec<u8> = self.road.junctions.iter().map(|j| j.turn).collect();
-        let strips = f32_bytes(
-            self.road
+        let f32s = |values: &mut dyn Iterator<Item = f32>| values.collect::<Vec<f32>>();
+        let junctions = f32s(&mut self.road.junctions.iter().flat_map(|j| [j.centre[0], j.centre[1], j.station]));
+        let strips = f32s(
+            &mut self
+                .road
                 .strips
                 .iter()
-                .flat_map(|s| [s.from[0], s.from[1], s.to[0], s.to[1], s.lanes_right as f32, s.lanes_left as f32])
-                .collect::<Vec<_>>()
-                .iter(),
+                .flat_map(|s| [s.from[0], s.from[1], s.to[0], s.to[1], s.lanes_right as f32, s.lanes_left as f32]),
         );
-        let view = |name: &'static str, dtype, shape: Vec<usize>, data| {
-            TensorView::new(dtype, shape, data)
-                .map(|v| (name, v))
-                .map_err(|e| Error::format(format!("clip {}: {name}", self.id), e.to_string()))
-        };
         let tensors = vec![
-            view("frames", Dtype::U8, vec![frames, self.height, self.width, 3], &self.frames)?,
-            view("poses", Dtype::F32, vec![frames, 3], &poses)?,
-            view("speeds", Dtype::F32, vec![frames], &speeds)?,
-            view("commands", Dtype::U8, vec![frames], &self.commands)?,
-            view("agents", Dtype::F32, vec![frames, self.num_agents, 5], &agents)?,
-            view("road_centerline", Dtype::F32, vec![self.road.centerline.len(), 2], &centerline)?,
-            view("agent_kinds", Dtype::U8, vec![self.num_agents], &self.agent_kinds)?,
-            view("junctions", Dtype::F32, vec![self.road.junctions.len(), 3], &junctions)?,
-            view("junction_turns", Dtype::U8, vec![self.road.junctions.len()], &turns)?,
-            view("road_strips", Dtype::F32, vec![self.road.strips.len(), 6], &strips)?,
+            NamedTensor::u8("frames", vec![frames, self.height, self.width, 3], self.frames.clone()),
+            NamedTensor::f32("poses", vec![frames, 3], f32s(&mut self.poses.iter().flatten().copied())),
+            NamedTensor::f32("speeds", vec![frames], self.speeds.clone()),
+            NamedTensor::u8("commands", vec![frames], self.commands.clone()),
+            NamedTensor::f32(
+                "agents",
+                vec![frames, self.num_agents, 5],
+                f32s(&mut self.agents.iter().flatten().copied()),
+            ),
+            NamedTensor::f32(
+                "road_centerline",
+                vec![self.road.centerline.len(), 2],
+                f32s(&mut self.road.centerline.iter().flatten().copied()),
+            ),
+            NamedTensor::u8("agent_kinds", vec![self.num_agents], self.agent_kinds.clone()),
+            NamedTensor::f32("junctions", vec![self.road.junctions.len(), 3], junctions),
+            NamedTensor::u8(
+                "junction_turns",
+                vec![self.road.junctions.len()],
+                self.road.junctions.iter().map(|j| j.turn).collect(),
+            ),
+            NamedTensor::f32("road_strips", vec![self.road.strips.len(), 6], strips),
         ];
-        let metadata: HashMap<String, String> = [
+        // Written by `write_tensors` (metadata in key order), so a clip's bytes — and the
+        // checksums of everything built from it — are a function of its contents.
+        let metadata: BTreeMap<String, String> = [
             ("format", RAW_CLIP_FORMAT.to_string()),
             ("id", self.id.clone()),
             ("seed", self.seed.to_string()),
@@ -362,8 +372,7 @@ impl Clip {
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
         .collect();
-        safetensors::serialize(tensors, Some(metadata))
-            .map_err(|e| Error::format(format!("clip {}", self.id), e.to_string()))
+        write_tensors(&tensors, &metadata).map_err(|e| Error::format(format!("clip {}", self.id), e.to_string()))
     }
 
     /// Parses and validates a "hyworld-raw-clip-v2" (or v1) file; `location` (a path or URL) is
@@ -551,10 +560,6 @@ fn shape_error(location: &str, name: &str, shape: &[usize], expected: &str) -> E
     Error::format(format!("{location}: {name}"), format!("shape {shape:?}, expected {expected}"))
 }
 
-fn f32_bytes<'a>(values: impl Iterator<Item = &'a f32>) -> Vec<u8> {
-    values.flat_map(|v| v.to_le_bytes()).collect()
-}
-
 /// Little-endian f32 data regrouped into fixed-size rows; callers have checked the shape, so
 /// the byte length is a multiple of `4 * N`.
 fn f32_arrays<const N: usize>(data: &[u8]) -> Vec<[f32; N]> {
@@ -572,6 +577,7 @@ fn f32_arrays<const N: usize>(data: &[u8]) -> Vec<[f32; N]> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use safetensors::tensor::TensorView;
 
     fn small_clip() -> Clip {
         let (f, h, w, a) = (3, 2, 4, 2);
@@ -634,6 +640,15 @@ mod tests {
         let clip = small_clip();
         let back = Clip::from_safetensors(&clip.to_safetensors().unwrap(), "mem").unwrap();
         assert_eq!(back, clip);
+    }
+
+    #[test]
+    fn a_clip_is_always_written_to_the_same_bytes() {
+        // Each write used to put its metadata in a fresh hash order (checksums of identical
+        // datasets differed from run to run).
+        let clip = small_clip();
+        let first = clip.to_safetensors().unwrap();
+        assert!((0..8).all(|_| clip.to_safetensors().unwrap() == first));
     }
 
     #[test]

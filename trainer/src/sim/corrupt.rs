@@ -117,7 +117,7 @@ fn box_blur(frame: &mut [u8], height: usize, width: usize, radius: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::world::{WorldConfig, synth_clip};
+    use crate::sim::world::{WorldConfig, synth_clip};
 
     #[test]
     fn corruptions_are_deterministic_for_a_seed_and_change_the_frame_as_named() {

@@ -18,36 +18,33 @@
 //! Posterior noise (z1 and z2 are sampled in training) comes from the job seed and the sample's
 //! position in the global sample stream, so runs and resumed runs are bit-identical.
 
-use std::collections::BTreeMap;
-
 use burn::module::Module;
 use burn::tensor::Tensor;
 use burn::tensor::backend::{AutodiffBackend, Backend};
 
-use crate::checkpoint::read_host_tensors;
-use crate::checkpoint::weights::{KeyMap, match_weights};
-use crate::checkpoint::{self};
-use crate::config::JobConfig;
-use crate::data::clip::{COMMAND_TEXTS, Clip};
-use crate::data::pipeline::read_raw;
+use super::{Denominators, Draw, EvalRequest, Evaluation, Objective, StageInputs};
+use crate::checkpoint::CheckpointData;
+use crate::data::Progress;
+use crate::data::raw::read_raw;
 use crate::data::shards::{Sample, TokenDataset};
-use crate::model::params::{ParamTable, export_params, float_tensor, load_values, tensor_to_vec};
-use crate::objective::Objective;
+use crate::data::split::split_holdout;
+use crate::metrics::LossSums;
+use crate::model::params::{float_tensor, tensor_to_vec};
 use crate::rng::Rng;
-use crate::step::{LossNorm, LossSums};
+use crate::sim::clip::{COMMAND_TEXTS, Clip};
 use crate::storage::Storage;
-use crate::tensorfile::{NamedTensor, TensorFile, write_tensors};
+use crate::tokenize::latent_encoder::{VideoLatentEncoder, config_from_json, config_json};
 use crate::tokenize::video_vae::{
-    PatchDiscriminator, VideoVae, VideoVaeDims, conv_padding, hinge_discriminator_loss, im2col, tensor_to_videos,
-    text_tensor, videos_to_tensor,
+    PatchDiscriminator, VideoVae, VideoVaeDims, conv_padding, hinge_discriminator_loss, im2col, text_tensor,
+    videos_to_tensor,
 };
 use crate::tokenize::vqgan::psnr;
 use crate::tokenize::words::WordTokenizer;
 use crate::{Error, Result};
 
-/// File name of a video VAE stored next to the shards it encoded z2 for.
-pub const VAE_FILE: &str = "video_vae.safetensors";
-pub const VAE_FORMAT: &str = "hyworld-video-vae-v1";
+/// The logged terms: mean L1 reconstruction, mean KL per sample, and the generator's and the
+/// discriminator's hinge terms (unweighted; 0 before `vae.gan_start_step`).
+pub const TERMS: &[&str] = &["recon_loss", "kl_loss", "gan_g_loss", "gan_d_loss"];
 
 /// The trained modules: the VAE and its discriminator (one optimizer updates both).
 #[derive(Module, Debug)]
@@ -60,32 +57,6 @@ impl<B: Backend> VaeModel<B> {
     pub fn new(dims: &VideoVaeDims, seed: u64, device: &B::Device) -> Self {
         VaeModel { vae: VideoVae::new(dims, seed, device), discriminator: PatchDiscriminator::new(dims, seed, device) }
     }
-}
-
-/// The text of a sample at frame `k` of `clip`: its command words and the clip's description.
-pub fn scene_text(clip: &Clip, k: usize) -> String {
-    let command = COMMAND_TEXTS.get(clip.commands[k] as usize).copied().unwrap_or("unknown");
-    format!("{command} {}", clip.description)
-}
-
-/// The VAE's config as stored in checkpoints: its sizes and its text vocabulary.
-pub fn config_json(dims: &VideoVaeDims, words: &WordTokenizer) -> String {
-    serde_json::json!({ "architectures": ["HyWorldVideoVAE"], "video_vae": dims, "text_words": words.words })
-        .to_string()
-}
-
-fn config_from_json(text: &str, location: &str) -> Result<(VideoVaeDims, WordTokenizer)> {
-    let v: serde_json::Value = serde_json::from_str(text).map_err(|e| Error::format(location, e.to_string()))?;
-    let bad = || Error::format(location, "not a video VAE (its model config has no `video_vae` entry)");
-    let dims: VideoVaeDims = serde_json::from_value(v.get("video_vae").cloned().ok_or_else(bad)?).map_err(|_| bad())?;
-    let words: Vec<String> =
-        serde_json::from_value(v.get("text_words").cloned().ok_or_else(bad)?).map_err(|_| bad())?;
-    Ok((dims, WordTokenizer { words }))
-}
-
-/// Whether a checkpoint's model config is a video VAE's.
-pub fn is_vae_config(json: &str) -> bool {
-    json.contains("\"video_vae\"")
 }
 
 /// One micro-batch of future clips.
@@ -122,7 +93,8 @@ pub struct VaeObjective {
 }
 
 impl VaeObjective {
-    pub fn new(cfg: &JobConfig, _train_ids: &[usize], _dataset: &TokenDataset) -> Result<Self> {
+    pub fn new(inputs: &StageInputs<'_>) -> Result<Self> {
+        let cfg = inputs.cfg;
         let clips = read_raw(&Storage::open(&cfg.data.raw_url)?, &mut |_, _, _| {})?;
         // The text vocabulary: the command texts and the training clips' descriptions.
         let training = clips.len().saturating_sub(cfg.data.holdout_clips);
@@ -163,9 +135,27 @@ impl VaeObjective {
     }
 }
 
+/// Denominators of the `vae` loss over the global batch.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct VaeNorm {
+    /// Pixel values of the videos reconstructed.
+    pub pixels: f64,
+}
+
+impl Denominators for VaeNorm {
+    fn to_vec(&self) -> Vec<f64> {
+        vec![self.pixels]
+    }
+
+    fn from_vec(v: &[f64]) -> Self {
+        VaeNorm { pixels: v[0] }
+    }
+}
+
 impl<B: AutodiffBackend> Objective<B> for VaeObjective {
     type Model = VaeModel<B>;
     type Batch = VideoBatch;
+    type Norm = VaeNorm;
 
     fn init_model(&self, device: &B::Device) -> Result<VaeModel<B>> {
         Ok(VaeModel::new(&self.dims, self.seed, device))
@@ -184,7 +174,8 @@ impl<B: AutodiffBackend> Objective<B> for VaeObjective {
         }
     }
 
-    fn batch(&self, samples: &[&Sample], _indices: &[usize], first_ordinal: u64, step: u64) -> Result<VideoBatch> {
+    fn batch(&self, draw: &Draw<'_>) -> Result<VideoBatch> {
+        let (samples, first_ordinal) = (draw.samples, draw.first_ordinal);
         let (mut videos, mut texts) = (Vec::new(), Vec::new());
         let (mut noise_z1, mut noise_z2) = (Vec::new(), Vec::new());
         let (h, w) = (self.clips[0].height, self.clips[0].width);
@@ -193,7 +184,7 @@ impl<B: AutodiffBackend> Objective<B> for VaeObjective {
         for (j, s) in samples.iter().enumerate() {
             let (clip, k) = self.clip(s)?;
             videos.push((k + 1..=k + self.frames).flat_map(|f| clip.frame(f).iter().copied()).collect());
-            texts.push(self.words.encode(&scene_text(clip, k)));
+            texts.push(self.words.encode(&clip.scene_text(k)));
             let mut rng = Rng::derive(self.seed, "vae-posterior", first_ordinal + j as u64);
             noise_z1.extend((0..z1).map(|_| rng.normal() as f32));
             noise_z2.extend((0..z1 / 4).map(|_| rng.normal() as f32));
@@ -206,20 +197,20 @@ impl<B: AutodiffBackend> Objective<B> for VaeObjective {
             frames: self.frames,
             height: h,
             width: w,
-            gan: step >= self.gan_start_step,
+            gan: draw.step >= self.gan_start_step,
         })
     }
 
-    fn norm(&self, batches: &[VideoBatch]) -> LossNorm {
+    fn norm(&self, batches: &[VideoBatch]) -> VaeNorm {
         let pixels: usize = batches.iter().map(|b| b.videos.len() * b.pixels_per_sample()).sum();
-        LossNorm { recon_count: pixels as f64, ..LossNorm::default() }
+        VaeNorm { pixels: pixels as f64 }
     }
 
     fn loss(
         &self,
         model: &VaeModel<B>,
         batch: &VideoBatch,
-        norm: LossNorm,
+        norm: &VaeNorm,
         device: &B::Device,
     ) -> (Tensor<B, 1>, LossSums) {
         // x: [n, 3, T, H, W]; z1 noise [n, c′, T, h, w]; z2 noise [n, c′, T/4, h, w]
@@ -237,7 +228,7 @@ impl<B: AutodiffBackend> Objective<B> for VaeObjective {
         let out = model.vae.forward(x.clone(), &text, Some(noise));
         let recon = (out.reconstruction.clone() - x.clone()).abs().sum();
         let kl = out.posterior.kl().sum();
-        let pixels = norm.recon_count.max(1.0);
+        let pixels = norm.pixels.max(1.0);
         // This micro-batch's share of the global batch's samples (GAN terms are means per sample).
         let share = n as f64 * batch.pixels_per_sample() as f64 / pixels;
         let mut loss = (recon.clone() + kl.clone() * self.lambda_kl) / pixels;
@@ -257,22 +248,19 @@ impl<B: AutodiffBackend> Objective<B> for VaeObjective {
         let v: Vec<f64> = tensor_to_vec(Tensor::cat(parts, 0)).into_iter().map(f64::from).collect();
         let (g, d) = if batch.gan { (v[2], v[3]) } else { (0.0, 0.0) };
         let gan_count = if batch.gan { n as f64 } else { 0.0 };
-        let sums = LossSums {
-            recon: v[0],
-            recon_count: (n * batch.pixels_per_sample()) as f64,
-            kl: v[1],
-            kl_count: n as f64,
-            gan_generator: g * n as f64,
-            gan_discriminator: d * n as f64,
-            gan_count,
-            weighted_kl_gan: self.lambda_kl * v[1] / pixels + (self.lambda_gan * d_weight * g + d) * share,
-            ..LossSums::default()
-        };
+        // The GAN terms are means per sample, summed weighted by the samples of the micro-batch.
+        let sums = LossSums::new()
+            .mean("recon_loss", v[0], (n * batch.pixels_per_sample()) as f64)
+            .mean("kl_loss", v[1], n as f64)
+            .mean("gan_g_loss", g * n as f64, gan_count)
+            .mean("gan_d_loss", d * n as f64, gan_count)
+            .share("weighted_kl_gan", self.lambda_kl * v[1] / pixels + (self.lambda_gan * d_weight * g + d) * share);
         (loss, sums)
     }
 
-    fn lambda_latent(&self) -> f64 {
-        0.0
+    /// `recon + λ_KL · KL + λ_GAN · w · G + D`, the last three as they entered the loss.
+    fn total(&self, sums: &LossSums) -> f64 {
+        sums.mean_of("recon_loss") + sums.sum_of("weighted_kl_gan")
     }
 
     fn tokens(&self, batch: &VideoBatch) -> usize {
@@ -314,95 +302,6 @@ fn adaptive_gan_weight<B: AutodiffBackend>(
     ratio.clamp(0.0, 1e4)
 }
 
-type Cpu = burn::backend::NdArray<f32>;
-
-/// A trained VAE on the CPU, for z2 extraction and evaluation.
-pub struct VideoLatentEncoder {
-    pub model: VideoVae<Cpu>,
-    pub dims: VideoVaeDims,
-    pub words: WordTokenizer,
-}
-
-impl VideoLatentEncoder {
-    /// The VAE a `vae` stage checkpoint holds.
-    pub fn from_checkpoint(url: &str) -> Result<Self> {
-        Self::from_checkpoint_data(&checkpoint::load(url)?, url)
-    }
-
-    /// The same from a checkpoint already loaded (`url` names it in errors).
-    pub fn from_checkpoint_data(data: &checkpoint::CheckpointData, url: &str) -> Result<Self> {
-        let (dims, words) = config_from_json(&data.model_config_json, url)?;
-        let model = VaeModel::<Cpu>::new(&dims, 0, &Default::default());
-        let table = ParamTable::of(&model);
-        let (values, _) = match_weights(&table, &data.model, &KeyMap::identity(), false, url)?;
-        let model = load_values(model, values.into_iter().flatten().collect());
-        Ok(VideoLatentEncoder { model: model.vae, dims, words })
-    }
-
-    fn inputs(
-        &self,
-        frames: &[&[u8]],
-        text: &str,
-        height: usize,
-        width: usize,
-    ) -> Result<(Tensor<Cpu, 5>, Tensor<Cpu, 2, burn::tensor::Int>)> {
-        if frames.is_empty() || frames.len() % 4 != 0 || height % 8 != 0 || width % 8 != 0 {
-            return Err(Error::Invalid(format!(
-                "the video VAE needs a multiple of 4 frames with sides multiple of 8, got {} of {height}×{width}",
-                frames.len()
-            )));
-        }
-        if frames.iter().any(|f| f.len() != height * width * 3) {
-            return Err(Error::Invalid(format!("video VAE frames must be {height}×{width}×3")));
-        }
-        let device = Default::default();
-        let x = videos_to_tensor::<Cpu>(&[frames.to_vec()], height, width, &device);
-        Ok((x, text_tensor(&[self.words.encode(text)], self.dims.text_len, &device)))
-    }
-
-    /// z2 of `frames` with `text`: the posterior mean, C-order (c′, T/4, H/8, W/8) — the layout
-    /// of the interim encoding (`data/latent.rs`).
-    pub fn latent(&self, frames: &[&[u8]], text: &str, height: usize, width: usize) -> Result<Vec<f32>> {
-        let (x, ids) = self.inputs(frames, text, height, width)?;
-        let ctx = self.model.text_context(ids);
-        Ok(tensor_to_vec(self.model.latent(x, &ctx)))
-    }
-
-    /// The frames decoded from their z2 posterior mean.
-    pub fn reconstruct(&self, frames: &[&[u8]], text: &str, height: usize, width: usize) -> Result<Vec<Vec<u8>>> {
-        let (x, ids) = self.inputs(frames, text, height, width)?;
-        let ctx = self.model.text_context(ids);
-        let out = self.model.forward(x, &ctx, None);
-        Ok(tensor_to_videos(out.reconstruction).pop().unwrap_or_default())
-    }
-
-    /// The VAE as a safetensors file (stored next to the shards whose z2 it encoded).
-    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
-        let tensors: Vec<NamedTensor> = export_params(&self.model, &ParamTable::of(&self.model))
-            .into_iter()
-            .map(|t| NamedTensor::f32(t.name, t.shape, t.data))
-            .collect();
-        let meta = BTreeMap::from([
-            ("format".to_string(), VAE_FORMAT.to_string()),
-            ("config".to_string(), config_json(&self.dims, &self.words)),
-        ]);
-        write_tensors(&tensors, &meta)
-    }
-
-    /// Read a VAE written by [`VideoLatentEncoder::to_safetensors`] (`location` names it in errors).
-    pub fn from_safetensors(bytes: &[u8], location: &str) -> Result<Self> {
-        let file = TensorFile::parse(bytes, location)?;
-        if file.meta("format")? != VAE_FORMAT {
-            return Err(Error::format(location, format!("metadata format is not {VAE_FORMAT:?}")));
-        }
-        let (dims, words) = config_from_json(file.meta("config")?, location)?;
-        let model = VideoVae::<Cpu>::new(&dims, 0, &Default::default());
-        let table = ParamTable::of(&model);
-        let (values, _) = match_weights(&table, &read_host_tensors(&file)?, &KeyMap::identity(), false, location)?;
-        Ok(VideoLatentEncoder { model: load_values(model, values.into_iter().flatten().collect()), dims, words })
-    }
-}
-
 /// Reconstruction quality of the VAE on some clips.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct VaeReport {
@@ -418,7 +317,7 @@ pub struct VaeReport {
 }
 
 /// PSNR of the VAE (and of the interim encoding) on `videos` (each T frames) with their texts.
-pub fn evaluate(
+pub fn reconstruction_report(
     encoder: &VideoLatentEncoder,
     videos: &[(Vec<&[u8]>, String)],
     height: usize,
@@ -470,24 +369,51 @@ fn interim_picture(video: &[&[u8]], height: usize, width: usize) -> Vec<Vec<u8>>
     out
 }
 
+/// How a `vae` run went.
+pub fn summary(first: &dyn Fn(&str) -> f64, last: &dyn Fn(&str) -> f64) -> String {
+    format!(
+        "recon L1 {:.4} -> {:.4}, KL {:.2}, GAN generator {:.4}, discriminator {:.4}",
+        first("recon_loss"),
+        last("recon_loss"),
+        last("kl_loss"),
+        last("gan_g_loss"),
+        last("gan_d_loss")
+    )
+}
+
+/// `hyworld eval` of a `vae` checkpoint: reconstruction PSNR (through the z2 posterior mean)
+/// of the held-out clips' samples' future frames, next to the PSNR of the interim z2 encoding
+/// of the same frames.
+pub fn evaluate(data: &CheckpointData, url: &str, request: &EvalRequest, progress: Progress<'_>) -> Result<Evaluation> {
+    let cfg = data.job_config(url, &request.overrides)?;
+    let encoder = VideoLatentEncoder::from_checkpoint_data(data, url)?;
+    if cfg.data.holdout_clips == 0 {
+        return Err(Error::Invalid("the checkpoint's job holds out no clips (data.holdout_clips = 0)".into()));
+    }
+    let clips = read_raw(&Storage::open(&cfg.data.raw_url)?, &mut |_, _, _| {})?;
+    let dataset = TokenDataset::open(Storage::open(&cfg.data.url)?)?;
+    let (_, held) = split_holdout(&cfg, &dataset)?;
+    let t = cfg.data.latent_frames;
+    let mut videos = Vec::with_capacity(held.len());
+    for i in held {
+        let (ci, k) =
+            dataset.get(i)?.origin.ok_or_else(|| Error::Invalid(format!("held-out sample {i} has no clip")))?;
+        let (clip, k) = (&clips[ci as usize], k as usize);
+        let frames: Vec<&[u8]> = (k + 1..=k + t).map(|f| clip.frame(f)).collect();
+        videos.push((frames, clip.scene_text(k)));
+    }
+    let (h, w) = (clips[0].height, clips[0].width);
+    progress("reconstruct held-out clips", 0, videos.len());
+    let report = reconstruction_report(&encoder, &videos, h, w)?;
+    progress("reconstruct held-out clips", videos.len(), videos.len());
+    let summary = serde_json::json!({ "checkpoint": url, "held_out_clips": cfg.data.holdout_clips, "vae": report });
+    Ok(Evaluation { table: Vec::new(), summary, per_scene: None })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn an_encoder_round_trips_through_its_file_and_gives_z2_of_the_interim_shape() {
-        let words = WordTokenizer::fit(["go left", "a road"]);
-        let dims = crate::tokenize::video_vae::tiny_dims(words.vocab_size() as usize + 1, 6);
-        let e = VideoLatentEncoder { model: VideoVae::new(&dims, 3, &Default::default()), dims, words };
-        let frames: Vec<Vec<u8>> =
-            (0..8).map(|f| (0..32 * 64 * 3).map(|i| ((i * 5 + f * 31) % 256) as u8).collect()).collect();
-        let refs: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
-        let z = e.latent(&refs, "go left a road", 32, 64).unwrap();
-        assert_eq!(z.len(), 4 * 2 * 4 * 8);
-        let back = VideoLatentEncoder::from_safetensors(&e.to_safetensors().unwrap(), "t").unwrap();
-        assert_eq!(back.latent(&refs, "go left a road", 32, 64).unwrap(), z);
-        assert!(e.latent(&refs[..3], "x", 32, 64).is_err());
-    }
+    use crate::stages::Cpu;
 
     #[test]
     fn the_adaptive_gan_weight_is_the_ratio_of_last_layer_gradient_norms_from_autodiff() {

@@ -7,18 +7,20 @@
 use burn::tensor::backend::Backend;
 use serde::Serialize;
 
-use crate::cofinetune::{CofinetuneObjective, constant_velocity};
+use super::objective::CofinetuneObjective;
+use super::predict::constant_velocity;
 use crate::config::JobConfig;
-use crate::data::clip::Clip;
-use crate::data::corrupt::{self, Corruption};
 use crate::data::pipeline::{SampleBuilder, Tokenizers};
-use crate::data::scene::{plan_poses, progress_of, scene_at};
 use crate::data::shards::{Sample, TokenDataset};
-use crate::model::cofinetune::CofinetuneModel;
-use crate::pdms::{self, Pdm, Pose, Scene};
+use crate::model::vla::VlaModel;
 use crate::rng::Rng;
+use crate::sim::clip::Clip;
+use crate::sim::corrupt::{self, Corruption};
+use crate::sim::pdms::{self, Pdm, Pose, Scene};
+use crate::sim::scene::{plan_poses, progress_of, scene_at};
 use crate::tokenize::actions::relative_deltas;
 use crate::tokenize::frames::FrameTokenizer;
+use crate::tokenize::latent_encoder::VideoLatentEncoder;
 use crate::{Error, Result};
 
 /// The planners scored, in report order.
@@ -29,31 +31,19 @@ pub const PLANNERS: [&str; 4] = ["policy", "constant_velocity", "reference", "hu
 pub struct PlannerScore {
     pub planner: String,
     pub scenes: usize,
-    pub nc: f64,
-    pub dac: f64,
-    pub ttc: f64,
-    pub c: f64,
-    pub ep: f64,
-    pub pdms: f64,
+    #[serde(flatten)]
+    pub mean: Pdm,
 }
 
 impl PlannerScore {
     fn add(&mut self, p: &Pdm) {
         self.scenes += 1;
-        self.nc += p.nc;
-        self.dac += p.dac;
-        self.ttc += p.ttc;
-        self.c += p.c;
-        self.ep += p.ep;
-        self.pdms += p.pdms;
+        self.mean.add(p);
     }
 
-    fn mean(mut self) -> Self {
+    fn mean(self) -> Self {
         let n = self.scenes.max(1) as f64;
-        for v in [&mut self.nc, &mut self.dac, &mut self.ttc, &mut self.c, &mut self.ep, &mut self.pdms] {
-            *v /= n;
-        }
-        self
+        PlannerScore { mean: self.mean.divided(n), ..self }
     }
 }
 
@@ -86,12 +76,12 @@ pub fn reference_plan(scene: &Scene, steps: usize) -> (Vec<Pose>, f64) {
     let best_progress = candidates.iter().map(|c| progress_of(scene, c)).fold(0.0, f64::max);
     let mut best: Option<(f64, f64, Vec<Pose>)> = None;
     for c in candidates {
-        let p = pdms::score(scene, &c, best_progress);
+        let (p, progress) = pdms::score_with_progress(scene, &c, best_progress);
         if best
             .as_ref()
-            .is_none_or(|(bp, bprog, _)| p.pdms > *bp + 1e-12 || (p.pdms >= *bp - 1e-12 && p.progress > *bprog))
+            .is_none_or(|(bp, bprog, _)| p.pdms > *bp + 1e-12 || (p.pdms >= *bp - 1e-12 && progress > *bprog))
         {
-            best = Some((p.pdms, p.progress, c));
+            best = Some((p.pdms, progress, c));
         }
     }
     let (_, progress, plan) = best.unwrap_or((0.0, 0.0, Vec::new()));
@@ -135,7 +125,7 @@ pub struct EvalInputs<'a> {
     pub tokenizers: &'a Tokenizers,
     pub images: &'a FrameTokenizer,
     /// The dataset's video VAE (z2 of re-tokenized scenes); `None`: the interim encoding.
-    pub latent: Option<&'a crate::vae_stage::VideoLatentEncoder>,
+    pub latent: Option<&'a VideoLatentEncoder>,
     pub corruption: Option<Corruption>,
 }
 
@@ -153,7 +143,7 @@ pub struct SceneEval {
 pub fn evaluate<B: Backend>(
     inputs: &EvalInputs<'_>,
     objective: &CofinetuneObjective,
-    model: &CofinetuneModel<B>,
+    model: &VlaModel<B>,
     indices: &[usize],
     device: &B::Device,
     progress: &mut dyn FnMut(usize, usize),
@@ -229,7 +219,7 @@ fn corrupted_sample(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::world::{WorldConfig, synth_clip};
+    use crate::sim::world::{WorldConfig, synth_clip};
     use crate::tokenize::actions::cumulate;
 
     #[test]

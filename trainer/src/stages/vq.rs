@@ -5,23 +5,25 @@
 
 use burn::module::Param;
 use burn::tensor::Tensor;
-use burn::tensor::backend::{AutodiffBackend, Backend};
+use burn::tensor::backend::AutodiffBackend;
 
-use crate::checkpoint::weights::{KeyMap, match_weights};
-use crate::checkpoint::{self};
-use crate::config::JobConfig;
-use crate::data::clip::Clip;
-use crate::data::pipeline::read_raw;
-use crate::data::shards::{Sample, TokenDataset};
+use super::{Denominators, Draw, EvalRequest, Evaluation, Objective, StageInputs};
+use crate::checkpoint::CheckpointData;
+use crate::data::pipeline::read_tokenizers;
+use crate::data::raw::read_raw;
+use crate::data::shards::Sample;
 use crate::kmeans;
-use crate::model::params::{ParamTable, float_tensor, load_values, tensor_to_vec};
-use crate::objective::Objective;
+use crate::metrics::LossSums;
+use crate::model::params::{float_tensor, tensor_to_vec};
 use crate::rng::Rng;
-use crate::step::{LossNorm, LossSums};
+use crate::sim::clip::Clip;
 use crate::storage::Storage;
 use crate::tokenize::frames::FrameTokenizer;
-use crate::tokenize::vqgan::{Vqgan, VqganDims, frames_to_tensor, psnr};
+use crate::tokenize::vqgan::{Vqgan, VqganDims, config_from_json, config_json, frames_to_tensor, psnr};
 use crate::{Error, Result};
+
+/// The logged terms: mean L1 reconstruction, mean codebook + β commitment (+ entropy) term.
+pub const TERMS: &[&str] = &["recon_loss", "quant_loss"];
 
 /// Frames whose encodings seed the codebook (k-means), so no code starts dead.
 const CODEBOOK_INIT_FRAMES: usize = 64;
@@ -47,7 +49,8 @@ pub struct VqObjective {
 }
 
 impl VqObjective {
-    pub fn new(cfg: &JobConfig, dataset: &TokenDataset, train_ids: &[usize]) -> Result<Self> {
+    pub fn new(inputs: &StageInputs<'_>) -> Result<Self> {
+        let (cfg, dataset, train_ids) = (inputs.cfg, inputs.dataset, inputs.train_ids);
         let clips = read_raw(&Storage::open(&cfg.data.raw_url)?, &mut |_, _, _| {})?;
         let stride = (train_ids.len() / CODEBOOK_INIT_FRAMES).max(1);
         let init_frames = train_ids
@@ -85,19 +88,29 @@ fn origin_of(s: &Sample) -> Result<(u32, u32)> {
         .ok_or_else(|| Error::Invalid("the vq stage needs shards that record each sample's clip; re-tokenize".into()))
 }
 
-/// The tokenizer's config as stored in its checkpoints.
-pub fn dims_json(dims: &VqganDims) -> String {
-    serde_json::json!({ "architectures": ["HyWorldVQGAN"], "vqgan": dims }).to_string()
+/// Denominators of the `vq` loss over the global batch.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct VqNorm {
+    /// Pixel values reconstructed.
+    pub recon_count: f64,
+    /// Code values quantized.
+    pub quant_count: f64,
 }
 
-fn dims_from_json(text: &str) -> Option<VqganDims> {
-    let v: serde_json::Value = serde_json::from_str(text).ok()?;
-    serde_json::from_value(v.get("vqgan")?.clone()).ok()
+impl Denominators for VqNorm {
+    fn to_vec(&self) -> Vec<f64> {
+        vec![self.recon_count, self.quant_count]
+    }
+
+    fn from_vec(v: &[f64]) -> Self {
+        VqNorm { recon_count: v[0], quant_count: v[1] }
+    }
 }
 
 impl<B: AutodiffBackend> Objective<B> for VqObjective {
     type Model = Vqgan<B>;
     type Batch = FrameBatch;
+    type Norm = VqNorm;
 
     fn init_model(&self, device: &B::Device) -> Result<Vqgan<B>> {
         let mut model = Vqgan::<B>::new(&self.dims, self.seed, device);
@@ -126,28 +139,28 @@ impl<B: AutodiffBackend> Objective<B> for VqObjective {
     }
 
     fn model_config_json(&self) -> String {
-        dims_json(&self.dims)
+        config_json(&self.dims)
     }
 
     fn check_saved_config(&self, json: &str, url: &str) -> Result<()> {
-        match dims_from_json(json) {
-            Some(d) if d == self.dims => Ok(()),
+        match config_from_json(json, url) {
+            Ok(d) if d == self.dims => Ok(()),
             _ => Err(Error::Invalid(format!("{url}: not a VQ tokenizer checkpoint of this job's shape"))),
         }
     }
 
-    fn batch(&self, samples: &[&Sample], _indices: &[usize], _first_ordinal: u64, _step: u64) -> Result<FrameBatch> {
-        let frames = samples.iter().map(|s| Ok(self.frame(origin_of(s)?)?.to_vec())).collect::<Result<Vec<_>>>()?;
+    fn batch(&self, draw: &Draw<'_>) -> Result<FrameBatch> {
+        let frames =
+            draw.samples.iter().map(|s| Ok(self.frame(origin_of(s)?)?.to_vec())).collect::<Result<Vec<_>>>()?;
         Ok(FrameBatch { frames, height: self.clips[0].height, width: self.clips[0].width })
     }
 
-    fn norm(&self, batches: &[FrameBatch]) -> LossNorm {
+    fn norm(&self, batches: &[FrameBatch]) -> VqNorm {
         let frames: usize = batches.iter().map(|b| b.frames.len()).sum();
         let (h, w) = batches.first().map_or((0, 0), |b| (b.height, b.width));
-        LossNorm {
+        VqNorm {
             recon_count: (frames * 3 * h * w) as f64,
             quant_count: (frames * self.dims.code_dim * (h / 8) * (w / 8)) as f64,
-            ..LossNorm::default()
         }
     }
 
@@ -155,7 +168,7 @@ impl<B: AutodiffBackend> Objective<B> for VqObjective {
         &self,
         model: &Vqgan<B>,
         batch: &FrameBatch,
-        norm: LossNorm,
+        norm: &VqNorm,
         device: &B::Device,
     ) -> (Tensor<B, 1>, LossSums) {
         let refs: Vec<&[u8]> = batch.frames.iter().map(Vec::as_slice).collect();
@@ -172,37 +185,22 @@ impl<B: AutodiffBackend> Objective<B> for VqObjective {
         let quant = codebook + commit * self.beta + entropy;
         let loss = recon.clone() / norm.recon_count.max(1.0) + quant.clone() / norm.quant_count.max(1.0);
         let v = tensor_to_vec(Tensor::cat(vec![recon, quant], 0));
-        let sums = LossSums {
-            recon: v[0] as f64,
-            recon_count: (n * 3 * batch.height * batch.width) as f64,
-            quant: v[1] as f64,
+        let sums = LossSums::new().mean("recon_loss", v[0] as f64, (n * 3 * batch.height * batch.width) as f64).mean(
+            "quant_loss",
+            v[1] as f64,
             quant_count,
-            ..LossSums::default()
-        };
+        );
         (loss, sums)
     }
 
-    fn lambda_latent(&self) -> f64 {
-        0.0
+    /// `recon + quant`.
+    fn total(&self, sums: &LossSums) -> f64 {
+        sums.mean_of("recon_loss") + sums.mean_of("quant_loss")
     }
 
     fn tokens(&self, batch: &FrameBatch) -> usize {
         batch.frames.len() * (batch.height / 8) * (batch.width / 8)
     }
-}
-
-/// The tokenizer a loaded `vq` checkpoint (`url`, for errors) holds.
-pub fn model_from_checkpoint<B: Backend>(
-    data: &checkpoint::CheckpointData,
-    url: &str,
-    device: &B::Device,
-) -> Result<Vqgan<B>> {
-    let dims = dims_from_json(&data.model_config_json)
-        .ok_or_else(|| Error::format(url, "not a VQ tokenizer checkpoint (no `vqgan` model config)"))?;
-    let model = Vqgan::<B>::new(&dims, 0, device);
-    let table = ParamTable::of(&model);
-    let (values, _) = match_weights(&table, &data.model, &KeyMap::identity(), false, url)?;
-    Ok(load_values(model, values.into_iter().flatten().collect()))
 }
 
 /// Reconstruction quality and codebook use on some frames.
@@ -215,7 +213,7 @@ pub struct VqReport {
 }
 
 /// PSNR and codebook use of an image tokenizer (learned or the interim k-means) on `frames`.
-pub fn evaluate(tokenizer: &FrameTokenizer, frames: &[&[u8]], height: usize, width: usize) -> Result<VqReport> {
+pub fn tokenizer_report(tokenizer: &FrameTokenizer, frames: &[&[u8]], height: usize, width: usize) -> Result<VqReport> {
     let mut used = vec![false; tokenizer.codebook_size()];
     let mut psnr_sum = 0.0;
     for frame in frames {
@@ -232,4 +230,39 @@ pub fn evaluate(tokenizer: &FrameTokenizer, frames: &[&[u8]], height: usize, wid
         psnr_db: psnr_sum / frames.len().max(1) as f64,
         codebook_usage: used.iter().filter(|&&u| u).count() as f64 / used.len().max(1) as f64,
     })
+}
+
+/// How a `vq` run went.
+pub fn summary(first: &dyn Fn(&str) -> f64, last: &dyn Fn(&str) -> f64) -> String {
+    format!(
+        "recon L1 {:.4} -> {:.4}, codebook + commitment + entropy {:.4}",
+        first("recon_loss"),
+        last("recon_loss"),
+        last("quant_loss")
+    )
+}
+
+/// `hyworld eval` of a `vq` checkpoint: PSNR and codebook use on every frame of the held-out
+/// clips, next to the image tokenizer of the dataset the stage trained on.
+pub fn evaluate(data: &CheckpointData, url: &str, request: &EvalRequest) -> Result<Evaluation> {
+    let cfg = data.job_config(url, &request.overrides)?;
+    let learned = FrameTokenizer::from_checkpoint_data(data, url)?;
+    let clips = read_raw(&Storage::open(&cfg.data.raw_url)?, &mut |_, _, _| {})?;
+    let held = cfg.data.holdout_clips.min(clips.len());
+    if held == 0 {
+        return Err(Error::Invalid("the checkpoint's job holds out no clips (data.holdout_clips = 0)".into()));
+    }
+    let frames: Vec<&[u8]> =
+        clips[clips.len() - held..].iter().flat_map(|c| (0..c.num_frames()).map(move |f| c.frame(f))).collect();
+    let (h, w) = (clips[0].height, clips[0].width);
+    let report = tokenizer_report(&learned, &frames, h, w)?;
+    let (_, interim) = read_tokenizers(&Storage::open(&cfg.data.url)?)?;
+    let reference = tokenizer_report(&interim, &frames, h, w)?;
+    let summary = serde_json::json!({
+        "checkpoint": url,
+        "held_out_clips": held,
+        "vq": report,
+        "dataset_tokenizer": { "file": interim.file_name(), "report": reference },
+    });
+    Ok(Evaluation { table: Vec::new(), summary, per_scene: None })
 }

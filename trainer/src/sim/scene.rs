@@ -9,7 +9,7 @@
 //! agents' 10 Hz poses are linear interpolations of the 2 Hz log.
 
 use super::clip::Clip;
-use crate::pdms::{self, Footprint, Object, ObjectKind, Pose, Scene};
+use crate::sim::pdms::{self, Footprint, Object, ObjectKind, Pose, Scene};
 use crate::tokenize::actions::to_frame;
 use crate::{Error, Result};
 
@@ -113,13 +113,13 @@ pub fn plan_poses(poses: &[f32]) -> Vec<Pose> {
 /// Progress (metres along the route) of a plan in a scene, as the scorer measures it (on the
 /// tracked states).
 pub fn progress_of(scene: &Scene, plan: &[Pose]) -> f64 {
-    pdms::score(scene, plan, 0.0).progress
+    pdms::score_with_progress(scene, plan, 0.0).1
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::world::{WorldConfig, synth_clip};
+    use crate::sim::world::{WorldConfig, synth_clip};
     use crate::tokenize::actions::{cumulate, relative_deltas};
 
     #[test]

@@ -1,5 +1,5 @@
-//! The co-fine-tuning stage (SPEC §1, §3): host batches, the flow-matching and selection losses
-//! (+ λ3 latent MSE), loading the pre-trained backbone, and trajectory prediction.
+//! The co-fine-tuning objective (SPEC §1, §3): host batches, the flow-matching and selection
+//! losses (+ λ3 latent MSE), and loading the pre-trained backbone.
 //!
 //! Trajectories are 8 future poses at 2 Hz in the current ego frame. The flow head works on the
 //! normalised SE(2) deltas (the q01/q99 normaliser of the dataset's tokenizers, so unit noise is
@@ -10,30 +10,27 @@ use burn::tensor::activation::log_softmax;
 use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{Int, Tensor};
 
-use crate::checkpoint::weights::{HfModelConfig, KeyMap, match_weights};
-use crate::checkpoint::{self};
-use crate::config::{ActionHead, CofinetuneConfig, FlowTarget, JobConfig, SelectionKl};
-use crate::data::anchors::{Anchors, SUBSCORES};
-use crate::data::pipeline::{read_raw, read_tokenizers};
+use super::anchors::{Anchors, SUBSCORES, anchors_location};
+use crate::checkpoint::CheckpointData;
+use crate::checkpoint::weights::{HfModelConfig, KeyMap, Missing, restore};
+use crate::config::{ActionHead, CofinetuneConfig, FlowTarget};
+use crate::data::pipeline::read_tokenizers;
 use crate::data::shards::{Sample, TokenDataset};
 use crate::flow::{self, TauSampling};
-use crate::model::action_expert::anchor_encoding;
-use crate::model::cofinetune::{BackboneContext, CofinetuneDims, CofinetuneModel};
-use crate::model::params::{ParamTable, float_tensor, int_tensor, load_values, module_values, tensor_to_vec};
+use crate::metrics::LossSums;
+use crate::model::action_expert::{anchor_encoding, selection_kl};
+use crate::model::params::{float_tensor, int_tensor, tensor_to_vec};
+use crate::model::vla::{BackboneContext, VlaDims, VlaModel};
 use crate::model::world_model::WorldModelDims;
-use crate::objective::Objective;
 use crate::rng::Rng;
-use crate::step::{LossNorm, LossSums};
-use crate::storage::Storage;
-use crate::tokenize::actions::{ActionNormalizer, cumulate};
+use crate::stages::{Denominators, Draw, Objective, StageInputs};
+use crate::tokenize::actions::ActionNormalizer;
 use crate::tokenize::vocab;
 use crate::{Error, Result};
 
 /// Periods of the τ embedding (openpi's `posemb_sincos`).
-const TAU_MIN_PERIOD: f64 = 4e-3;
-const TAU_MAX_PERIOD: f64 = 4.0;
-/// Lloyd iterations when the anchors are fitted at the start of training.
-const ANCHOR_KMEANS_ITERS: usize = 25;
+pub(super) const TAU_MIN_PERIOD: f64 = 4e-3;
+pub(super) const TAU_MAX_PERIOD: f64 = 4.0;
 /// Sub-scores are clamped here before their logs (DriveVLA-W0's eps).
 const SCORE_FLOOR: f64 = 1e-6;
 
@@ -63,7 +60,7 @@ pub struct CofinetuneBatch {
 
 /// The co-fine-tuning objective of one job.
 pub struct CofinetuneObjective {
-    pub dims: CofinetuneDims,
+    pub dims: VlaDims,
     pub cfg: CofinetuneConfig,
     pub seed: u64,
     pub normalizer: ActionNormalizer,
@@ -108,50 +105,16 @@ impl PoseStats {
     }
 }
 
-/// The anchors file of a job: (its directory, its name).
-fn anchors_location(cfg: &CofinetuneConfig) -> Result<(Storage, String)> {
-    let url = cfg.anchors_url.trim_end_matches('/');
-    let (dir, name) = url.rsplit_once('/').unwrap_or((".", url));
-    Ok((Storage::open(dir)?, name.to_string()))
-}
-
-/// Fit `k` anchors on the dataset's trajectories and score them in every sample's scene (from
-/// the raw clips at `data.raw_url`); written to `cofinetune.anchors_url`.
-pub fn fit_and_score_anchors(
-    cfg: &JobConfig,
-    dataset: &TokenDataset,
-    k: usize,
-    iters: usize,
-    progress: &mut dyn FnMut(usize, usize),
-) -> Result<(Anchors, String)> {
-    // Fitted on the training samples only; scored in every scene (held-out ones included, for
-    // evaluation).
-    let train = crate::train::training_indices(cfg, dataset)?;
-    let mut anchors = Anchors::fit(dataset, &train, k, iters, cfg.job.seed)?;
-    let clips = read_raw(&Storage::open(&cfg.data.raw_url)?, &mut |_, _, _| {})?;
-    anchors.score_samples(dataset, &clips, progress)?;
-    let (dir, name) = anchors_location(&cfg.cofinetune)?;
-    dir.put(&name, anchors.to_safetensors()?)?;
-    Ok((anchors, dir.url_of(&name)))
-}
-
-/// Make sure the selection head's anchors exist (fitted and scored when the file is missing).
-pub fn ensure_anchors(cfg: &JobConfig, dataset: &TokenDataset, progress: &mut dyn FnMut(usize, usize)) -> Result<()> {
-    if cfg.cofinetune.head != ActionHead::Selection {
-        return Ok(());
-    }
-    let (dir, name) = anchors_location(&cfg.cofinetune)?;
-    if dir.exists(&name)? {
-        return Ok(());
-    }
-    tracing::info!(anchors = %dir.url_of(&name), k = cfg.cofinetune.num_anchors, "fitting and scoring anchors");
-    fit_and_score_anchors(cfg, dataset, cfg.cofinetune.num_anchors, ANCHOR_KMEANS_ITERS, progress).map(|_| ())
-}
-
 impl CofinetuneObjective {
-    /// Read what the stage needs from the dataset (and the anchors file for the selection head).
-    /// `train_ids`: the dataset indices training draws from (the pose statistics come from them).
-    pub fn new(cfg: &JobConfig, dataset: &TokenDataset, world: WorldModelDims, train_ids: &[usize]) -> Result<Self> {
+    /// Read what the stage needs from the dataset (and the anchors file for the selection head);
+    /// the pose statistics come from the training samples.
+    pub fn new(inputs: &StageInputs<'_>) -> Result<Self> {
+        let (cfg, dataset, train_ids) = (inputs.cfg, inputs.dataset, inputs.train_ids);
+        let world = WorldModelDims {
+            model: cfg.model.clone(),
+            vocab_size: inputs.layout.vocab_size() as usize,
+            latent_dim: dataset.index.latent_dim(),
+        };
         let c = &cfg.cofinetune;
         let (tokenizers, _) = read_tokenizers(dataset.storage())?;
         let index = &dataset.index;
@@ -180,7 +143,7 @@ impl CofinetuneObjective {
             None
         };
         let k = anchors.as_ref().map_or(0, |a| a.k);
-        let dims = CofinetuneDims::new(world, c, index.history_steps, index.future_steps, k);
+        let dims = VlaDims::new(world, c, index.history_steps, index.future_steps, k);
         let encoding = anchors.as_ref().map_or(Vec::new(), |a| anchor_encoding(&a.poses, a.k, c.pe_frequencies));
         let pose_stats = if c.head == ActionHead::Flow && c.flow_target == FlowTarget::Poses {
             Some(PoseStats::fit(dataset, train_ids)?)
@@ -234,8 +197,8 @@ impl CofinetuneObjective {
     }
 
     /// Build the stage's model, filling the backbone from `cofinetune.init` when set.
-    pub fn build_model<B: Backend>(&self, device: &B::Device) -> Result<CofinetuneModel<B>> {
-        let model = CofinetuneModel::<B>::new(&self.dims, self.seed, device);
+    pub fn build_model<B: Backend>(&self, device: &B::Device) -> Result<VlaModel<B>> {
+        let model = VlaModel::<B>::new(&self.dims, self.seed, device);
         if self.cfg.init.is_empty() {
             tracing::warn!(
                 "cofinetune.init is empty: the backbone starts from random weights, not a pre-training checkpoint"
@@ -246,7 +209,7 @@ impl CofinetuneObjective {
     }
 
     /// The anchors' encoding [K, enc] on the device.
-    fn encoding_tensor<B: Backend>(&self, device: &B::Device) -> Tensor<B, 2> {
+    pub(super) fn encoding_tensor<B: Backend>(&self, device: &B::Device) -> Tensor<B, 2> {
         let k = self.dims.num_anchors.max(1);
         float_tensor(self.encoding.clone(), [k, self.encoding.len() / k], device)
     }
@@ -259,11 +222,11 @@ impl CofinetuneObjective {
 /// Fill the backbone, latent query and latent head from a pre-training checkpoint (its LM head
 /// is not used in this stage); the expert and head keep their fresh weights.
 pub fn load_pretrained_backbone<B: Backend>(
-    model: CofinetuneModel<B>,
+    model: VlaModel<B>,
     world: &WorldModelDims,
     url: &str,
-) -> Result<CofinetuneModel<B>> {
-    let data = checkpoint::load(url)?;
+) -> Result<VlaModel<B>> {
+    let data = crate::checkpoint::load(url)?;
     let saved = HfModelConfig::from_json(&data.model_config_json, url)?;
     if saved != HfModelConfig::from_dims(world) {
         return Err(Error::Invalid(format!(
@@ -278,8 +241,7 @@ pub fn load_pretrained_backbone<B: Backend>(
             world.latent_dim
         )));
     }
-    let table = ParamTable::of(&model);
-    let (values, report) = match_weights(&table, &data.model, &KeyMap::emu3(), true, url)?;
+    let (model, report) = restore(model, &data.model, &KeyMap::emu3(), Missing::KeepCurrent, url)?;
     let new_part = |name: &str| ["action_expert.", "flow_head.", "selection_head."].iter().any(|p| name.starts_with(p));
     if let Some(missing) = report.missing.iter().find(|n| !new_part(n)) {
         return Err(Error::format(url, format!("no tensor for backbone parameter {missing}")));
@@ -291,8 +253,7 @@ pub fn load_pretrained_backbone<B: Backend>(
         unused = ?report.unused,
         "backbone initialised from the pre-training checkpoint"
     );
-    let current = module_values(&model);
-    Ok(load_values(model, values.into_iter().zip(current).map(|(v, c)| v.unwrap_or(c)).collect()))
+    Ok(model)
 }
 
 fn log_softmax_host(x: &[f64]) -> Vec<f64> {
@@ -302,14 +263,14 @@ fn log_softmax_host(x: &[f64]) -> Vec<f64> {
 }
 
 /// Backbone input tensors of a batch.
-struct BackboneInputs<B: Backend> {
+pub(super) struct BackboneInputs<B: Backend> {
     input_ids: Tensor<B, 2, Int>,
     query_mask: Tensor<B, 2>,
     q_positions: Tensor<B, 1, Int>,
 }
 
 impl<B: Backend> BackboneInputs<B> {
-    fn new(batch: &CofinetuneBatch, device: &B::Device) -> Self {
+    pub(super) fn new(batch: &CofinetuneBatch, device: &B::Device) -> Self {
         let (b, s) = (batch.batch, batch.seq_len);
         let qm = batch.input_ids.iter().map(|&id| if id as u32 == vocab::QUERY { 1.0 } else { 0.0 }).collect();
         BackboneInputs {
@@ -319,7 +280,7 @@ impl<B: Backend> BackboneInputs<B> {
         }
     }
 
-    fn run(self, model: &CofinetuneModel<B>, batch: &CofinetuneBatch) -> BackboneContext<B> {
+    pub(super) fn run(self, model: &VlaModel<B>, batch: &CofinetuneBatch) -> BackboneContext<B> {
         model.backbone(self.input_ids, self.query_mask, self.q_positions, batch.lengths.clone())
     }
 }
@@ -380,9 +341,9 @@ impl CofinetuneObjective {
     /// The loss of one micro-batch; see [`Objective::loss`].
     pub fn batch_loss<B: Backend>(
         &self,
-        model: &CofinetuneModel<B>,
+        model: &VlaModel<B>,
         batch: &CofinetuneBatch,
-        norm: LossNorm,
+        norm: &CofinetuneNorm,
         device: &B::Device,
     ) -> (Tensor<B, 1>, LossSums) {
         let (b, steps, d_e) = (batch.batch, self.dims.action_steps, self.dims.expert.hidden_size);
@@ -406,69 +367,40 @@ impl CofinetuneObjective {
         let loss = action.clone() / norm.action_count.max(1e-12)
             + latent_sq.clone() * (self.cfg.lambda_latent / norm.latent_count.max(1.0));
         let v = tensor_to_vec(Tensor::cat(vec![action, latent_sq], 0));
-        let sums = LossSums {
-            action: v[0] as f64,
-            action_count,
-            latent_sq: v[1] as f64,
-            latent_count: (b * batch.latent_dim) as f64,
-            ..LossSums::default()
-        };
+        let sums = LossSums::new().mean("action_loss", v[0] as f64, action_count).mean(
+            "latent_mse",
+            v[1] as f64,
+            (b * batch.latent_dim) as f64,
+        );
         (loss, sums)
     }
+}
 
-    /// Predicted trajectories (8 poses in the ego frame, flattened x, y, heading) of a batch:
-    /// `flow_steps` Euler steps from seeded noise for the flow head (the backbone runs once),
-    /// the best-scored anchor for the selection head.
-    pub fn predict<B: Backend>(
-        &self,
-        model: &CofinetuneModel<B>,
-        batch: &CofinetuneBatch,
-        noise_seed: u64,
-        device: &B::Device,
-    ) -> Vec<Vec<f32>> {
-        let (b, steps, d_e) = (batch.batch, self.dims.action_steps, self.dims.expert.hidden_size);
-        let ctx = BackboneInputs::new(batch, device).run(model, batch);
-        let state = float_tensor::<B, 2>(batch.state.clone(), [b, self.dims.expert.state_dim], device);
-        if let Some(anchors) = &self.anchors {
-            let k = anchors.k;
-            let encoding = self.encoding_tensor::<B>(device);
-            let logits = tensor_to_vec(model.anchor_logits(&ctx, state, encoding));
-            return logits
-                .chunks(k)
-                .map(|row| {
-                    let best = (0..k).fold(0, |best, a| if row[a] > row[best] { a } else { best });
-                    anchors.anchor(best).to_vec()
-                })
-                .collect();
-        }
-        let mut rng = Rng::derive(noise_seed, "predict-noise", 0);
-        let start: Vec<f32> = (0..b * steps * 3).map(|_| rng.normal() as f32).collect();
-        let deltas = flow::euler_sample(start, self.cfg.flow_steps, |x, tau| {
-            let emb: Vec<f32> =
-                (0..b).flat_map(|_| flow::sincos_embedding(tau as f64, d_e, TAU_MIN_PERIOD, TAU_MAX_PERIOD)).collect();
-            let x = float_tensor::<B, 3>(x.to_vec(), [b, steps, 3], device);
-            let emb = float_tensor::<B, 2>(emb, [b, d_e], device);
-            tensor_to_vec(model.velocity(&ctx, state.clone(), x, emb))
-        });
-        deltas
-            .chunks(steps * 3)
-            .map(|row| match &self.pose_stats {
-                Some(p) => p.denormalize(row),
-                None => {
-                    let d: Vec<[f32; 3]> =
-                        row.chunks(3).map(|c| self.normalizer.denormalize([c[0], c[1], c[2]])).collect();
-                    cumulate(&d).into_iter().flatten().collect()
-                }
-            })
-            .collect()
+/// Denominators of the co-fine-tuning loss over the global batch.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct CofinetuneNorm {
+    /// Waypoint values (flow head) or samples (selection head) the action loss averages over.
+    pub action_count: f64,
+    /// z2 values (samples × dim(z2)).
+    pub latent_count: f64,
+}
+
+impl Denominators for CofinetuneNorm {
+    fn to_vec(&self) -> Vec<f64> {
+        vec![self.action_count, self.latent_count]
+    }
+
+    fn from_vec(v: &[f64]) -> Self {
+        CofinetuneNorm { action_count: v[0], latent_count: v[1] }
     }
 }
 
 impl<B: AutodiffBackend> Objective<B> for CofinetuneObjective {
-    type Model = CofinetuneModel<B>;
+    type Model = VlaModel<B>;
     type Batch = CofinetuneBatch;
+    type Norm = CofinetuneNorm;
 
-    fn init_model(&self, device: &B::Device) -> Result<CofinetuneModel<B>> {
+    fn init_model(&self, device: &B::Device) -> Result<VlaModel<B>> {
         self.build_model(device)
     }
 
@@ -477,7 +409,7 @@ impl<B: AutodiffBackend> Objective<B> for CofinetuneObjective {
     }
 
     fn check_saved_config(&self, json: &str, url: &str) -> Result<()> {
-        match CofinetuneDims::from_json(json) {
+        match VlaDims::from_json(json) {
             Some(d) if d == self.dims => Ok(()),
             Some(_) => {
                 Err(Error::Invalid(format!("{url}: the checkpoint's co-fine-tuning model differs from this job's")))
@@ -488,32 +420,31 @@ impl<B: AutodiffBackend> Objective<B> for CofinetuneObjective {
         }
     }
 
-    fn batch(&self, samples: &[&Sample], indices: &[usize], first_ordinal: u64, _step: u64) -> Result<CofinetuneBatch> {
-        self.make_batch(samples, indices, first_ordinal)
+    fn batch(&self, draw: &Draw<'_>) -> Result<CofinetuneBatch> {
+        self.make_batch(draw.samples, draw.indices, draw.first_ordinal)
     }
 
-    fn norm(&self, batches: &[CofinetuneBatch]) -> LossNorm {
+    fn norm(&self, batches: &[CofinetuneBatch]) -> CofinetuneNorm {
         let per_sample = if self.is_selection() { 1 } else { self.dims.action_steps * 3 };
-        LossNorm {
-            weight_sum: 0.0,
-            latent_count: batches.iter().map(|b| (b.batch * b.latent_dim) as f64).sum(),
+        CofinetuneNorm {
             action_count: batches.iter().map(|b| (b.batch * per_sample) as f64).sum(),
-            ..LossNorm::default()
+            latent_count: batches.iter().map(|b| (b.batch * b.latent_dim) as f64).sum(),
         }
     }
 
     fn loss(
         &self,
-        model: &CofinetuneModel<B>,
+        model: &VlaModel<B>,
         batch: &CofinetuneBatch,
-        norm: LossNorm,
+        norm: &CofinetuneNorm,
         device: &B::Device,
     ) -> (Tensor<B, 1>, LossSums) {
         self.batch_loss(model, batch, norm, device)
     }
 
-    fn lambda_latent(&self) -> f64 {
-        self.cfg.lambda_latent
+    /// `action + λ3 · latent_mse`.
+    fn total(&self, sums: &LossSums) -> f64 {
+        self.cfg.lambda_latent * sums.mean_of("latent_mse") + sums.mean_of("action_loss")
     }
 
     fn tokens(&self, batch: &CofinetuneBatch) -> usize {
@@ -523,93 +454,16 @@ impl<B: AutodiffBackend> Objective<B> for CofinetuneObjective {
 
 /// The co-fine-tuning model a loaded checkpoint (`url`, for errors) holds, and its dims.
 pub fn model_from_checkpoint<B: Backend>(
-    data: &checkpoint::CheckpointData,
+    data: &CheckpointData,
     url: &str,
     device: &B::Device,
-) -> Result<(CofinetuneModel<B>, CofinetuneDims)> {
-    let dims = CofinetuneDims::from_json(&data.model_config_json).ok_or_else(|| {
+) -> Result<(VlaModel<B>, VlaDims)> {
+    let dims = VlaDims::from_json(&data.model_config_json).ok_or_else(|| {
         Error::format(url, "not a co-fine-tuning checkpoint (its model config has no `cofinetune` entry)")
     })?;
-    let model = CofinetuneModel::<B>::new(&dims, 0, device);
-    let table = ParamTable::of(&model);
-    let (values, _) = match_weights(&table, &data.model, &KeyMap::identity(), false, url)?;
-    Ok((load_values(model, values.into_iter().flatten().collect()), dims))
-}
-
-/// Σ over rows of KL(p ‖ q) (or the symmetric ½[KL(q ‖ p) + KL(p ‖ q)]) from log-probabilities
-/// [b, K]: p the prediction, q the target.
-pub fn selection_kl<B: Backend>(log_p: Tensor<B, 2>, log_q: Tensor<B, 2>, kind: SelectionKl) -> Tensor<B, 1> {
-    let pred_gt = (log_p.clone().exp() * (log_p.clone() - log_q.clone())).sum();
-    match kind {
-        SelectionKl::PredGt => pred_gt,
-        SelectionKl::Symmetric => (pred_gt + (log_q.clone().exp() * (log_q - log_p)).sum()) * 0.5,
-    }
-}
-
-/// One scene's prediction next to the log and the constant-velocity baseline.
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct ScenePrediction {
-    /// Dataset index of the sample.
-    pub sample: usize,
-    /// (clip, frame) of the scene, when the shards record it.
-    pub origin: Option<(u32, u32)>,
-    /// 8 × (x, y, heading) in the ego frame.
-    pub predicted: Vec<f32>,
-    pub logged: Vec<f32>,
-    pub constant_velocity: Vec<f32>,
-    pub ade: f64,
-    pub ade_constant_velocity: f64,
-}
-
-/// Predict the trajectory of every sample in `indices` (micro-batches of `batch`).
-pub fn predict_scenes<B: Backend>(
-    objective: &CofinetuneObjective,
-    model: &CofinetuneModel<B>,
-    dataset: &TokenDataset,
-    indices: &[usize],
-    batch: usize,
-    device: &B::Device,
-) -> Result<Vec<ScenePrediction>> {
-    let steps = objective.dims.action_steps;
-    let mut out = Vec::with_capacity(indices.len());
-    for (n, chunk) in indices.chunks(batch.max(1)).enumerate() {
-        let samples = chunk.iter().map(|&i| dataset.get(i)).collect::<Result<Vec<_>>>()?;
-        let refs: Vec<&Sample> = samples.iter().collect();
-        let host = objective.make_batch(&refs, chunk, 0)?;
-        let predicted = objective.predict(model, &host, objective.seed.wrapping_add(n as u64), device);
-        for ((&i, s), p) in chunk.iter().zip(&samples).zip(predicted) {
-            let logged: Vec<f32> = s.future_poses.iter().flatten().copied().collect();
-            let cv = constant_velocity(s, steps);
-            out.push(ScenePrediction {
-                sample: i,
-                origin: s.origin,
-                ade: ade(&p, &logged),
-                ade_constant_velocity: ade(&cv, &logged),
-                predicted: p,
-                logged,
-                constant_velocity: cv,
-            });
-        }
-    }
-    Ok(out)
-}
-
-/// Average displacement error (mean xy distance over the poses) of `pred` against `gt`.
-pub fn ade(pred: &[f32], gt: &[f32]) -> f64 {
-    let n = (gt.len() / 3).max(1);
-    pred.chunks(3)
-        .zip(gt.chunks(3))
-        .map(|(p, g)| (((p[0] - g[0]).powi(2) + (p[1] - g[1]).powi(2)) as f64).sqrt())
-        .sum::<f64>()
-        / n as f64
-}
-
-/// NAVSIM's constant-velocity baseline: straight ahead at the current speed (from the last
-/// history delta), `steps` poses 0.5 s apart.
-pub fn constant_velocity(sample: &Sample, steps: usize) -> Vec<f32> {
-    let last = sample.history.last().copied().unwrap_or([0.0; 3]);
-    let step = (last[0].powi(2) + last[1].powi(2)).sqrt();
-    (1..=steps).flat_map(|j| [step * j as f32, 0.0, 0.0]).collect()
+    let (model, _) =
+        restore(VlaModel::<B>::new(&dims, 0, device), &data.model, &KeyMap::identity(), Missing::Refuse, url)?;
+    Ok((model, dims))
 }
 
 #[cfg(test)]
@@ -627,23 +481,5 @@ mod tests {
         let l = log_softmax_host(&[1.0, 2.0, 3.0]);
         assert!((l.iter().map(|x| x.exp()).sum::<f64>() - 1.0).abs() < 1e-12);
         assert!((l[2] - l[1] - 1.0).abs() < 1e-12);
-    }
-
-    #[test]
-    fn ade_and_the_constant_velocity_baseline() {
-        assert!((ade(&[1.0, 0.0, 0.0, 2.0, 0.0, 0.0], &[1.0, 3.0, 0.0, 2.0, 4.0, 9.0]) - 3.5).abs() < 1e-12);
-        let sample = Sample {
-            input_ids: vec![],
-            modality: vec![],
-            q_pos: 0,
-            length: 0,
-            z2: vec![],
-            history: vec![[0.0; 3], [3.0, 4.0, 0.1]],
-            future: vec![],
-            future_poses: vec![],
-            command: 1,
-            origin: None,
-        };
-        assert_eq!(constant_velocity(&sample, 2), vec![5.0, 0.0, 0.0, 10.0, 0.0, 0.0]);
     }
 }

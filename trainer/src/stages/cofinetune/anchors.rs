@@ -8,12 +8,16 @@
 
 use std::collections::BTreeMap;
 
-use crate::data::clip::Clip;
-use crate::data::scene::{plan_poses, progress_of, scene_at};
+use crate::config::{ActionHead, CofinetuneConfig, JobConfig};
+use crate::data::raw::read_raw;
 use crate::data::shards::TokenDataset;
+use crate::data::split::training_indices;
 use crate::kmeans;
-use crate::pdms;
 use crate::rng::Rng;
+use crate::sim::clip::Clip;
+use crate::sim::pdms;
+use crate::sim::scene::{plan_poses, progress_of, scene_at};
+use crate::storage::Storage;
 use crate::tensorfile::{NamedTensor, TensorFile, write_tensors};
 use crate::{Error, Result};
 
@@ -155,6 +159,49 @@ impl Anchors {
         };
         Ok(Anchors { k: shape[0], steps: shape[1], poses, distortion: Vec::new(), scores })
     }
+}
+
+/// Lloyd iterations when the anchors are fitted at the start of training.
+const ANCHOR_KMEANS_ITERS: usize = 25;
+
+/// The anchors file of a job: (its directory, its name).
+pub(super) fn anchors_location(cfg: &CofinetuneConfig) -> Result<(Storage, String)> {
+    let url = cfg.anchors_url.trim_end_matches('/');
+    let (dir, name) = url.rsplit_once('/').unwrap_or((".", url));
+    Ok((Storage::open(dir)?, name.to_string()))
+}
+
+/// Fit `k` anchors on the dataset's trajectories and score them in every sample's scene (from
+/// the raw clips at `data.raw_url`); written to `cofinetune.anchors_url`.
+pub fn fit_and_score_anchors(
+    cfg: &JobConfig,
+    dataset: &TokenDataset,
+    k: usize,
+    iters: usize,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<(Anchors, String)> {
+    // Fitted on the training samples only; scored in every scene (held-out ones included, for
+    // evaluation).
+    let train = training_indices(cfg, dataset)?;
+    let mut anchors = Anchors::fit(dataset, &train, k, iters, cfg.job.seed)?;
+    let clips = read_raw(&Storage::open(&cfg.data.raw_url)?, &mut |_, _, _| {})?;
+    anchors.score_samples(dataset, &clips, progress)?;
+    let (dir, name) = anchors_location(&cfg.cofinetune)?;
+    dir.put(&name, anchors.to_safetensors()?)?;
+    Ok((anchors, dir.url_of(&name)))
+}
+
+/// Make sure the selection head's anchors exist (fitted and scored when the file is missing).
+pub fn ensure_anchors(cfg: &JobConfig, dataset: &TokenDataset, progress: &mut dyn FnMut(usize, usize)) -> Result<()> {
+    if cfg.cofinetune.head != ActionHead::Selection {
+        return Ok(());
+    }
+    let (dir, name) = anchors_location(&cfg.cofinetune)?;
+    if dir.exists(&name)? {
+        return Ok(());
+    }
+    tracing::info!(anchors = %dir.url_of(&name), k = cfg.cofinetune.num_anchors, "fitting and scoring anchors");
+    fit_and_score_anchors(cfg, dataset, cfg.cofinetune.num_anchors, ANCHOR_KMEANS_ITERS, progress).map(|_| ())
 }
 
 #[cfg(test)]

@@ -1022,7 +1022,7 @@ fn describe(geometry: &RoadGeometry, start: f64, end: f64, agents: &[Agent], ego
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::clip::{AGENT_ONCOMING, AGENT_PARKED};
+    use crate::sim::clip::{AGENT_ONCOMING, AGENT_PARKED};
 
     fn cfg() -> WorldConfig {
         WorldConfig::default()
@@ -1252,8 +1252,11 @@ mod tests {
         }
     }
 
-    fn footprint(p: [f32; 5]) -> ([f64; 3], crate::pdms::Footprint) {
-        ([p[0] as f64, p[1] as f64, p[2] as f64], crate::pdms::Footprint { length: p[3] as f64, width: p[4] as f64 })
+    fn footprint(p: [f32; 5]) -> ([f64; 3], crate::sim::pdms::Footprint) {
+        (
+            [p[0] as f64, p[1] as f64, p[2] as f64],
+            crate::sim::pdms::Footprint { length: p[3] as f64, width: p[4] as f64 },
+        )
     }
 
     #[test]
@@ -1274,7 +1277,7 @@ mod tests {
                 for (k, agent) in clip.frame_agents(i).iter().enumerate() {
                     let other = footprint(*agent);
                     assert!(
-                        !crate::pdms::boxes_overlap(ego.0, ego.1, other.0, other.1),
+                        !crate::sim::pdms::boxes_overlap(ego.0, ego.1, other.0, other.1),
                         "seed {seed} frame {i}: ego touches agent {k} ({}): {}",
                         clip.agent_kinds[k],
                         clip.description

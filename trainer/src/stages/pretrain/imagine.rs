@@ -13,10 +13,10 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Int, Tensor, TensorData};
 use serde::Serialize;
 
+use super::loss::evaluate_batch;
 use crate::data::batch::{IGNORE, PretrainBatch};
 use crate::data::shards::Sample;
 use crate::model::world_model::WorldModel;
-use crate::step::evaluate_batch;
 use crate::tokenize::vocab::{self, Modality, VocabLayout};
 use crate::{Error, Result};
 
@@ -163,10 +163,10 @@ pub fn evaluate_world_model<B: Backend>(
         let batch = PretrainBatch::from_samples(chunk, layout, 1.0);
         let terms = evaluate_batch(model, &batch, 1.0, device);
         let rows = chunk.len() as f64;
-        ce[0] += terms.ce_language * rows;
-        ce[1] += terms.ce_vision * rows;
-        ce[2] += terms.ce_action * rows;
-        latent += terms.latent_mse * rows;
+        ce[0] += terms["ce_language"] * rows;
+        ce[1] += terms["ce_vision"] * rows;
+        ce[2] += terms["ce_action"] * rows;
+        latent += terms["latent_mse"] * rows;
         let predicted = predicted_tokens(model, &batch, device);
         for (i, &label) in batch.labels.iter().enumerate() {
             if label == IGNORE {

@@ -1,0 +1,89 @@
+//! Which samples a job trains on and which it holds out (the samples of the last
+//! `data.holdout_clips` clips), and the check that a dataset is the one the config describes.
+
+use super::shards::TokenDataset;
+use crate::config::JobConfig;
+use crate::tokenize::vocab::VocabLayout;
+use crate::{Error, Result};
+
+/// The dataset indices training draws from: all but the samples of the last
+/// `data.holdout_clips` clips.
+pub fn training_indices(cfg: &JobConfig, dataset: &TokenDataset) -> Result<Vec<usize>> {
+    split_holdout(cfg, dataset).map(|(train, _)| train)
+}
+
+/// (training, held-out) dataset indices by `data.holdout_clips`.
+pub fn split_holdout(cfg: &JobConfig, dataset: &TokenDataset) -> Result<(Vec<usize>, Vec<usize>)> {
+    let holdout = cfg.data.holdout_clips;
+    if holdout == 0 {
+        return Ok(((0..dataset.len()).collect(), Vec::new()));
+    }
+    let first_held = cfg.data.num_clips.saturating_sub(holdout) as u32;
+    let (mut train, mut held) = (Vec::new(), Vec::new());
+    for i in 0..dataset.len() {
+        let (clip, _) = dataset.get(i)?.origin.ok_or_else(|| {
+            Error::config(
+                "data.holdout_clips",
+                format!(
+                    "needs samples that know their clip, but {} predates that; re-tokenize",
+                    dataset.storage().url()
+                ),
+            )
+        })?;
+        if clip >= first_held { held.push(i) } else { train.push(i) }
+    }
+    if train.is_empty() || held.is_empty() {
+        return Err(Error::config(
+            "data.holdout_clips",
+            format!("({holdout}) leaves {} training and {} held-out samples", train.len(), held.len()),
+        ));
+    }
+    Ok((train, held))
+}
+
+/// The dataset must match the config's sequence length, latent shape and vocabulary.
+pub fn check_dataset(cfg: &JobConfig, dataset: &TokenDataset) -> Result<VocabLayout> {
+    let index = &dataset.index;
+    let layout = cfg.tokens.layout();
+    let url = dataset.storage().url();
+    if index.seq_len != cfg.data.seq_len {
+        return Err(Error::config(
+            "data.seq_len",
+            format!("is {}, but {url} holds sequences of {} tokens", cfg.data.seq_len, index.seq_len),
+        ));
+    }
+    if index.latent_shape != cfg.data.latent_shape() {
+        return Err(Error::config(
+            "data.latent_channels",
+            format!(
+                "and the image size give z2 shape {:?}, but {url} holds {:?}",
+                cfg.data.latent_shape(),
+                index.latent_shape
+            ),
+        ));
+    }
+    if index.vocab != layout {
+        return Err(Error::config(
+            "tokens",
+            format!("describe vocabulary {layout:?}, but {url} was tokenized with {:?}", index.vocab),
+        ));
+    }
+    Ok(layout)
+}
+
+/// `scenes` when given (each checked against the dataset), else the held-out clips' samples.
+pub fn scenes_or_held_out(cfg: &JobConfig, dataset: &TokenDataset, scenes: &[usize]) -> Result<Vec<usize>> {
+    if let Some(bad) = scenes.iter().find(|&&i| i >= dataset.len()) {
+        return Err(Error::Invalid(format!("--scene {bad}: the dataset has {} samples", dataset.len())));
+    }
+    if !scenes.is_empty() {
+        return Ok(scenes.to_vec());
+    }
+    let (_, held) = split_holdout(cfg, dataset)?;
+    if held.is_empty() {
+        return Err(Error::Invalid(
+            "the checkpoint's job holds out no clips (data.holdout_clips = 0): name scenes with --scene I".into(),
+        ));
+    }
+    Ok(held)
+}

@@ -1,0 +1,95 @@
+//! Co-fine-tuning (SPEC §1, §3, `docs/cofinetune.md`): the pre-trained backbone on the history
+//! plus the pi0-style action expert, trained by flow matching or trajectory selection + λ3 ×
+//! the latent MSE; the selection head's anchors, the policy's plans and their NAVSIM-style
+//! evaluation.
+//!
+//! Trajectories are 8 future poses at 2 Hz in the current ego frame.
+
+pub mod anchors;
+pub mod eval;
+pub mod objective;
+pub mod policy;
+pub mod predict;
+
+pub use objective::CofinetuneObjective;
+
+use self::eval::PLANNERS;
+use self::policy::{Policy, SceneData};
+use self::predict::{ScenePrediction, predict_scenes};
+use super::{EvalRequest, Evaluation};
+use crate::Result;
+use crate::checkpoint::CheckpointData;
+use crate::config::JobConfig;
+use crate::data::Progress;
+
+/// The logged terms: the head's action loss (flow MSE or selection KL) and the latent MSE.
+pub const TERMS: &[&str] = &["action_loss", "latent_mse"];
+
+/// How a co-fine-tuning run went.
+pub fn summary(cfg: &JobConfig, first: &dyn Fn(&str) -> f64, last: &dyn Fn(&str) -> f64) -> String {
+    format!(
+        "{:?} head: action loss {:.4} -> {:.4}, latent_mse {:.4}",
+        cfg.cofinetune.head,
+        first("action_loss"),
+        last("action_loss"),
+        last("latent_mse")
+    )
+}
+
+/// `hyworld eval` of a co-fine-tuned policy: NC, DAC, TTC, C, EP and PDMS on the held-out
+/// scenes (or `--scene`s), clean or corrupted, next to the three baselines.
+pub fn evaluate(data: &CheckpointData, url: &str, request: &EvalRequest, progress: Progress<'_>) -> Result<Evaluation> {
+    let policy = Policy::from_checkpoint(data, url, &request.overrides)?;
+    let indices = policy.scenes_or_held_out(&request.scenes)?;
+    let scenes = SceneData::of(&policy)?;
+    let corruption = request.corrupt.as_deref().map(str::parse).transpose()?;
+    let (scores, per_scene) =
+        policy.evaluate(&scenes, &indices, corruption, &mut |d, t| progress("evaluate scenes", d, t))?;
+    let corrupt = request.corrupt.as_deref();
+    let mut table = vec![
+        format!("{} scenes, corruption: {}", indices.len(), corrupt.unwrap_or("none")),
+        format!("{:<18} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7}", "planner", "NC", "DAC", "TTC", "C", "EP", "PDMS"),
+    ];
+    for s in &scores {
+        let m = &s.mean;
+        table.push(format!(
+            "{:<18} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>7.4}",
+            s.planner, m.nc, m.dac, m.ttc, m.c, m.ep, m.pdms
+        ));
+    }
+    debug_assert_eq!(scores.len(), PLANNERS.len());
+    Ok(Evaluation {
+        table,
+        summary: serde_json::json!({ "checkpoint": url, "corruption": corrupt, "scores": scores }),
+        per_scene: Some(serde_json::to_value(&per_scene).map_err(|e| crate::Error::Invalid(e.to_string()))?),
+    })
+}
+
+/// `hyworld predict`: the plans of a co-fine-tuned checkpoint on its held-out scenes (or
+/// `scenes`), and a JSON summary (mean ADE against the log, the constant-velocity baseline's).
+pub fn predict_checkpoint(
+    url: &str,
+    scenes: &[usize],
+    overrides: &[String],
+) -> Result<(Vec<ScenePrediction>, serde_json::Value)> {
+    let policy = Policy::load(url, overrides)?;
+    let indices = policy.scenes_or_held_out(scenes)?;
+    let predictions = predict_scenes(
+        &policy.objective,
+        &policy.model,
+        &policy.dataset,
+        &indices,
+        policy.cfg.train.micro_batch,
+        &Default::default(),
+    )?;
+    let n = predictions.len() as f64;
+    let summary = serde_json::json!({
+        "checkpoint": url,
+        "head": format!("{:?}", policy.objective.dims.head).to_lowercase(),
+        "scenes": predictions.len(),
+        "ade_m": predictions.iter().map(|p| p.ade).sum::<f64>() / n,
+        "ade_constant_velocity_m": predictions.iter().map(|p| p.ade_constant_velocity).sum::<f64>() / n,
+        "first_trajectory": predictions.first().map(|p| &p.predicted),
+    });
+    Ok((predictions, summary))
+}

@@ -1,0 +1,173 @@
+//! The fused pre-training loss: weighted next-token CE over language, vision and action
+//! targets plus λ2 · MSE between ẑ2 (latent head at Q) and the z2 target.
+//!
+//! CE uses PyTorch's weighted-mean semantics, Σ w·ce / Σ w over labelled targets (as
+//! DriveVLA-W0). The normaliser is passed in ([`PretrainNorm`]) and is the total over the *global*
+//! batch, so the gradients of micro-batches (and of data-parallel ranks) simply add up to the
+//! gradient of the whole batch.
+
+use std::collections::BTreeMap;
+
+use burn::tensor::backend::Backend;
+use burn::tensor::{Int, Tensor};
+
+use crate::data::batch::PretrainBatch;
+use crate::metrics::{LossSums, loss_values};
+use crate::model::kernels::token_cross_entropy;
+use crate::model::params::{float_tensor, int_tensor, tensor_to_vec, widen};
+use crate::model::world_model::WorldModel;
+use crate::stages::Denominators;
+use crate::tokenize::vocab::Modality;
+
+/// Denominators of the pre-training loss over the whole global batch.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PretrainNorm {
+    /// Σ w over all labelled targets of the global batch.
+    pub weight_sum: f64,
+    /// Number of z2 values in the global batch (samples × latent_dim).
+    pub latent_count: f64,
+}
+
+impl PretrainNorm {
+    /// The normaliser of exactly these batches (single process, all micro-batches of a step).
+    pub fn of(batches: &[&PretrainBatch]) -> Self {
+        PretrainNorm {
+            weight_sum: batches.iter().map(|b| b.weight_sum()).sum(),
+            latent_count: batches.iter().map(|b| (b.batch * b.latent_dim) as f64).sum(),
+        }
+    }
+}
+
+impl Denominators for PretrainNorm {
+    fn to_vec(&self) -> Vec<f64> {
+        vec![self.weight_sum, self.latent_count]
+    }
+
+    fn from_vec(v: &[f64]) -> Self {
+        PretrainNorm { weight_sum: v[0], latent_count: v[1] }
+    }
+}
+
+/// A host batch moved to the device.
+pub struct BatchTensors<B: Backend> {
+    pub input_ids: Tensor<B, 2, Int>,
+    pub query_mask: Tensor<B, 2>,
+    /// Labels with ignored targets replaced by 0 (their weight is 0).
+    pub targets: Tensor<B, 2, Int>,
+    pub weights: Tensor<B, 2>,
+    pub language_mask: Tensor<B, 2>,
+    pub vision_mask: Tensor<B, 2>,
+    pub action_mask: Tensor<B, 2>,
+    pub q_positions: Tensor<B, 1, Int>,
+    pub z2: Tensor<B, 2>,
+}
+
+impl<B: Backend> BatchTensors<B> {
+    pub fn new(batch: &PretrainBatch, device: &B::Device) -> Self {
+        let (b, s) = (batch.batch, batch.seq_len);
+        let ints = |v: Vec<i64>, shape: [usize; 2]| int_tensor::<B, 2>(v, shape, device);
+        let floats = |v: Vec<f32>| float_tensor::<B, 2>(v, [b, s], device);
+        let mask_of =
+            |m: Modality| floats(batch.target_modality.iter().map(|&x| if x == m as u8 { 1.0 } else { 0.0 }).collect());
+        let query_mask = floats(
+            batch
+                .input_ids
+                .iter()
+                .map(|&id| if id as u32 == crate::tokenize::vocab::QUERY { 1.0 } else { 0.0 })
+                .collect(),
+        );
+        BatchTensors {
+            input_ids: ints(batch.input_ids.iter().map(|&x| x as i64).collect(), [b, s]),
+            query_mask,
+            targets: ints(batch.labels.iter().map(|&x| x.max(0) as i64).collect(), [b, s]),
+            weights: floats(batch.loss_weights.clone()),
+            language_mask: mask_of(Modality::Language),
+            vision_mask: mask_of(Modality::Vision),
+            action_mask: mask_of(Modality::Action),
+            q_positions: int_tensor(batch.q_positions.iter().map(|&x| x as i64).collect(), [b], device),
+            z2: float_tensor(batch.z2.clone(), [b, batch.latent_dim], device),
+        }
+    }
+}
+
+/// Loss of one micro-batch under the global normaliser, and the sums it contributes.
+pub struct PretrainLoss<B: Backend> {
+    /// Differentiable scalar: Σ w·ce / W + λ2 · Σ(ẑ2 − z2)² / N_z.
+    pub loss: Tensor<B, 1>,
+    /// [Σ w·ce, Σ ce·lang, Σ ce·vision, Σ ce·action, Σ (ẑ2 − z2)²], still on the device.
+    sums: Tensor<B, 1>,
+    /// [Σ w, targets of each modality (language, vision, action), z2 values].
+    counts: [f64; 5],
+}
+
+impl<B: Backend> PretrainLoss<B> {
+    /// The named terms (one device → host transfer), in [`super::TERMS`] order.
+    pub fn sums(&self) -> LossSums {
+        let v: Vec<f64> = tensor_to_vec(self.sums.clone()).into_iter().map(f64::from).collect();
+        let [weight, n_language, n_vision, n_action, latent] = self.counts;
+        LossSums::new()
+            .mean("ce", v[0], weight)
+            .mean("ce_language", v[1], n_language)
+            .mean("ce_action", v[3], n_action)
+            .mean("ce_vision", v[2], n_vision)
+            .mean("latent_mse", v[4], latent)
+    }
+}
+
+/// The pre-training objective of one micro-batch.
+pub fn pretrain_loss<B: Backend>(
+    model: &WorldModel<B>,
+    host: &PretrainBatch,
+    batch: &BatchTensors<B>,
+    norm: &PretrainNorm,
+    lambda_latent: f64,
+) -> PretrainLoss<B> {
+    let hidden = model.hidden_states(batch.input_ids.clone(), batch.query_mask.clone()); // [b, s, d]
+    let ce = token_cross_entropy(model.logits(hidden.clone()), batch.targets.clone()); // [b, s]
+    let z_hat = model.latent(hidden, batch.q_positions.clone()); // [b, Z]
+    // The loss and its sums are reduced in f32 on a bf16 model (`widen`; no-ops otherwise).
+    let sq = (widen(z_hat) - widen(batch.z2.clone())).powi_scalar(2).sum();
+    let mask = |m: &Tensor<B, 2>| widen(m.clone());
+
+    let weighted = (ce.clone() * mask(&batch.weights)).sum();
+    let loss =
+        weighted.clone() / norm.weight_sum.max(1e-12) + sq.clone() * (lambda_latent / norm.latent_count.max(1.0));
+    let sums = Tensor::cat(
+        vec![
+            weighted,
+            (ce.clone() * mask(&batch.language_mask)).sum(),
+            (ce.clone() * mask(&batch.vision_mask)).sum(),
+            (ce * mask(&batch.action_mask)).sum(),
+            sq,
+        ],
+        0,
+    );
+    let count = |m: Modality| host.target_modality.iter().filter(|&&x| x == m as u8).count() as f64;
+    let counts = [
+        host.weight_sum(),
+        count(Modality::Language),
+        count(Modality::Vision),
+        count(Modality::Action),
+        (host.batch * host.latent_dim) as f64,
+    ];
+    PretrainLoss { loss, sums, counts }
+}
+
+/// The loss of one batch without gradients, as logged (evaluation, the debug contract): `loss`
+/// (the total) and every term by name.
+pub fn evaluate_batch<B: Backend>(
+    model: &WorldModel<B>,
+    batch: &PretrainBatch,
+    lambda_latent: f64,
+    device: &B::Device,
+) -> BTreeMap<String, f64> {
+    let tensors = BatchTensors::<B>::new(batch, device);
+    let norm = PretrainNorm::of(&[batch]);
+    let sums = pretrain_loss(model, batch, &tensors, &norm, lambda_latent).sums();
+    loss_values(total(&sums, lambda_latent), &sums.logged())
+}
+
+/// `ce + λ2 · latent_mse`.
+pub fn total(sums: &LossSums, lambda_latent: f64) -> f64 {
+    sums.mean_of("ce") + lambda_latent * sums.mean_of("latent_mse")
+}
