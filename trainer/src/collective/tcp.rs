@@ -2,7 +2,8 @@
 //! successor and accepts its predecessor, after a handshake (job token, generation, rank, world,
 //! and the group id the coordinator handed out) that refuses strangers and stale generations. A writer thread sends while the caller receives
 //! and adds, and every read and write has a timeout, so a dead peer is an error naming its rank
-//! and address, never a hang.
+//! and address, never a hang. The ring algorithms (all-reduce, reduce-scatter, all-gather,
+//! broadcast) are `ring`'s, the same as `local`'s.
 
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
@@ -12,7 +13,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use super::ring::{self, RingLink};
-use super::{Collective, FlightRecorder};
+use super::{Collective, FlightRecorder, Parts};
 use crate::{Error, Result};
 
 const MAGIC: &[u8; 4] = b"HYWR";
@@ -554,6 +555,22 @@ impl Collective for TcpCollective {
     fn all_reduce_sum(&mut self, data: &mut [f32]) -> Result<()> {
         self.run("all_reduce", data.len() * 4, |link, rank, world| ring::all_reduce_sum(link, rank, world, data))
     }
+    fn all_reduce_sum_parts(&mut self, data: &mut [f32], parts: &Parts) -> Result<()> {
+        parts.check(data.len(), self.world, "all-reduce")?;
+        self.run("all_reduce", data.len() * 4, |link, rank, world| {
+            ring::all_reduce_sum_parts(link, rank, world, data, parts)
+        })
+    }
+    fn reduce_scatter_sum_parts(&mut self, data: &mut [f32], parts: &Parts) -> Result<()> {
+        parts.check(data.len(), self.world, "reduce-scatter")?;
+        self.run("reduce_scatter", data.len() * 4, |link, rank, world| {
+            ring::reduce_scatter_sum(link, rank, world, data, parts)
+        })
+    }
+    fn all_gather_parts(&mut self, data: &mut [f32], parts: &Parts) -> Result<()> {
+        parts.check(data.len(), self.world, "all-gather")?;
+        self.run("all_gather", data.len() * 4, |link, rank, world| ring::all_gather(link, rank, world, data, parts))
+    }
     fn broadcast(&mut self, data: &mut [f32], root: usize) -> Result<()> {
         self.run("broadcast", data.len() * 4, |link, rank, world| ring::broadcast(link, rank, world, data, root))
     }
@@ -562,5 +579,17 @@ impl Collective for TcpCollective {
     }
     fn take_wait_seconds(&mut self) -> f64 {
         std::mem::take(&mut self.waited)
+    }
+}
+
+#[cfg(test)]
+impl TcpCollective {
+    /// Test hook: a reduce-scatter during which this rank dies (its sockets close, as when its
+    /// process is killed) once it has sent `sends` chunks.
+    pub(super) fn reduce_scatter_then_die(&mut self, data: &mut [f32], parts: &Parts, sends: usize) -> Result<()> {
+        self.run("reduce_scatter", data.len() * 4, |link, rank, world| {
+            let mut dying = super::tests::Dying::new(link, sends, TcpLink::shut_down);
+            ring::reduce_scatter_sum(&mut dying, rank, world, data, parts)
+        })
     }
 }

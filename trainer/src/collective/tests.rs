@@ -211,3 +211,504 @@ fn an_abort_breaks_a_collective_waiting_on_a_hung_peer() {
     }
     assert!(aborted_at.elapsed() < Duration::from_secs(10), "the abort took {:?}", aborted_at.elapsed());
 }
+
+// ---- reduce-scatter and all-gather ----
+
+/// Test hook for `reduce_scatter_then_die`: a link that, once `sends` chunks have gone, kills
+/// the transport under it (`kill`) and fails, as a rank whose process dies mid-operation.
+pub(super) struct Dying<'a, L> {
+    link: &'a mut L,
+    sends_left: usize,
+    kill: fn(&mut L),
+}
+
+impl<'a, L: ring::RingLink> Dying<'a, L> {
+    pub(super) fn new(link: &'a mut L, sends: usize, kill: fn(&mut L)) -> Self {
+        Dying { link, sends_left: sends, kill }
+    }
+}
+
+impl<L: ring::RingLink> ring::RingLink for Dying<'_, L> {
+    fn send(&mut self, chunk: &[f32]) -> crate::Result<()> {
+        if self.sends_left == 0 {
+            (self.kill)(self.link);
+            return Err(crate::Error::Invalid("test: this rank died mid-operation".into()));
+        }
+        self.sends_left -= 1;
+        self.link.send(chunk)
+    }
+    fn recv(&mut self, out: &mut [f32]) -> crate::Result<()> {
+        self.link.recv(out)
+    }
+    fn recv_add(&mut self, acc: &mut [f32]) -> crate::Result<()> {
+        self.link.recv_add(acc)
+    }
+    fn flush(&mut self) -> crate::Result<()> {
+        self.link.flush()
+    }
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+/// What one rank saw: the all-reduce, the owned part after the reduce-scatter, and the buffer
+/// after the all-gather that followed it.
+#[derive(Clone, Debug)]
+struct Halves {
+    all_reduce: Vec<f32>,
+    owned: Vec<f32>,
+    gathered: Vec<f32>,
+}
+
+/// Every rank: all-reduce (over `parts`, or plain when `None`), then reduce-scatter and
+/// all-gather of the same input, with the non-owned parts poisoned between the two halves (the
+/// all-gather must read only the owned part).
+fn halves_on<C: Collective + 'static>(group: Vec<C>, data: &[Vec<f32>], parts: Option<Parts>) -> Vec<Halves> {
+    let data = data.to_vec();
+    on_ranks(group, move |c| {
+        let (rank, n) = (c.rank(), c.world_size());
+        let mine = data[rank].clone();
+        let mut all_reduce = mine.clone();
+        let mut halves = mine.clone();
+        let p = parts.clone().unwrap_or_else(|| Parts::even(mine.len(), n));
+        match &parts {
+            None => {
+                c.all_reduce_sum(&mut all_reduce).unwrap();
+                c.reduce_scatter_sum(&mut halves).unwrap();
+            }
+            Some(p) => {
+                c.all_reduce_sum_parts(&mut all_reduce, p).unwrap();
+                c.reduce_scatter_sum_parts(&mut halves, p).unwrap();
+            }
+        }
+        let own = p.part(rank);
+        let owned = halves[own.clone()].to_vec();
+        halves[..own.start].fill(f32::NAN);
+        halves[own.end..].fill(f32::NAN);
+        match &parts {
+            None => c.all_gather(&mut halves).unwrap(),
+            Some(p) => c.all_gather_parts(&mut halves, p).unwrap(),
+        }
+        Halves { all_reduce, owned, gathered: halves }
+    })
+}
+
+/// The identity on every rank, ranks agree, and the sum is right.
+fn assert_halves(what: &str, data: &[Vec<f32>], parts: &Parts, out: &[Halves]) {
+    let len = parts.len();
+    let naive: Vec<f64> = (0..len).map(|i| data.iter().map(|d| d[i] as f64).sum()).collect();
+    for (r, h) in out.iter().enumerate() {
+        assert_eq!(bits(&h.gathered), bits(&h.all_reduce), "{what}: rank {r}: reduce-scatter + all-gather vs all-reduce");
+        assert_eq!(bits(&h.owned), bits(&h.all_reduce[parts.part(r)]), "{what}: rank {r}: the owned part");
+        assert_eq!(bits(&h.all_reduce), bits(&out[0].all_reduce), "{what}: rank {r} vs rank 0");
+        for i in 0..len {
+            assert!((h.all_reduce[i] as f64 - naive[i]).abs() < 1e-4, "{what}: rank {r} elem {i}");
+        }
+    }
+}
+
+fn lengths(world: usize) -> Vec<usize> {
+    // Empty, shorter than the world, not divisible, divisible, several chunks per part.
+    let mut l = vec![0, 1, world.saturating_sub(1), world + 1, 7 * world + 3, 1000, 1000 * world];
+    if world >= 3 {
+        l.push(2 * world * ring::CHUNK_ELEMS + 7);
+    }
+    l
+}
+
+#[test]
+fn reduce_scatter_then_all_gather_is_the_all_reduce_bit_for_bit_on_local_and_tcp() {
+    for world in 1usize..=4 {
+        for len in lengths(world) {
+            let data = inputs(world, len, (world * 7919 + len) as u64);
+            let what = format!("world {world} len {len}");
+            let parts = Parts::even(len, world);
+            let local = halves_on(LocalCollective::group(world, Duration::from_secs(20)), &data, None);
+            assert_halves(&format!("{what} local"), &data, &parts, &local);
+            let tcp = halves_on(tcp_group(world), &data, None);
+            assert_halves(&format!("{what} tcp"), &data, &parts, &tcp);
+            for r in 0..world {
+                assert_eq!(bits(&local[r].all_reduce), bits(&tcp[r].all_reduce), "{what}: rank {r} local vs tcp");
+                assert_eq!(bits(&local[r].owned), bits(&tcp[r].owned), "{what}: rank {r} local vs tcp owned");
+                assert_eq!(parts.part(r), segment(len, world, r), "the even parts are the segments");
+            }
+        }
+    }
+}
+
+#[test]
+fn caller_partitions_unequal_empty_or_single_owner_keep_the_identity() {
+    for world in 2usize..=4 {
+        let len = 3 * ring::CHUNK_ELEMS / 2 + 11; // parts of more than one chunk
+        let data = inputs(world, len, 77 + world as u64);
+        let mut layouts = vec![
+            // One rank owns everything (a ring reduce to it), the others nothing.
+            Parts::from_lens(&(0..world).map(|k| if k == world - 1 { len } else { 0 }).collect::<Vec<_>>()),
+            // Unequal and aligned to 64, the last takes the rest.
+            Parts::from_bounds((0..world).map(|k| k * (len / world) / 64 * 64).chain([len]).collect()).unwrap(),
+            // Empty parts in the middle.
+            Parts::from_lens(
+                &(0..world)
+                    .map(|k| if k == 0 { len / 3 } else if k == world - 1 { len - len / 3 } else { 0 })
+                    .collect::<Vec<_>>(),
+            ),
+        ];
+        layouts.push(Parts::even(len, world));
+        for parts in layouts {
+            let what = format!("world {world} parts {:?}", parts.bounds());
+            let local = halves_on(LocalCollective::group(world, Duration::from_secs(20)), &data, Some(parts.clone()));
+            assert_halves(&format!("{what} local"), &data, &parts, &local);
+            let tcp = halves_on(tcp_group(world), &data, Some(parts.clone()));
+            assert_halves(&format!("{what} tcp"), &data, &parts, &tcp);
+            for r in 0..world {
+                assert_eq!(bits(&local[r].gathered), bits(&tcp[r].gathered), "{what}: rank {r} local vs tcp");
+            }
+            if parts == Parts::even(len, world) {
+                let plain = all_reduce_on(LocalCollective::group(world, Duration::from_secs(20)), &data);
+                assert_eq!(bits(&plain[0]), bits(&local[0].all_reduce), "{what}: all_reduce_sum is the even parts'");
+            }
+        }
+    }
+}
+
+#[test]
+fn two_ranks_reduce_the_same_whatever_the_partition_three_do_not_have_to() {
+    // a + b == b + a: at 2 ranks every partition gives the plain all-reduce's bytes.
+    let len = 4099;
+    let data = inputs(2, len, 5);
+    let plain = all_reduce_on(LocalCollective::group(2, Duration::from_secs(10)), &data);
+    let skewed = Parts::from_lens(&[17, len - 17]);
+    let out = halves_on(LocalCollective::group(2, Duration::from_secs(10)), &data, Some(skewed));
+    assert_eq!(bits(&plain[0]), bits(&out[0].gathered));
+}
+
+/// A stage-2 exchange: the flat gradient in buckets through one reused bucket buffer; each rank
+/// keeps only its part of `layout` in its shard, then rebuilds the full buffer from the shards.
+fn sharded_exchange<C: Collective + 'static>(
+    group: Vec<C>,
+    data: &[Vec<f32>],
+    bucket: usize,
+    layout: Option<Parts>,
+) -> Vec<(Vec<f32>, Vec<f32>)> {
+    let data = data.to_vec();
+    on_ranks(group, move |c| {
+        let (rank, n) = (c.rank(), c.world_size());
+        let flat = &data[rank];
+        let len = flat.len();
+        // Without a global layout each rank owns its even part of every bucket.
+        let bucket_parts = |start: usize, end: usize| match &layout {
+            Some(l) => l.within(start..end),
+            None => Parts::even(end - start, n),
+        };
+        let starts: Vec<usize> = (0..len).step_by(bucket.max(1)).collect();
+        let shard_len: usize = starts.iter().map(|&s| bucket_parts(s, (s + bucket).min(len)).part(rank).len()).sum();
+        let mut shard = vec![0.0f32; shard_len];
+        let mut buf = Vec::with_capacity(bucket);
+        let mut at = 0;
+        for &s in &starts {
+            let e = (s + bucket).min(len);
+            let parts = bucket_parts(s, e);
+            buf.clear();
+            buf.extend_from_slice(&flat[s..e]);
+            let mine = parts.part(rank).len();
+            c.reduce_scatter_sum_into(&mut buf, &parts, &mut shard[at..at + mine]).unwrap();
+            at += mine;
+        }
+        assert_eq!(buf.capacity(), bucket, "one bucket buffer, reused");
+        let mut rebuilt = vec![f32::NAN; len];
+        let mut at = 0;
+        for &s in &starts {
+            let e = (s + bucket).min(len);
+            let parts = bucket_parts(s, e);
+            let mine = parts.part(rank).len();
+            c.all_gather_from(&shard[at..at + mine], &parts, &mut rebuilt[s..e]).unwrap();
+            at += mine;
+        }
+        (shard, rebuilt)
+    })
+}
+
+#[test]
+fn streamed_buckets_into_owned_shards_equal_the_bucketed_all_reduce() {
+    for world in [2usize, 3, 4] {
+        let (len, bucket) = (10_007, 1_536);
+        let data = inputs(world, len, 300 + world as u64);
+        // Per-bucket even parts: today's DDP path (all_reduce_sum_bucketed) bit for bit.
+        let ddp = {
+            let data = data.clone();
+            on_ranks(LocalCollective::group(world, Duration::from_secs(20)), move |c| {
+                let mut d = data[c.rank()].clone();
+                all_reduce_sum_bucketed(c, &mut d, bucket).unwrap();
+                d
+            })
+        };
+        for (backend, out) in [
+            ("local", sharded_exchange(LocalCollective::group(world, Duration::from_secs(20)), &data, bucket, None)),
+            ("tcp", sharded_exchange(tcp_group(world), &data, bucket, None)),
+        ] {
+            for (r, (shard, rebuilt)) in out.iter().enumerate() {
+                assert_eq!(bits(rebuilt), bits(&ddp[r]), "{backend} world {world} rank {r}: rebuilt vs all-reduce");
+                let expect: Vec<f32> = (0..len)
+                    .step_by(bucket)
+                    .flat_map(|s| {
+                        let e = (s + bucket).min(len);
+                        let p = Parts::even(e - s, world).part(r);
+                        ddp[r][s + p.start..s + p.end].to_vec()
+                    })
+                    .collect();
+                assert_eq!(bits(shard), bits(&expect), "{backend} world {world} rank {r}: the shard");
+            }
+        }
+        // A global contiguous layout (aligned to 128): the shard is exactly the rank's slice of
+        // the flat space, and the unsharded counterpart is all_reduce_sum_bucketed_parts.
+        let layout =
+            Parts::from_bounds((0..world).map(|k| k * len / world / 128 * 128).chain([len]).collect()).unwrap();
+        let unsharded = {
+            let (data, layout) = (data.clone(), layout.clone());
+            on_ranks(LocalCollective::group(world, Duration::from_secs(20)), move |c| {
+                let mut d = data[c.rank()].clone();
+                all_reduce_sum_bucketed_parts(c, &mut d, bucket, &layout).unwrap();
+                d
+            })
+        };
+        for (backend, out) in [
+            (
+                "local",
+                sharded_exchange(
+                    LocalCollective::group(world, Duration::from_secs(20)),
+                    &data,
+                    bucket,
+                    Some(layout.clone()),
+                ),
+            ),
+            ("tcp", sharded_exchange(tcp_group(world), &data, bucket, Some(layout.clone()))),
+        ] {
+            for (r, (shard, rebuilt)) in out.iter().enumerate() {
+                assert_eq!(bits(rebuilt), bits(&unsharded[r]), "{backend} world {world} rank {r}: layout rebuilt");
+                assert_eq!(bits(shard), bits(&unsharded[r][layout.part(r)]), "{backend} world {world} rank {r}");
+            }
+        }
+    }
+}
+
+/// A collective with only the required methods: the trait's defaults for the rest.
+struct OnlyAllReduce(LocalCollective);
+
+impl Collective for OnlyAllReduce {
+    fn rank(&self) -> usize {
+        self.0.rank()
+    }
+    fn world_size(&self) -> usize {
+        self.0.world_size()
+    }
+    fn all_reduce_sum(&mut self, data: &mut [f32]) -> crate::Result<()> {
+        self.0.all_reduce_sum(data)
+    }
+    fn broadcast(&mut self, data: &mut [f32], root: usize) -> crate::Result<()> {
+        self.0.broadcast(data, root)
+    }
+    fn recorder(&self) -> &FlightRecorder {
+        self.0.recorder()
+    }
+}
+
+#[test]
+fn the_default_methods_keep_the_identity_and_gather_exact_bytes() {
+    for world in [1usize, 3] {
+        let len = 1001;
+        let mut data = inputs(world, len, 11);
+        // Signed zeros and odd values must come through the default all-gather unchanged.
+        for d in data.iter_mut() {
+            d[0] = -0.0;
+            d[1] = 0.0;
+            d[2] = f32::MIN_POSITIVE / 4.0;
+        }
+        let group: Vec<OnlyAllReduce> =
+            LocalCollective::group(world, Duration::from_secs(10)).into_iter().map(OnlyAllReduce).collect();
+        let out = halves_on(group, &data, None);
+        assert_halves(&format!("defaults world {world}"), &data, &Parts::even(len, world), &out);
+        let group: Vec<OnlyAllReduce> =
+            LocalCollective::group(world, Duration::from_secs(10)).into_iter().map(OnlyAllReduce).collect();
+        let gathered = {
+            let data = data.clone();
+            on_ranks(group, move |c| {
+                let mut d = vec![f32::NAN; len];
+                let parts = Parts::even(len, c.world_size());
+                let own = parts.part(c.rank());
+                c.all_gather_from(&data[c.rank()][own], &parts, &mut d).unwrap();
+                d
+            })
+        };
+        let parts = Parts::even(len, world);
+        for got in &gathered {
+            for k in 0..world {
+                assert_eq!(bits(&got[parts.part(k)]), bits(&data[k][parts.part(k)]), "part {k} from its owner");
+            }
+        }
+    }
+}
+
+/// Every misuse of a partition, each refused before anything is sent.
+fn wrong_partitions(c: &mut dyn Collective) -> Vec<String> {
+    let n = c.world_size();
+    let mut d = vec![1.0f32; 10];
+    let wrong_world = Parts::even(10, n + 1);
+    let wrong_len = Parts::even(9, n);
+    let mut errs = vec![
+        c.reduce_scatter_sum_parts(&mut d, &wrong_world).unwrap_err().to_string(),
+        c.all_gather_parts(&mut d, &wrong_len).unwrap_err().to_string(),
+        c.all_reduce_sum_parts(&mut d, &wrong_len).unwrap_err().to_string(),
+    ];
+    let mut small = vec![0.0f32; 1];
+    errs.push(c.reduce_scatter_sum_into(&mut d, &Parts::even(10, n), &mut small).unwrap_err().to_string());
+    errs.push(c.all_gather_from(&small, &Parts::even(10, n), &mut d).unwrap_err().to_string());
+    errs
+}
+
+#[test]
+fn solo_is_the_identity_and_every_backend_refuses_a_wrong_partition() {
+    let mut solo = Solo::default();
+    let orig: Vec<f32> = (0..7).map(|i| i as f32 - 3.0).collect();
+    let mut d = orig.clone();
+    solo.reduce_scatter_sum(&mut d).unwrap();
+    solo.all_gather(&mut d).unwrap();
+    assert_eq!(d, orig);
+    let mut out = vec![0.0; 7];
+    solo.reduce_scatter_sum_into(&mut d, &Parts::even(7, 1), &mut out).unwrap();
+    assert_eq!(out, orig);
+    let mut back = vec![0.0; 7];
+    solo.all_gather_from(&out, &Parts::even(7, 1), &mut back).unwrap();
+    assert_eq!(back, orig);
+    let err = solo.reduce_scatter_sum_parts(&mut d, &Parts::even(6, 1)).unwrap_err().to_string();
+    assert!(err.contains("partition of 6 elements among 1 ranks, used on 7"), "{err}");
+    let err = solo.all_gather_parts(&mut d, &Parts::even(7, 2)).unwrap_err().to_string();
+    assert!(err.contains("among 2 ranks"), "{err}");
+
+    // Checked before anything is sent, so a wrong call fails at once on every backend.
+    for errs in on_ranks(LocalCollective::group(2, Duration::from_secs(5)), |c| wrong_partitions(c))
+        .into_iter()
+        .chain(on_ranks(tcp_group(2), |c| wrong_partitions(c)))
+    {
+        assert!(errs[0].contains("reduce-scatter") && errs[0].contains("among 3 ranks"), "{errs:?}");
+        assert!(errs[1].contains("all-gather") && errs[1].contains("partition of 9"), "{errs:?}");
+        assert!(errs[2].contains("all-reduce"), "{errs:?}");
+        assert!(errs[3].contains("owns 5 elements") && errs[3].contains("has 1"), "{errs:?}");
+        assert!(errs[4].contains("all-gather") && errs[4].contains("owns 5"), "{errs:?}");
+    }
+}
+
+#[test]
+fn partitions_are_checked_and_a_window_cuts_a_layout() {
+    assert!(Parts::from_bounds(vec![0]).is_err());
+    assert!(Parts::from_bounds(vec![1, 4]).is_err());
+    assert!(Parts::from_bounds(vec![0, 5, 3]).is_err());
+    let layout = Parts::from_bounds(vec![0, 10, 10, 25, 40]).unwrap();
+    assert_eq!((layout.ranks(), layout.len(), layout.max_len(), layout.equal_len()), (4, 40, 15, None));
+    assert_eq!(layout.within(5..30).bounds(), &[0, 5, 5, 20, 25]);
+    assert_eq!(layout.within(12..20).bounds(), &[0, 0, 0, 8, 8]);
+    assert_eq!(layout.within(40..40).bounds(), &[0, 0, 0, 0, 0]);
+    assert_eq!(Parts::even(12, 4).equal_len(), Some(3));
+    assert_eq!(Parts::even(2, 4).bounds(), &[0, 0, 1, 1, 2]);
+    assert_eq!(Parts::from_lens(&[3, 0, 2]).bounds(), &[0, 3, 3, 5]);
+}
+
+#[test]
+fn the_recorder_and_the_wait_time_see_the_halves() {
+    let out = on_ranks(LocalCollective::group(3, Duration::from_secs(10)), |c| {
+        let mut d = vec![1.0f32; 300];
+        c.reduce_scatter_sum(&mut d).unwrap();
+        c.all_gather(&mut d).unwrap();
+        c.reduce_scatter_sum_into(&mut d, &Parts::even(300, 3), &mut [0.0; 100]).unwrap();
+        let waited = c.take_wait_seconds();
+        let ops: Vec<(&'static str, usize, bool)> = c.recorder().ops().map(|o| (o.op, o.bytes, o.ok)).collect();
+        (ops, waited, c.take_wait_seconds())
+    });
+    for (ops, waited, again) in out {
+        assert_eq!(ops, vec![("reduce_scatter", 1200, true), ("all_gather", 1200, true), ("reduce_scatter", 1200, true)]);
+        assert!(waited >= 0.0 && again == 0.0);
+    }
+}
+
+/// World 4, parts of 3 chunks: rank 2 dies after 4 sends (its first part and one chunk
+/// forwarded), the others must fail promptly, rank 3 naming rank 2, instead of waiting out
+/// the 60 s timeout; a later operation fails at once.
+fn assert_death_mid_reduce_scatter(backend: &str, results: Vec<(crate::Result<()>, Duration, String)>) {
+    for (rank, (r, took, later)) in results.iter().enumerate() {
+        if rank == 2 {
+            assert!(r.as_ref().unwrap_err().to_string().contains("died"));
+            continue;
+        }
+        let err = r.as_ref().expect_err("a survivor must fail").to_string();
+        assert!(*took < Duration::from_secs(10), "{backend} rank {rank} took {took:?}: {err}");
+        assert!(later.contains("down after an earlier failure"), "{backend} rank {rank}: later op: {later}");
+        if rank == 3 {
+            assert!(err.contains("rank 2"), "{backend} rank 3 must name its dead predecessor: {err}");
+        }
+        eprintln!("{backend} rank {rank} after {took:?}: {err}");
+    }
+}
+
+/// The backends' test hook, for the death test.
+trait DiesMidReduceScatter: Collective {
+    fn reduce_scatter_then_die(&mut self, data: &mut [f32], parts: &Parts, sends: usize) -> crate::Result<()>;
+}
+impl DiesMidReduceScatter for LocalCollective {
+    fn reduce_scatter_then_die(&mut self, data: &mut [f32], parts: &Parts, sends: usize) -> crate::Result<()> {
+        LocalCollective::reduce_scatter_then_die(self, data, parts, sends)
+    }
+}
+impl DiesMidReduceScatter for TcpCollective {
+    fn reduce_scatter_then_die(&mut self, data: &mut [f32], parts: &Parts, sends: usize) -> crate::Result<()> {
+        TcpCollective::reduce_scatter_then_die(self, data, parts, sends)
+    }
+}
+
+fn die_mid_reduce_scatter<C: DiesMidReduceScatter>(c: &mut C) -> (crate::Result<()>, Duration, String) {
+    let world = c.world_size();
+    let len = world * 3 * ring::CHUNK_ELEMS;
+    let parts = Parts::even(len, world);
+    let mut d = vec![1.0f32; len];
+    let started = Instant::now();
+    let r = if c.rank() == 2 {
+        c.reduce_scatter_then_die(&mut d, &parts, 4)
+    } else {
+        c.reduce_scatter_sum_parts(&mut d, &parts)
+    };
+    let took = started.elapsed();
+    let later = c.all_gather(&mut [0.0; 8]).map(|_| String::new()).unwrap_or_else(|e| e.to_string());
+    (r, took, later)
+}
+
+#[test]
+fn a_peer_dying_mid_reduce_scatter_is_a_prompt_error_on_local_and_tcp() {
+    let (world, timeout) = (4, Duration::from_secs(60));
+    let local = on_ranks(LocalCollective::group(world, timeout), die_mid_reduce_scatter);
+    assert_death_mid_reduce_scatter("local", local);
+    let handles: Vec<_> = tcp_configs(world, "secret", timeout)
+        .into_iter()
+        .map(|(cfg, l)| std::thread::spawn(move || TcpCollective::connect_with(&cfg, l).unwrap()))
+        .collect();
+    let group: Vec<TcpCollective> = handles.into_iter().map(|h| h.join().unwrap()).collect();
+    let tcp = on_ranks(group, die_mid_reduce_scatter);
+    assert_death_mid_reduce_scatter("tcp", tcp);
+}
+
+fn disagree_on_parts(c: &mut dyn Collective) -> (std::result::Result<(), String>, Duration) {
+    let len = 1000;
+    let parts = if c.rank() == 0 { Parts::even(len, 2) } else { Parts::from_lens(&[100, len - 100]) };
+    let started = Instant::now();
+    let r = c.reduce_scatter_sum_parts(&mut vec![1.0; len], &parts).map_err(|e| e.to_string());
+    (r, started.elapsed())
+}
+
+#[test]
+fn ranks_that_disagree_on_the_partition_fail_instead_of_hanging() {
+    let local = on_ranks(LocalCollective::group(2, Duration::from_secs(30)), |c| disagree_on_parts(c));
+    let tcp = on_ranks(tcp_group(2), |c| disagree_on_parts(c));
+    for (backend, out) in [("local", local), ("tcp", tcp)] {
+        let errs: Vec<String> = out.iter().map(|(r, _)| r.clone().expect_err("must fail")).collect();
+        assert!(errs.iter().any(|e| e.contains("ranks disagree on the buffer")), "{backend}: {errs:?}");
+        assert!(out.iter().all(|(_, t)| *t < Duration::from_secs(10)), "{backend}: {out:?}");
+    }
+}
