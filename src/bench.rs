@@ -2,6 +2,13 @@
 //! `shared/bench/torch_allreduce_ref.py` measure it (median over iterations of a SUM of a
 //! `--mib` f32 buffer filled with rank+1; busbw = algbw · 2(n−1)/n), next to raw loopback TCP
 //! throughput and, with `--reference`, torch.distributed's Gloo in the same command.
+//!
+//! Its two halves are measured on the same buffer, as a sharded optimizer calls them
+//! (`reduce_scatter` and `all_gather` in the JSON): a reduce-scatter into a separate owned-part
+//! buffer (`reduce_scatter_sum_into`) and an all-gather from one (`all_gather_from`), over
+//! `Parts::even` (on nccl: the device-address path, padded when n does not divide the buffer).
+//! algbw counts the whole buffer and busbw = algbw · (n−1)/n for each half, as nccl-tests count
+//! them; each is checked exactly (the owned part sums to n(n+1)/2; part k gathers as k+1).
 
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
@@ -11,7 +18,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use serde_json::{Value, json};
-use trainer::collective::Collective;
+use trainer::collective::{Collective, Parts};
 use trainer::collective::local::LocalCollective;
 use trainer::collective::nccl::NcclCollective;
 use trainer::collective::tcp::{TcpCollective, TcpGroupConfig};
@@ -91,7 +98,68 @@ fn measure(c: &mut dyn Collective, mib: usize, iters: usize, warmup: usize) -> R
     Ok((times, correct))
 }
 
+/// Time `iters` reduce-scatters (into an owned-part buffer) and then `iters` all-gathers (from
+/// one) after `warmup` each; returns (sorted seconds, all correct) for each half.
+#[allow(clippy::type_complexity)]
+fn measure_halves(
+    c: &mut dyn Collective,
+    mib: usize,
+    iters: usize,
+    warmup: usize,
+) -> Result<((Vec<f64>, bool), (Vec<f64>, bool))> {
+    let n = mib * (1 << 20) / 4;
+    let (rank, world) = (c.rank(), c.world_size());
+    let parts = Parts::even(n, world);
+    let own = parts.part(rank);
+    let value = (rank + 1) as f32;
+    let want = (world * (world + 1) / 2) as f32;
+    let mut data = vec![0.0f32; n];
+    let mut shard = vec![0.0f32; own.len()];
+    let mut rs = (Vec::with_capacity(iters), true);
+    for i in 0..warmup + iters {
+        data.iter_mut().for_each(|x| *x = value);
+        c.barrier()?;
+        let t = Instant::now();
+        c.reduce_scatter_sum_into(&mut data, &parts, &mut shard)?;
+        let dt = t.elapsed().as_secs_f64();
+        if i >= warmup {
+            rs.0.push(dt);
+            rs.1 &= shard.iter().all(|&x| x == want);
+        }
+    }
+    let mut ag = (Vec::with_capacity(iters), true);
+    for i in 0..warmup + iters {
+        shard.iter_mut().for_each(|x| *x = value);
+        data.iter_mut().for_each(|x| *x = -1.0);
+        c.barrier()?;
+        let t = Instant::now();
+        c.all_gather_from(&shard, &parts, &mut data)?;
+        let dt = t.elapsed().as_secs_f64();
+        if i >= warmup {
+            ag.0.push(dt);
+            ag.1 &= (0..world).all(|k| data[parts.part(k)].iter().all(|&x| x == (k + 1) as f32));
+        }
+    }
+    rs.0.sort_by(f64::total_cmp);
+    ag.0.sort_by(f64::total_cmp);
+    Ok((rs, ag))
+}
+
+/// busbw / algbw of an all-reduce, 2(n−1)/n.
+fn all_reduce_factor(ranks: usize) -> f64 {
+    2.0 * (ranks as f64 - 1.0) / ranks as f64
+}
+
+/// busbw / algbw of a reduce-scatter or an all-gather, (n−1)/n.
+fn half_factor(ranks: usize) -> f64 {
+    (ranks as f64 - 1.0) / ranks as f64
+}
+
 fn figures(times: &[f64], ranks: usize, mib: usize, correct: bool) -> Value {
+    figures_with(times, all_reduce_factor(ranks), mib, correct)
+}
+
+fn figures_with(times: &[f64], bus_factor: f64, mib: usize, correct: bool) -> Value {
     let median = times[times.len() / 2];
     let bytes = (mib * (1 << 20)) as f64;
     let algbw = bytes / median / 1e9;
@@ -99,9 +167,23 @@ fn figures(times: &[f64], ranks: usize, mib: usize, correct: bool) -> Value {
         "median_ms": (median * 1e5).round() / 100.0,
         "min_ms": (times[0] * 1e5).round() / 100.0,
         "algbw_gbps": (algbw * 1e3).round() / 1e3,
-        "busbw_gbps": (algbw * 2.0 * (ranks as f64 - 1.0) / ranks as f64 * 1e3).round() / 1e3,
+        "busbw_gbps": (algbw * bus_factor * 1e3).round() / 1e3,
         "correct": correct,
     })
+}
+
+/// The all-reduce's figures with the halves' beside them.
+#[allow(clippy::type_complexity)]
+fn with_halves(
+    mut all_reduce: Value,
+    halves: &((Vec<f64>, bool), (Vec<f64>, bool)),
+    ranks: usize,
+    mib: usize,
+) -> Value {
+    let ((rs, rs_ok), (ag, ag_ok)) = halves;
+    all_reduce["reduce_scatter"] = figures_with(rs, half_factor(ranks), mib, *rs_ok);
+    all_reduce["all_gather"] = figures_with(ag, half_factor(ranks), mib, *ag_ok);
+    all_reduce
 }
 
 /// One rank of the tcp benchmark: prints its figures as JSON (rank 0's are the result).
@@ -110,7 +192,8 @@ pub fn allreduce_rank(args: &RankArgs) -> Result<()> {
         let id = hex::decode(hex_id).context("--nccl-id is not hex")?;
         let mut c = NcclCollective::join(args.rank, args.world, &id, args.rank)?;
         let (times, correct) = c.time_device_all_reduce(args.mib * (1 << 20) / 4, args.iters, args.warmup)?;
-        let result = figures(&times, args.world, args.mib, correct);
+        let halves = c.time_device_halves(args.mib * (1 << 20) / 4, args.iters, args.warmup)?;
+        let result = with_halves(figures(&times, args.world, args.mib, correct), &halves, args.world, args.mib);
         #[cfg(feature = "cuda")]
         let result = {
             let mut result = result;
@@ -131,7 +214,9 @@ pub fn allreduce_rank(args: &RankArgs) -> Result<()> {
     };
     let mut c = TcpCollective::connect(&cfg)?;
     let (times, correct) = measure(&mut c, args.mib, args.iters, args.warmup)?;
-    println!("{}", figures(&times, args.peers.len(), args.mib, correct));
+    let halves = measure_halves(&mut c, args.mib, args.iters, args.warmup)?;
+    let ranks = args.peers.len();
+    println!("{}", with_halves(figures(&times, ranks, args.mib, correct), &halves, ranks, args.mib));
     Ok(())
 }
 
@@ -248,14 +333,24 @@ fn run_ranks(args: &AllreduceArgs, extra: &[&str]) -> Result<Value> {
 fn run_local(args: &AllreduceArgs) -> Result<Value> {
     let group = LocalCollective::group(args.ranks, Duration::from_secs(120));
     let (mib, iters, warmup) = (args.mib, args.iters, args.warmup);
-    let handles: Vec<_> =
-        group.into_iter().map(|mut c| std::thread::spawn(move || measure(&mut c, mib, iters, warmup))).collect();
+    let handles: Vec<_> = group
+        .into_iter()
+        .map(|mut c| {
+            std::thread::spawn(move || -> Result<_> {
+                let all_reduce = measure(&mut c, mib, iters, warmup)?;
+                Ok((all_reduce, measure_halves(&mut c, mib, iters, warmup)?))
+            })
+        })
+        .collect();
     let mut results = Vec::new();
     for h in handles {
         results.push(h.join().map_err(|_| anyhow::anyhow!("a rank panicked"))??);
     }
-    let correct = results.iter().all(|(_, ok)| *ok);
-    Ok(figures(&results[0].0, args.ranks, args.mib, correct))
+    let correct = results.iter().all(|r| r.0.1);
+    let rs_ok = results.iter().all(|r| r.1.0.1);
+    let ag_ok = results.iter().all(|r| r.1.1.1);
+    let ((times, _), ((rs, _), (ag, _))) = results.swap_remove(0);
+    Ok(with_halves(figures(&times, args.ranks, args.mib, correct), &((rs, rs_ok), (ag, ag_ok)), args.ranks, args.mib))
 }
 
 fn run_reference(args: &AllreduceArgs, script: &str) -> Result<Value> {
@@ -304,9 +399,20 @@ pub fn allreduce(args: &AllreduceArgs) -> Result<()> {
             json!(if torch_busbw > 0.0 { (busbw / torch_busbw * 1e3).round() / 1e3 } else { 0.0 });
         result[name] = torch;
     }
+    let halves_ms = result["reduce_scatter"]["median_ms"].as_f64().unwrap_or(0.0)
+        + result["all_gather"]["median_ms"].as_f64().unwrap_or(0.0);
+    let all_reduce_ms = result["median_ms"].as_f64().unwrap_or(0.0);
+    result["halves_vs_all_reduce"] =
+        json!(if all_reduce_ms > 0.0 { (halves_ms / all_reduce_ms * 1e3).round() / 1e3 } else { 0.0 });
     println!("{result}");
-    if result["correct"] != json!(true) {
-        bail!("the all-reduce produced wrong sums");
+    for (what, ok) in [
+        ("the all-reduce produced wrong sums", &result["correct"]),
+        ("the reduce-scatter produced wrong sums", &result["reduce_scatter"]["correct"]),
+        ("the all-gather produced wrong parts", &result["all_gather"]["correct"]),
+    ] {
+        if *ok != json!(true) {
+            bail!("{what}");
+        }
     }
     Ok(())
 }

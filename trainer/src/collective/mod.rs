@@ -54,6 +54,13 @@
 //! `owned` of the flat parameter space (then whole buckets inside one rank's range go to that
 //! rank alone: a ring reduce, sent once round the ring instead of split).
 //!
+//! The gradient norm for clipping, bit-identical too: each rank computes the squared norm of its
+//! parts, [`Collective::all_gather_parts`] over `Parts::from_lens(&[1; n])` hands every rank
+//! the `n` partial sums, and each adds them in rank order (in f64, say) — the same value on
+//! every rank, which the unsharded path reproduces by summing the same parts in the same order.
+//! (An all-reduce of one float gives the same order in f32: a 1-element buffer lies in part
+//! `n − 1`, whose ring order starts at rank 0, so it is `((x0 + x1) + …) + x[n−1]`.)
+//!
 //! Every rank must pass the same lengths and the same parts: a rank that disagrees gets a chunk
 //! of the wrong length from its neighbour, an error that says the ranks disagree (not a hang).
 //! On GPU buffers the same operations exist at device addresses ([`DeviceReduce`], `nccl`).

@@ -712,3 +712,24 @@ fn ranks_that_disagree_on_the_partition_fail_instead_of_hanging() {
         assert!(out.iter().all(|(_, t)| *t < Duration::from_secs(10)), "{backend}: {out:?}");
     }
 }
+
+#[test]
+fn one_float_sums_in_rank_order_and_a_gather_of_scalars_hands_out_the_partial_norms() {
+    for world in 2usize..=5 {
+        let data = inputs(world, 1, 40 + world as u64);
+        let in_rank_order = data[1..].iter().fold(data[0][0], |acc, d| acc + d[0]);
+        for got in all_reduce_on(LocalCollective::group(world, Duration::from_secs(10)), &data) {
+            assert_eq!(got[0].to_bits(), in_rank_order.to_bits(), "world {world}");
+        }
+        let scalars = data.clone();
+        let gathered = on_ranks(LocalCollective::group(world, Duration::from_secs(10)), move |c| {
+            let mut all = vec![0.0f32; c.world_size()];
+            let parts = Parts::from_lens(&vec![1; c.world_size()]);
+            c.all_gather_from(&scalars[c.rank()], &parts, &mut all).unwrap();
+            all
+        });
+        for all in gathered {
+            assert_eq!(bits(&all), bits(&data.iter().map(|d| d[0]).collect::<Vec<_>>()), "world {world}");
+        }
+    }
+}
