@@ -8,10 +8,12 @@ use std::time::Instant;
 
 use anyhow::{Result, bail};
 use burn::tensor::backend::AutodiffBackend;
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{Bool, Tensor, TensorData};
 use clap::Args;
 use serde_json::{Value, json};
 use trainer::model::kernels;
+use trainer::model::kernels::flash_plan::{AttentionDims, build_mask, reference};
+use trainer::model::layers::{attend, causal_mask, repeat_kv};
 use trainer::model::params::{int_tensor, tensor_to_vec};
 use trainer::rng::Rng;
 
@@ -36,6 +38,14 @@ pub struct KernelsArgs {
     /// Token cross-entropy over [tokens, vocab] logits.
     #[arg(long, num_args = 2, value_names = ["TOKENS", "VOCAB"], default_values_t = [64, 1000])]
     pub ce: Vec<usize>,
+    /// Attention [batch, heads, kv heads, seq, head dim], causal: timed against burn's explicit
+    /// form, and checked at its seq and head dim (one batch row, ≤ 2 query heads over one
+    /// key/value head) besides the fixed odd shapes.
+    #[arg(long, num_args = 5, value_names = ["B", "H", "KV", "S", "D"], default_values_t = [2, 4, 2, 64, 32])]
+    pub attn: Vec<usize>,
+    /// Seed of the attention checks' inputs (default: drawn from the clock, printed).
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Timed repetitions of each op (after one warm-up).
     #[arg(long, default_value_t = 10)]
     pub iters: usize,
@@ -203,6 +213,8 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
     let ce_ms = median_s::<B>(device, args.iters, || run_ce(true))?;
     let ce_burn_ms = median_s::<B>(device, args.iters, || run_ce(false))?;
 
+    let attention = attention_checks::<B>(args, device)?;
+
     Ok(json!({
         "device": args.device,
         "dtype": format!("{:?}", args.dtype).to_lowercase(),
@@ -231,6 +243,130 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
             "grad_rel_err": ce_grad_err,
             "fwd_bwd_ms": ms(ce_ms),
             "burn_fwd_bwd_ms": ms(ce_burn_ms),
+        },
+        "attention": attention,
+    }))
+}
+
+/// One attention check: its sizes and mask.
+struct AttentionCase {
+    name: &'static str,
+    dims: AttentionDims,
+    causal: bool,
+    lengths: Option<Vec<usize>>,
+    /// The action expert's block: keys in [length, hole_end) blocked, those from hole_end on open.
+    hole_end: Option<usize>,
+}
+
+/// The attention through `kernels::flash_attention` (the kernels `HYWORLD_ATTENTION` chose, or
+/// burn's explicit form where they hand it back) and through burn's explicit form.
+fn attention_ours<B: AutodiffBackend>(q: Tensor<B, 4>, k: Tensor<B, 4>, v: Tensor<B, 4>, mask: &Tensor<B, 3, Bool>) -> (Tensor<B, 4>, bool) {
+    match kernels::flash_attention(q, k, v, mask) {
+        Ok(o) => (o, true),
+        Err((q, k, v)) => (attention_burn(q, k, v, mask), false),
+    }
+}
+
+fn attention_burn<B: AutodiffBackend>(q: Tensor<B, 4>, k: Tensor<B, 4>, v: Tensor<B, 4>, mask: &Tensor<B, 3, Bool>) -> Tensor<B, 4> {
+    let groups = q.dims()[1] / k.dims()[1];
+    attend(q, repeat_kv(k, groups), repeat_kv(v, groups), mask)
+}
+
+/// The attention's output and dq/dk/dv (of Σ w ⊙ o) against the f64 reference on fresh random
+/// inputs: the timed sequence length, lengths that are no multiple of a tile, 1/2/4 query heads
+/// per key/value head, key padding (whole padded rows of keys) and the action expert's block
+/// mask; then forward and forward + backward times against burn's explicit form at `--attn`.
+fn attention_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<Value> {
+    let [tb, th, tkv, ts, td] = <[usize; 5]>::try_from(args.attn.as_slice())?;
+    if tkv == 0 || th % tkv != 0 {
+        bail!("--attn: {th} heads over {tkv} key/value heads");
+    }
+    let seed = args.seed.unwrap_or_else(|| {
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |t| t.as_nanos() as u64)
+    });
+    let dims = |b, h, kv, sq, sk, d, mb| AttentionDims { b, h, kv, sq, sk, d, mb };
+    let cases = [
+        AttentionCase { name: "timed seq, causal", dims: dims(1, (th / tkv).clamp(1, 2), 1, ts, ts, td, 1), causal: true, lengths: None, hole_end: None },
+        AttentionCase { name: "causal + key padding, 2 heads per kv", dims: dims(2, 4, 2, 100, 100, td, 2), causal: true, lengths: Some(vec![100, 61]), hole_end: None },
+        AttentionCase { name: "causal, 4 heads per kv", dims: dims(2, 4, 1, 77, 77, td, 1), causal: true, lengths: None, hole_end: None },
+        AttentionCase { name: "causal, 1 head per kv", dims: dims(1, 2, 2, 33, 33, td, 1), causal: true, lengths: None, hole_end: None },
+        AttentionCase { name: "expert block mask", dims: dims(2, 4, 2, 5, 133, td, 2), causal: false, lengths: Some(vec![70, 128]), hole_end: Some(128) },
+        AttentionCase { name: "head dim 40, causal", dims: dims(1, 2, 1, 70, 70, 40, 1), causal: true, lengths: None, hole_end: None },
+    ];
+    let mut checks = Vec::new();
+    let mut worst = 0.0f64;
+    let mut any_nan = false;
+    for (n, case) in cases.iter().enumerate() {
+        let AttentionDims { b, h, kv, sq, sk, d, mb } = case.dims;
+        let seed = seed.wrapping_add(16 * n as u64);
+        let t4 = |v: Vec<f32>, shape: [usize; 4]| Tensor::<B, 4>::from_data(TensorData::new(v, shape), device);
+        let q = t4(values(b * h * sq * d, seed, 2.0), [b, h, sq, d]).require_grad();
+        let k = t4(values(b * kv * sk * d, seed + 1, 2.0), [b, kv, sk, d]).require_grad();
+        let v = t4(values(b * kv * sk * d, seed + 2, 1.0), [b, kv, sk, d]).require_grad();
+        let w = t4(values(b * h * sq * d, seed + 3, 1.0), [b, h, sq, d]);
+        let mask_host = build_mask(mb, sq, sk, case.causal, case.lengths.as_deref(), case.hole_end);
+        let mask = Tensor::<B, 3, Bool>::from_data(TensorData::new(mask_host.clone(), [mb, sq, sk]), device);
+        let (o, flash) = attention_ours(q.clone(), k.clone(), v.clone(), &mask);
+        let plan = if flash { kernels::flash_last_plan() } else { None };
+        let grads = (o.clone() * w.clone()).sum().backward();
+        let grad_of = |t: &Tensor<B, 4>| t.grad(&grads).map(host).unwrap_or_default();
+        let (o, dq, dk, dv) = (host(o), grad_of(&q), grad_of(&k), grad_of(&v));
+        let r = reference(case.dims, &host(q), &host(k), &host(v), &mask_host, &host(w));
+        let errs = [relative_error(&o, &r.o), relative_error(&dq, &r.dq), relative_error(&dk, &r.dk), relative_error(&dv, &r.dv)];
+        let nan = [&o, &dq, &dk, &dv].iter().any(|x| x.iter().any(|v| !v.is_finite()))
+            || [dq.len(), dk.len(), dv.len()] != [r.dq.len(), r.dk.len(), r.dv.len()];
+        worst = errs.iter().cloned().fold(worst, f64::max);
+        any_nan |= nan;
+        checks.push(json!({
+            "case": case.name,
+            "b_h_kv_sq_sk_d": [b, h, kv, sq, sk, d],
+            "kernel": if flash { "flash" } else { "burn" },
+            "plan": plan,
+            "o_rel_err": errs[0], "dq_rel_err": errs[1], "dk_rel_err": errs[2], "dv_rel_err": errs[3],
+            "non_finite_or_missing": nan,
+        }));
+    }
+
+    // Timing at --attn, causal, against burn's explicit form on the same inputs.
+    let t4 = |v: Vec<f32>, shape: [usize; 4]| Tensor::<B, 4>::from_data(TensorData::new(v, shape), device);
+    let q = t4(values(tb * th * ts * td, seed + 101, 2.0), [tb, th, ts, td]).require_grad();
+    let k = t4(values(tb * tkv * ts * td, seed + 102, 2.0), [tb, tkv, ts, td]).require_grad();
+    let v = t4(values(tb * tkv * ts * td, seed + 103, 1.0), [tb, tkv, ts, td]).require_grad();
+    let w = t4(values(tb * th * ts * td, seed + 104, 1.0), [tb, th, ts, td]);
+    let mask = causal_mask::<B>(ts, device).unsqueeze::<3>();
+    let forward = |ours: bool| {
+        if ours { attention_ours(q.clone(), k.clone(), v.clone(), &mask).0 } else { attention_burn(q.clone(), k.clone(), v.clone(), &mask) }
+    };
+    let fwd_ms = median_s::<B>(device, args.iters, || {
+        let _ = forward(true);
+    })?;
+    let fwd_bwd_ms = median_s::<B>(device, args.iters, || {
+        let _ = (forward(true) * w.clone()).sum().backward();
+    })?;
+    let burn_fwd_ms = median_s::<B>(device, args.iters, || {
+        let _ = forward(false);
+    })?;
+    let burn_fwd_bwd_ms = median_s::<B>(device, args.iters, || {
+        let _ = (forward(false) * w.clone()).sum().backward();
+    })?;
+    // Causal: half the 4·b·h·s²·d forward FLOPs; the backward's five products 2.5× that.
+    let fwd_flops = 2.0 * (tb * th * ts * ts * td) as f64;
+    let tflops = |flops: f64, s: f64| (flops / s / 1e12 * 100.0).round() / 100.0;
+    Ok(json!({
+        "kernel": kernels::attention_kernel_name(),
+        "plan": kernels::flash_last_plan(),
+        "seed": seed,
+        "checks": checks,
+        "max_rel_err": worst,
+        "non_finite": any_nan,
+        "timed": {
+            "b_h_kv_s_d": [tb, th, tkv, ts, td],
+            "fwd_ms": ms(fwd_ms),
+            "fwd_bwd_ms": ms(fwd_bwd_ms),
+            "burn_fwd_ms": ms(burn_fwd_ms),
+            "burn_fwd_bwd_ms": ms(burn_fwd_bwd_ms),
+            "fwd_tflops": tflops(fwd_flops, fwd_ms),
+            "fwd_bwd_tflops": tflops(3.5 * fwd_flops, fwd_bwd_ms),
         },
     }))
 }

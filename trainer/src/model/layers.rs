@@ -172,7 +172,12 @@ impl<B: Backend> Attention<B> {
     ) -> Tensor<B, 3> {
         let [b, h, sq, hd] = q.dims();
         let groups = self.num_heads / self.num_kv_heads;
-        let out = attend(q, repeat_kv(k, groups), repeat_kv(v, groups), mask); // [b, h, sq, hd]
+        // [b, h, sq, hd]: the flash kernels where `HYWORLD_ATTENTION` chose them (cuda only; they
+        // read the grouped k/v in place), else the explicit form over repeated heads.
+        let out = match kernels::flash_attention(q, k, v, mask) {
+            Ok(out) => out,
+            Err((q, k, v)) => attend(q, repeat_kv(k, groups), repeat_kv(v, groups), mask),
+        };
         token_linear(&self.o_proj, out.swap_dims(1, 2).reshape([b, sq, h * hd]))
     }
 

@@ -17,11 +17,18 @@
 //!   logits to f32 and takes six passes, keeping several for the backward.
 //!   `HYWORLD_CE=fused` reads them once forward and once backward (`ce_rows.rs`).
 //!
+//! - **Attention.** burn 0.21 has no fused attention backward, so `layers::attend` writes the
+//!   b × h × sq × sk scores out, several times, and autodiff keeps them. `HYWORLD_ATTENTION=flash`
+//!   runs FlashAttention-2 kernels instead (`flash.rs`, host side in `flash_plan.rs`): one
+//!   autodiff node over q, k, v that keeps only o and the per-row log-sum-exp, grouped key/value
+//!   heads read in place, any bool mask. `flash_plain` / `flash_cmma` force the kernels without
+//!   / with matrix units (`flash` takes the matrix units where the dtype and device have them).
+//!
 //! On the CPU backend, and on cuda without the variables, every op is burn's, bit for bit.
 
 use burn::nn::Linear;
 use burn::tensor::activation::log_softmax;
-use burn::tensor::{Int, Tensor, backend::Backend};
+use burn::tensor::{Bool, Int, Tensor, backend::Backend};
 
 use super::params::widen;
 
@@ -31,6 +38,10 @@ mod ce_rows;
 mod cublas;
 #[cfg(feature = "cuda")]
 mod cuda;
+#[cfg(feature = "cuda")]
+mod flash;
+#[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+pub mod flash_plan;
 #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
 mod gemm_layout;
 #[cfg(feature = "cuda")]
@@ -85,6 +96,41 @@ pub fn token_cross_entropy<B: Backend>(logits: Tensor<B, 3>, targets: Tensor<B, 
 pub fn burn_token_cross_entropy<B: Backend>(logits: Tensor<B, 3>, targets: Tensor<B, 2, Int>) -> Tensor<B, 2> {
     let [b, s, _] = logits.dims();
     log_softmax(widen(logits), 2).gather(2, targets.reshape([b, s, 1])).reshape([b, s]).neg()
+}
+
+/// The grouped-query attention softmax(q·kᵀ/√d, masked)·v on the flash kernels, when
+/// `HYWORLD_ATTENTION` chose them, B is a cuda backend and the kernels take the shapes; else the
+/// inputs back (for `layers::attend`). q: [b, h, sq, d]; k, v: [b, kv, sk, d] with kv dividing h
+/// (query head i reads key/value head i / (h / kv), as `layers::repeat_kv` lays them out);
+/// mask: [b or 1, sq, sk], true = blocked.
+#[allow(clippy::type_complexity)]
+pub fn flash_attention<B: Backend>(
+    q: Tensor<B, 4>,
+    k: Tensor<B, 4>,
+    v: Tensor<B, 4>,
+    mask: &Tensor<B, 3, Bool>,
+) -> Result<Tensor<B, 4>, (Tensor<B, 4>, Tensor<B, 4>, Tensor<B, 4>)> {
+    #[cfg(feature = "cuda")]
+    return cuda::flash_attention(q, k, v, mask);
+    #[cfg(not(feature = "cuda"))]
+    {
+        let _ = mask;
+        Err((q, k, v))
+    }
+}
+
+/// What `HYWORLD_ATTENTION` chose: `"burn"` (unset), `"flash"`, `"flash_plain"` or `"flash_cmma"`.
+pub fn attention_kernel_name() -> String {
+    std::env::var("HYWORLD_ATTENTION").unwrap_or_else(|_| "burn".into())
+}
+
+/// The tile plan the flash kernels last ran with (`"cmma 64x64 d64"`, …), or None when they have
+/// not run in this process (CPU builds: never).
+pub fn flash_last_plan() -> Option<String> {
+    #[cfg(feature = "cuda")]
+    return cuda::flash_last_plan();
+    #[cfg(not(feature = "cuda"))]
+    None
 }
 
 /// The name of the matmul kernel `HYWORLD_MATMUL` chose, `"burn"` when unset (burn's own).

@@ -1,0 +1,122 @@
+#!/usr/bin/env bash
+# Round 14, one device call: the flash attention (HYWORLD_ATTENTION, trainer/src/model/kernels/
+# flash.rs) on one GPU.
+#   1. `bench kernels` at the bench shape (b 8, 16 heads over 8 KV heads, seq 2048, head dim 64)
+#      with HYWORLD_ATTENTION=flash (matrix units on bf16), then flash_plain (no matrix units),
+#      then flash in f32 (plain): each checks o, dq, dk, dv against an f64 host reference at the
+#      bench seq and at odd shapes (lengths no multiple of the tile, 1/2/4 query heads per KV head,
+#      key padding, the action expert's block mask, head dim 40) and times fwd and fwd+bwd
+#      against burn's explicit attention at the bench shape;
+#   2. torch's scaled_dot_product_attention (flash backend) at the same shape, if torch imports;
+#   3. the bf16 bench step at batch 4: burn's attention, then the flash variant whose check held
+#      (max ‖Δ‖/‖ref‖ ≤ 1e-2, nothing non-finite): the first losses must agree within 2e-2;
+#   4. batch 8 with flash, then burn's at batch 8, then flash with HYWORLD_MATMUL=cublas and
+#      HYWORLD_CE=fused (the whole issue-21 stack), then torch eager at batch 8 if TORCH_REF is
+#      given, as long as LIMIT leaves time.
+# Every step line prints step ms, tokens/s, MFU, the first loss and the peak memory (bench step's
+# own nvidia-smi figure and this script's 0.2 s nvidia-smi sampling during the run).
+# Usage, on the GPU machine, with a `--features cuda` binary:
+#   ops/gpu/flash-round.sh path/to/hyworld OUT_DIR [TORCH_REF]
+# LIMIT (seconds, default 480) bounds the whole run; later steps are skipped when it runs out.
+set -uo pipefail
+BIN=${1:?hyworld binary}; L=${2:?output dir}; ROOT=$(cd "$(dirname "$0")/../.." && pwd)
+TORCH_REF=${3:-}
+T0=$(date +%s); mkdir -p "$L"
+for c in /usr/local/cuda /opt/cuda /usr; do
+  if [ -f "$c/include/cuda_runtime.h" ]; then export CUDA_PATH=$c; break; fi
+done
+lib_dir() { dirname "$(ldconfig -p 2>/dev/null | grep -m1 -o "/[^ ]*$1[^ ]*" || find / -name "$1*" 2>/dev/null | head -1)"; }
+export LD_LIBRARY_PATH="$(lib_dir libnvrtc.so):$(lib_dir libcublas.so):${CUDA_PATH:-/usr/local/cuda}/lib64:${LD_LIBRARY_PATH:-}" RUST_LOG=${RUST_LOG:-warn}
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+left() { echo $(( ${LIMIT:-480} - ($(date +%s) - T0) )); }
+# Samples the card's memory.used (MiB) every 0.2 s into $1 while a run goes on.
+sample() { while :; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits 2>/dev/null | head -1; sleep 0.2; done > "$1"; }
+# Each run prints one line: name, exit code, wall time, sampled peak and the JSON figures that matter.
+run() {
+  local name=$1 lim=$2; shift 2; local l; l=$(left); [ "$l" -lt 25 ] && { echo "== $name skipped (time)"; return 1; }
+  [ "$lim" -gt $((l - 5)) ] && lim=$((l - 5)); local t; t=$(date +%s)
+  sample "$L/$name.mem" & local sp=$!
+  timeout "$lim" "$@" > "$L/$name.log" 2>&1; local rc=$?
+  kill "$sp" 2>/dev/null; wait "$sp" 2>/dev/null
+  local peak; peak=$(sort -n "$L/$name.mem" 2>/dev/null | tail -1)
+  echo "== $name rc=$rc wall=$(( $(date +%s) - t ))s sampled_peak_mib=${peak:-?} $(grep -E '^\{' "$L/$name.log" | tail -1 \
+    | grep -o '"\(step_ms_median\|tokens_per_s\|mfu_vs_peak\|peak_memory_gib\|first_loss\|final_loss\)":[^,]*' | tr '\n' ' ')"
+  [ $rc = 0 ] || grep -v '^\s*[0-9]*: \|^\s*at \|^note\|^stack\|^No backtrace\|^$' "$L/$name.log" | tail -3 | cut -c1-300
+  return $rc
+}
+# The attention part of a `bench kernels` log, one line per check and the timings.
+summary() {
+  grep -E '^\{' "$1" | tail -1 | python3 -c '
+import json, sys
+a = json.load(sys.stdin)["attention"]
+print("   kernel %s plan %s seed %s max_rel_err %.3g non_finite %s" % (a["kernel"], a["plan"], a["seed"], a["max_rel_err"], a["non_finite"]))
+for c in a["checks"]:
+    print("   %-40s %-24s %-6s %-18s o %.2e dq %.2e dk %.2e dv %.2e%s" % (c["case"], c["b_h_kv_sq_sk_d"], c["kernel"], c["plan"],
+          c["o_rel_err"], c["dq_rel_err"], c["dk_rel_err"], c["dv_rel_err"], "  NON-FINITE/MISSING" if c["non_finite_or_missing"] else ""))
+print("   timed", json.dumps(a["timed"]))' 2>&1 | cut -c1-400
+}
+# 0 when the attention check of log $1 ran on the flash kernels and held to 1e-2 with nothing non-finite.
+held() {
+  grep -E '^\{' "$1" 2>/dev/null | tail -1 | python3 -c '
+import json, sys
+a = json.load(sys.stdin)["attention"]
+ok = a["max_rel_err"] <= 1e-2 and not a["non_finite"] and all(c["kernel"] == "flash" for c in a["checks"])
+sys.exit(0 if ok else 1)' 2>/dev/null
+}
+KERNELS=(bench kernels --device cuda --attn 8 16 8 2048 64 --heads 16 --seq 512 --matmul 1024 1024 2048 --ce 256 43008)
+HYWORLD_ATTENTION=flash run kernels-flash 150 "$BIN" "${KERNELS[@]}" --dtype bf16 --iters 10; summary "$L/kernels-flash.log"
+HYWORLD_ATTENTION=flash_plain run kernels-flash-plain 110 "$BIN" "${KERNELS[@]}" --dtype bf16 --iters 3; summary "$L/kernels-flash-plain.log"
+HYWORLD_ATTENTION=flash run kernels-flash-f32 80 "$BIN" bench kernels --device cuda --dtype f32 --attn 2 16 8 1024 64 --iters 3
+summary "$L/kernels-flash-f32.log"
+# torch SDPA, flash backend, at the bench shape (bf16, causal; GQA as torch does it: k/v repeated).
+cat > "$L/sdpa.py" <<'EOF'
+import json, torch, torch.nn.functional as F
+from torch.nn.attention import sdpa_kernel, SDPBackend
+b, h, kv, s, d = 8, 16, 8, 2048, 64
+q = torch.randn(b, h, s, d, device="cuda", dtype=torch.bfloat16, requires_grad=True)
+k = torch.randn(b, kv, s, d, device="cuda", dtype=torch.bfloat16, requires_grad=True)
+v = torch.randn(b, kv, s, d, device="cuda", dtype=torch.bfloat16, requires_grad=True)
+g = torch.randn(b, h, s, d, device="cuda", dtype=torch.bfloat16)
+def fwd():
+    return F.scaled_dot_product_attention(q, k.repeat_interleave(h // kv, 1), v.repeat_interleave(h // kv, 1), is_causal=True)
+def step():
+    fwd().backward(g)
+def ms(f, n=20):
+    for _ in range(3): f()
+    torch.cuda.synchronize(); t = [torch.cuda.Event(enable_timing=True) for _ in range(2)]
+    t[0].record()
+    for _ in range(n): f()
+    t[1].record(); torch.cuda.synchronize(); return t[0].elapsed_time(t[1]) / n
+with sdpa_kernel(SDPBackend.FLASH_ATTENTION):
+    with torch.no_grad():
+        f = ms(fwd)
+    fb = ms(step)
+flops = 2.0 * b * h * s * s * d
+print(json.dumps({"torch": torch.__version__, "sdpa_flash_fwd_ms": round(f, 3), "sdpa_flash_fwd_bwd_ms": round(fb, 3),
+                  "fwd_tflops": round(flops / f / 1e9, 1), "fwd_bwd_tflops": round(3.5 * flops / fb / 1e9, 1)}))
+EOF
+run torch-sdpa 60 python3 "$L/sdpa.py"; grep -E '^\{' "$L/torch-sdpa.log" | tail -1
+# The flash variant for the steps: matrix units if their check held, else the plain kernels.
+if held "$L/kernels-flash.log"; then FLASH=flash; elif held "$L/kernels-flash-plain.log"; then FLASH=flash_plain; else FLASH=; fi
+echo "flash variant for the steps: ${FLASH:-none (no check held; steps run the burn attention only)}"
+STEP=(bench step --config "$ROOT/configs/bench-h100.toml" --device cuda --dtype bf16)
+run burn-b4 90 "$BIN" "${STEP[@]}" --set train.micro_batch=4 --steps 3 --warmup 1
+first() { grep -E '^\{' "$1" 2>/dev/null | tail -1 | grep -o '"first_loss":[0-9.e+-]*' | cut -d: -f2; }
+if [ -n "$FLASH" ]; then
+  HYWORLD_ATTENTION=$FLASH run flash-b4 90 "$BIN" "${STEP[@]}" --set train.micro_batch=4 --steps 3 --warmup 1
+  REF=$(first "$L/burn-b4.log"); GOT=$(first "$L/flash-b4.log")
+  if [ -n "$REF" ] && [ -n "$GOT" ]; then
+    python3 -c "import sys; r, g = $REF, $GOT; d = abs(g - r) / abs(r); print('first loss: burn %.4f flash %.4f rel diff %.2e -> %s' % (r, g, d, 'AGREE' if d <= 2e-2 else 'DISAGREE'))"
+  fi
+  HYWORLD_ATTENTION=$FLASH run flash-b8 100 "$BIN" "${STEP[@]}" --set train.micro_batch=8 --steps 4 --warmup 1
+fi
+run burn-b8 100 "$BIN" "${STEP[@]}" --set train.micro_batch=8 --steps 3 --warmup 1
+if [ -n "$FLASH" ]; then
+  HYWORLD_ATTENTION=$FLASH HYWORLD_MATMUL=cublas HYWORLD_CE=fused run flash-cublas-ce-b8 100 "$BIN" "${STEP[@]}" \
+    --set train.micro_batch=8 --steps 4 --warmup 1
+fi
+if [ -n "$TORCH_REF" ]; then
+  run torch-eager 80 python3 "$TORCH_REF" --config bench --eager --steps 10
+  grep -E '^\{' "$L/torch-eager.log" | tail -1 | cut -c1-400
+fi
+echo "end $(( $(date +%s) - T0 ))s"
