@@ -7,7 +7,7 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, binary, unary};
 use burn::backend::autodiff::{Autodiff, NodeId};
 use burn::tensor::backend::Backend;
-use burn::tensor::ops::{FloatTensor, FloatTensorOps, IntTensor};
+use burn::tensor::ops::{BoolTensor, FloatTensor, FloatTensorOps, IntTensor};
 use burn::tensor::{Bool, DType, FloatDType, Int, Tensor, TensorPrimitive};
 use burn_cubecl::kernel::matmul::init_matmul_output;
 use burn_cubecl::tensor::CubeTensor;
@@ -173,7 +173,7 @@ trait FlashBackend: Backend {
         mask: CubeTensor<Self::Runtime>,
         variant: Variant,
     ) -> Result<FloatTensor<Self>, (String, [FloatTensor<Self>; 3])>;
-    fn bool_primitive(mask: <Self as Backend>::BoolTensorPrimitive) -> CubeTensor<Self::Runtime>;
+    fn bool_primitive(mask: BoolTensor<Self>) -> CubeTensor<Self::Runtime>;
 }
 
 impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> FlashBackend for CubeBackend<R, F, I, BT> {

@@ -44,7 +44,7 @@ use cubecl::ir::{ElemType, FloatKind};
 
 use super::flash_plan::{FlashPlan, TILE_BLOCKED, TILE_MIXED, UNITS_PER_ROW};
 
-/// Units of the tile-class kernel (one cube per tile).
+/// Units of the tile-class kernel (one cube per tile; the kernel spells it out as 128).
 const CLASS_UNITS: u32 = 128;
 /// Rows of the D = rowsum(dO ⊙ O) kernel per cube (one unit each).
 const DELTA_UNITS: u32 = 128;
@@ -443,7 +443,7 @@ fn row_max(x: f32) -> f32 {
 /// Offset of the mask of batch row `b` (the mask may hold one for the whole batch).
 #[cube]
 fn mask_base<M: Numeric>(mask: &Tensor<M>, b: usize) -> usize {
-    let mut base = 0;
+    let mut base = 0usize;
     if mask.shape(0) > 1 {
         base = b * mask.stride(0);
     }
@@ -471,39 +471,44 @@ fn flash_tile_classes_kernel<M: Numeric>(
     let m = tile / (nqt * nkt);
     let qt = (tile / nkt) % nqt;
     let kt = tile % nkt;
-    let mut rows = br;
-    if sq - qt * br < br {
-        rows = sq - qt * br;
+    let mut rows = sq - qt * br;
+    if rows > br {
+        rows = br;
     }
-    let mut cols = bc;
-    if sk - kt * bc < bc {
-        cols = sk - kt * bc;
+    let mut cols = sk - kt * bc;
+    if cols > bc {
+        cols = bc;
     }
-    let base = m * mask.stride(0) + qt * br * mask.stride(1) + kt * bc * mask.stride(2);
+    let cells = rows * cols;
+    let ms0 = mask.stride(0);
+    let ms1 = mask.stride(1);
+    let ms2 = mask.stride(2);
+    let base = m * ms0 + qt * br * ms1 + kt * bc * ms2;
 
     let mut blocked = 0u32;
     let mut e = UNIT_POS as usize;
-    while e < rows * cols {
+    while e < cells {
         let r = e / cols;
         let c = e % cols;
-        if u32::cast_from(mask[base + r * mask.stride(1) + c * mask.stride(2)]) != 0 {
-            blocked += 1;
+        if u32::cast_from(mask[base + r * ms1 + c * ms2]) != 0u32 {
+            blocked += 1u32;
         }
-        e += comptime!(CLASS_UNITS as usize);
+        e += 128usize;
     }
-    let mut counts = SharedMemory::<u32>::new(comptime!(CLASS_UNITS as usize));
+    let mut counts = SharedMemory::<u32>::new(128usize);
     counts[UNIT_POS as usize] = blocked;
     sync_cube();
     if UNIT_POS == 0 {
         let mut total = 0u32;
-        for u in 0..comptime!(CLASS_UNITS as usize) {
+        for u in 0..128usize {
             total += counts[u];
         }
-        let mut class = comptime!(TILE_MIXED);
-        if total == 0 {
+        let mut class = 1u32;
+        if total == 0u32 {
             class = 0u32;
-        } else if total as usize == rows * cols {
-            class = comptime!(TILE_BLOCKED);
+        }
+        if total as usize == cells {
+            class = 2u32;
         }
         classes[tile] = class;
     }
@@ -1028,8 +1033,9 @@ fn forward_with<R: CubeRuntime>(
     let scale = 1.0 / (d as f32).sqrt();
     let (nqt, _) = plan.tiles(sq, k.meta.shape()[2]);
     let dtypes = [q.dtype.into(), mask.dtype.into()];
+    let client = q.client.clone();
     flash_forward_kernel::launch(
-        &q.client,
+        &client,
         CubeCount::Static(nqt as u32, h as u32, b as u32),
         CubeDim::new_1d(plan.threads as u32),
         address_type(&[&q, &k, &v, mask, classes, &out, &lse]),
