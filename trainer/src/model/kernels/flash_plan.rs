@@ -272,8 +272,8 @@ mod tests {
         assert!(FlashPlan::new(64, 4, true, h100).is_none());
         assert_eq!(FlashPlan::new(40, 2, false, h100).unwrap().d, 40);
         // Smaller devices get smaller tiles; nothing fits 1 KiB.
-        let small = FlashPlan::new(128, 4, false, 48 * 1024).unwrap();
-        assert!(small.br < 64 && small.max_shared_bytes(4) <= 48 * 1024);
+        let small = FlashPlan::new(128, 4, false, 64 * 1024).unwrap();
+        assert!(small.br < 64 && small.max_shared_bytes(4) <= 64 * 1024);
         assert!(FlashPlan::new(64, 2, false, 1024).is_none());
         assert!(FlashPlan::new(0, 2, false, h100).is_none() && FlashPlan::new(264, 2, false, h100).is_none());
         // The softmax phase puts UNITS_PER_ROW units on each of the br rows.
@@ -284,9 +284,10 @@ mod tests {
 
     #[test]
     fn tile_classes_of_causal_padded_and_block_masks() {
-        // Causal 5×5 in 2×2 tiles: diagonal blocks mixed, above blocked, below open.
+        // Causal 5×5 in 2×2 tiles: diagonal blocks mixed (the last, 1×1, open), above blocked,
+        // below open.
         let causal = build_mask(1, 5, 5, true, None, None);
-        assert_eq!(tile_classes(&causal, 1, 5, 5, 2, 2), vec![1, 2, 2, 0, 1, 2, 0, 0, 1]);
+        assert_eq!(tile_classes(&causal, 1, 5, 5, 2, 2), vec![1, 2, 2, 0, 1, 2, 0, 0, 0]);
         // Key padding at length 3 of 6, tiles of 3: the second key tile is all blocked.
         let padded = build_mask(2, 4, 6, false, Some(&[3, 6]), None);
         assert_eq!(tile_classes(&padded, 2, 4, 6, 3, 3), vec![0, 2, 0, 2, 0, 0, 0, 0]);
@@ -298,7 +299,8 @@ mod tests {
         assert_eq!(build_mask(1, 1, 3, true, None, None), [false, false, false]);
     }
 
-    type Cpu = Autodiff<NdArray<f64>>;
+    // f32, as the other CPU tests: ndarray's default float dtype is one per process.
+    type Cpu = Autodiff<NdArray<f32>>;
 
     fn rand(n: usize, seed: u64) -> Vec<f64> {
         let mut rng = crate::rng::Rng::new(seed);
@@ -306,7 +308,7 @@ mod tests {
     }
 
     /// The f64 reference against burn's explicit attention (`layers::attend` over repeated
-    /// key/value heads) on ndarray f64: output and all three gradients of Σ grad ⊙ o, with GQA,
+    /// key/value heads) on ndarray f32: output and all three gradients of Σ grad ⊙ o, with GQA,
     /// causal and padded masks, and lengths that are not multiples of anything.
     #[test]
     fn reference_matches_burns_explicit_attention() {
@@ -322,19 +324,23 @@ mod tests {
             let r = reference(dims, &q, &k, &v, &mask, &g);
 
             let t = |x: &[f64], shape: [usize; 4]| {
-                Tensor::<Cpu, 4>::from_data(TensorData::new(x.to_vec(), shape), &device).require_grad()
+                let x: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+                Tensor::<Cpu, 4>::from_data(TensorData::new(x, shape), &device).require_grad()
             };
             let (qt, kt, vt) = (t(&q, [b, h, sq, d]), t(&k, [b, kv, sk, d]), t(&v, [b, kv, sk, d]));
-            let gt = Tensor::<Cpu, 4>::from_data(TensorData::new(g.clone(), [b, h, sq, d]), &device);
+            let g32: Vec<f32> = g.iter().map(|&v| v as f32).collect();
+            let gt = Tensor::<Cpu, 4>::from_data(TensorData::new(g32, [b, h, sq, d]), &device);
             let mt = Tensor::<Cpu, 3, Bool>::from_data(TensorData::new(mask.clone(), [mb, sq, sk]), &device);
             let groups = h / kv;
             let o = attend(qt.clone(), repeat_kv(kt.clone(), groups), repeat_kv(vt.clone(), groups), &mt);
             let grads = (o.clone() * gt).sum().backward();
-            let vec = |x: Tensor<Autodiff<NdArray<f64>>, 4>| x.into_data().to_vec::<f64>().unwrap();
-            let inner = |x: Tensor<NdArray<f64>, 4>| x.into_data().to_vec::<f64>().unwrap();
+            let as_f64 = |v: Vec<f32>| v.into_iter().map(f64::from).collect::<Vec<_>>();
+            let vec = |x: Tensor<Cpu, 4>| as_f64(x.into_data().to_vec::<f32>().unwrap());
+            let inner = |x: Tensor<NdArray<f32>, 4>| as_f64(x.into_data().to_vec::<f32>().unwrap());
             let close = |a: &[f64], b: &[f64], what: &str| {
-                let err = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
-                assert!(err < 1e-9, "{what} of {dims:?}: max |Δ| {err}");
+                let diff: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
+                let err = (diff / b.iter().map(|y| y * y).sum::<f64>()).sqrt();
+                assert!(a.len() == b.len() && err < 1e-5, "{what} of {dims:?}: ‖Δ‖/‖ref‖ {err}");
             };
             close(&vec(o), &r.o, "output");
             close(&inner(qt.grad(&grads).unwrap()), &r.dq, "dq");
