@@ -299,7 +299,11 @@ fn assert_halves(what: &str, data: &[Vec<f32>], parts: &Parts, out: &[Halves]) {
     let len = parts.len();
     let naive: Vec<f64> = (0..len).map(|i| data.iter().map(|d| d[i] as f64).sum()).collect();
     for (r, h) in out.iter().enumerate() {
-        assert_eq!(bits(&h.gathered), bits(&h.all_reduce), "{what}: rank {r}: reduce-scatter + all-gather vs all-reduce");
+        assert_eq!(
+            bits(&h.gathered),
+            bits(&h.all_reduce),
+            "{what}: rank {r}: reduce-scatter + all-gather vs all-reduce"
+        );
         assert_eq!(bits(&h.owned), bits(&h.all_reduce[parts.part(r)]), "{what}: rank {r}: the owned part");
         assert_eq!(bits(&h.all_reduce), bits(&out[0].all_reduce), "{what}: rank {r} vs rank 0");
         for i in 0..len {
@@ -350,7 +354,15 @@ fn caller_partitions_unequal_empty_or_single_owner_keep_the_identity() {
             // Empty parts in the middle.
             Parts::from_lens(
                 &(0..world)
-                    .map(|k| if k == 0 { len / 3 } else if k == world - 1 { len - len / 3 } else { 0 })
+                    .map(|k| {
+                        if k == 0 {
+                            len / 3
+                        } else if k == world - 1 {
+                            len - len / 3
+                        } else {
+                            0
+                        }
+                    })
                     .collect::<Vec<_>>(),
             ),
         ];
@@ -625,14 +637,17 @@ fn the_recorder_and_the_wait_time_see_the_halves() {
         (ops, waited, c.take_wait_seconds())
     });
     for (ops, waited, again) in out {
-        assert_eq!(ops, vec![("reduce_scatter", 1200, true), ("all_gather", 1200, true), ("reduce_scatter", 1200, true)]);
+        assert_eq!(
+            ops,
+            vec![("reduce_scatter", 1200, true), ("all_gather", 1200, true), ("reduce_scatter", 1200, true)]
+        );
         assert!(waited >= 0.0 && again == 0.0);
     }
 }
 
 /// World 4, parts of 3 chunks: rank 2 dies after 4 sends (its first part and one chunk
-/// forwarded), the others must fail promptly, rank 3 naming rank 2, instead of waiting out
-/// the 60 s timeout; a later operation fails at once.
+/// forwarded), the others must fail promptly, one of them naming rank 2, instead of waiting
+/// out the 60 s timeout; a later operation fails at once.
 fn assert_death_mid_reduce_scatter(backend: &str, results: Vec<(crate::Result<()>, Duration, String)>) {
     for (rank, (r, took, later)) in results.iter().enumerate() {
         if rank == 2 {
@@ -642,11 +657,16 @@ fn assert_death_mid_reduce_scatter(backend: &str, results: Vec<(crate::Result<()
         let err = r.as_ref().expect_err("a survivor must fail").to_string();
         assert!(*took < Duration::from_secs(10), "{backend} rank {rank} took {took:?}: {err}");
         assert!(later.contains("down after an earlier failure"), "{backend} rank {rank}: later op: {later}");
-        if rank == 3 {
-            assert!(err.contains("rank 2"), "{backend} rank 3 must name its dead predecessor: {err}");
-        }
         eprintln!("{backend} rank {rank} after {took:?}: {err}");
     }
+    // Which survivor notices first is a race (rank 3 may see rank 0 go, failing on rank 1's
+    // news, before its own read from rank 2 fails), but the first failure anywhere is at a link
+    // to rank 2, so some survivor names it.
+    let names_the_dead = results
+        .iter()
+        .enumerate()
+        .any(|(rank, (r, _, _))| rank != 2 && r.as_ref().err().is_some_and(|e| e.to_string().contains("rank 2")));
+    assert!(names_the_dead, "{backend}: no survivor names the dead rank 2");
 }
 
 /// The backends' test hook, for the death test.
