@@ -18,10 +18,10 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use serde_json::{Value, json};
-use trainer::collective::{Collective, Parts};
 use trainer::collective::local::LocalCollective;
 use trainer::collective::nccl::NcclCollective;
 use trainer::collective::tcp::{TcpCollective, TcpGroupConfig};
+use trainer::collective::{Collective, Parts};
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
 pub enum BenchBackend {

@@ -260,14 +260,24 @@ struct AttentionCase {
 
 /// The attention through `kernels::flash_attention` (the kernels `HYWORLD_ATTENTION` chose, or
 /// burn's explicit form where they hand it back) and through burn's explicit form.
-fn attention_ours<B: AutodiffBackend>(q: Tensor<B, 4>, k: Tensor<B, 4>, v: Tensor<B, 4>, mask: &Tensor<B, 3, Bool>) -> (Tensor<B, 4>, bool) {
+fn attention_ours<B: AutodiffBackend>(
+    q: Tensor<B, 4>,
+    k: Tensor<B, 4>,
+    v: Tensor<B, 4>,
+    mask: &Tensor<B, 3, Bool>,
+) -> (Tensor<B, 4>, bool) {
     match kernels::flash_attention(q, k, v, mask) {
         Ok(o) => (o, true),
         Err((q, k, v)) => (attention_burn(q, k, v, mask), false),
     }
 }
 
-fn attention_burn<B: AutodiffBackend>(q: Tensor<B, 4>, k: Tensor<B, 4>, v: Tensor<B, 4>, mask: &Tensor<B, 3, Bool>) -> Tensor<B, 4> {
+fn attention_burn<B: AutodiffBackend>(
+    q: Tensor<B, 4>,
+    k: Tensor<B, 4>,
+    v: Tensor<B, 4>,
+    mask: &Tensor<B, 3, Bool>,
+) -> Tensor<B, 4> {
     let groups = q.dims()[1] / k.dims()[1];
     attend(q, repeat_kv(k, groups), repeat_kv(v, groups), mask)
 }
@@ -286,12 +296,48 @@ fn attention_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) 
     });
     let dims = |b, h, kv, sq, sk, d, mb| AttentionDims { b, h, kv, sq, sk, d, mb };
     let cases = [
-        AttentionCase { name: "timed seq, causal", dims: dims(1, (th / tkv).clamp(1, 2), 1, ts, ts, td, 1), causal: true, lengths: None, hole_end: None },
-        AttentionCase { name: "causal + key padding, 2 heads per kv", dims: dims(2, 4, 2, 100, 100, td, 2), causal: true, lengths: Some(vec![100, 61]), hole_end: None },
-        AttentionCase { name: "causal, 4 heads per kv", dims: dims(2, 4, 1, 77, 77, td, 1), causal: true, lengths: None, hole_end: None },
-        AttentionCase { name: "causal, 1 head per kv", dims: dims(1, 2, 2, 33, 33, td, 1), causal: true, lengths: None, hole_end: None },
-        AttentionCase { name: "expert block mask", dims: dims(2, 4, 2, 5, 133, td, 2), causal: false, lengths: Some(vec![70, 128]), hole_end: Some(128) },
-        AttentionCase { name: "head dim 40, causal", dims: dims(1, 2, 1, 70, 70, 40, 1), causal: true, lengths: None, hole_end: None },
+        AttentionCase {
+            name: "timed seq, causal",
+            dims: dims(1, (th / tkv).clamp(1, 2), 1, ts, ts, td, 1),
+            causal: true,
+            lengths: None,
+            hole_end: None,
+        },
+        AttentionCase {
+            name: "causal + key padding, 2 heads per kv",
+            dims: dims(2, 4, 2, 100, 100, td, 2),
+            causal: true,
+            lengths: Some(vec![100, 61]),
+            hole_end: None,
+        },
+        AttentionCase {
+            name: "causal, 4 heads per kv",
+            dims: dims(2, 4, 1, 77, 77, td, 1),
+            causal: true,
+            lengths: None,
+            hole_end: None,
+        },
+        AttentionCase {
+            name: "causal, 1 head per kv",
+            dims: dims(1, 2, 2, 33, 33, td, 1),
+            causal: true,
+            lengths: None,
+            hole_end: None,
+        },
+        AttentionCase {
+            name: "expert block mask",
+            dims: dims(2, 4, 2, 5, 133, td, 2),
+            causal: false,
+            lengths: Some(vec![70, 128]),
+            hole_end: Some(128),
+        },
+        AttentionCase {
+            name: "head dim 40, causal",
+            dims: dims(1, 2, 1, 70, 70, 40, 1),
+            causal: true,
+            lengths: None,
+            hole_end: None,
+        },
     ];
     let mut checks = Vec::new();
     let mut worst = 0.0f64;
@@ -312,7 +358,12 @@ fn attention_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) 
         let grad_of = |t: &Tensor<B, 4>| t.grad(&grads).map(host).unwrap_or_default();
         let (o, dq, dk, dv) = (host(o), grad_of(&q), grad_of(&k), grad_of(&v));
         let r = reference(case.dims, &host(q), &host(k), &host(v), &mask_host, &host(w));
-        let errs = [relative_error(&o, &r.o), relative_error(&dq, &r.dq), relative_error(&dk, &r.dk), relative_error(&dv, &r.dv)];
+        let errs = [
+            relative_error(&o, &r.o),
+            relative_error(&dq, &r.dq),
+            relative_error(&dk, &r.dk),
+            relative_error(&dv, &r.dv),
+        ];
         let nan = [&o, &dq, &dk, &dv].iter().any(|x| x.iter().any(|v| !v.is_finite()))
             || [dq.len(), dk.len(), dv.len()] != [r.dq.len(), r.dk.len(), r.dv.len()];
         worst = errs.iter().cloned().fold(worst, f64::max);
@@ -335,7 +386,11 @@ fn attention_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) 
     let w = t4(values(tb * th * ts * td, seed + 104, 1.0), [tb, th, ts, td]);
     let mask = causal_mask::<B>(ts, device).unsqueeze::<3>();
     let forward = |ours: bool| {
-        if ours { attention_ours(q.clone(), k.clone(), v.clone(), &mask).0 } else { attention_burn(q.clone(), k.clone(), v.clone(), &mask) }
+        if ours {
+            attention_ours(q.clone(), k.clone(), v.clone(), &mask).0
+        } else {
+            attention_burn(q.clone(), k.clone(), v.clone(), &mask)
+        }
     };
     let fwd_ms = median_s::<B>(device, args.iters, || {
         let _ = forward(true);

@@ -9,6 +9,7 @@ use trainer::config::{CollectiveBackend, JobConfig};
 use trainer::data::batch::PretrainBatch;
 use trainer::data::shards::TokenDataset;
 use trainer::data::{pipeline, raw};
+use trainer::plan;
 use trainer::stages::{self, EvalRequest};
 use trainer::storage::Storage;
 use trainer::tokenize::frames::FrameTokenizer;
@@ -214,6 +215,50 @@ pub fn config_print(args: &ConfigArgs) -> Result<()> {
 pub fn config_validate(args: &ConfigArgs) -> Result<()> {
     let cfg = load_config(args)?;
     println!("ok: job {} ({} workers, global batch {})", cfg.job.name, cfg.cluster.world_size(), cfg.global_batch());
+    // A GPU job whose memory plan does not fit the device is worth a word before it is launched.
+    if cfg.cluster.backend == trainer::config::Backend::Cuda
+        && let Some(plan) = memory_plan(&cfg, None, None)
+        && !plan.fits()
+    {
+        println!("warning: the memory plan {} (`hyworld plan` shows every term)", plan.overflow_message());
+    }
+    Ok(())
+}
+
+/// The job's memory plan with the attention and cross-entropy the run would use (the
+/// `HYWORLD_ATTENTION` and `HYWORLD_CE` variables, unless named here).
+fn memory_plan(cfg: &JobConfig, attention: Option<&str>, ce: Option<&str>) -> Option<plan::MemoryPlan> {
+    let shape = stages::model_shape(cfg)?;
+    let attention = attention.map(str::to_string).or_else(|| std::env::var("HYWORLD_ATTENTION").ok());
+    let attention = match attention.as_deref() {
+        Some(a) if a.starts_with("flash") => plan::AttentionKind::Flash,
+        _ => plan::AttentionKind::Explicit,
+    };
+    let fused_ce = ce.map(str::to_string).or_else(|| std::env::var("HYWORLD_CE").ok()).as_deref() == Some("fused");
+    Some(plan::plan(cfg, &shape, attention, fused_ce))
+}
+
+/// `hyworld plan`: per-rank device memory and host RAM of a job, term by term.
+pub fn plan(args: &ConfigArgs, attention: Option<&str>, ce: Option<&str>) -> Result<()> {
+    let cfg = load_config(args)?;
+    let Some(plan) = memory_plan(&cfg, attention, ce) else {
+        bail!("job.stage = {:?}: the memory plan covers the transformer stages (pretrain, cofinetune)", cfg.job.stage);
+    };
+    let c = &cfg.cluster;
+    println!(
+        "job {} ({:?}): {} ranks, {:?}, {:?} collective, ZeRO stage {}, micro-batch {} × {} tokens",
+        cfg.job.name,
+        cfg.job.stage,
+        c.world_size(),
+        c.precision,
+        c.collective,
+        c.zero_stage,
+        cfg.train.micro_batch,
+        cfg.data.seq_len
+    );
+    for line in plan.render() {
+        println!("{line}");
+    }
     Ok(())
 }
 

@@ -214,6 +214,18 @@ enum Command {
         #[command(subcommand)]
         command: DataCommand,
     },
+    /// Per-rank memory of a job, term by term (parameters, gradients, master weights, moments,
+    /// activations, logits, exchange buffers, host RAM) against `cluster.device_memory_gib`.
+    Plan {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Attention the activations assume: `flash` or `explicit` (default: `HYWORLD_ATTENTION`).
+        #[arg(long)]
+        attention: Option<String>,
+        /// Token cross-entropy: `fused` or `burn` (default: `HYWORLD_CE`).
+        #[arg(long)]
+        ce: Option<String>,
+    },
     /// Show or check a config.
     Config {
         #[command(subcommand)]
@@ -436,6 +448,7 @@ fn run() -> Result<()> {
         Command::Data { command: DataCommand::Anchors { config, k, iters, out } } => {
             commands::data_anchors(&config, k, iters, out)
         }
+        Command::Plan { config, attention, ce } => commands::plan(&config, attention.as_deref(), ce.as_deref()),
         Command::Config { command: ConfigCommand::Print { config } } => commands::config_print(&config),
         Command::Config { command: ConfigCommand::Validate { config } } => commands::config_validate(&config),
         Command::Debug { command: DebugCommand::DumpBatch { config, out } } => commands::dump_batch(&config, &out),

@@ -742,3 +742,37 @@ fn bench_step_reports_a_timed_training_step() {
     }
     assert_eq!(v["tokens_per_step"].as_f64(), Some(2.0 * 256.0), "{v}");
 }
+
+#[test]
+fn the_memory_plan_of_the_paper_config_shows_every_term_and_validate_warns_that_it_does_not_fit() {
+    let path = Path::new(MANIFEST_DIR).join("configs/pretrain-2x16.toml");
+    let path = path.to_str().unwrap();
+    let out = run(&strings(&["plan", "--config", path, "--attention", "flash", "--ce", "fused"]));
+    for term in [
+        "parameters",
+        "gradients",
+        "f32 master weights",
+        "AdamW moments",
+        "activations: backbone",
+        "logits and cross-entropy",
+        "device total",
+        "checkpointed",
+        "host total",
+    ] {
+        assert!(out.contains(term), "no `{term}` in the plan:\n{out}");
+    }
+    let gib = |term: &str| -> f64 {
+        let line = out.lines().find(|l| l.starts_with(term)).unwrap_or_else(|| panic!("no {term}:\n{out}"));
+        line[term.len()..].split_whitespace().next().unwrap().parse().unwrap()
+    };
+    // 8.53 B parameters in bf16; ZeRO-2 over 32 ranks keeps 1/32 of the 8 bytes of moments and
+    // of the 4 bytes of f32 masters per parameter.
+    assert!((gib("parameters") - 15.89).abs() < 0.01, "{out}");
+    assert!((gib("AdamW moments") - 1.99).abs() < 0.01 && (gib("f32 master weights") - 0.99).abs() < 0.01, "{out}");
+    assert!(out.contains("exceeds cluster.device_memory_gib = 80"), "{out}");
+    let validate = run(&strings(&["config", "validate", "--config", path]));
+    assert!(validate.contains("warning: the memory plan exceeds"), "{validate}");
+    // The explicit attention keeps the score matrices: far more.
+    let explicit = run(&strings(&["plan", "--config", path, "--attention", "explicit"]));
+    assert!(explicit.contains("scores and probabilities"), "{explicit}");
+}

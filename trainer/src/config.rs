@@ -421,6 +421,13 @@ pub struct ClusterConfig {
     pub collective: CollectiveBackend,
     /// All-reduce bucket size in MiB (gradients are packed in parameter walk order).
     pub bucket_mib: f64,
+    /// How the optimizer is spread over the ranks (ZeRO): 0 every rank holds all of it; 1 each
+    /// rank keeps the f32 master weights and AdamW moments of its slice of the parameters only,
+    /// updates that slice and all-gathers the result; 2 as 1, and the gradient is
+    /// reduce-scattered bucket by bucket so no rank holds a full-size reduced gradient.
+    pub zero_stage: u8,
+    /// Memory of one accelerator, GiB: what `hyworld plan` measures a config against.
+    pub device_memory_gib: f64,
     /// Connect deadline and per-read/write timeout of the collective, in seconds.
     pub collective_timeout_s: f64,
     /// Workers send a heartbeat to the coordinator this often, in seconds.
@@ -448,6 +455,8 @@ impl Default for ClusterConfig {
             workers_per_node: 1,
             collective: CollectiveBackend::Local,
             bucket_mib: 25.0,
+            zero_stage: 0,
+            device_memory_gib: 80.0,
             collective_timeout_s: 60.0,
             heartbeat_interval_s: 1.0,
             heartbeat_timeout_s: 5.0,
@@ -900,6 +909,16 @@ impl JobConfig {
         positive("cluster.nodes", self.cluster.nodes)?;
         positive("cluster.workers_per_node", self.cluster.workers_per_node)?;
         positive_f("cluster.bucket_mib", self.cluster.bucket_mib)?;
+        if self.cluster.zero_stage > 2 {
+            return Err(Error::config(
+                "cluster.zero_stage",
+                format!(
+                    "is {}; it must be 0 (replicated), 1 (sharded optimizer) or 2 (and sharded gradients)",
+                    self.cluster.zero_stage
+                ),
+            ));
+        }
+        positive_f("cluster.device_memory_gib", self.cluster.device_memory_gib)?;
         positive_f("cluster.collective_timeout_s", self.cluster.collective_timeout_s)?;
         positive_f("cluster.heartbeat_interval_s", self.cluster.heartbeat_interval_s)?;
         positive("cluster.straggler_window", self.cluster.straggler_window)?;

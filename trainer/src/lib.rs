@@ -20,6 +20,7 @@ pub mod kmeans;
 pub mod metrics;
 pub mod model;
 pub mod optim;
+pub mod plan;
 pub mod rng;
 pub mod sim;
 pub mod stages;

@@ -13,6 +13,7 @@
 use burn::tensor::backend::Backend;
 use burn::tensor::{DType, FloatDType, Tensor, TensorData};
 
+use crate::collective::ddp::{FlatLayout, Piece};
 use crate::config::OptimConfig;
 use crate::model::params::{
     HostTensor, ParamTable, float_dtype, from_disk_layout, shared_tensor_to_vec, tensor_to_vec, to_disk_layout,
@@ -55,6 +56,51 @@ pub fn clip_coefficient(norm: f64, max_norm: f64) -> f64 {
 struct Moments<B: Backend> {
     exp_avg: Tensor<B, 1>,
     exp_avg_sq: Tensor<B, 1>,
+}
+
+/// One update's hyper-parameters (β, ε, weight decay, the bias corrections of this step, lr).
+struct Hyper {
+    b1: f64,
+    b2: f64,
+    eps: f64,
+    wd: f64,
+    bias1: f64,
+    bias2: f64,
+    lr: f64,
+}
+
+impl Hyper {
+    /// Those of update number `step` (1-based).
+    fn of(cfg: &OptimConfig, step: u64, lr: f64) -> Self {
+        let (b1, b2) = (cfg.beta1, cfg.beta2);
+        Hyper {
+            b1,
+            b2,
+            eps: cfg.eps,
+            wd: cfg.weight_decay,
+            bias1: 1.0 - b1.powi(step as i32),
+            bias2: 1.0 - b2.powi(step as i32),
+            lr,
+        }
+    }
+}
+
+/// The AdamW update of one tensor `p` (in the state's dtype) by its gradient `g`: element by
+/// element, so any slice of a parameter updates to exactly the values of that slice of the
+/// whole-parameter update — what makes the sharded optimizer bit-identical to the replicated one.
+fn adamw_step<B: Backend>(
+    p: Tensor<B, 1>,
+    g: Tensor<B, 1>,
+    mom: &mut Moments<B>,
+    decay: bool,
+    h: &Hyper,
+) -> Tensor<B, 1> {
+    mom.exp_avg = mom.exp_avg.clone() * h.b1 + g.clone() * (1.0 - h.b1);
+    mom.exp_avg_sq = mom.exp_avg_sq.clone() * h.b2 + g.powi_scalar(2) * (1.0 - h.b2);
+    let denom = (mom.exp_avg_sq.clone() / h.bias2).sqrt() + h.eps;
+    let step = mom.exp_avg.clone() / h.bias1 / denom * h.lr;
+    let p = if decay && h.wd > 0.0 { p * (1.0 - h.lr * h.wd) } else { p };
+    p - step
 }
 
 /// AdamW state for every parameter of one model.
@@ -107,9 +153,6 @@ impl<B: Backend> AdamW<B> {
     /// and clipped; all vectors are in walk order.
     pub fn update(&mut self, params: Vec<Tensor<B, 1>>, grads: Vec<Tensor<B, 1>>, lr: f64) -> Vec<Tensor<B, 1>> {
         self.step += 1;
-        let (b1, b2, eps, wd) = (self.cfg.beta1, self.cfg.beta2, self.cfg.eps, self.cfg.weight_decay);
-        let bias1 = 1.0 - b1.powi(self.step as i32);
-        let bias2 = 1.0 - b2.powi(self.step as i32);
         let state = state_dtype::<B>();
         let param_dtype = params.first().map(|p| p.dtype()).unwrap_or(state);
         let half = param_dtype != state;
@@ -117,19 +160,12 @@ impl<B: Backend> AdamW<B> {
             self.master = params.iter().map(|p| p.clone().cast(state)).collect();
         }
         let masters = if half { std::mem::take(&mut self.master) } else { params };
+        let hyper = Hyper::of(&self.cfg, self.step, lr);
         let updated: Vec<Tensor<B, 1>> = masters
             .into_iter()
             .zip(grads)
             .zip(self.moments.iter_mut().zip(&self.decay))
-            .map(|((p, g), (mom, &decay))| {
-                let g = if half { g.cast(state) } else { g };
-                mom.exp_avg = mom.exp_avg.clone() * b1 + g.clone() * (1.0 - b1);
-                mom.exp_avg_sq = mom.exp_avg_sq.clone() * b2 + g.powi_scalar(2) * (1.0 - b2);
-                let denom = (mom.exp_avg_sq.clone() / bias2).sqrt() + eps;
-                let step = mom.exp_avg.clone() / bias1 / denom * lr;
-                let p = if decay && wd > 0.0 { p * (1.0 - lr * wd) } else { p };
-                p - step
-            })
+            .map(|((p, g), (mom, &decay))| adamw_step(p, if half { g.cast(state) } else { g }, mom, decay, &hyper))
             .collect();
         if !half {
             return updated;
@@ -179,6 +215,29 @@ impl<B: Backend> AdamW<B> {
         }
     }
 
+    /// State from every parameter's moments (burn layout, walk order) after `step` updates.
+    pub fn from_moments(
+        cfg: &OptimConfig,
+        table: &ParamTable,
+        moments: Vec<(Vec<f32>, Vec<f32>)>,
+        step: u64,
+        device: &B::Device,
+    ) -> Self {
+        AdamW {
+            cfg: cfg.clone(),
+            step,
+            moments: moments
+                .into_iter()
+                .map(|(m, v)| Moments {
+                    exp_avg: state_tensor::<B>(m, device),
+                    exp_avg_sq: state_tensor::<B>(v, device),
+                })
+                .collect(),
+            decay: table.specs.iter().map(|s| s.decay).collect(),
+            master: Vec::new(),
+        }
+    }
+
     /// Restore state saved by [`AdamW::export`]; every parameter must be present.
     pub fn import(
         cfg: &OptimConfig,
@@ -211,6 +270,148 @@ impl<B: Backend> AdamW<B> {
             decay: table.specs.iter().map(|s| s.decay).collect(),
             master: Vec::new(),
         })
+    }
+}
+
+/// AdamW over one rank's slice of the flat parameter space (`cluster.zero_stage` ≥ 1): f32
+/// master weights and moments of its owned pieces only ([`FlatLayout::owned_pieces`]), a
+/// `1 / world` share of the replicated optimizer's. Each piece updates element by element as
+/// its slice of the whole parameter would ([`adamw_step`]), so a sharded run's weights are the
+/// replicated run's, bit for bit.
+pub struct ShardedAdamW<B: Backend> {
+    cfg: OptimConfig,
+    /// Updates applied so far (the `t` of bias correction).
+    pub step: u64,
+    pieces: Vec<Piece>,
+    decay: Vec<bool>,
+    moments: Vec<Moments<B>>,
+    /// The pieces' master weights in the state's float type; taken from the model at the first
+    /// update (or set from a checkpoint).
+    master: Vec<Tensor<B, 1>>,
+}
+
+/// The optimizer of one rank: all of it, or its slice.
+pub enum Optimizer<B: Backend> {
+    Replicated(AdamW<B>),
+    Sharded(ShardedAdamW<B>),
+}
+
+impl<B: Backend> Optimizer<B> {
+    /// Updates applied so far.
+    pub fn step(&self) -> u64 {
+        match self {
+            Optimizer::Replicated(o) => o.step,
+            Optimizer::Sharded(o) => o.step,
+        }
+    }
+}
+
+/// One owned piece of the optimizer state on the host (burn layout): what a sharded checkpoint
+/// stores per piece.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PieceState {
+    pub piece: Piece,
+    pub exp_avg: Vec<f32>,
+    pub exp_avg_sq: Vec<f32>,
+    /// The f32 master weights when the model is half precision (`None`: the model's own values
+    /// are exact).
+    pub master: Option<Vec<f32>>,
+}
+
+impl<B: Backend> ShardedAdamW<B> {
+    /// Zero moments for rank `rank`'s pieces of `layout`.
+    pub fn new(cfg: &OptimConfig, table: &ParamTable, layout: &FlatLayout, rank: usize, device: &B::Device) -> Self {
+        let pieces = layout.owned_pieces(rank);
+        let zeros = |p: &Piece| Tensor::zeros([p.within.len()], (device, state_dtype::<B>()));
+        ShardedAdamW {
+            cfg: cfg.clone(),
+            step: 0,
+            decay: pieces.iter().map(|p| table.specs[p.param].decay).collect(),
+            moments: pieces.iter().map(|p| Moments { exp_avg: zeros(p), exp_avg_sq: zeros(p) }).collect(),
+            pieces,
+            master: Vec::new(),
+        }
+    }
+
+    /// The owned pieces, in flat order.
+    pub fn pieces(&self) -> &[Piece] {
+        &self.pieces
+    }
+
+    /// One update of the owned slice: `grads` are its summed gradient values (owned parts in flat
+    /// order, as the exchange hands them), scaled by `clip` when it is below 1; `params` the
+    /// model's current values in walk order (read for the masters at the first update). Returns
+    /// the slice's new values, in the same order, for the all-gather.
+    pub fn update(
+        &mut self,
+        params: &[Tensor<B, 1>],
+        grads: &[f32],
+        clip: f64,
+        lr: f64,
+        device: &B::Device,
+    ) -> Vec<f32> {
+        self.step += 1;
+        if self.master.len() != self.pieces.len() {
+            self.master = self
+                .pieces
+                .iter()
+                .map(|p| params[p.param].clone().slice([p.within.clone()]).cast(state_dtype::<B>()))
+                .collect();
+        }
+        let hyper = Hyper::of(&self.cfg, self.step, lr);
+        let masters = std::mem::take(&mut self.master);
+        let mut at = 0;
+        let mut out = Vec::with_capacity(grads.len());
+        for ((piece, p), (mom, &decay)) in self.pieces.iter().zip(masters).zip(self.moments.iter_mut().zip(&self.decay))
+        {
+            let n = piece.within.len();
+            let g = state_tensor::<B>(grads[at..at + n].to_vec(), device);
+            let g = if clip < 1.0 { g * clip } else { g };
+            at += n;
+            let updated = adamw_step(p, g, mom, decay, &hyper);
+            out.extend(shared_tensor_to_vec(updated.clone()));
+            self.master.push(updated);
+        }
+        out
+    }
+
+    /// The state of every owned piece, copied to the host; masters only for a half-precision
+    /// model (`half`).
+    pub fn export_pieces(&self, half: bool) -> Vec<PieceState> {
+        self.pieces
+            .iter()
+            .enumerate()
+            .map(|(i, piece)| PieceState {
+                piece: piece.clone(),
+                exp_avg: shared_tensor_to_vec(self.moments[i].exp_avg.clone()),
+                exp_avg_sq: shared_tensor_to_vec(self.moments[i].exp_avg_sq.clone()),
+                master: (half && !self.master.is_empty()).then(|| shared_tensor_to_vec(self.master[i].clone())),
+            })
+            .collect()
+    }
+
+    /// Moments (and, when given, masters) of the owned pieces from `source`, which returns the
+    /// burn-layout values of `(parameter, element range)` for `"exp_avg"`, `"exp_avg_sq"` and
+    /// `"master"` (`None` for masters the checkpoint does not hold: they are then taken from the
+    /// model at the first update).
+    pub fn import(
+        &mut self,
+        step: u64,
+        source: &mut dyn FnMut(&str, &Piece) -> Result<Option<Vec<f32>>>,
+        device: &B::Device,
+    ) -> Result<()> {
+        self.step = step;
+        let mut masters = Vec::with_capacity(self.pieces.len());
+        for (piece, mom) in self.pieces.iter().zip(&mut self.moments) {
+            let missing = |kind: &str| Error::Invalid(format!("optimizer state has no {kind} for {piece:?}"));
+            mom.exp_avg = state_tensor::<B>(source("exp_avg", piece)?.ok_or_else(|| missing("exp_avg"))?, device);
+            mom.exp_avg_sq =
+                state_tensor::<B>(source("exp_avg_sq", piece)?.ok_or_else(|| missing("exp_avg_sq"))?, device);
+            masters.push(source("master", piece)?.map(|v| state_tensor::<B>(v, device)));
+        }
+        self.master =
+            if masters.iter().all(Option::is_some) { masters.into_iter().flatten().collect() } else { Vec::new() };
+        Ok(())
     }
 }
 

@@ -138,10 +138,8 @@ fn at_addresses(
             .map_err(|e| failed("buffer address", &e))
     };
     let (input_res, output_res) = (resource(input)?, resource(output)?);
-    let out = op(
-        input_res.as_ref().map_or(0, |r| r.resource().ptr),
-        output_res.as_ref().map_or(0, |r| r.resource().ptr),
-    );
+    let out =
+        op(input_res.as_ref().map_or(0, |r| r.resource().ptr), output_res.as_ref().map_or(0, |r| r.resource().ptr));
     drop((input_res, output_res));
     out
 }

@@ -91,7 +91,9 @@ mod imp {
     fn scratch(stream: &Arc<CudaStream>, slot: &mut Option<CudaSlice<f32>>, len: usize) -> Result<CudaSlice<f32>> {
         match slot.take() {
             Some(s) if s.len() >= len => Ok(s),
-            _ => stream.alloc_zeros::<f32>(len).map_err(|e| Error::Invalid(format!("nccl scratch of {len} floats: {e:?}"))),
+            _ => stream
+                .alloc_zeros::<f32>(len)
+                .map_err(|e| Error::Invalid(format!("nccl scratch of {len} floats: {e:?}"))),
         }
     }
 
@@ -154,7 +156,14 @@ mod imp {
             let comm = Comm::from_rank(stream.clone(), rank, world, Id::uninit(internal))
                 .map_err(|e| unavailable(format!("ncclCommInitRank (rank {rank} of {world}): {e:?}")))?;
             tracing::info!(rank, world, device_index, "joined the NCCL communicator");
-            Ok(NcclCollective { comm, stream, staging: None, pad: None, pad_own: None, recorder: FlightRecorder::default() })
+            Ok(NcclCollective {
+                comm,
+                stream,
+                staging: None,
+                pad: None,
+                pad_own: None,
+                recorder: FlightRecorder::default(),
+            })
         }
 
         /// Sum `data` (on this rank's GPU) over all ranks, in place, and wait for it.
@@ -202,7 +211,9 @@ mod imp {
                     if !p.is_empty() {
                         // SAFETY: part k of the caller's `data`.
                         let src = unsafe { Borrowed::new(&stream, data + 4 * p.start as u64, p.len()) };
-                        stream.memcpy_dtod(&*src, &mut pad.slice_mut(k * c..k * c + p.len())).map_err(cuda_err("pad"))?;
+                        stream
+                            .memcpy_dtod(&*src, &mut pad.slice_mut(k * c..k * c + p.len()))
+                            .map_err(cuda_err("pad"))?;
                     }
                 }
                 self.comm
@@ -230,7 +241,8 @@ mod imp {
             let stream = self.stream.clone();
             if let Some(c) = parts.equal_len() {
                 // SAFETY (the caller's contract): `mine` holds c f32, `data` n·c.
-                let (send, mut recv) = unsafe { (Borrowed::new(&stream, mine, c), Borrowed::new(&stream, data, n * c)) };
+                let (send, mut recv) =
+                    unsafe { (Borrowed::new(&stream, mine, c), Borrowed::new(&stream, data, n * c)) };
                 self.comm.all_gather(&*send, &mut *recv).map_err(nccl_err("all-gather"))?;
             } else {
                 let c = parts.max_len();
@@ -464,7 +476,12 @@ mod imp {
             match self.never {}
         }
         #[allow(clippy::type_complexity)]
-        pub fn time_device_halves(&mut self, _: usize, _: usize, _: usize) -> Result<((Vec<f64>, bool), (Vec<f64>, bool))> {
+        pub fn time_device_halves(
+            &mut self,
+            _: usize,
+            _: usize,
+            _: usize,
+        ) -> Result<((Vec<f64>, bool), (Vec<f64>, bool))> {
             match self.never {}
         }
     }
@@ -505,9 +522,8 @@ impl Collective for NcclCollective {
         parts.check(data.len(), self.world_size(), "all-gather")?;
         let rank = self.rank();
         let mut recorder = std::mem::take(&mut self.recorder);
-        let out = recorder.record(rank, "all_gather", data.len() * 4, &mut 0.0, || {
-            self.host_all_gather(data, parts).map(|_| 0.0)
-        });
+        let out = recorder
+            .record(rank, "all_gather", data.len() * 4, &mut 0.0, || self.host_all_gather(data, parts).map(|_| 0.0));
         self.recorder = recorder;
         out
     }

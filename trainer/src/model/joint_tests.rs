@@ -347,3 +347,12 @@ fn parameter_names_keep_the_backbone_and_name_the_expert() {
         .clone();
     assert_eq!(q.disk_shape(), vec![8, 6]);
 }
+
+#[test]
+fn the_parameter_count_without_building_is_the_built_models_for_both_heads() {
+    for head in [ActionHead::Flow, ActionHead::Selection] {
+        let d = dims(head);
+        let model = VlaModel::<Cpu>::new(&d, 1, &Default::default());
+        assert_eq!(d.parameter_count(), ParamTable::of(&model).numel(), "{head:?}");
+    }
+}

@@ -273,3 +273,12 @@ fn softmax_backward_is_the_closed_form() {
         }
     }
 }
+
+#[test]
+fn the_parameter_count_without_building_is_the_built_models() {
+    let d = dims(0.02);
+    let model = WorldModel::<Cpu>::new(&d, 1, &Default::default());
+    assert_eq!(d.parameter_count(), ParamTable::of(&model).numel());
+    let largest = ParamTable::of(&model).specs.iter().map(|s| s.numel()).max().unwrap();
+    assert_eq!(d.largest_parameter(), largest);
+}

@@ -11,7 +11,7 @@ use burn::tensor::{Int, Tensor};
 
 use super::action_expert::{ActionExpert, ExpertDims, FlowHead, SelectionDims, SelectionHead, expert_mask};
 use super::init::Initializer;
-use super::world_model::{LatentHead, LlamaModel, WorldModel, WorldModelDims, rows_at};
+use super::world_model::{LatentHead, LlamaModel, WorldModel, WorldModelDims, attention_parameters, rows_at};
 use crate::config::{ActionHead, CofinetuneConfig};
 
 /// Everything the co-fine-tuning model is built from (stored in its checkpoints).
@@ -91,6 +91,36 @@ pub struct BackboneContext<B: Backend> {
     /// Real (non-pad) backbone tokens per row.
     pub lengths: Vec<usize>,
     pub seq_len: usize,
+}
+
+impl VlaDims {
+    /// Parameters of the co-fine-tuning model (without building it): the backbone without its
+    /// LM head, the expert tower and the head.
+    pub fn parameter_count(&self) -> usize {
+        let e = &self.expert;
+        let d = e.hidden_size;
+        let layer = attention_parameters(d, e.num_attention_heads, e.num_key_value_heads, e.head_dim)
+            + 3 * d * e.intermediate_size
+            + 2 * d;
+        let tower = e.num_hidden_layers * layer
+            + d
+            + (e.state_dim * d + d + d * d + d)
+            + if e.latent_dim > 0 { e.latent_dim * d + d } else { 0 };
+        let head = match &self.selection {
+            None => {
+                (3 * d + d) + self.action_steps * d + (2 * d * d + d) + (d * d + d) + (2 * d * d + 2 * d) + (3 * d + 3)
+            }
+            Some(s) => {
+                let block = |cross: bool| 4 * d * d + 6 * d * d + 2 * d + if cross { 4 * d * d + d } else { 0 };
+                s.queries * d
+                    + (s.encoding_dim * d + d + d * d + d)
+                    + s.encoder_layers * block(false)
+                    + s.decoder_layers * block(true)
+                    + (d * d + d + d + 1)
+            }
+        };
+        self.world.backbone_parameter_count() + tower + head
+    }
 }
 
 /// Backbone + latent head + action expert + one head.

@@ -21,6 +21,40 @@ pub struct WorldModelDims {
     pub latent_dim: usize,
 }
 
+impl WorldModelDims {
+    /// Parameters of the world model (without building it): the embedding, the layers, the final
+    /// norm, the LM head, the latent query and the latent head.
+    pub fn parameter_count(&self) -> usize {
+        self.backbone_parameter_count() + self.model.hidden_size * self.vocab_size
+    }
+
+    /// [`WorldModelDims::parameter_count`] without the LM head (what co-fine-tuning keeps).
+    pub fn backbone_parameter_count(&self) -> usize {
+        let m = &self.model;
+        let (d, hd, lh) = (m.hidden_size, m.head_dim(), m.latent_hidden_size);
+        let layer = attention_parameters(d, m.num_attention_heads, m.num_key_value_heads, hd)
+            + 3 * d * m.intermediate_size
+            + 2 * d;
+        self.vocab_size * d
+            + m.num_hidden_layers * layer
+            + d
+            + d
+            + (d * lh + lh)
+            + (lh * self.latent_dim + self.latent_dim)
+    }
+
+    /// The largest parameter: the embedding or the LM head (V × d), else a layer's MLP matrix.
+    pub fn largest_parameter(&self) -> usize {
+        let m = &self.model;
+        (self.vocab_size * m.hidden_size).max(m.hidden_size * m.intermediate_size)
+    }
+}
+
+/// Weights of one attention block (no biases): q and o of `heads`, k and v of `kv_heads`.
+pub fn attention_parameters(d: usize, heads: usize, kv_heads: usize, head_dim: usize) -> usize {
+    2 * d * heads * head_dim + 2 * d * kv_heads * head_dim
+}
+
 /// The decoder stack (HF's `model.` prefix).
 #[derive(Module, Debug)]
 pub struct LlamaModel<B: Backend> {

@@ -28,6 +28,7 @@ use crate::config::{JobConfig, Stage};
 use crate::data::Progress;
 use crate::data::shards::{Sample, TokenDataset};
 use crate::metrics::LossSums;
+use crate::plan::ModelShape;
 use crate::tokenize::vocab::VocabLayout;
 
 /// Evaluation and prediction run on the CPU backend.
@@ -156,6 +157,16 @@ pub fn run_summary(cfg: &JobConfig, first: &dyn Fn(&str) -> f64, last: &dyn Fn(&
         Stage::Cofinetune => cofinetune::summary(cfg, first, last),
         Stage::Vq => vq::summary(first, last),
         Stage::Vae => vae::summary(first, last),
+    }
+}
+
+/// The shape of the job's model as the memory plan needs it (`None`: the stage's models are
+/// small convolutional tokenizers the plan does not cover).
+pub fn model_shape(cfg: &JobConfig) -> Option<ModelShape> {
+    match cfg.job.stage {
+        Stage::Pretrain => Some(pretrain::model_shape(cfg)),
+        Stage::Cofinetune => Some(cofinetune::model_shape(cfg)),
+        Stage::Vq | Stage::Vae => None,
     }
 }
 

@@ -13,10 +13,13 @@ use super::{LOG_TARGET, Resume};
 use crate::checkpoint::commit::{Committer, StorageCommitter};
 use crate::checkpoint::weights::{KeyMap, match_weights};
 use crate::checkpoint::{self, AsyncCheckpointer, SaveReport, ShardData, TrainerState};
+use crate::collective::ddp::Piece;
 use crate::config::JobConfig;
 use crate::metrics::loss_values;
-use crate::model::params::{ParamSpec, load_values, module_values_where, to_disk_layout};
-use crate::optim::{AdamW, moments_of_specs_to_disk};
+use crate::model::params::{
+    HostTensor, ParamSpec, ParamTable, float_dtype, from_disk_layout, load_values, module_values_where, to_disk_layout,
+};
+use crate::optim::{AdamW, Optimizer, PieceState, moments_of_specs_to_disk};
 use crate::rng::Rng;
 use crate::stages::Objective;
 use crate::storage::Storage;
@@ -100,14 +103,33 @@ impl Checkpointer {
         let (values, _) = match_weights(&state.table, &data.model, &KeyMap::identity(), false, &url)?;
         let values: Vec<Vec<f32>> = values.into_iter().flatten().collect();
         let model = load_values(state.model, values.clone());
-        let mut optim = AdamW::import(&cfg.optim, &state.table, &data.optimizer, data.optimizer_step, &url, device)?;
-        // A bf16 model continues from the saved f32 master weights, not from their rounding.
-        optim.set_master(values, device);
+        // The moments (and f32 masters) as this run lays them out, whichever layout saved them:
+        // a resume may change the world size and the ZeRO stage.
+        let mut source = OptimizerSource::new(&state.table, &data.optimizer, values, &url)?;
+        let optim = match state.optim {
+            Optimizer::Replicated(_) => {
+                let moments = (0..state.table.len())
+                    .map(|p| Ok((source.whole("exp_avg", p)?, source.whole("exp_avg_sq", p)?)))
+                    .collect::<Result<Vec<_>>>()?;
+                let mut optim = AdamW::from_moments(&cfg.optim, &state.table, moments, data.optimizer_step, device);
+                // A bf16 model continues from the saved f32 master weights, not from their rounding.
+                optim.set_master(
+                    (0..state.table.len()).map(|p| source.whole("master", p)).collect::<Result<_>>()?,
+                    device,
+                );
+                Optimizer::Replicated(optim)
+            }
+            Optimizer::Sharded(mut optim) => {
+                optim.import(data.optimizer_step, &mut |kind, piece| source.piece(kind, piece).map(Some), device)?;
+                Optimizer::Sharded(optim)
+            }
+        };
         let saved = data.states.first().ok_or_else(|| Error::format(&url, "no rank state"))?;
         tracing::info!(target: LOG_TARGET, checkpoint = %url, step = saved.step, "resumed");
         Ok(TrainState {
             model,
             table: state.table,
+            layout: state.layout,
             optim,
             sampler: state.sampler.moved_to(saved.sampler_position),
             rng: Rng::from_state(saved.rng),
@@ -158,13 +180,24 @@ impl Checkpointer {
             world_size: world,
             last_loss: Some(loss_values(report.loss, &report.terms)),
         };
-        // A bf16 model's checkpoint holds its f32 master weights.
-        let model_raw = state
-            .optim
-            .master_values_where(&self.owned)
-            .unwrap_or_else(|| module_values_where(&state.model, &self.owned));
-        let moments_raw = state.optim.export_raw_where(&self.owned);
-        let (specs, job, optimizer_step) = (self.my_specs.clone(), self.cfg.job.name.clone(), state.optim.step);
+        // The rank's share of the model: whole parameters (a bf16 model's checkpoint holds its f32
+        // master weights), and the optimizer state it holds — whole parameters' moments, or the
+        // pieces of its slice (with their masters for a half-precision model).
+        let specs = self.my_specs.clone();
+        let (model_raw, optimizer) = match &state.optim {
+            Optimizer::Replicated(optim) => {
+                let model = optim
+                    .master_values_where(&self.owned)
+                    .unwrap_or_else(|| module_values_where(&state.model, &self.owned));
+                (model, Saved::Whole(optim.export_raw_where(&self.owned)))
+            }
+            Optimizer::Sharded(optim) => {
+                let half = float_dtype::<B::InnerBackend>() != burn::tensor::DType::F32;
+                (module_values_where(&state.model, &self.owned), Saved::Pieces(optim.export_pieces(half)))
+            }
+        };
+        let names: Vec<String> = state.table.specs.iter().map(|s| s.name.clone()).collect();
+        let (job, optimizer_step) = (self.cfg.job.name.clone(), state.optim.step());
         let (model_config_json, config_toml) = (objective.model_config_json(), (rank == 0).then(|| self.cfg.to_toml()));
         let build = move || ShardData {
             job,
@@ -172,7 +205,10 @@ impl Checkpointer {
             world,
             model: model_raw.into_iter().zip(&specs).map(|(v, s)| to_disk_layout(s, v)).collect(),
             model_config_json,
-            optimizer: moments_of_specs_to_disk(&specs, moments_raw),
+            optimizer: match optimizer {
+                Saved::Whole(moments) => moments_of_specs_to_disk(&specs, moments),
+                Saved::Pieces(pieces) => pieces_to_tensors(&names, pieces),
+            },
             optimizer_step,
             state: trainer_state,
             config_toml,
@@ -224,5 +260,117 @@ impl Checkpointer {
                 None
             }
         }
+    }
+}
+
+/// What a rank saves of its optimizer.
+enum Saved {
+    /// Moments of whole parameters (burn layout, the rank's parameters in walk order).
+    Whole(Vec<(Vec<f32>, Vec<f32>)>),
+    /// The pieces of its slice.
+    Pieces(Vec<PieceState>),
+}
+
+/// A piece's tensors in a checkpoint: `<kind>.<parameter>@<first element>`, one dimension, the
+/// parameter's burn layout (elements of a sharded slice are contiguous there, not in the file
+/// layout of a transposed weight).
+fn piece_name(kind: &str, param: &str, start: usize) -> String {
+    format!("{kind}.{param}@{start}")
+}
+
+fn pieces_to_tensors(names: &[String], pieces: Vec<PieceState>) -> Vec<HostTensor> {
+    let mut out = Vec::with_capacity(3 * pieces.len());
+    for p in pieces {
+        let (name, start) = (&names[p.piece.param], p.piece.within.start);
+        let mut push = |kind: &str, data: Vec<f32>| {
+            out.push(HostTensor { name: piece_name(kind, name, start), shape: vec![data.len()], data })
+        };
+        push("exp_avg", p.exp_avg);
+        push("exp_avg_sq", p.exp_avg_sq);
+        if let Some(master) = p.master {
+            push("master", master);
+        }
+    }
+    out
+}
+
+/// A checkpoint's optimizer state (and masters) by parameter, in burn layout, whatever layout
+/// saved it: whole parameters' moments in file layout (`exp_avg.<name>`), pieces of sharded
+/// slices (`exp_avg.<name>@<start>`), masters as pieces or, without them, the model values.
+struct OptimizerSource<'a> {
+    table: &'a ParamTable,
+    location: &'a str,
+    /// (kind, parameter) → its saved segments `(first element, values)`.
+    segments: std::collections::HashMap<(String, usize), Vec<(usize, Vec<f32>)>>,
+    /// The checkpoint's model values (walk order, burn layout): masters where none are saved.
+    model: Vec<Vec<f32>>,
+}
+
+impl<'a> OptimizerSource<'a> {
+    fn new(table: &'a ParamTable, tensors: &[HostTensor], model: Vec<Vec<f32>>, location: &'a str) -> Result<Self> {
+        let mut segments: std::collections::HashMap<(String, usize), Vec<(usize, Vec<f32>)>> = Default::default();
+        for t in tensors {
+            let Some((kind, rest)) = t.name.split_once('.') else { continue };
+            let (name, start) = match rest.rsplit_once('@') {
+                Some((name, start)) => {
+                    let start = start
+                        .parse()
+                        .map_err(|_| Error::format(location, format!("tensor {}: bad piece offset", t.name)))?;
+                    (name, Some(start))
+                }
+                None => (rest, None),
+            };
+            let Some(p) = table.index_of(name) else { continue };
+            let (first, values) = match start {
+                Some(s) => (s, t.data.clone()),
+                None => {
+                    let mut renamed = t.clone();
+                    renamed.name = name.to_string();
+                    (0, from_disk_layout(&table.specs[p], &renamed, location)?)
+                }
+            };
+            segments.entry((kind.to_string(), p)).or_default().push((first, values));
+        }
+        for list in segments.values_mut() {
+            list.sort_by_key(|(s, _)| *s);
+        }
+        Ok(OptimizerSource { table, location, segments, model })
+    }
+
+    /// Parameter `p`'s `kind` values over `range`.
+    fn range(&mut self, kind: &str, p: usize, range: std::ops::Range<usize>) -> Result<Vec<f32>> {
+        let Some(list) = self.segments.get(&(kind.to_string(), p)) else {
+            if kind == "master" {
+                return Ok(self.model[p][range].to_vec());
+            }
+            let name = &self.table.specs[p].name;
+            return Err(Error::format(self.location, format!("optimizer state has no tensor {kind}.{name}")));
+        };
+        let mut out = vec![0.0f32; range.len()];
+        let mut covered = 0;
+        for (first, values) in list {
+            let (a, b) = ((*first).max(range.start), (first + values.len()).min(range.end));
+            if a < b {
+                out[a - range.start..b - range.start].copy_from_slice(&values[a - first..b - first]);
+                covered += b - a;
+            }
+        }
+        if covered != range.len() {
+            let name = &self.table.specs[p].name;
+            return Err(Error::format(
+                self.location,
+                format!("optimizer state covers {covered} of elements {range:?} of {kind}.{name}"),
+            ));
+        }
+        Ok(out)
+    }
+
+    fn whole(&mut self, kind: &str, p: usize) -> Result<Vec<f32>> {
+        let n = self.table.specs[p].numel();
+        self.range(kind, p, 0..n)
+    }
+
+    fn piece(&mut self, kind: &str, piece: &Piece) -> Result<Vec<f32>> {
+        self.range(kind, piece.param, piece.within.clone())
     }
 }

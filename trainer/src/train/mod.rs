@@ -119,7 +119,7 @@ impl<B: AutodiffBackend> WithObjective<B> for Loop<'_, B> {
         let Loop { opts, device, collective, observer, inputs } = self;
         let cfg = inputs.cfg;
         let (rank, world) = (collective.rank(), collective.world_size());
-        let mut state = TrainState::fresh(&objective, cfg, inputs.train_ids.len(), device)?;
+        let mut state = TrainState::fresh(&objective, cfg, (rank, world), inputs.train_ids.len(), device)?;
         let mut checkpointer = Checkpointer::new(cfg, opts.committer.clone(), rank, world, &state.table.specs)?;
         if let Some(resume) = &opts.resume {
             state = checkpointer.resume(resume, &objective, state, device)?;

@@ -12,14 +12,16 @@ use burn::tensor::backend::AutodiffBackend;
 use super::LOG_TARGET;
 use super::report::StepReport;
 use crate::collective::Collective;
-use crate::collective::ddp::{all_reduce_busbw_gbps, all_reduce_gradients};
+use crate::collective::ddp::{
+    FlatLayout, Reduced, ReducedGradients, all_gather_parameters, all_reduce_busbw_gbps, exchange_gradients,
+};
 use crate::config::JobConfig;
 use crate::control::RunControl;
 use crate::data::sampler::Sampler;
 use crate::data::shards::TokenDataset;
 use crate::metrics::LossSums;
 use crate::model::params::{ParamTable, assign_in_order, gradients_in_order, values_in_order};
-use crate::optim::{AdamW, clip_coefficient, global_norm, learning_rate};
+use crate::optim::{AdamW, Optimizer, ShardedAdamW, clip_coefficient, global_norm, learning_rate};
 use crate::rng::Rng;
 use crate::stages::{Denominators, Draw, Objective};
 use crate::straggler::StragglerWatch;
@@ -29,7 +31,9 @@ use crate::{Error, Result};
 pub struct TrainState<B: AutodiffBackend, M> {
     pub model: M,
     pub table: ParamTable,
-    pub optim: AdamW<B::InnerBackend>,
+    /// The flat parameter space: buckets of the gradient exchange and each rank's slice.
+    pub layout: FlatLayout,
+    pub optim: Optimizer<B::InnerBackend>,
     pub sampler: Sampler,
     /// The rank's random stream (saved and restored with checkpoints).
     pub rng: Rng,
@@ -38,19 +42,27 @@ pub struct TrainState<B: AutodiffBackend, M> {
 }
 
 impl<B: AutodiffBackend, M: burn::module::AutodiffModule<B>> TrainState<B, M> {
-    /// A fresh run: the stage's new model, fresh moments, the sampler at the start.
+    /// A fresh run of rank `rank` of `world`: the stage's new model, fresh moments (of the
+    /// rank's slice when `cluster.zero_stage` shards them), the sampler at the start.
     pub fn fresh<O: Objective<B, Model = M>>(
         objective: &O,
         cfg: &JobConfig,
+        (rank, world): (usize, usize),
         samples: usize,
         device: &B::Device,
     ) -> Result<Self> {
         let model = objective.init_model(device)?;
         let table = ParamTable::of(&model);
-        let optim = AdamW::<B::InnerBackend>::new(&cfg.optim, &table, device);
+        let sizes: Vec<usize> = table.specs.iter().map(|s| s.numel()).collect();
+        let layout = FlatLayout::new(&sizes, cfg.cluster.bucket_elems(), world);
+        let optim = match cfg.cluster.zero_stage {
+            0 => Optimizer::Replicated(AdamW::<B::InnerBackend>::new(&cfg.optim, &table, device)),
+            _ => Optimizer::Sharded(ShardedAdamW::new(&cfg.optim, &table, &layout, rank, device)),
+        };
         Ok(TrainState {
             model,
             table,
+            layout,
             optim,
             sampler: Sampler::new(samples, cfg.job.seed),
             rng: Rng::derive(cfg.job.seed, "train", 0),
@@ -106,32 +118,50 @@ pub fn train_step<B: AutodiffBackend, O: Objective<B>>(
             Some(acc) => acc.into_iter().zip(micro).map(|(a, g)| a + g).collect(),
         });
     }
-    let mut grads = grads.unwrap_or_default();
+    let grads = grads.unwrap_or_default();
     // Compute time so far, without the wait in the step's first collective (where a fast rank
     // waits for the slow one): that difference is what the straggler score looks at.
     let waited_before = collective.take_wait_seconds();
     let computed_s = (started.elapsed().as_secs_f64() - waited_before).max(0.0);
-    let mut rank_compute_ms = vec![0.0; world];
+    let mut rank_compute_ms = vec![computed_s * 1e3];
     let mut busbw = 0.0;
-    if world > 1 {
+    let zero_stage = cfg.cluster.zero_stage;
+    let reduced = if world > 1 || zero_stage > 0 {
         let exchange = Instant::now();
-        grads = all_reduce_gradients::<B::InnerBackend>(collective, grads, cfg.cluster.bucket_elems(), device)?;
-        busbw = all_reduce_busbw_gbps(4 * state.table.numel(), world, exchange.elapsed().as_secs_f64());
-        (sums, rank_compute_ms) = exchange_terms(&sums, computed_s, collective)?;
+        let reduced = exchange_gradients(collective, &state.layout, zero_stage, grads, device)?;
+        if world > 1 {
+            busbw = all_reduce_busbw_gbps(4 * state.table.numel(), world, exchange.elapsed().as_secs_f64());
+            (sums, rank_compute_ms) = exchange_terms(&sums, computed_s, collective)?;
+        }
+        reduced
     } else {
-        rank_compute_ms[0] = computed_s * 1e3;
-    }
-    let collective_s = waited_before + collective.take_wait_seconds();
+        ReducedGradients { values: Reduced::Full(grads), rank_squares: None }
+    };
     let straggler_scores = stragglers.push(&rank_compute_ms);
     warn_of_stragglers(stragglers, &straggler_scores, cfg);
 
     // Clip, update.
-    let grad_norm = global_norm(&grads);
+    let grad_norm = match (reduced.squared_norm(), &reduced.values) {
+        (Some(squares), _) => squares.sqrt(),
+        (None, Reduced::Full(grads)) => global_norm(grads),
+        (None, Reduced::Shard(_)) => return Err(Error::Invalid("a sharded exchange gave no gradient norm".into())),
+    };
     let coef = clip_coefficient(grad_norm, cfg.optim.grad_clip);
-    let grads = if coef < 1.0 { grads.into_iter().map(|g| g * coef).collect() } else { grads };
-    let updated = state.optim.update(values_in_order::<B, _>(&state.model), grads, lr);
+    let updated = match (reduced.values, &mut state.optim) {
+        (Reduced::Full(grads), Optimizer::Replicated(optim)) => {
+            let grads = if coef < 1.0 { grads.into_iter().map(|g| g * coef).collect() } else { grads };
+            optim.update(values_in_order::<B, _>(&state.model), grads, lr)
+        }
+        (Reduced::Shard(grads), Optimizer::Sharded(optim)) => {
+            let mine = optim.update(&values_in_order::<B, _>(&state.model), &grads, coef, lr, device);
+            drop(grads);
+            all_gather_parameters(collective, &state.layout, &mine, device)?
+        }
+        _ => return Err(Error::Invalid("the gradient exchange and the optimizer disagree about sharding".into())),
+    };
     state.model = assign_in_order::<B, _>(state.model, updated);
     state.step += 1;
+    let collective_s = waited_before + collective.take_wait_seconds();
 
     let secs = started.elapsed().as_secs_f64();
     let tokens: usize = batches.iter().map(|b| objective.tokens(b)).sum();

@@ -119,18 +119,23 @@ fn attention_variant() -> Option<Variant> {
         "flash" => Some(Variant::Auto),
         "flash_plain" => Some(Variant::Plain),
         "flash_cmma" => Some(Variant::Cmma),
-        other => panic!("HYWORLD_ATTENTION={other}: expected flash, flash_plain or flash_cmma (trainer/src/model/kernels/cuda.rs)"),
+        other => panic!(
+            "HYWORLD_ATTENTION={other}: expected flash, flash_plain or flash_cmma (trainer/src/model/kernels/cuda.rs)"
+        ),
     })
 }
 
 pub fn flash_last_plan() -> Option<String> {
-    flash::last_plan().map(|plan| format!("{} {}x{} d{}", if plan.cmma { "cmma" } else { "plain" }, plan.br, plan.bc, plan.d))
+    flash::last_plan()
+        .map(|plan| format!("{} {}x{} d{}", if plan.cmma { "cmma" } else { "plain" }, plan.br, plan.bc, plan.d))
 }
 
 /// Once per process: why the flash kernels handed an attention back to burn's.
 fn note_fallback(why: &str) {
     static WARNED: std::sync::Once = std::sync::Once::new();
-    WARNED.call_once(|| tracing::warn!(why, "HYWORLD_ATTENTION: the flash kernels cannot take this attention; burn's runs it"));
+    WARNED.call_once(|| {
+        tracing::warn!(why, "HYWORLD_ATTENTION: the flash kernels cannot take this attention; burn's runs it")
+    });
 }
 
 type FlashInputs<B> = (Tensor<B, 4>, Tensor<B, 4>, Tensor<B, 4>, Tensor<B, 3, Bool>);
@@ -204,7 +209,10 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> FlashBacke
     }
 }
 
-fn flash_tracked<C: FlashBackend, B: Backend>(inputs: FlashInputs<B>, variant: Variant) -> Result<Tensor<B, 4>, FlashInputs<B>> {
+fn flash_tracked<C: FlashBackend, B: Backend>(
+    inputs: FlashInputs<B>,
+    variant: Variant,
+) -> Result<Tensor<B, 4>, FlashInputs<B>> {
     let (q, k, v, mask): FlashInputs<Autodiff<C>> = same(inputs)?;
     let mask_primitive = C::bool_primitive(mask.clone().into_primitive());
     let float = |t: Tensor<Autodiff<C>, 4>| t.into_primitive().tensor();
@@ -218,7 +226,10 @@ fn flash_tracked<C: FlashBackend, B: Backend>(inputs: FlashInputs<B>, variant: V
     }
 }
 
-fn flash_untracked<C: FlashBackend, B: Backend>(inputs: FlashInputs<B>, variant: Variant) -> Result<Tensor<B, 4>, FlashInputs<B>> {
+fn flash_untracked<C: FlashBackend, B: Backend>(
+    inputs: FlashInputs<B>,
+    variant: Variant,
+) -> Result<Tensor<B, 4>, FlashInputs<B>> {
     let (q, k, v, mask): FlashInputs<C> = same(inputs)?;
     let mask_primitive = C::bool_primitive(mask.clone().into_primitive());
     let float = |t: Tensor<C, 4>| t.into_primitive().tensor();

@@ -27,20 +27,20 @@
 //! `FlashAttention` is the one autodiff node: inputs q, k, v; output o; saved q, k, v, o, lse,
 //! the mask and its tile classes.
 
+use burn::backend::autodiff::Autodiff;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
-use burn::backend::autodiff::Autodiff;
-use burn::tensor::ops::FloatTensorOps;
 use burn::tensor::ops::FloatTensor;
+use burn::tensor::ops::FloatTensorOps;
 use burn::tensor::{DType, FloatDType, Shape};
 use burn_cubecl::ops::numeric::empty_device_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
-use cubecl::prelude::*;
 use cubecl::features::MmaConfig;
 use cubecl::ir::{ElemType, FloatKind};
+use cubecl::prelude::*;
 
 use super::flash_plan::{FlashPlan, TILE_BLOCKED, TILE_MIXED, UNITS_PER_ROW};
 
@@ -911,7 +911,8 @@ pub fn plan_for<R: CubeRuntime>(q: &CubeTensor<R>, variant: Variant) -> Result<F
     let elem_bytes = q.dtype.size();
     let props = q.client.properties();
     let max_shared = props.hardware.max_shared_memory_size;
-    if !props.features.plane.contains(cubecl::features::Plane::Ops) || props.hardware.plane_size_min < UNITS_PER_ROW as u32
+    if !props.features.plane.contains(cubecl::features::Plane::Ops)
+        || props.hardware.plane_size_min < UNITS_PER_ROW as u32
     {
         return Err("the device lacks plane shuffles over 4 lanes".into());
     }
@@ -923,7 +924,9 @@ pub fn plan_for<R: CubeRuntime>(q: &CubeTensor<R>, variant: Variant) -> Result<F
         Variant::Cmma => return Err(format!("no 16×16×16 {:?} matrix units on this device", q.dtype)),
     };
     FlashPlan::new(head_dim, elem_bytes, want_cmma, max_shared)
-        .or_else(|| if variant == Variant::Auto { FlashPlan::new(head_dim, elem_bytes, false, max_shared) } else { None })
+        .or_else(
+            || if variant == Variant::Auto { FlashPlan::new(head_dim, elem_bytes, false, max_shared) } else { None },
+        )
         .ok_or_else(|| format!("head dim {head_dim} ({:?}) does not fit {max_shared} bytes of shared memory", q.dtype))
 }
 
@@ -966,8 +969,7 @@ pub fn tile_classes<R: CubeRuntime>(mask: &CubeTensor<R>, plan: &FlashPlan) -> C
     let s = mask.meta.shape();
     let (mb, sq, sk) = (s[0], s[1], s[2]);
     let (nqt, nkt) = plan.tiles(sq, sk);
-    let classes =
-        empty_device_dtype(mask.client.clone(), mask.device.clone(), Shape::new([mb, nqt, nkt]), DType::U32);
+    let classes = empty_device_dtype(mask.client.clone(), mask.device.clone(), Shape::new([mb, nqt, nkt]), DType::U32);
     let tiles = (mb * nqt * nkt) as u32;
     flash_tile_classes_kernel::launch(
         &mask.client,
@@ -1163,7 +1165,9 @@ type Cube<R, F, I, BT> = CubeBackend<R, F, I, BT>;
 #[derive(Debug)]
 struct FlashAttention;
 
-impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<Cube<R, F, I, BT>, 3> for FlashAttention {
+impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<Cube<R, F, I, BT>, 3>
+    for FlashAttention
+{
     type State = Saved<R>;
 
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
@@ -1206,8 +1210,10 @@ pub fn attention_autodiff<R: CubeRuntime, F: FloatElement, I: IntElement, BT: Bo
     );
     Ok(match prep.compute_bound().stateful() {
         OpsKind::Tracked(prep) => {
-            let (o, lse, classes) = forward(q.primitive.clone(), k.primitive.clone(), v.primitive.clone(), &mask, &plan);
-            let saved = Saved { q: q.primitive, k: k.primitive, v: v.primitive, o: o.clone(), lse, mask, classes, plan };
+            let (o, lse, classes) =
+                forward(q.primitive.clone(), k.primitive.clone(), v.primitive.clone(), &mask, &plan);
+            let saved =
+                Saved { q: q.primitive, k: k.primitive, v: v.primitive, o: o.clone(), lse, mask, classes, plan };
             prep.finish(saved, o)
         }
         OpsKind::UnTracked(prep) => prep.finish(forward(q.primitive, k.primitive, v.primitive, &mask, &plan).0),

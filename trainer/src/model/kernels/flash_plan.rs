@@ -319,7 +319,8 @@ mod tests {
             (AttentionDims { b: 2, h: 2, kv: 2, sq: 3, sk: 11, d: 4, mb: 2 }, false, Some(vec![6, 2])),
         ] {
             let AttentionDims { b, h, kv, sq, sk, d, mb } = dims;
-            let (q, k, v, g) = (rand(b * h * sq * d, 1), rand(b * kv * sk * d, 2), rand(b * kv * sk * d, 3), rand(b * h * sq * d, 4));
+            let (q, k, v, g) =
+                (rand(b * h * sq * d, 1), rand(b * kv * sk * d, 2), rand(b * kv * sk * d, 3), rand(b * h * sq * d, 4));
             let mask = build_mask(mb, sq, sk, causal, lengths.as_deref(), None);
             let r = reference(dims, &q, &k, &v, &mask, &g);
 

@@ -19,8 +19,12 @@ use self::predict::{ScenePrediction, predict_scenes};
 use super::{EvalRequest, Evaluation};
 use crate::Result;
 use crate::checkpoint::CheckpointData;
-use crate::config::JobConfig;
+use crate::config::{ActionHead, JobConfig};
 use crate::data::Progress;
+use crate::data::pipeline::HISTORY_DELTAS;
+use crate::model::vla::VlaDims;
+use crate::model::world_model::WorldModelDims;
+use crate::plan::{ModelShape, Tower};
 
 /// The logged terms: the head's action loss (flow MSE or selection KL) and the latent MSE.
 pub const TERMS: &[&str] = &["action_loss", "latent_mse"];
@@ -34,6 +38,42 @@ pub fn summary(cfg: &JobConfig, first: &dyn Fn(&str) -> f64, last: &dyn Fn(&str)
         last("action_loss"),
         last("latent_mse")
     )
+}
+
+/// The co-fine-tuning model as the memory plan sees it: the backbone over the history (at most
+/// `data.seq_len` tokens: the plan takes that bound) and the expert over its prefix and head
+/// tokens, attending to both; no LM head.
+pub fn model_shape(cfg: &JobConfig) -> ModelShape {
+    let world = WorldModelDims {
+        model: cfg.model.clone(),
+        vocab_size: cfg.tokens.vocab_size() as usize,
+        latent_dim: cfg.data.latent_dim(),
+    };
+    let steps = (cfg.data.future_seconds * cfg.data.hz).round() as usize;
+    let c = &cfg.cofinetune;
+    let dims = VlaDims::new(world.clone(), c, HISTORY_DELTAS, steps, c.num_anchors);
+    let s = cfg.data.seq_len;
+    let head_tokens = if c.head == ActionHead::Selection { c.selection_queries } else { steps };
+    let expert_tokens = dims.prefix_len() + head_tokens;
+    let e = &dims.expert;
+    let expert = Tower {
+        name: "action expert",
+        layers: e.num_hidden_layers,
+        hidden: e.hidden_size,
+        intermediate: e.intermediate_size,
+        heads: e.num_attention_heads,
+        kv_heads: e.num_key_value_heads,
+        head_dim: e.head_dim,
+        tokens: expert_tokens,
+        keys: s + expert_tokens,
+    };
+    ModelShape {
+        parameters: dims.parameter_count(),
+        largest_parameter: world.largest_parameter(),
+        towers: vec![super::pretrain::backbone_tower(cfg, s), expert],
+        logits_vocab: 0,
+        logits_tokens: 0,
+    }
 }
 
 /// `hyworld eval` of a co-fine-tuned policy: NC, DAC, TTC, C, EP and PDMS on the held-out

@@ -25,6 +25,7 @@ use crate::data::shards::{Sample, TokenDataset};
 use crate::data::split::{scenes_or_held_out, training_indices};
 use crate::metrics::LossSums;
 use crate::model::world_model::{WorldModel, WorldModelDims};
+use crate::plan::{ModelShape, Tower};
 use crate::storage::Storage;
 use crate::tokenize::vocab::VocabLayout;
 use crate::tokenize::vqgan::psnr;
@@ -118,6 +119,40 @@ pub fn summary(last: &dyn Fn(&str) -> f64) -> String {
         last("ce_vision"),
         last("latent_mse")
     )
+}
+
+/// The world model as the memory plan sees it: one tower over `data.seq_len` tokens, logits
+/// over the whole vocabulary at every token.
+pub fn model_shape(cfg: &JobConfig) -> ModelShape {
+    let dims = WorldModelDims {
+        model: cfg.model.clone(),
+        vocab_size: cfg.tokens.vocab_size() as usize,
+        latent_dim: cfg.data.latent_dim(),
+    };
+    let s = cfg.data.seq_len;
+    ModelShape {
+        parameters: dims.parameter_count(),
+        largest_parameter: dims.largest_parameter(),
+        towers: vec![backbone_tower(cfg, s)],
+        logits_vocab: dims.vocab_size,
+        logits_tokens: s,
+    }
+}
+
+/// The backbone of `cfg`'s model over `tokens` tokens per sample.
+pub fn backbone_tower(cfg: &JobConfig, tokens: usize) -> Tower {
+    let m = &cfg.model;
+    Tower {
+        name: "backbone",
+        layers: m.num_hidden_layers,
+        hidden: m.hidden_size,
+        intermediate: m.intermediate_size,
+        heads: m.num_attention_heads,
+        kv_heads: m.num_key_value_heads,
+        head_dim: m.head_dim(),
+        tokens,
+        keys: tokens,
+    }
 }
 
 /// The world model a pre-training checkpoint holds, and its dims.

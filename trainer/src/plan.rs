@@ -1,0 +1,326 @@
+//! The memory plan of a job: what one rank holds, term by term — parameters, gradients, f32
+//! master weights and AdamW moments (as `cluster.zero_stage` spreads them), activations (with
+//! the attention implementation the run would use, at the config's micro-batch and sequence
+//! length), logits and cross-entropy, the exchange's buffers — against the device it assumes
+//! (`cluster.device_memory_gib`), and the host RAM beside it. Beside the total, what per-layer
+//! activation checkpointing would leave (the trainer does not checkpoint activations yet).
+//!
+//! The figures are a model, not a measurement: activation terms count the tensors the backward
+//! keeps per layer (read off `model/layers.rs`), not the allocator's pools and workspaces.
+
+use crate::config::{CollectiveBackend, JobConfig, Precision};
+
+/// The shape of a stage's model, as the plan needs it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelShape {
+    /// Parameters in all.
+    pub parameters: usize,
+    /// The largest single parameter (the host exchange keeps one at a time).
+    pub largest_parameter: usize,
+    /// The transformer towers the step runs, each over its own tokens per sample.
+    pub towers: Vec<Tower>,
+    /// Rows of the LM head whose logits the loss takes at every token (0: no token CE).
+    pub logits_vocab: usize,
+    /// Tokens per sample the logits cover.
+    pub logits_tokens: usize,
+}
+
+/// One transformer tower (the backbone, the action expert).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Tower {
+    pub name: &'static str,
+    pub layers: usize,
+    pub hidden: usize,
+    pub intermediate: usize,
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    /// Tokens per sample its queries run over, and the keys they attend to.
+    pub tokens: usize,
+    pub keys: usize,
+}
+
+/// Which attention the activation terms assume.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttentionKind {
+    /// The explicit form: scores and probabilities [b, h, s, s] kept for the backward.
+    Explicit,
+    /// Flash attention (`HYWORLD_ATTENTION=flash`): the output and a log-sum-exp per row.
+    Flash,
+}
+
+/// One figure of the plan.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Term {
+    pub name: String,
+    pub bytes: f64,
+    /// What the figure is made of, in words.
+    pub how: String,
+}
+
+/// Per-rank device memory and host RAM of a job.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MemoryPlan {
+    pub device: Vec<Term>,
+    pub host: Vec<Term>,
+    pub device_capacity: f64,
+    /// The activation terms if every transformer layer kept only its input (and one layer were
+    /// recomputed at a time).
+    pub checkpointed_activations: f64,
+}
+
+const GIB: f64 = (1u64 << 30) as f64;
+
+impl MemoryPlan {
+    pub fn device_total(&self) -> f64 {
+        self.device.iter().map(|t| t.bytes).sum()
+    }
+
+    pub fn host_total(&self) -> f64 {
+        self.host.iter().map(|t| t.bytes).sum()
+    }
+
+    /// [`MemoryPlan::device_total`] with the activations checkpointed per layer.
+    pub fn checkpointed_total(&self) -> f64 {
+        let activations: f64 = self.device.iter().filter(|t| t.name.starts_with("activations")).map(|t| t.bytes).sum();
+        self.device_total() - activations + self.checkpointed_activations
+    }
+
+    pub fn fits(&self) -> bool {
+        self.device_total() <= self.device_capacity
+    }
+
+    /// The largest device term.
+    pub fn largest(&self) -> Option<&Term> {
+        self.device.iter().max_by(|a, b| a.bytes.total_cmp(&b.bytes))
+    }
+
+    /// The plan as a table (GiB per term), ending in the verdict.
+    pub fn render(&self) -> Vec<String> {
+        let mut out = vec![format!("{:<34} {:>10}  {}", "per rank, device", "GiB", "")];
+        for t in &self.device {
+            out.push(format!("{:<34} {:>10.2}  {}", t.name, t.bytes / GIB, t.how));
+        }
+        out.push(format!(
+            "{:<34} {:>10.2}  of {:.0} GiB: {}",
+            "device total",
+            self.device_total() / GIB,
+            self.device_capacity / GIB,
+            if self.fits() { "fits".to_string() } else { self.overflow_message() }
+        ));
+        out.push(format!(
+            "{:<34} {:>10.2}  with per-layer activation checkpointing (not implemented yet): activations {:.2} GiB",
+            "device total, checkpointed",
+            self.checkpointed_total() / GIB,
+            self.checkpointed_activations / GIB
+        ));
+        out.push(format!("{:<34} {:>10}", "per rank, host RAM", "GiB"));
+        for t in &self.host {
+            out.push(format!("{:<34} {:>10.2}  {}", t.name, t.bytes / GIB, t.how));
+        }
+        out.push(format!("{:<34} {:>10.2}", "host total", self.host_total() / GIB));
+        out
+    }
+
+    /// Why the plan does not fit, naming the largest term.
+    pub fn overflow_message(&self) -> String {
+        let largest = self
+            .largest()
+            .map_or(String::new(), |t| format!("; the largest term is {} ({:.1} GiB)", t.name, t.bytes / GIB));
+        format!(
+            "exceeds cluster.device_memory_gib = {:.0} by {:.1} GiB{largest}",
+            self.device_capacity / GIB,
+            (self.device_total() - self.device_capacity) / GIB
+        )
+    }
+}
+
+/// The plan of `cfg` for a model of `shape`, with `attention` and a fused (`fused_ce`) or
+/// composed token cross-entropy.
+pub fn plan(cfg: &JobConfig, shape: &ModelShape, attention: AttentionKind, fused_ce: bool) -> MemoryPlan {
+    let c = &cfg.cluster;
+    let (p, world, stage) = (shape.parameters as f64, c.world_size() as f64, c.zero_stage);
+    let param_bytes = match c.precision {
+        Precision::Bf16 => 2.0,
+        Precision::F32 => 4.0,
+    };
+    let half = param_bytes < 4.0;
+    let share = if stage == 0 { 1.0 } else { 1.0 / world };
+    let b = cfg.train.micro_batch as f64;
+    let device_nccl = c.collective == CollectiveBackend::Nccl;
+    let mut device = vec![
+        Term { name: "parameters".into(), bytes: p * param_bytes, how: format!("{} × {param_bytes} B", count(p)) },
+        Term {
+            name: "gradients".into(),
+            bytes: p * param_bytes,
+            how: "every parameter's, at the end of the backward (burn hands them over together)".into(),
+        },
+        Term {
+            name: "f32 master weights".into(),
+            bytes: if stage > 0 || half { 4.0 * p * share } else { 0.0 },
+            how: match (stage, half) {
+                (0, false) => "none: f32 parameters are their own masters".into(),
+                (0, true) => "every parameter, f32".into(),
+                _ => format!("the rank's 1/{world} slice (ZeRO-{stage}), f32"),
+            },
+        },
+        Term {
+            name: "AdamW moments".into(),
+            bytes: 8.0 * p * share,
+            how: if stage == 0 {
+                "two f32 per parameter".into()
+            } else {
+                format!("two f32 per parameter of the 1/{world} slice")
+            },
+        },
+    ];
+    device.push(Term {
+        name: "gradient exchange".into(),
+        bytes: if device_nccl && stage == 0 { 4.0 * p } else { 0.0 },
+        how: if device_nccl && stage == 0 {
+            "every gradient cast to f32 and concatenated for one NCCL all-reduce".into()
+        } else {
+            "on the host (see below)".into()
+        },
+    });
+    let mut checkpointed_activations = 0.0;
+    for tower in &shape.towers {
+        let (per_layer, how) = layer_activations(tower, b, param_bytes, attention);
+        let layers = tower.layers as f64;
+        let inputs = layers * b * tower.tokens as f64 * tower.hidden as f64 * param_bytes;
+        checkpointed_activations += inputs + per_layer;
+        device.push(Term {
+            name: format!("activations: {}", tower.name),
+            bytes: layers * per_layer,
+            how: format!("{} layers × ({how})", tower.layers),
+        });
+    }
+    if shape.logits_vocab > 0 {
+        let logits = b * shape.logits_tokens as f64 * shape.logits_vocab as f64;
+        let (bytes, how) = if fused_ce {
+            (
+                2.0 * logits * param_bytes,
+                "logits and their gradient; the fused CE keeps a log-sum-exp per row".to_string(),
+            )
+        } else {
+            (
+                logits * (param_bytes + 8.0),
+                "logits, and their f32 widening and log-softmax kept for the backward".to_string(),
+            )
+        };
+        device.push(Term { name: "logits and cross-entropy".into(), bytes, how });
+    }
+    let bucket = 4.0 * c.bucket_elems() as f64;
+    let largest = 4.0 * shape.largest_parameter as f64;
+    let mut host = vec![Term {
+        name: "gradient exchange".into(),
+        bytes: match (device_nccl && stage == 0, stage) {
+            (true, _) => 0.0,
+            (false, 1) => 4.0 * p,
+            (false, 0) => bucket + largest,
+            (false, _) => bucket + largest + 4.0 * p / world,
+        },
+        how: match (device_nccl && stage == 0, stage) {
+            (true, _) => "none: NCCL reduces in GPU memory".into(),
+            (false, 0) => "one bucket and one parameter's f32 copy at a time".into(),
+            (false, 1) => "the whole gradient flattened in f32, then reduce-scattered".into(),
+            (false, _) => "one bucket, one parameter, and the rank's f32 gradient slice".into(),
+        },
+    }];
+    if stage > 0 {
+        host.push(Term {
+            name: "parameter all-gather".into(),
+            bytes: bucket + largest,
+            how: "one bucket and one parameter being assembled".into(),
+        });
+    }
+    host.push(Term {
+        name: "checkpoint copy".into(),
+        bytes: (4.0 + 8.0) * p / world + if stage > 0 && half { 4.0 * p / world } else { 0.0 },
+        how: "the rank's share of the f32 model and the moments, while it uploads".into(),
+    });
+    MemoryPlan { device, host, device_capacity: c.device_memory_gib * GIB, checkpointed_activations }
+}
+
+/// Bytes one layer keeps for the backward at micro-batch `b`, and how they are made up: the
+/// activations of `model/layers.rs` (input, norms, q/k/v before and after RoPE, the grouped
+/// k/v repeated per head, the attention output, the residual, the SwiGLU's gate, up, SiLU and
+/// product), plus the attention's own.
+fn layer_activations(t: &Tower, b: f64, bytes: f64, attention: AttentionKind) -> (f64, String) {
+    let (s, keys, d, i) = (t.tokens as f64, t.keys as f64, t.hidden as f64, t.intermediate as f64);
+    let (q, kv) = ((t.heads * t.head_dim) as f64, (t.kv_heads * t.head_dim) as f64);
+    let rows = 5.0 * d + 2.0 * q + 3.0 * kv + 2.0 * q + 4.0 * i;
+    let dense = b * s * rows * bytes;
+    let heads = t.heads as f64;
+    let (attn, how) = match attention {
+        AttentionKind::Explicit => (2.0 * b * heads * s * keys * bytes, "scores and probabilities [b, h, s, s]"),
+        AttentionKind::Flash => (b * heads * s * 4.0, "flash: a log-sum-exp per row"),
+    };
+    (dense + attn, format!("{:.0} values per token + {how}", rows))
+}
+
+/// A count with its order of magnitude (8.5 B, 284 M).
+fn count(n: f64) -> String {
+    match n {
+        n if n >= 1e9 => format!("{:.2} B", n / 1e9),
+        n if n >= 1e6 => format!("{:.0} M", n / 1e6),
+        n => format!("{n:.0}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shape() -> ModelShape {
+        ModelShape {
+            parameters: 1_000_000,
+            largest_parameter: 100_000,
+            towers: vec![Tower {
+                name: "backbone",
+                layers: 2,
+                hidden: 64,
+                intermediate: 128,
+                heads: 4,
+                kv_heads: 2,
+                head_dim: 16,
+                tokens: 256,
+                keys: 256,
+            }],
+            logits_vocab: 1000,
+            logits_tokens: 256,
+        }
+    }
+
+    fn bytes(plan: &MemoryPlan, name: &str) -> f64 {
+        plan.device.iter().find(|t| t.name == name).map(|t| t.bytes).unwrap_or_else(|| panic!("no term {name}"))
+    }
+
+    #[test]
+    fn sharding_divides_the_optimizer_by_the_world_and_flash_drops_the_score_matrices() {
+        let mut cfg = JobConfig::default();
+        cfg.cluster.workers_per_node = 4;
+        cfg.train.micro_batch = 2;
+        let replicated = plan(&cfg, &shape(), AttentionKind::Explicit, false);
+        assert_eq!(bytes(&replicated, "AdamW moments"), 8e6);
+        assert_eq!(bytes(&replicated, "f32 master weights"), 0.0);
+        cfg.cluster.zero_stage = 2;
+        let sharded = plan(&cfg, &shape(), AttentionKind::Explicit, false);
+        assert_eq!(bytes(&sharded, "AdamW moments"), 2e6);
+        assert_eq!(bytes(&sharded, "f32 master weights"), 1e6);
+        // Per layer: 2 × 256 tokens × (5·64 + 4·64 + 3·32 + 4·128) values × 4 B, and the scores
+        // and probabilities 2 × 4 heads × 256² × 4 B each.
+        let dense = 2.0 * 256.0 * (5.0 * 64.0 + 4.0 * 64.0 + 3.0 * 32.0 + 4.0 * 128.0) * 4.0;
+        let scores = 2.0 * 2.0 * 4.0 * 256.0 * 256.0 * 4.0;
+        assert_eq!(bytes(&sharded, "activations: backbone"), 2.0 * (dense + scores));
+        let flash = plan(&cfg, &shape(), AttentionKind::Flash, true);
+        assert_eq!(bytes(&flash, "activations: backbone"), 2.0 * (dense + 2.0 * 4.0 * 256.0 * 4.0));
+        assert_eq!(bytes(&flash, "logits and cross-entropy"), 2.0 * 2.0 * 256.0 * 1000.0 * 4.0);
+        assert!(flash.checkpointed_total() < flash.device_total());
+        cfg.cluster.device_memory_gib = 1e-4;
+        let tight = plan(&cfg, &shape(), AttentionKind::Flash, true);
+        // 2 layers × 2.4 MB of activations outweigh the 4.1 MB of logits.
+        let message = tight.overflow_message();
+        assert!(!tight.fits() && message.contains("largest term is activations: backbone"), "{message}");
+    }
+}
