@@ -286,7 +286,7 @@ fn loopback_gbps(mib: usize) -> Result<f64> {
     Ok(got as f64 / secs / 1e9)
 }
 
-fn free_ports(n: usize) -> Result<Vec<String>> {
+pub(crate) fn free_ports(n: usize) -> Result<Vec<String>> {
     // Bind all at once so the ports are distinct, then release them for the ranks.
     let listeners: Vec<TcpListener> = (0..n).map(|_| TcpListener::bind("127.0.0.1:0")).collect::<Result<_, _>>()?;
     Ok(listeners.iter().map(|l| l.local_addr().map(|a| a.to_string())).collect::<Result<_, _>>()?)

@@ -3,6 +3,7 @@
 
 mod bench;
 mod bench_kernels;
+mod bench_memory;
 mod cluster;
 mod commands;
 mod plot;
@@ -291,6 +292,13 @@ enum BenchCommand {
     /// One rank of `bench allreduce` (started by it).
     #[command(hide = true)]
     AllreduceRank(bench::RankArgs),
+    /// Resident memory of the gradient exchange and the optimizer per rank, for each
+    /// `cluster.zero_stage` and two model sizes (one process per rank over TCP): the exchange's
+    /// peak above the gradients, and the optimizer's bytes beside the replicated one's.
+    Memory(bench_memory::MemoryArgs),
+    /// One rank of `bench memory` (started by it).
+    #[command(hide = true)]
+    MemoryRank(bench_memory::MemoryRankArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -438,6 +446,8 @@ fn run() -> Result<()> {
         Command::Ckpt { command: CkptCommand::Inspect { url } } => commands::ckpt_inspect(&url),
         Command::Bench { command: BenchCommand::Allreduce(args) } => bench::allreduce(&args),
         Command::Bench { command: BenchCommand::AllreduceRank(args) } => bench::allreduce_rank(&args),
+        Command::Bench { command: BenchCommand::Memory(args) } => bench_memory::memory(&args),
+        Command::Bench { command: BenchCommand::MemoryRank(args) } => bench_memory::memory_rank(&args),
         Command::Bench { command: BenchCommand::Checkpoint(args) } => bench::checkpoint(&args),
         Command::Bench { command: BenchCommand::Step(args) } => bench::step(&args),
         Command::Bench { command: BenchCommand::Kernels(args) } => bench_kernels::kernels(&args),

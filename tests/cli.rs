@@ -776,3 +776,53 @@ fn the_memory_plan_of_the_paper_config_shows_every_term_and_validate_warns_that_
     let explicit = run(&strings(&["plan", "--config", path, "--attention", "explicit"]));
     assert!(explicit.contains("scores and probabilities"), "{explicit}");
 }
+
+/// `bench memory` at a small shape (2 ranks over TCP, 1 and 3 layers of width 256, 0.5 MiB
+/// buckets): the streamed exchanges' peak (stages 0 and 2) stays a bucket and a parameter or two
+/// whatever the model's size, the sharded optimizer is about half the replicated one, and every
+/// stage gives one gradient norm (the bench itself checks that).
+#[test]
+fn bench_memory_shows_the_streamed_exchange_and_the_sharded_optimizer() {
+    let out = run(&strings(&[
+        "bench",
+        "memory",
+        "--ranks",
+        "2",
+        "--layers",
+        "1,3",
+        "--set",
+        "model.hidden_size=256",
+        "--set",
+        "model.intermediate_size=1024",
+        "--set",
+        "model.num_attention_heads=4",
+        "--set",
+        "model.num_key_value_heads=2",
+        "--set",
+        "cluster.bucket_mib=0.5",
+    ]));
+    let line = out.lines().rev().find(|l| l.starts_with('{')).expect("a JSON line");
+    let v: Value = serde_json::from_str(line).unwrap();
+    let runs = v["runs"].as_array().expect("runs");
+    assert_eq!(runs.len(), 6, "{v}");
+    let get = |layers: u64, stage: u64, key: &str| -> f64 {
+        let run = runs.iter().find(|r| r["layers"] == layers && r["zero_stage"] == stage).expect("a run");
+        run[key].as_f64().unwrap_or_else(|| panic!("{key} in {run}"))
+    };
+    let (small, large) = (get(1, 0, "model_f32_mib"), get(3, 0, "model_f32_mib"));
+    assert!(large > 2.0 * small, "3 layers must be the larger model: {small} vs {large} MiB");
+    for stage in [0, 2] {
+        let (peak_small, peak_large) =
+            (get(1, stage, "exchange_peak_mib_max_rank"), get(3, stage, "exchange_peak_mib_max_rank"));
+        assert!(
+            peak_large < peak_small + 1.5,
+            "stage {stage}: the peak grew with the model: {peak_small} → {peak_large}"
+        );
+        assert!(peak_large < 0.25 * large, "stage {stage}: a {peak_large} MiB peak for a {large} MiB gradient: {v}");
+    }
+    // Resident memory moves by a MiB or so with the heap's small blocks: judge the larger model.
+    for stage in [1, 2] {
+        let ratio = get(3, stage, "optimizer_vs_replicated");
+        assert!((0.35..0.7).contains(&ratio), "stage {stage}: optimizer ratio {ratio} (½ expected): {v}");
+    }
+}

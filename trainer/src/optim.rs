@@ -274,8 +274,8 @@ impl<B: Backend> AdamW<B> {
 }
 
 /// AdamW over one rank's slice of the flat parameter space (`cluster.zero_stage` ≥ 1): f32
-/// master weights and moments of its owned pieces only ([`FlatLayout::owned_pieces`]), a
-/// `1 / world` share of the replicated optimizer's. Each piece updates element by element as
+/// master weights (for a half-precision model) and moments of its owned pieces only
+/// ([`FlatLayout::owned_pieces`]), a `1 / world` share of the replicated optimizer's. Each piece updates element by element as
 /// its slice of the whole parameter would ([`adamw_step`]), so a sharded run's weights are the
 /// replicated run's, bit for bit.
 pub struct ShardedAdamW<B: Backend> {
@@ -285,8 +285,8 @@ pub struct ShardedAdamW<B: Backend> {
     pieces: Vec<Piece>,
     decay: Vec<bool>,
     moments: Vec<Moments<B>>,
-    /// The pieces' master weights in the state's float type; taken from the model at the first
-    /// update (or set from a checkpoint).
+    /// The pieces' master weights in the state's float type, kept between updates only for a
+    /// half-precision model; otherwise (and at the first update) read from the model.
     master: Vec<Tensor<B, 1>>,
 }
 
@@ -371,6 +371,12 @@ impl<B: Backend> ShardedAdamW<B> {
             let updated = adamw_step(p, g, mom, decay, &hyper);
             out.extend(shared_tensor_to_vec(updated.clone()));
             self.master.push(updated);
+        }
+        // A model in the state's own float type holds the masters exactly once the slice is
+        // all-gathered into it: keeping a copy would cost 4 bytes per owned element for nothing,
+        // so the next update reads them from the model again (bit for bit the same values).
+        if params.first().is_some_and(|p| p.dtype() == state_dtype::<B>()) {
+            self.master.clear();
         }
         out
     }

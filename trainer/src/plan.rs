@@ -157,9 +157,9 @@ pub fn plan(cfg: &JobConfig, shape: &ModelShape, attention: AttentionKind, fused
         },
         Term {
             name: "f32 master weights".into(),
-            bytes: if stage > 0 || half { 4.0 * p * share } else { 0.0 },
+            bytes: if half { 4.0 * p * share } else { 0.0 },
             how: match (stage, half) {
-                (0, false) => "none: f32 parameters are their own masters".into(),
+                (_, false) => "none: f32 parameters are their own masters".into(),
                 (0, true) => "every parameter, f32".into(),
                 _ => format!("the rank's 1/{world} slice (ZeRO-{stage}), f32"),
             },
@@ -307,7 +307,12 @@ mod tests {
         cfg.cluster.zero_stage = 2;
         let sharded = plan(&cfg, &shape(), AttentionKind::Explicit, false);
         assert_eq!(bytes(&sharded, "AdamW moments"), 2e6);
-        assert_eq!(bytes(&sharded, "f32 master weights"), 1e6);
+        assert_eq!(bytes(&sharded, "f32 master weights"), 0.0);
+        cfg.cluster.precision = Precision::Bf16;
+        let half = plan(&cfg, &shape(), AttentionKind::Explicit, false);
+        assert_eq!(bytes(&half, "f32 master weights"), 1e6);
+        assert_eq!(bytes(&half, "parameters"), 2e6);
+        cfg.cluster.precision = Precision::F32;
         // Per layer: 2 × 256 tokens × (5·64 + 4·64 + 3·32 + 4·128) values × 4 B, and the scores
         // and probabilities 2 × 4 heads × 256² × 4 B each.
         let dense = 2.0 * 256.0 * (5.0 * 64.0 + 4.0 * 64.0 + 3.0 * 32.0 + 4.0 * 128.0) * 4.0;

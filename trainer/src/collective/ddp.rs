@@ -163,15 +163,19 @@ fn squares(values: &[f32]) -> f64 {
 }
 
 /// Host copies of the gradients, one parameter at a time, consumed in flat order: what a
-/// bucket copies out of the gradients without a full-model host vector.
-struct HostCursor<'a, B: Backend> {
-    grads: &'a [Tensor<B, 1>],
+/// bucket copies out of the gradients without a full-model host vector. The cursor owns the
+/// gradients and frees each one as soon as its host copy is made, so while the summed
+/// parameters are assembled the gradients they replace shrink away, and the exchange's peak
+/// above the gradients is a bucket, one parameter's host copy and one half-assembled
+/// parameter, whatever the model's size (`hyworld bench memory` measures it).
+struct HostCursor<B: Backend> {
+    grads: Vec<Option<Tensor<B, 1>>>,
     current: Option<(usize, Vec<f32>)>,
 }
 
-impl<'a, B: Backend> HostCursor<'a, B> {
-    fn new(grads: &'a [Tensor<B, 1>]) -> Self {
-        HostCursor { grads, current: None }
+impl<B: Backend> HostCursor<B> {
+    fn new(grads: Vec<Tensor<B, 1>>) -> Self {
+        HostCursor { grads: grads.into_iter().map(Some).collect(), current: None }
     }
 
     /// Append the bucket's values to `out` (cleared first).
@@ -179,7 +183,10 @@ impl<'a, B: Backend> HostCursor<'a, B> {
         out.clear();
         for piece in pieces {
             if self.current.as_ref().is_none_or(|(p, _)| *p != piece.param) {
-                self.current = Some((piece.param, tensor_to_vec(self.grads[piece.param].clone())));
+                // Drop the previous copy before making the next: one parameter at a time.
+                self.current = None;
+                let values = self.grads[piece.param].take().map(tensor_to_vec).unwrap_or_default();
+                self.current = Some((piece.param, values));
             }
             if let Some((_, values)) = &self.current {
                 out.extend_from_slice(&values[piece.within.clone()]);
@@ -263,7 +270,7 @@ pub fn all_reduce_gradients<B: Backend>(
         Err(grads) => grads,
     };
     let world = layout.world;
-    let mut cursor = HostCursor::new(&grads);
+    let mut cursor = HostCursor::new(grads);
     let mut assembly = Assembly::<B>::new(layout, device);
     let mut rank_squares = vec![0.0f64; world];
     let mut bucket = Vec::with_capacity(layout.bucket.min(layout.len()));
@@ -314,7 +321,7 @@ fn reduce_scatter_streamed<B: Backend>(
 ) -> Result<ReducedGradients<B>> {
     let rank = collective.rank();
     let mut shard = vec![0.0f32; layout.owned_len(rank)];
-    let mut cursor = HostCursor::new(&grads);
+    let mut cursor = HostCursor::new(grads);
     let mut bucket = Vec::with_capacity(layout.bucket.min(layout.len()));
     let mut at = 0;
     for range in layout.buckets() {
@@ -326,7 +333,6 @@ fn reduce_scatter_streamed<B: Backend>(
         at += own;
     }
     drop(cursor);
-    drop(grads);
     shard_result(collective, shard)
 }
 
