@@ -332,6 +332,17 @@ fn config_errors_name_the_field() {
         "GQA error should name both fields:\n{err}"
     );
 
+    // Durations must be finite and convertible (nan passed the heartbeat check, 1e30 panicked).
+    for (field, value) in [
+        ("cluster.heartbeat_timeout_s", "nan"),
+        ("cluster.heartbeat_timeout_s", "inf"),
+        ("checkpoint.upload_timeout_s", "1e30"),
+        ("cluster.rendezvous_timeout_s", "1e300"),
+    ] {
+        let err = run_fails(&strings(&["config", "validate", "--set", &format!("{field}={value}")]));
+        assert!(err.contains(field), "{field}={value} must be refused by name:\n{err}");
+    }
+
     let err = run_fails(&strings(&["config", "validate", "--set", "train.stepz=1"]));
     assert!(err.contains("train.stepz"), "unknown override should name `train.stepz`:\n{err}");
 

@@ -889,7 +889,7 @@ impl JobConfig {
         positive("train.log_every", tr.log_every as usize)?;
 
         non_empty("checkpoint.url", &self.checkpoint.url)?;
-        positive_f("checkpoint.upload_timeout_s", self.checkpoint.upload_timeout_s)?;
+        seconds("checkpoint.upload_timeout_s", self.checkpoint.upload_timeout_s)?;
         non_empty("job.name", &self.job.name)?;
         if self.job.name.contains('/') || self.job.name.contains("..") {
             return Err(Error::config("job.name", "must not contain '/' or '..'"));
@@ -919,11 +919,12 @@ impl JobConfig {
             ));
         }
         positive_f("cluster.device_memory_gib", self.cluster.device_memory_gib)?;
-        positive_f("cluster.collective_timeout_s", self.cluster.collective_timeout_s)?;
-        positive_f("cluster.heartbeat_interval_s", self.cluster.heartbeat_interval_s)?;
+        seconds("cluster.collective_timeout_s", self.cluster.collective_timeout_s)?;
+        seconds("cluster.heartbeat_interval_s", self.cluster.heartbeat_interval_s)?;
         positive("cluster.straggler_window", self.cluster.straggler_window)?;
         positive_f("cluster.straggler_factor", self.cluster.straggler_factor)?;
-        positive_f("cluster.rendezvous_timeout_s", self.cluster.rendezvous_timeout_s)?;
+        seconds("cluster.rendezvous_timeout_s", self.cluster.rendezvous_timeout_s)?;
+        seconds("cluster.heartbeat_timeout_s", self.cluster.heartbeat_timeout_s)?;
         if self.cluster.heartbeat_timeout_s <= self.cluster.heartbeat_interval_s {
             return Err(Error::config(
                 "cluster.heartbeat_timeout_s",
@@ -943,6 +944,19 @@ fn positive(field: &str, v: usize) -> Result<()> {
 
 fn positive_f(field: &str, v: f64) -> Result<()> {
     if v.is_finite() && v > 0.0 { Ok(()) } else { Err(Error::config(field, format!("must be positive, got {v}"))) }
+}
+
+/// The longest duration a config may name: 30 days, far inside what a `Duration` holds (a
+/// value such as 1e30 would panic where it is converted).
+pub const MAX_SECONDS: f64 = 30.0 * 86400.0;
+
+/// A duration in seconds: finite, positive and at most [`MAX_SECONDS`].
+fn seconds(field: &str, v: f64) -> Result<()> {
+    positive_f(field, v)?;
+    if v > MAX_SECONDS {
+        return Err(Error::config(field, format!("is {v} s; at most {MAX_SECONDS} s (30 days)")));
+    }
+    Ok(())
 }
 
 fn non_negative_f(field: &str, v: f64) -> Result<()> {

@@ -317,7 +317,7 @@ fn writer_loop(mut stream: TcpStream, rx: Receiver<ToWriter>, error: Arc<Mutex<O
 
 /// Frames from the predecessor, read ahead on their own thread so that receiving overlaps the
 /// adding and forwarding done by the caller. Buffers come back through `recycle`.
-fn reader_loop(
+pub(super) fn reader_loop(
     mut stream: TcpStream,
     frames: Sender<std::result::Result<Vec<f32>, String>>,
     recycle: Receiver<Vec<f32>>,
@@ -327,6 +327,14 @@ fn reader_loop(
         let mut header = [0u8; 4];
         let read = stream.read_exact(&mut header).and_then(|_| {
             let len = u32::from_le_bytes(header) as usize;
+            // Every frame is at most one ring chunk: refuse a larger length before allocating
+            // what the wire says (4 bytes could otherwise ask for 16 GiB).
+            if len > ring::CHUNK_ELEMS {
+                return Err(std::io::Error::new(
+                    ErrorKind::InvalidData,
+                    format!("a frame of {len} values, over the {} of a ring chunk", ring::CHUNK_ELEMS),
+                ));
+            }
             let mut buf = recycle.try_recv().unwrap_or_default();
             buf.resize(len, 0.0);
             stream.read_exact(as_bytes_mut(&mut buf)).map(|_| buf)

@@ -753,3 +753,20 @@ fn one_float_sums_in_rank_order_and_a_gather_of_scalars_hands_out_the_partial_no
         }
     }
 }
+
+/// A peer's frame header is the only thing the reader believes before reading the frame: one
+/// longer than a ring chunk (here 4 G values, 16 GiB) is refused before anything is allocated.
+#[test]
+fn a_frame_longer_than_a_chunk_is_refused_before_it_is_allocated() {
+    use std::io::Write;
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let mut peer = std::net::TcpStream::connect(listener.local_addr().unwrap()).unwrap();
+    let (stream, _) = listener.accept().unwrap();
+    let (frames, arrived) = std::sync::mpsc::channel();
+    let (_recycle, recycled) = std::sync::mpsc::channel();
+    let reader = std::thread::spawn(move || super::tcp::reader_loop(stream, frames, recycled, "rank 1".into()));
+    peer.write_all(&u32::MAX.to_le_bytes()).unwrap();
+    let msg = arrived.recv_timeout(Duration::from_secs(10)).expect("the reader answers").expect_err("refused");
+    assert!(msg.contains("receiving from rank 1") && msg.contains("over the 262144 of a ring chunk"), "{msg}");
+    reader.join().unwrap();
+}
