@@ -837,3 +837,18 @@ fn bench_memory_shows_the_streamed_exchange_and_the_sharded_optimizer() {
         assert!((0.35..0.7).contains(&ratio), "stage {stage}: optimizer ratio {ratio} (½ expected): {v}");
     }
 }
+
+/// A run whose last checkpoint cannot be written fails, naming the checkpoint that did commit,
+/// instead of ending with rc 0 and its last steps lost (a file where step 3's directory goes
+/// fails only that save, as a full disk would).
+#[test]
+fn a_failed_final_checkpoint_fails_the_run() {
+    let tmp = tempdir();
+    let job = Job::new(tmp.path(), &tmp.path().join("data")).with("train.steps=3").with("checkpoint.every_steps=2");
+    let blocked = tmp.path().join("ckpt").join(JOB).join("step-000000003");
+    fs::create_dir_all(blocked.parent().unwrap()).unwrap();
+    fs::write(&blocked, "not a directory").unwrap();
+    let err = run_fails(&job.args(&["train"], &[]));
+    assert!(err.contains("the final checkpoint failed"), "{err}");
+    assert!(err.contains("step-000000002"), "the error must name the last committed checkpoint:\n{err}");
+}

@@ -37,6 +37,8 @@ pub struct Checkpointer {
     owned: Vec<bool>,
     my_specs: Vec<ParamSpec>,
     last: Option<String>,
+    /// Why the newest save failed, until a later one commits: a run must not end on it.
+    newest_failure: Option<String>,
 }
 
 impl Checkpointer {
@@ -75,6 +77,7 @@ impl Checkpointer {
             owned,
             my_specs,
             last: None,
+            newest_failure: None,
         })
     }
 
@@ -223,7 +226,9 @@ impl Checkpointer {
         }
     }
 
-    /// Wait for the upload in flight; returns the last committed checkpoint of this run.
+    /// Wait for the upload in flight; returns the last committed checkpoint of this run. Fails
+    /// when the newest save failed: the steps since the last committed checkpoint would be
+    /// lost, and a run that ends with rc 0 says they are not.
     pub fn finish(
         &mut self,
         observer: &mut dyn TrainObserver,
@@ -235,10 +240,19 @@ impl Checkpointer {
         {
             m.scalars(saved.step, &[("checkpoint/upload_mb_per_s".into(), saved.mb_per_s())])?;
         }
+        if let Some(why) = &self.newest_failure {
+            return Err(Error::Invalid(format!(
+                "the final checkpoint failed ({why}); the steps after {} are not saved",
+                self.last
+                    .as_deref()
+                    .map_or("the start".to_string(), |url| format!("the last committed checkpoint {url}"))
+            )));
+        }
         Ok(self.last.clone())
     }
 
-    /// Log a finished save; a failed upload fails that checkpoint, not the job.
+    /// Log a finished save; a failed upload fails that checkpoint, not the job (unless it is the
+    /// last one: see [`Checkpointer::finish`]).
     fn done(&mut self, outcome: Result<SaveReport>, observer: &mut dyn TrainObserver) -> Option<SaveReport> {
         match outcome {
             Ok(r) => {
@@ -253,10 +267,12 @@ impl Checkpointer {
                 );
                 observer.on_checkpoint(&r.url, r.step);
                 self.last = Some(r.url.clone());
+                self.newest_failure = None;
                 Some(r)
             }
             Err(e) => {
                 tracing::error!(target: LOG_TARGET, error = %e, "checkpoint failed (training goes on; the previous checkpoint stays the latest)");
+                self.newest_failure = Some(e.to_string());
                 None
             }
         }
