@@ -457,9 +457,10 @@ fn wrong_credentials_fail_with_a_clear_error() {
 }
 
 #[test]
-fn a_store_that_goes_away_fails_checkpoints_not_the_job() {
+fn a_store_that_goes_away_fails_checkpoints_and_then_the_run_but_training_goes_on() {
     // A second server of our own, stopped mid-run: the checkpoints after that fail after a
-    // bounded retry with an error naming the object, and training runs to the end.
+    // bounded retry with an error naming the object, training runs to the end, and the run
+    // then fails because its final checkpoint did.
     s3();
     let tmp = tempdir();
     let server_dir = tmp.path().join("server");
@@ -506,9 +507,12 @@ fn a_store_that_goes_away_fails_checkpoints_not_the_job() {
         std::thread::sleep(Duration::from_millis(50));
     };
     let stderr = fs::read_to_string(&stderr_path).unwrap_or_default();
-    assert!(status.success(), "the job must survive failed checkpoints:\n{}", tail(&stderr));
+    // Training goes on through the failed checkpoints (every step is logged), but the run does
+    // not end with rc 0 on a final checkpoint that failed: its last steps are not saved.
     assert!(stderr.contains("checkpoint failed") && stderr.contains("s3://ckpt/goes-away"), "{}", tail(&stderr));
     assert_eq!(steps(&read_metrics(&job.metrics_path())), (1..=40).collect::<Vec<_>>());
+    assert!(!status.success(), "a lost final checkpoint must fail the run:\n{}", tail(&stderr));
+    assert!(stderr.contains("the final checkpoint failed"), "{}", tail(&stderr));
 }
 
 #[test]
