@@ -275,9 +275,9 @@ impl<B: Backend> AdamW<B> {
 
 /// AdamW over one rank's slice of the flat parameter space (`cluster.zero_stage` ≥ 1): f32
 /// master weights (for a half-precision model) and moments of its owned pieces only
-/// ([`FlatLayout::owned_pieces`]), a `1 / world` share of the replicated optimizer's. Each piece updates element by element as
-/// its slice of the whole parameter would ([`adamw_step`]), so a sharded run's weights are the
-/// replicated run's, bit for bit.
+/// ([`FlatLayout::owned_pieces`]), a `1 / world` share of the replicated optimizer's. Each
+/// piece updates element by element as its slice of the whole parameter would
+/// ([`adamw_step`]), so a sharded run's weights are the replicated run's, bit for bit.
 pub struct ShardedAdamW<B: Backend> {
     cfg: OptimConfig,
     /// Updates applied so far (the `t` of bias correction).
