@@ -852,3 +852,40 @@ fn a_failed_final_checkpoint_fails_the_run() {
     assert!(err.contains("the final checkpoint failed"), "{err}");
     assert!(err.contains("step-000000002"), "the error must name the last committed checkpoint:\n{err}");
 }
+
+/// A corrupt newest checkpoint (a byte of its model flipped) neither blocks `--resume latest`
+/// nor is overwritten blindly: the run resumes from the newest good one, names the bad one, sets
+/// its manifest aside, follows the uninterrupted curve and commits its own checkpoint there.
+#[test]
+fn a_corrupt_newest_checkpoint_is_passed_over_and_set_aside() {
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let job =
+        |name: &str| Job::new(&tmp.path().join(name), &data).with("checkpoint.every_steps=2").with("train.steps=6");
+    let reference = job("reference");
+    reference.run(&["train"], &[]);
+    let curve = read_metrics(&reference.metrics_path());
+
+    let b = job("b");
+    b.run(&["train"], &["--stop-after", "4"]);
+    let model = b.checkpoint(4).join("model.safetensors");
+    let mut bytes = fs::read(&model).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0x40;
+    fs::write(&model, bytes).unwrap();
+
+    let out = hyworld(&b.args(&["train"], &["--resume", "latest"]));
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "a corrupt newest checkpoint blocked the resume:\n{}", tail(&out.stderr));
+    assert!(stdout.contains("trained steps 3..6"), "resumed from step 2:\n{stdout}");
+    assert!(stderr.contains("does not verify") && stderr.contains("step-000000004"), "the bad one is named:\n{stderr}");
+    let aside: Vec<_> = fs::read_dir(b.checkpoint(4))
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.starts_with("MANIFEST.json.corrupt-"))
+        .collect();
+    assert_eq!(aside.len(), 1, "the corrupt manifest is kept aside");
+    assert_same_curve("steps 3..6", &step_range(&curve, 3, 6), &step_range(&read_metrics(&b.metrics_path()), 3, 6));
+    assert_checkpoint_is_complete(&b.checkpoint(4), 4);
+    assert_checkpoint_is_complete(&b.checkpoint(6), 6);
+}

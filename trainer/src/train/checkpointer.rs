@@ -141,19 +141,40 @@ impl Checkpointer {
     }
 
     /// Refuse up front what would fail at the first save: checkpoints of this job beyond the
-    /// start step belong to another (or a diverged) run and are never overwritten.
+    /// start step belong to another (or a diverged) run and are never overwritten. One whose
+    /// manifest does not verify is no checkpoint (`--resume latest` passed over it): it is named,
+    /// and rank 0 sets its manifest aside (`MANIFEST.json.corrupt-<unix time>`, kept for a look)
+    /// so that this run's save of that step can commit there.
     pub fn refuse_checkpoints_ahead(&self, start_step: u64) -> Result<()> {
         let job_dir = self.base.child(&self.cfg.job.name);
-        if let Some(ahead) = job_dir.list_dirs("")?.into_iter().filter(|d| d.starts_with("step-")).find(|d| {
-            d.trim_start_matches("step-").parse::<u64>().is_ok_and(|s| s > start_step)
-                && job_dir.child(d).exists(checkpoint::MANIFEST).unwrap_or(false)
-        }) {
-            return Err(Error::Invalid(format!(
-                "job {} already has checkpoint {ahead} under {} beyond the start step {start_step}; \
-                 resume from it (--resume latest), delete it, or choose another job.name",
-                self.cfg.job.name,
-                self.base.url()
-            )));
+        let ahead = job_dir.list_dirs("")?.into_iter().filter(|d| {
+            d.starts_with("step-") && d.trim_start_matches("step-").parse::<u64>().is_ok_and(|s| s > start_step)
+        });
+        for name in ahead {
+            let dir = job_dir.child(&name);
+            if !dir.exists(checkpoint::MANIFEST).unwrap_or(false) {
+                continue;
+            }
+            let why = match checkpoint::verify(&dir) {
+                Ok(_) => {
+                    return Err(Error::Invalid(format!(
+                        "job {} already has checkpoint {name} under {} beyond the start step {start_step}; \
+                         resume from it (--resume latest), delete it, or choose another job.name",
+                        self.cfg.job.name,
+                        self.base.url()
+                    )));
+                }
+                Err(e) => e,
+            };
+            tracing::warn!(target: LOG_TARGET, checkpoint = %dir.url(), error = %why, "a checkpoint beyond the start step does not verify; it is passed over");
+            if self.rank == 0 {
+                let stamp =
+                    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+                let aside = format!("{}.corrupt-{stamp}", checkpoint::MANIFEST);
+                dir.put(&aside, dir.get(checkpoint::MANIFEST)?)?;
+                dir.delete(checkpoint::MANIFEST)?;
+                tracing::warn!(target: LOG_TARGET, checkpoint = %dir.url(), manifest = %dir.url_of(&aside), "its manifest is set aside");
+            }
         }
         Ok(())
     }
