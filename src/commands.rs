@@ -60,6 +60,12 @@ pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>,
             if ring.peers.len() != world {
                 bail!("--peers lists {} addresses but the config's world size is {world}", ring.peers.len());
             }
+            // Anyone who reaches a ring port could otherwise join with the empty default.
+            if ring.token.is_empty() {
+                bail!(
+                    "a static TCP ring of {world} ranks needs a job token, the same on every rank: set HYWORLD_TOKEN                      (or pass --token)"
+                );
+            }
             let mut tcp = TcpCollective::connect(&TcpGroupConfig {
                 rank,
                 peers: ring.peers.clone(),

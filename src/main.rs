@@ -256,8 +256,9 @@ pub struct RingArgs {
     /// Ring listen addresses of all ranks in rank order, comma-separated (host:port,…).
     #[arg(long, value_delimiter = ',')]
     pub peers: Vec<String>,
-    /// Job token every rank presents in the ring handshake.
-    #[arg(long, env = "HYWORLD_TOKEN", default_value = "")]
+    /// Job token every rank presents in the ring handshake (required; prefer the environment
+    /// variable, which `ps` does not show).
+    #[arg(long, env = "HYWORLD_TOKEN", hide_env_values = true, default_value = "")]
     pub token: String,
 }
 

@@ -889,3 +889,29 @@ fn a_corrupt_newest_checkpoint_is_passed_over_and_set_aside() {
     assert_checkpoint_is_complete(&b.checkpoint(4), 4);
     assert_checkpoint_is_complete(&b.checkpoint(6), 6);
 }
+
+/// A static TCP ring of several ranks refuses to start without a job token (anyone reaching a
+/// ring port could join with the empty default), and `--help` does not print the token that
+/// HYWORLD_TOKEN holds.
+#[test]
+fn a_static_ring_needs_a_token_and_help_does_not_show_it() {
+    let tmp = tempdir();
+    let job = Job::new(tmp.path(), &tmp.path().join("data"))
+        .with("cluster.workers_per_node=2")
+        .with("cluster.collective=tcp");
+    let out = Command::new(BIN)
+        .args(job.args(&["train"], &["--rank", "0", "--peers", &ring_peers(2)]))
+        .env("RUST_BACKTRACE", "0")
+        .env_remove("HYWORLD_TOKEN")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("needs a job token"), "{stderr}");
+    assert!(!tmp.path().join("data").exists(), "the refusal came after the data was made");
+    for command in [&["train", "--help"][..], &["coordinator", "--help"], &["worker", "--help"]] {
+        let help = Command::new(BIN).args(command).env("HYWORLD_TOKEN", "s3cr3t-t0k3n").output().unwrap();
+        let text = String::from_utf8_lossy(&help.stdout);
+        assert!(help.status.success() && text.contains("HYWORLD_TOKEN"), "{command:?}: {text}");
+        assert!(!text.contains("s3cr3t-t0k3n"), "{command:?} --help prints the token:\n{text}");
+    }
+}
