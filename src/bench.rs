@@ -653,10 +653,14 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
     gpu_index: Option<usize>,
 ) -> Result<()> {
     use burn::optim::GradientsParams;
+    use trainer::config::ActivationCheckpointing;
     use trainer::model::params::{ParamTable, assign_in_order, gradients_in_order, values_in_order};
+    use trainer::model::recompute::checkpointed_gradients;
     use trainer::model::world_model::{WorldModel, WorldModelDims};
     use trainer::optim::{AdamW, clip_coefficient, global_norm};
-    use trainer::stages::pretrain::loss::{BatchTensors, PretrainNorm, pretrain_loss, total};
+    use trainer::stages::pretrain::loss::{BatchTensors, PretrainNorm, pretrain_loss, pretrain_loss_of_hidden, total};
+
+    let checkpoint_layers = cfg.train.activation_checkpointing == ActivationCheckpointing::Layer;
 
     let dims = WorldModelDims {
         model: cfg.model.clone(),
@@ -686,17 +690,36 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
         let mut since = t;
         let timed = |k: usize| (i >= args.warmup).then_some(k);
         let tensors = BatchTensors::<B>::new(&batch, device);
-        let out = pretrain_loss(&model, &batch, &tensors, &norm, cfg.loss.lambda_latent);
-        mark(timed(0), &mut since)?;
-        let grads = gradients_in_order::<B, _>(&model, &GradientsParams::from_grads(out.loss.backward(), &model));
-        mark(timed(1), &mut since)?;
+        // The one-graph step reads its terms back at the end of the step, as before.
+        let mut one_graph = None;
+        let (grads, sums) = if checkpoint_layers {
+            // Forward and backward interleave (each layer is re-run in the backward): the
+            // "forward" phase is the whole of it, the "backward" one empty.
+            let (ids, query_mask) = (tensors.input_ids.clone(), tensors.query_mask.clone());
+            let out = checkpointed_gradients(&model, ids, query_mask, |hidden| {
+                let out = pretrain_loss_of_hidden(&model, hidden, &batch, &tensors, &norm, cfg.loss.lambda_latent);
+                let sums = out.sums();
+                (out.loss, sums)
+            });
+            mark(timed(0), &mut since)?;
+            mark(timed(1), &mut since)?;
+            (out.0, Some(out.1))
+        } else {
+            let out = pretrain_loss(&model, &batch, &tensors, &norm, cfg.loss.lambda_latent);
+            mark(timed(0), &mut since)?;
+            let grads = gradients_in_order::<B, _>(&model, &GradientsParams::from_grads(out.loss.backward(), &model));
+            mark(timed(1), &mut since)?;
+            one_graph = Some(out);
+            (grads, None)
+        };
         let coef = clip_coefficient(global_norm(&grads), cfg.optim.grad_clip); // reads back: syncs
         let grads = if coef < 1.0 { grads.into_iter().map(|g| g * coef).collect() } else { grads };
         mark(timed(2), &mut since)?;
         let updated = optim.update(values_in_order::<B, _>(&model), grads, cfg.optim.lr);
         model = assign_in_order::<B, _>(model, updated);
         mark(timed(3), &mut since)?;
-        loss = total(&out.sums(), cfg.loss.lambda_latent); // device → host: the step is done
+        let sums = sums.or_else(|| one_graph.take().map(|out| out.sums())).unwrap_or_default();
+        loss = total(&sums, cfg.loss.lambda_latent); // device → host: the step is done
         if !loss.is_finite() {
             // A failed device op (out of memory on burn-cuda 0.21 panics a server thread and the
             // step "finishes" with garbage) must not yield a timing.
@@ -749,6 +772,7 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
             "mfu_vs_peak": (tflops / args.peak_tflops * 1e3).round() / 1e3,
             "dtype": format!("{:?}", args.dtype).to_lowercase(),
             "precision": precision,
+            "activation_checkpointing": checkpoint_layers,
             "matmul_kernel": trainer::model::kernels::matmul_kernel_name(),
             "softmax_kernel": trainer::model::kernels::softmax_kernel_name(),
             "cross_entropy_kernel": trainer::model::kernels::cross_entropy_kernel_name(),

@@ -755,7 +755,7 @@ fn bench_step_reports_a_timed_training_step() {
 }
 
 #[test]
-fn the_memory_plan_of_the_paper_config_shows_every_term_and_validate_warns_that_it_does_not_fit() {
+fn the_memory_plan_of_the_paper_config_fits_with_layer_checkpointing_and_validate_warns_without() {
     let path = Path::new(MANIFEST_DIR).join("configs/pretrain-2x16.toml");
     let path = path.to_str().unwrap();
     let out = run(&strings(&["plan", "--config", path, "--attention", "flash", "--ce", "fused"]));
@@ -767,7 +767,7 @@ fn the_memory_plan_of_the_paper_config_shows_every_term_and_validate_warns_that_
         "activations: backbone",
         "logits and cross-entropy",
         "device total",
-        "checkpointed",
+        "checkpointed: 32 layer inputs",
         "host total",
     ] {
         assert!(out.contains(term), "no `{term}` in the plan:\n{out}");
@@ -780,8 +780,13 @@ fn the_memory_plan_of_the_paper_config_shows_every_term_and_validate_warns_that_
     // of the 4 bytes of f32 masters per parameter.
     assert!((gib("parameters") - 15.89).abs() < 0.01, "{out}");
     assert!((gib("AdamW moments") - 1.99).abs() < 0.01 && (gib("f32 master weights") - 0.99).abs() < 0.01, "{out}");
-    assert!(out.contains("exceeds cluster.device_memory_gib = 80"), "{out}");
-    let validate = run(&strings(&["config", "validate", "--config", path]));
+    assert!(out.contains("of 80 GiB: fits"), "{out}");
+    // Without the checkpointing, the activations of 32 layers do not fit, and validate says so.
+    let none = "train.activation_checkpointing=none";
+    let whole = run(&strings(&["plan", "--config", path, "--set", none, "--attention", "flash", "--ce", "fused"]));
+    assert!(whole.contains("exceeds cluster.device_memory_gib = 80"), "{whole}");
+    assert!(whole.contains("the largest term is activations: backbone"), "{whole}");
+    let validate = run(&strings(&["config", "validate", "--config", path, "--set", none]));
     assert!(validate.contains("warning: the memory plan exceeds"), "{validate}");
     // The explicit attention keeps the score matrices: far more.
     let explicit = run(&strings(&["plan", "--config", path, "--attention", "explicit"]));
@@ -914,4 +919,35 @@ fn a_static_ring_needs_a_token_and_help_does_not_show_it() {
         assert!(help.status.success() && text.contains("HYWORLD_TOKEN"), "{command:?}: {text}");
         assert!(!text.contains("s3cr3t-t0k3n"), "{command:?} --help prints the token:\n{text}");
     }
+}
+
+/// `train.activation_checkpointing = "layer"` changes what the backward keeps, not what it
+/// computes: the same loss curve and the same final weights, bit for bit; and a stage that does
+/// not implement it refuses it by name.
+#[test]
+fn layer_checkpointing_keeps_the_loss_curve_and_the_weights_bit_for_bit() {
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let job = |name: &str| Job::new(&tmp.path().join(name), &data).with("train.steps=4").with("train.grad_accum=2");
+    let plain = job("plain");
+    plain.run(&["train"], &[]);
+    let recomputed = job("recomputed").with("train.activation_checkpointing=layer");
+    recomputed.run(&["train"], &[]);
+    let (a, b) = (read_metrics(&plain.metrics_path()), read_metrics(&recomputed.metrics_path()));
+    assert_eq!(steps(&a), (1..=4).collect::<Vec<_>>());
+    for key in ["loss", "ce", "latent_mse", "grad_norm"] {
+        let bits = |m: &Metrics| m.iter().map(|r| r[key].as_f64().unwrap().to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&a), bits(&b), "{key}");
+    }
+    let weights = |j: &Job| read_safetensors(&j.checkpoint(4).join("model.safetensors"));
+    assert!(weights(&plain) == weights(&recomputed), "the final weights differ");
+    let err = run_fails(&strings(&[
+        "config",
+        "validate",
+        "--set",
+        "job.stage=cofinetune",
+        "--set",
+        "train.activation_checkpointing=layer",
+    ]));
+    assert!(err.contains("train.activation_checkpointing"), "{err}");
 }

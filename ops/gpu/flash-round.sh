@@ -13,8 +13,8 @@
 #   4. batch 8 with flash, then burn's at batch 8, then flash with HYWORLD_MATMUL=cublas and
 #      HYWORLD_CE=fused (the whole issue-21 stack), then torch eager at batch 8 if TORCH_REF is
 #      given, as long as LIMIT leaves time;
-#   5. `hyworld plan` of each step run's config, to compare the plan's device total with its
-#      measured peak (issue 20).
+#   5. batch 8 with per-layer activation checkpointing, and `hyworld plan` of each step run's
+#      config, to compare the plan's device total with its measured peak (issue 20).
 # Every step line prints step ms, tokens/s, MFU, the first loss and the peak memory (bench step's
 # own nvidia-smi figure and this script's 0.2 s nvidia-smi sampling during the run).
 # Usage, on the GPU machine, with a `--features cuda` binary:
@@ -117,18 +117,22 @@ if [ -n "$FLASH" ]; then
   HYWORLD_ATTENTION=$FLASH HYWORLD_MATMUL=cublas HYWORLD_CE=fused run flash-cublas-ce-b8 100 "$BIN" "${STEP[@]}" \
     --set train.micro_batch=8 --steps 4 --warmup 1
 fi
+# Issue 20: the same batch-8 step with per-layer activation checkpointing (peak memory and
+# tokens/s beside flash-b8 / burn-b8 above).
+HYWORLD_ATTENTION=${FLASH:-} run ckpt-b8 100 "$BIN" "${STEP[@]}" --set train.micro_batch=8 \
+  --set train.activation_checkpointing=layer --steps 4 --warmup 1
 if [ -n "$TORCH_REF" ]; then
   run torch-eager 80 python3 "$TORCH_REF" --config bench --eager --steps 10
   grep -E '^\{' "$L/torch-eager.log" | tail -1 | cut -c1-400
 fi
 # Issue 20: the memory plan (host-side arithmetic, no GPU) of the bench shape for each step run
 # above, to set beside the measured peaks (peak_memory_gib and sampled_peak_mib of its line).
-for spec in "burn-b4 4 explicit burn" "flash-b4 4 flash burn" "flash-b8 8 flash burn" "burn-b8 8 explicit burn" \
-            "flash-cublas-ce-b8 8 flash fused"; do
+for spec in "burn-b4 4 explicit burn none" "flash-b4 4 flash burn none" "flash-b8 8 flash burn none" \
+            "burn-b8 8 explicit burn none" "flash-cublas-ce-b8 8 flash fused none" "ckpt-b8 8 ${FLASH:-explicit} burn layer"; do
   set -- $spec
   [ -f "$L/$1.log" ] || continue
   "$BIN" plan --config "$ROOT/configs/bench-h100.toml" --set train.micro_batch=$2 --set cluster.precision=bf16 \
-    --attention $3 --ce $4 > "$L/plan-$1.txt" 2>&1
+    --set train.activation_checkpointing=$5 --attention $3 --ce $4 > "$L/plan-$1.txt" 2>&1
   echo "plan $1: $(grep -E '^device total ' "$L/plan-$1.txt" | head -1 | tr -s ' ' | cut -c1-60)"
 done
 echo "end $(( $(date +%s) - T0 ))s"

@@ -321,12 +321,31 @@ pub struct TrainConfig {
     pub grad_accum: usize,
     /// Print a log line every this many steps (metrics JSONL gets every step).
     pub log_every: u64,
+    /// Recompute activations in the backward instead of keeping them (`model::recompute`).
+    pub activation_checkpointing: ActivationCheckpointing,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { steps: 200, micro_batch: 8, grad_accum: 1, log_every: 10 }
+        TrainConfig {
+            steps: 200,
+            micro_batch: 8,
+            grad_accum: 1,
+            log_every: 10,
+            activation_checkpointing: ActivationCheckpointing::None,
+        }
     }
+}
+
+/// What the forward keeps for the backward.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActivationCheckpointing {
+    /// Every activation of the graph (fastest, most memory).
+    #[default]
+    None,
+    /// Each decoder layer's input only; the backward re-runs one layer at a time (pre-training).
+    Layer,
 }
 
 /// Where and how often checkpoints are written.
@@ -887,6 +906,15 @@ impl JobConfig {
         positive("train.micro_batch", tr.micro_batch)?;
         positive("train.grad_accum", tr.grad_accum)?;
         positive("train.log_every", tr.log_every as usize)?;
+        if tr.activation_checkpointing == ActivationCheckpointing::Layer && self.job.stage != Stage::Pretrain {
+            return Err(Error::config(
+                "train.activation_checkpointing",
+                format!(
+                    "\"layer\" is implemented for job.stage = \"pretrain\" only (this job is {:?})",
+                    self.job.stage
+                ),
+            ));
+        }
 
         non_empty("checkpoint.url", &self.checkpoint.url)?;
         seconds("checkpoint.upload_timeout_s", self.checkpoint.upload_timeout_s)?;

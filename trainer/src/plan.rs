@@ -2,13 +2,14 @@
 //! master weights and AdamW moments (as `cluster.zero_stage` spreads them), activations (with
 //! the attention implementation the run would use, at the config's micro-batch and sequence
 //! length), logits and cross-entropy, the exchange's buffers — against the device it assumes
-//! (`cluster.device_memory_gib`), and the host RAM beside it. Beside the total, what per-layer
-//! activation checkpointing would leave (the trainer does not checkpoint activations yet).
+//! (`cluster.device_memory_gib`), and the host RAM beside it. Activations are those of per-layer
+//! checkpointing when `train.activation_checkpointing = "layer"`; otherwise the total is shown
+//! beside what that would leave.
 //!
 //! The figures are a model, not a measurement: activation terms count the tensors the backward
 //! keeps per layer (read off `model/layers.rs`), not the allocator's pools and workspaces.
 
-use crate::config::{CollectiveBackend, JobConfig, Precision};
+use crate::config::{ActivationCheckpointing, CollectiveBackend, JobConfig, Precision};
 
 /// The shape of a stage's model, as the plan needs it.
 #[derive(Clone, Debug, PartialEq)]
@@ -65,8 +66,10 @@ pub struct MemoryPlan {
     pub host: Vec<Term>,
     pub device_capacity: f64,
     /// The activation terms if every transformer layer kept only its input (and one layer were
-    /// recomputed at a time).
+    /// recomputed at a time): what `train.activation_checkpointing = "layer"` keeps.
     pub checkpointed_activations: f64,
+    /// Whether the device terms already assume that checkpointing.
+    pub checkpointing: bool,
 }
 
 const GIB: f64 = (1u64 << 30) as f64;
@@ -108,12 +111,14 @@ impl MemoryPlan {
             self.device_capacity / GIB,
             if self.fits() { "fits".to_string() } else { self.overflow_message() }
         ));
-        out.push(format!(
-            "{:<34} {:>10.2}  with per-layer activation checkpointing (not implemented yet): activations {:.2} GiB",
-            "device total, checkpointed",
-            self.checkpointed_total() / GIB,
-            self.checkpointed_activations / GIB
-        ));
+        if !self.checkpointing {
+            out.push(format!(
+                "{:<34} {:>10.2}  with train.activation_checkpointing = \"layer\": activations {:.2} GiB",
+                "device total, checkpointed",
+                self.checkpointed_total() / GIB,
+                self.checkpointed_activations / GIB
+            ));
+        }
         out.push(format!("{:<34} {:>10}", "per rank, host RAM", "GiB"));
         for t in &self.host {
             out.push(format!("{:<34} {:>10.2}  {}", t.name, t.bytes / GIB, t.how));
@@ -184,15 +189,24 @@ pub fn plan(cfg: &JobConfig, shape: &ModelShape, attention: AttentionKind, fused
         },
     });
     let mut checkpointed_activations = 0.0;
+    let checkpointing = cfg.train.activation_checkpointing == ActivationCheckpointing::Layer;
     for tower in &shape.towers {
         let (per_layer, how) = layer_activations(tower, b, param_bytes, attention);
         let layers = tower.layers as f64;
         let inputs = layers * b * tower.tokens as f64 * tower.hidden as f64 * param_bytes;
         checkpointed_activations += inputs + per_layer;
-        device.push(Term {
-            name: format!("activations: {}", tower.name),
-            bytes: layers * per_layer,
-            how: format!("{} layers × ({how})", tower.layers),
+        device.push(if checkpointing {
+            Term {
+                name: format!("activations: {}", tower.name),
+                bytes: inputs + per_layer,
+                how: format!("checkpointed: {} layer inputs + one layer's graph ({how})", tower.layers),
+            }
+        } else {
+            Term {
+                name: format!("activations: {}", tower.name),
+                bytes: layers * per_layer,
+                how: format!("{} layers × ({how})", tower.layers),
+            }
         });
     }
     if shape.logits_vocab > 0 {
@@ -239,7 +253,7 @@ pub fn plan(cfg: &JobConfig, shape: &ModelShape, attention: AttentionKind, fused
         bytes: (4.0 + 8.0) * p / world + if stage > 0 && half { 4.0 * p / world } else { 0.0 },
         how: "the rank's share of the f32 model and the moments, while it uploads".into(),
     });
-    MemoryPlan { device, host, device_capacity: c.device_memory_gib * GIB, checkpointed_activations }
+    MemoryPlan { device, host, device_capacity: c.device_memory_gib * GIB, checkpointed_activations, checkpointing }
 }
 
 /// Bytes one layer keeps for the backward at micro-batch `b`, and how they are made up: the
@@ -322,6 +336,14 @@ mod tests {
         assert_eq!(bytes(&flash, "activations: backbone"), 2.0 * (dense + 2.0 * 4.0 * 256.0 * 4.0));
         assert_eq!(bytes(&flash, "logits and cross-entropy"), 2.0 * 2.0 * 256.0 * 1000.0 * 4.0);
         assert!(flash.checkpointed_total() < flash.device_total());
+        // With checkpointing on, the device terms are the checkpointed ones.
+        cfg.train.activation_checkpointing = ActivationCheckpointing::Layer;
+        let checkpointed = plan(&cfg, &shape(), AttentionKind::Flash, true);
+        assert_eq!(bytes(&checkpointed, "activations: backbone"), flash.checkpointed_activations);
+        assert_eq!(checkpointed.device_total(), flash.checkpointed_total());
+        // Two layer inputs of 2 × 256 × 64 f32, and one layer's graph.
+        assert_eq!(flash.checkpointed_activations, 2.0 * 2.0 * 256.0 * 64.0 * 4.0 + (dense + 2.0 * 4.0 * 256.0 * 4.0));
+        cfg.train.activation_checkpointing = ActivationCheckpointing::None;
         cfg.cluster.device_memory_gib = 1e-4;
         let tight = plan(&cfg, &shape(), AttentionKind::Flash, true);
         // 2 layers × 2.4 MB of activations outweigh the 4.1 MB of logits.

@@ -7,6 +7,7 @@ pub mod init;
 pub mod kernels;
 pub mod layers;
 pub mod params;
+pub mod recompute;
 pub mod vla;
 pub mod world_model;
 

@@ -286,20 +286,29 @@ pub fn gradients_in_order<B: AutodiffBackend, M: Module<B>>(
     module: &M,
     grads: &GradientsParams,
 ) -> Vec<Tensor<B::InnerBackend, 1>> {
-    let mut collector = GradCollector::<B> { grads, out: Vec::new() };
+    gradients_in_order_of_parts::<B, M>(module, std::slice::from_ref(grads))
+}
+
+/// [`gradients_in_order`] over gradients from several backward passes, each parameter's taken
+/// from the first part that has it (`model::recompute`: every parameter is in one part).
+pub fn gradients_in_order_of_parts<B: AutodiffBackend, M: Module<B>>(
+    module: &M,
+    parts: &[GradientsParams],
+) -> Vec<Tensor<B::InnerBackend, 1>> {
+    let mut collector = GradCollector::<B> { parts, out: Vec::new() };
     module.visit(&mut collector);
     collector.out
 }
 
 struct GradCollector<'a, B: AutodiffBackend> {
-    grads: &'a GradientsParams,
+    parts: &'a [GradientsParams],
     out: Vec<Tensor<B::InnerBackend, 1>>,
 }
 
 impl<B: AutodiffBackend> ModuleVisitor<B> for GradCollector<'_, B> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
         let n = param.lazy_shape().num_elements();
-        let g = match self.grads.get::<B::InnerBackend, D>(param.id) {
+        let g = match self.parts.iter().find_map(|grads| grads.get::<B::InnerBackend, D>(param.id)) {
             Some(g) => g.reshape([n]),
             None => float_zeros([n], &param.lazy_device()),
         };

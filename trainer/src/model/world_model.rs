@@ -7,7 +7,7 @@
 use burn::module::{Module, Param};
 use burn::nn::{Embedding, Linear};
 use burn::tensor::backend::Backend;
-use burn::tensor::{Int, Tensor};
+use burn::tensor::{Bool, Int, Tensor};
 
 use super::init::Initializer;
 use super::layers::{Attention, DecoderLayer, Mlp, RmsNorm, RotaryHalf, causal_mask, token_linear};
@@ -76,10 +76,7 @@ impl<B: Backend> LlamaModel<B> {
     ) -> (Tensor<B, 3>, Vec<(Tensor<B, 4>, Tensor<B, 4>)>) {
         let [_, s] = input_ids.dims();
         let device = input_ids.device();
-        let embedded = self.embed_tokens.forward(input_ids); // [b, s, d]
-        let qm = query_mask.unsqueeze_dim::<3>(2); // [b, s, 1]
-        let query = latent_query.val().unsqueeze::<3>(); // [1, 1, d]
-        let mut x = embedded * (qm.clone().neg() + 1.0) + qm * query;
+        let mut x = self.input(input_ids, query_mask, latent_query);
         let rope = RotaryHalf::sequential(s, head_dim, rope_theta, &device);
         let mask = causal_mask::<B>(s, &device);
         let mut kv = Vec::with_capacity(self.layers.len());
@@ -89,6 +86,22 @@ impl<B: Backend> LlamaModel<B> {
             kv.push((k, v));
         }
         (self.norm.forward(x), kv)
+    }
+}
+
+impl<B: Backend> LlamaModel<B> {
+    /// The first layer's input [b, s, d]: the token embeddings, with `latent_query` at the Q
+    /// positions (query_mask 1.0).
+    pub fn input(
+        &self,
+        input_ids: Tensor<B, 2, Int>,
+        query_mask: Tensor<B, 2>,
+        latent_query: &Param<Tensor<B, 1>>,
+    ) -> Tensor<B, 3> {
+        let embedded = self.embed_tokens.forward(input_ids); // [b, s, d]
+        let qm = query_mask.unsqueeze_dim::<3>(2); // [b, s, 1]
+        let query = latent_query.val().unsqueeze::<3>(); // [1, 1, d]
+        embedded * (qm.clone().neg() + 1.0) + qm * query
     }
 }
 
@@ -178,6 +191,11 @@ impl<B: Backend> WorldModel<B> {
     /// ẑ2 from the hidden state at Q. hidden: [batch, seq, d]; q_positions: [batch].
     pub fn latent(&self, hidden: Tensor<B, 3>, q_positions: Tensor<B, 1, Int>) -> Tensor<B, 2> {
         self.latent_head.forward(rows_at(hidden, q_positions))
+    }
+
+    /// RoPE angles and the causal mask of a sequence of `s` tokens, as the layers take them.
+    pub fn layer_context<C: Backend>(&self, s: usize, device: &C::Device) -> (RotaryHalf<C>, Tensor<C, 2, Bool>) {
+        (RotaryHalf::sequential(s, self.head_dim, self.rope_theta, device), causal_mask::<C>(s, device))
     }
 
     /// Split into its parts (co-fine-tuning keeps all but the LM head).

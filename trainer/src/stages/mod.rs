@@ -19,6 +19,7 @@ pub mod vae;
 pub mod vq;
 
 use burn::module::AutodiffModule;
+use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 use burn::tensor::backend::AutodiffBackend;
 
@@ -28,6 +29,7 @@ use crate::config::{JobConfig, Stage};
 use crate::data::Progress;
 use crate::data::shards::{Sample, TokenDataset};
 use crate::metrics::LossSums;
+use crate::model::params::gradients_in_order;
 use crate::plan::ModelShape;
 use crate::tokenize::vocab::VocabLayout;
 
@@ -58,6 +60,19 @@ pub trait Objective<B: AutodiffBackend> {
         norm: &Self::Norm,
         device: &B::Device,
     ) -> (Tensor<B, 1>, LossSums);
+    /// Every parameter's gradient of one micro-batch's loss (walk order, flattened) and its
+    /// named terms: by default the backward of [`Objective::loss`]'s one graph; a stage may
+    /// recompute parts of it instead (`train.activation_checkpointing`).
+    fn gradients(
+        &self,
+        model: &Self::Model,
+        batch: &Self::Batch,
+        norm: &Self::Norm,
+        device: &B::Device,
+    ) -> (Vec<Tensor<B::InnerBackend, 1>>, LossSums) {
+        let (loss, sums) = self.loss(model, batch, norm, device);
+        (gradients_in_order::<B, _>(model, &GradientsParams::from_grads(loss.backward(), model)), sums)
+    }
     /// The logged total of a step's terms (summed over micro-batches and ranks).
     fn total(&self, sums: &LossSums) -> f64;
     /// Backbone tokens (or latent positions) of a batch, for tokens/s.

@@ -5,7 +5,6 @@
 
 use std::time::Instant;
 
-use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 use burn::tensor::backend::AutodiffBackend;
 
@@ -20,7 +19,7 @@ use crate::control::RunControl;
 use crate::data::sampler::Sampler;
 use crate::data::shards::TokenDataset;
 use crate::metrics::LossSums;
-use crate::model::params::{ParamTable, assign_in_order, gradients_in_order, values_in_order};
+use crate::model::params::{ParamTable, assign_in_order, values_in_order};
 use crate::optim::{AdamW, Optimizer, ShardedAdamW, clip_coefficient, global_norm, learning_rate};
 use crate::rng::Rng;
 use crate::stages::{Denominators, Draw, Objective};
@@ -109,10 +108,8 @@ pub fn train_step<B: AutodiffBackend, O: Objective<B>>(
     let mut sums = LossSums::new();
     let mut grads: Option<Vec<Tensor<B::InnerBackend, 1>>> = None;
     for batch in &batches {
-        let (loss, batch_sums) = objective.loss(&state.model, batch, &norm, device);
+        let (micro, batch_sums) = objective.gradients(&state.model, batch, &norm, device);
         sums.add(&batch_sums);
-        let micro =
-            gradients_in_order::<B, _>(&state.model, &GradientsParams::from_grads(loss.backward(), &state.model));
         grads = Some(match grads {
             None => micro,
             Some(acc) => acc.into_iter().zip(micro).map(|(a, g)| a + g).collect(),

@@ -123,6 +123,18 @@ pub fn pretrain_loss<B: Backend>(
     lambda_latent: f64,
 ) -> PretrainLoss<B> {
     let hidden = model.hidden_states(batch.input_ids.clone(), batch.query_mask.clone()); // [b, s, d]
+    pretrain_loss_of_hidden(model, hidden, host, batch, norm, lambda_latent)
+}
+
+/// [`pretrain_loss`] from the backbone's final hidden states [b, s, d] (what the heads see).
+pub fn pretrain_loss_of_hidden<B: Backend>(
+    model: &WorldModel<B>,
+    hidden: Tensor<B, 3>,
+    host: &PretrainBatch,
+    batch: &BatchTensors<B>,
+    norm: &PretrainNorm,
+    lambda_latent: f64,
+) -> PretrainLoss<B> {
     let ce = token_cross_entropy(model.logits(hidden.clone()), batch.targets.clone()); // [b, s]
     let z_hat = model.latent(hidden, batch.q_positions.clone()); // [b, Z]
     // The loss and its sums are reduced in f32 on a bf16 model (`widen`; no-ops otherwise).

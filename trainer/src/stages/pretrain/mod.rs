@@ -8,15 +8,16 @@ pub mod loss;
 #[cfg(test)]
 mod tests;
 
+use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 use burn::tensor::backend::{AutodiffBackend, Backend};
 
 use self::imagine::{ImaginedFrames, evaluate_world_model, imagine_future};
-use self::loss::{BatchTensors, PretrainNorm, pretrain_loss};
+use self::loss::{BatchTensors, PretrainNorm, pretrain_loss, pretrain_loss_of_hidden};
 use super::{Cpu, Draw, EvalRequest, Evaluation, Objective, StageInputs};
 use crate::checkpoint::weights::{HfModelConfig, KeyMap, Missing, restore};
 use crate::checkpoint::{self, CheckpointData};
-use crate::config::JobConfig;
+use crate::config::{ActivationCheckpointing, JobConfig};
 use crate::data::Progress;
 use crate::data::batch::PretrainBatch;
 use crate::data::pipeline::read_tokenizers;
@@ -24,6 +25,8 @@ use crate::data::sampler::Sampler;
 use crate::data::shards::{Sample, TokenDataset};
 use crate::data::split::{scenes_or_held_out, training_indices};
 use crate::metrics::LossSums;
+use crate::model::params::gradients_in_order;
+use crate::model::recompute::checkpointed_gradients;
 use crate::model::world_model::{WorldModel, WorldModelDims};
 use crate::plan::{ModelShape, Tower};
 use crate::storage::Storage;
@@ -41,6 +44,8 @@ pub struct PretrainObjective {
     pub seed: u64,
     pub lambda_vision: f64,
     pub lambda_latent: f64,
+    /// Recompute each decoder layer in the backward (`train.activation_checkpointing`).
+    pub checkpoint_layers: bool,
 }
 
 impl PretrainObjective {
@@ -56,6 +61,7 @@ impl PretrainObjective {
             seed: cfg.job.seed,
             lambda_vision: cfg.loss.lambda_vision,
             lambda_latent: cfg.loss.lambda_latent,
+            checkpoint_layers: cfg.train.activation_checkpointing == ActivationCheckpointing::Layer,
         }
     }
 }
@@ -99,6 +105,27 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
         let out = pretrain_loss(model, batch, &tensors, norm, self.lambda_latent);
         let sums = out.sums();
         (out.loss, sums)
+    }
+
+    fn gradients(
+        &self,
+        model: &WorldModel<B>,
+        batch: &PretrainBatch,
+        norm: &PretrainNorm,
+        device: &B::Device,
+    ) -> (Vec<Tensor<B::InnerBackend, 1>>, LossSums) {
+        let tensors = BatchTensors::<B>::new(batch, device);
+        if !self.checkpoint_layers {
+            let out = pretrain_loss(model, batch, &tensors, norm, self.lambda_latent);
+            let sums = out.sums();
+            return (gradients_in_order::<B, _>(model, &GradientsParams::from_grads(out.loss.backward(), model)), sums);
+        }
+        let (ids, query_mask) = (tensors.input_ids.clone(), tensors.query_mask.clone());
+        checkpointed_gradients(model, ids, query_mask, |hidden| {
+            let out = pretrain_loss_of_hidden(model, hidden, batch, &tensors, norm, self.lambda_latent);
+            let sums = out.sums();
+            (out.loss, sums)
+        })
     }
 
     fn total(&self, sums: &LossSums) -> f64 {

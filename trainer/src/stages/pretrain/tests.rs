@@ -16,6 +16,7 @@ use crate::model::world_model::WorldModel;
 
 type Cpu = NdArray<f32>;
 type Cpu64 = Autodiff<NdArray<f64>>;
+type Cpu64Inner = NdArray<f64>;
 
 #[test]
 fn weighted_cross_entropy_matches_a_hand_computed_case() {
@@ -50,6 +51,19 @@ fn whole_loss_gradient_matches_finite_differences() {
     let loss_of = |m: &WorldModel<Cpu64>| scalar64(pretrain_loss(m, &host, &tensors, &norm, 0.1).loss);
     let loss = pretrain_loss(&model, &host, &tensors, &norm, 0.1).loss;
     let grads = gradients_in_order::<Cpu64, _>(&model, &GradientsParams::from_grads(loss.backward(), &model));
+    // Per-layer checkpointing gives these very gradients (so they pass the same check).
+    let (recomputed, _) = crate::model::recompute::checkpointed_gradients(
+        &model,
+        tensors.input_ids.clone(),
+        tensors.query_mask.clone(),
+        |hidden| (super::loss::pretrain_loss_of_hidden(&model, hidden, &host, &tensors, &norm, 0.1).loss, ()),
+    );
+    for (r, g) in recomputed.into_iter().zip(&grads) {
+        let bits = |t: Tensor<Cpu64Inner, 1>| {
+            t.into_data().to_vec::<f64>().unwrap().iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(bits(r), bits(g.clone()), "checkpointed gradient differs");
+    }
     let table = ParamTable::of(&model);
     let eps = 1e-5;
     let mut checked = 0;
@@ -86,4 +100,38 @@ fn same_seed_same_weights_and_loss_is_finite() {
     let t = evaluate_batch(&a, &host, 0.1, &device);
     // Near-uniform logits at init: CE ≈ ln(vocab).
     assert!((t["ce"] - (layout().vocab_size() as f64).ln()).abs() < 0.1, "{t:?}");
+}
+
+/// Per-layer activation checkpointing (`model::recompute`) gives the one-graph gradients of the
+/// whole loss bit for bit, for every parameter (embedding and latent query, every layer, the
+/// final norm and both heads), and the same logged terms.
+#[test]
+fn layer_checkpointing_gives_the_one_graph_gradients_bit_for_bit() {
+    use crate::model::recompute::checkpointed_gradients;
+    use crate::stages::pretrain::loss::pretrain_loss_of_hidden;
+    type Cpu32 = Autodiff<NdArray<f32>>;
+    let device = Default::default();
+    let mut dims = dims(0.5);
+    dims.model.num_hidden_layers = 3;
+    let model = WorldModel::<Cpu32>::new(&dims, 5, &device);
+    let host = batch();
+    let tensors = BatchTensors::<Cpu32>::new(&host, &device);
+    let norm = PretrainNorm::of(&[&host]);
+    let whole = pretrain_loss(&model, &host, &tensors, &norm, 0.1);
+    let whole_sums = whole.sums();
+    let expected = gradients_in_order::<Cpu32, _>(&model, &GradientsParams::from_grads(whole.loss.backward(), &model));
+    let (got, sums) = checkpointed_gradients(&model, tensors.input_ids.clone(), tensors.query_mask.clone(), |hidden| {
+        let out = pretrain_loss_of_hidden(&model, hidden, &host, &tensors, &norm, 0.1);
+        let sums = out.sums();
+        (out.loss, sums)
+    });
+    assert_eq!(sums.logged(), whole_sums.logged());
+    let table = ParamTable::of(&model);
+    assert_eq!(got.len(), table.len());
+    for ((g, e), spec) in got.into_iter().zip(expected).zip(&table.specs) {
+        let (g, e) = (tensor_to_vec(g), tensor_to_vec(e));
+        assert!(e.iter().any(|&x| x != 0.0), "{}: the reference gradient is all zeros", spec.name);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&g), bits(&e), "{}", spec.name);
+    }
 }
