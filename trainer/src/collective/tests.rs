@@ -646,18 +646,29 @@ fn the_recorder_and_the_wait_time_see_the_halves() {
 }
 
 /// World 4, parts of 3 chunks: rank 2 dies after 4 sends (its first part and one chunk
-/// forwarded), the others must fail promptly, one of them naming rank 2, instead of waiting
-/// out the 60 s timeout; a later operation fails at once.
+/// forwarded); no survivor waits out the 60 s timeout: each fails promptly, one of them naming
+/// rank 2, or (a rank whose inputs were all out before the death) finishes its part and fails
+/// at its next operation.
 fn assert_death_mid_reduce_scatter(backend: &str, results: Vec<(crate::Result<()>, Duration, String)>) {
     for (rank, (r, took, later)) in results.iter().enumerate() {
         if rank == 2 {
             assert!(r.as_ref().unwrap_err().to_string().contains("died"));
             continue;
         }
-        let err = r.as_ref().expect_err("a survivor must fail").to_string();
-        assert!(*took < Duration::from_secs(10), "{backend} rank {rank} took {took:?}: {err}");
-        assert!(later.contains("down after an earlier failure"), "{backend} rank {rank}: later op: {later}");
-        eprintln!("{backend} rank {rank} after {took:?}: {err}");
+        assert!(*took < Duration::from_secs(10), "{backend} rank {rank} took {took:?}: {r:?}");
+        match r {
+            Err(err) => {
+                assert!(later.contains("down after an earlier failure"), "{backend} rank {rank}: later op: {later}");
+                eprintln!("{backend} rank {rank} after {took:?}: {err}");
+            }
+            // Rank 1 reads only from rank 0 and its sends to rank 2 may all have been taken
+            // before the death, so it can finish its part; its next operation must fail.
+            Ok(()) => {
+                assert!(rank != 3, "{backend}: rank 3 reads from the dead rank 2 and cannot finish");
+                assert!(!later.is_empty(), "{backend} rank {rank}: an operation after the death succeeded");
+                eprintln!("{backend} rank {rank} finished its part; the next operation: {later}");
+            }
+        }
     }
     // Which survivor notices first is a race (rank 3 may see rank 0 go, failing on rank 1's
     // news, before its own read from rank 2 fails), but the first failure anywhere is at a link
