@@ -951,3 +951,29 @@ fn layer_checkpointing_keeps_the_loss_curve_and_the_weights_bit_for_bit() {
     ]));
     assert!(err.contains("train.activation_checkpointing"), "{err}");
 }
+
+/// An `index.json` whose sample counts outrun its shards' bytes (3e9 samples, 1e19, a shard
+/// that is not there) is refused by name before anything is sized by those counts, instead of
+/// aborting on a 24 GB allocation or a capacity overflow.
+#[test]
+fn an_index_claiming_more_samples_than_its_shards_hold_is_refused() {
+    let tmp = tempdir();
+    let job = Job::new(tmp.path(), &tmp.path().join("data")).with("train.steps=1");
+    job.run(&["train"], &[]);
+    let index_path = tmp.path().join("data").join("tokens").join("index.json");
+    let original = read_json(&index_path);
+    let shard = original["shards"][0]["file"].as_str().unwrap().to_string();
+    for (samples, file, expect) in [
+        (3_000_000_000u64, shard.as_str(), "hold at most"),
+        (10_000_000_000_000_000_000, shard.as_str(), "hold at most"),
+        (1, "shard-99999.safetensors", "which is not there"),
+    ] {
+        let mut index = original.clone();
+        index["shards"][0]["samples"] = samples.into();
+        index["shards"][0]["file"] = file.into();
+        index["num_samples"] = samples.into();
+        fs::write(&index_path, serde_json::to_vec(&index).unwrap()).unwrap();
+        let err = run_fails(&job.args(&["train"], &[]));
+        assert!(err.contains("index.json") && err.contains(expect), "{samples} samples in {file}:\n{err}");
+    }
+}

@@ -269,6 +269,22 @@ impl Storage {
         Ok(names)
     }
 
+    /// Sizes in bytes of the objects directly under `rel` (not in its "directories"), by name:
+    /// one listing, however many objects.
+    pub fn object_sizes(&self, rel: &str) -> Result<std::collections::BTreeMap<String, u64>> {
+        let path = self.path(rel);
+        let listing = match self.runtime.block_on(self.store.list_with_delimiter(Some(&path))) {
+            Ok(l) => l,
+            Err(object_store::Error::NotFound { .. }) => return Ok(Default::default()),
+            Err(e) => return Err(self.err(rel)(e)),
+        };
+        Ok(listing
+            .objects
+            .into_iter()
+            .filter_map(|meta| Some((meta.location.filename()?.to_string(), meta.size)))
+            .collect())
+    }
+
     /// Delete one object (absent is fine).
     pub fn delete(&self, rel: &str) -> Result<()> {
         let path = self.path(rel);

@@ -227,11 +227,33 @@ impl TokenDataset {
         if index.format != FORMAT {
             return Err(Error::format(&location, format!("format is `{}`, expected `{FORMAT}`", index.format)));
         }
+        // Counts are bounded by the bytes that hold them before anything is sized by them (an
+        // index claiming 3e9 samples made the sampler allocate 24 GB): every sample stores at
+        // least its token ids (i32) and modalities (u8), 5 bytes per position.
+        if index.seq_len == 0 {
+            return Err(Error::format(&location, "seq_len is 0"));
+        }
+        let sizes = storage.object_sizes("")?;
         let mut starts = Vec::with_capacity(index.shards.len());
-        let mut total = 0;
+        let mut total: usize = 0;
         for shard in &index.shards {
+            let size = *sizes
+                .get(&shard.file)
+                .ok_or_else(|| Error::format(&location, format!("lists shard {}, which is not there", shard.file)))?;
+            let at_most = size / (5 * index.seq_len as u64);
+            if shard.samples as u64 > at_most {
+                return Err(Error::format(
+                    &location,
+                    format!(
+                        "says {} holds {} samples; its {size} bytes hold at most {at_most} of seq_len {}",
+                        shard.file, shard.samples, index.seq_len
+                    ),
+                ));
+            }
             starts.push(total);
-            total += shard.samples;
+            total = total
+                .checked_add(shard.samples)
+                .ok_or_else(|| Error::format(&location, "the shards' sample counts overflow"))?;
         }
         if total != index.num_samples || total == 0 {
             return Err(Error::format(
