@@ -977,3 +977,14 @@ fn an_index_claiming_more_samples_than_its_shards_hold_is_refused() {
         assert!(err.contains("index.json") && err.contains(expect), "{samples} samples in {file}:\n{err}");
     }
 }
+
+/// A CPU job far larger than this machine's memory (hidden size 65536: ~34 B parameters) is
+/// refused with the figure before anything is made, instead of aborting on an allocation.
+#[test]
+fn a_model_too_large_for_this_machine_is_refused_with_the_figure() {
+    let tmp = tempdir();
+    let job = Job::new(tmp.path(), &tmp.path().join("data")).with("model.hidden_size=65536");
+    let err = run_fails(&job.args(&["train"], &[]));
+    assert!(err.contains("GiB of memory") && err.contains("GiB available") && err.contains("largest term"), "{err}");
+    assert!(!tmp.path().join("data").exists(), "data was made before the refusal");
+}

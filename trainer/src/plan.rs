@@ -140,6 +140,35 @@ impl MemoryPlan {
     }
 }
 
+/// Bytes of memory this machine has available now (Linux `MemAvailable`); `None` elsewhere.
+pub fn host_memory_available() -> Option<f64> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = meminfo.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024.0)
+}
+
+/// Refuse a CPU job whose plan (`ranks_here` ranks in this process) needs more memory than
+/// `available`, naming the figure and the largest term, before anything is allocated (a
+/// `model.hidden_size = 65536` aborted on allocation).
+pub fn check_host_fits(plan: &MemoryPlan, ranks_here: usize, available: f64) -> crate::Result<()> {
+    let need = plan.device_total() * ranks_here as f64;
+    if need <= available {
+        return Ok(());
+    }
+    let largest = plan
+        .largest()
+        .map_or(String::new(), |t| format!("; the largest term is {} ({:.1} GiB)", t.name, t.bytes / GIB));
+    Err(crate::Error::Invalid(format!(
+        "this job needs about {:.1} GiB of memory ({ranks_here} rank(s) in this process × {:.1} GiB{largest}; \
+         `hyworld plan` shows every term) and this machine has {:.1} GiB available: shrink the model \
+         (model.hidden_size, model.num_hidden_layers) or train.micro_batch",
+        need / GIB,
+        plan.device_total() / GIB,
+        available / GIB
+    )))
+}
+
 /// The plan of `cfg` for a model of `shape`, with `attention` and a fused (`fused_ce`) or
 /// composed token cross-entropy.
 pub fn plan(cfg: &JobConfig, shape: &ModelShape, attention: AttentionKind, fused_ce: bool) -> MemoryPlan {
@@ -347,6 +376,11 @@ mod tests {
         cfg.cluster.device_memory_gib = 1e-4;
         let tight = plan(&cfg, &shape(), AttentionKind::Flash, true);
         // 2 layers × 2.4 MB of activations outweigh the 4.1 MB of logits.
+        // The host check: 3 ranks in one process need 3 × the total.
+        let total = tight.device_total();
+        assert!(check_host_fits(&tight, 3, 3.0 * total).is_ok());
+        let refused = check_host_fits(&tight, 3, 3.0 * total - 1.0).unwrap_err().to_string();
+        assert!(refused.contains("3 rank(s) in this process") && refused.contains("largest term"), "{refused}");
         let message = tight.overflow_message();
         assert!(!tight.fits() && message.contains("largest term is activations: backbone"), "{message}");
     }

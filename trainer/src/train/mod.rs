@@ -23,11 +23,12 @@ pub use self::report::{RunInfo, Silent, StepReport, TrainObserver};
 use self::step::{StepInputs, TrainState, train_step};
 use crate::checkpoint::commit::Committer;
 use crate::collective::Collective;
-use crate::config::JobConfig;
+use crate::config::{Backend, CollectiveBackend, JobConfig};
 use crate::control::RunControl;
 use crate::data::pipeline::ensure_dataset;
 use crate::data::shards::TokenDataset;
 use crate::data::split::{check_dataset, training_indices};
+use crate::plan;
 use crate::stages::{self, Objective, StageInputs, WithObjective};
 use crate::storage::Storage;
 use crate::straggler::StragglerWatch;
@@ -84,6 +85,13 @@ pub fn train<B: AutodiffBackend>(
             "cluster.workers_per_node",
             format!("× cluster.nodes = {} but the collective has {world} ranks", cfg.cluster.world_size()),
         ));
+    }
+    // A CPU job that cannot fit this machine's memory is refused before anything is made.
+    if cfg.cluster.backend == Backend::Ndarray
+        && let (Some(shape), Some(available)) = (stages::model_shape(cfg), plan::host_memory_available())
+    {
+        let ranks_here = if cfg.cluster.collective == CollectiveBackend::Local { world } else { 1 };
+        plan::check_host_fits(&plan::plan(cfg, &shape, plan::AttentionKind::Explicit, false), ranks_here, available)?;
     }
     // Data, then what the stage needs besides it: rank 0 makes them while the others wait.
     let storage = if rank == 0 {
