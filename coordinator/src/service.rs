@@ -50,7 +50,7 @@ impl Shared {
     }
 
     fn check_token(&self, token: &str) -> Result<(), Status> {
-        if token != self.lock().spec().token {
+        if !trainer::secret::tokens_match(token, &self.lock().spec().token) {
             return Err(Status::unauthenticated("wrong job token"));
         }
         Ok(())

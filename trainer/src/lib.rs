@@ -22,6 +22,7 @@ pub mod model;
 pub mod optim;
 pub mod plan;
 pub mod rng;
+pub mod secret;
 pub mod sim;
 pub mod stages;
 pub mod storage;

@@ -150,7 +150,7 @@ fn accept_predecessor(listener: TcpListener, cfg: &TcpGroupConfig, deadline: Ins
                 };
                 let refusal = match &hello {
                     Err(why) => Some(why.clone()),
-                    Ok(h) if h.token != cfg.token => Some("wrong job token".to_string()),
+                    Ok(h) if !crate::secret::tokens_match(&h.token, &cfg.token) => Some("wrong job token".to_string()),
                     Ok(h) if h.generation != cfg.generation => {
                         Some(format!("generation {} is not the current generation {}", h.generation, cfg.generation))
                     }
