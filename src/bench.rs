@@ -305,14 +305,30 @@ fn run_nccl(args: &AllreduceArgs) -> Result<Value> {
 
 /// One `bench allreduce-rank` process per rank with `extra` arguments; rank 0's figures.
 fn run_ranks(args: &AllreduceArgs, extra: &[&str]) -> Result<Value> {
+    let outputs = run_rank_processes(args.ranks, &[], |rank| {
+        let mut a: Vec<String> = ["bench", "allreduce-rank", "--rank", &rank.to_string()].map(String::from).into();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a.extend(["--mib", &args.mib.to_string(), "--iters", &args.iters.to_string()].map(String::from));
+        a.extend(["--warmup", &args.warmup.to_string()].map(String::from));
+        a
+    })?;
+    let first = outputs.first().map(String::as_str).unwrap_or("");
+    serde_json::from_str(first.trim()).with_context(|| format!("rank 0 printed {first:?}"))
+}
+
+/// One process of this binary per rank (arguments `args_of(rank)`, `env` added), all started
+/// before any is waited for; each rank's stdout. A rank that fails fails the whole, by rank.
+pub(crate) fn run_rank_processes(
+    ranks: usize,
+    env: &[(&str, &str)],
+    args_of: impl Fn(usize) -> Vec<String>,
+) -> Result<Vec<String>> {
     let exe = std::env::current_exe().context("locating the hyworld binary")?;
-    let children: Vec<_> = (0..args.ranks)
+    let children: Vec<_> = (0..ranks)
         .map(|rank| {
             Command::new(&exe)
-                .args(["bench", "allreduce-rank", "--rank", &rank.to_string()])
-                .args(extra)
-                .args(["--mib", &args.mib.to_string(), "--iters", &args.iters.to_string()])
-                .args(["--warmup", &args.warmup.to_string()])
+                .args(args_of(rank))
+                .envs(env.iter().copied())
                 .stdout(Stdio::piped())
                 .spawn()
                 .with_context(|| format!("starting rank {rank}"))
@@ -326,8 +342,7 @@ fn run_ranks(args: &AllreduceArgs, extra: &[&str]) -> Result<Value> {
         }
         outputs.push(String::from_utf8_lossy(&out.stdout).to_string());
     }
-    let first = outputs.first().map(String::as_str).unwrap_or("");
-    serde_json::from_str(first.trim()).with_context(|| format!("rank 0 printed {first:?}"))
+    Ok(outputs)
 }
 
 fn run_local(args: &AllreduceArgs) -> Result<Value> {
@@ -652,13 +667,13 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
     precision: &str,
     gpu_index: Option<usize>,
 ) -> Result<()> {
-    use burn::optim::GradientsParams;
     use trainer::config::ActivationCheckpointing;
-    use trainer::model::params::{ParamTable, assign_in_order, gradients_in_order, values_in_order};
-    use trainer::model::recompute::checkpointed_gradients;
+    use trainer::model::params::{ParamTable, assign_in_order, backward_in_order, values_in_order};
     use trainer::model::world_model::{WorldModel, WorldModelDims};
     use trainer::optim::{AdamW, clip_coefficient, global_norm};
-    use trainer::stages::pretrain::loss::{BatchTensors, PretrainNorm, pretrain_loss, pretrain_loss_of_hidden, total};
+    use trainer::stages::pretrain::loss::{
+        BatchTensors, PretrainNorm, checkpointed_pretrain_gradients, pretrain_loss, total,
+    };
 
     let checkpoint_layers = cfg.train.activation_checkpointing == ActivationCheckpointing::Layer;
 
@@ -695,19 +710,14 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
         let (grads, sums) = if checkpoint_layers {
             // Forward and backward interleave (each layer is re-run in the backward): the
             // "forward" phase is the whole of it, the "backward" one empty.
-            let (ids, query_mask) = (tensors.input_ids.clone(), tensors.query_mask.clone());
-            let out = checkpointed_gradients(&model, ids, query_mask, |hidden| {
-                let out = pretrain_loss_of_hidden(&model, hidden, &batch, &tensors, &norm, cfg.loss.lambda_latent);
-                let sums = out.sums();
-                (out.loss, sums)
-            });
+            let out = checkpointed_pretrain_gradients(&model, &batch, &tensors, &norm, cfg.loss.lambda_latent);
             mark(timed(0), &mut since)?;
             mark(timed(1), &mut since)?;
             (out.0, Some(out.1))
         } else {
             let out = pretrain_loss(&model, &batch, &tensors, &norm, cfg.loss.lambda_latent);
             mark(timed(0), &mut since)?;
-            let grads = gradients_in_order::<B, _>(&model, &GradientsParams::from_grads(out.loss.backward(), &model));
+            let grads = backward_in_order::<B, _>(&model, out.loss.clone());
             mark(timed(1), &mut since)?;
             one_graph = Some(out);
             (grads, None)

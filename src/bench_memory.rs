@@ -17,7 +17,6 @@
 //! tensor's pages go back to the kernel and resident memory tracks live bytes. The result is one
 //! JSON line, with the sharded optimizer's size as a fraction of the replicated one's.
 
-use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
@@ -32,7 +31,7 @@ use trainer::model::world_model::{WorldModel, WorldModelDims};
 use trainer::optim::{AdamW, ShardedAdamW, learning_rate};
 
 use crate::ConfigArgs;
-use crate::bench::free_ports;
+use crate::bench::{free_ports, run_rank_processes};
 
 type Cpu = burn::backend::Autodiff<burn::backend::NdArray<f32>>;
 type Inner = burn::backend::NdArray<f32>;
@@ -176,7 +175,6 @@ pub fn memory(args: &MemoryArgs) -> Result<()> {
     if args.ranks < 2 || args.layers.is_empty() || args.stages.iter().any(|&s| s > 2) {
         bail!("--ranks must be at least 2, --layers non-empty and --stages each 0, 1 or 2");
     }
-    let exe = std::env::current_exe().context("locating the hyworld binary")?;
     let mut runs = Vec::new();
     for &layers in &args.layers {
         for &stage in &args.stages {
@@ -191,24 +189,15 @@ pub fn memory(args: &MemoryArgs) -> Result<()> {
             common.extend(["--set".into(), format!("model.num_hidden_layers={layers}")]);
             common.extend(["--set".into(), format!("cluster.zero_stage={stage}")]);
             tracing::info!(layers, stage, ranks = args.ranks, "bench memory: starting the ranks");
-            let children: Vec<_> = (0..args.ranks)
-                .map(|rank| {
-                    Command::new(&exe)
-                        .args(["bench", "memory-rank", "--rank", &rank.to_string(), "--peers", &peers])
-                        .args(&common)
-                        .env("MALLOC_MMAP_THRESHOLD_", "131072")
-                        .stdout(Stdio::piped())
-                        .spawn()
-                        .with_context(|| format!("starting rank {rank}"))
-                })
-                .collect::<Result<_>>()?;
+            let outputs = run_rank_processes(args.ranks, &[("MALLOC_MMAP_THRESHOLD_", "131072")], |rank| {
+                let mut a: Vec<String> =
+                    ["bench", "memory-rank", "--rank", &rank.to_string(), "--peers", &peers].map(String::from).into();
+                a.extend(common.iter().cloned());
+                a
+            })
+            .with_context(|| format!("layers {layers}, stage {stage}"))?;
             let mut ranks = Vec::new();
-            for (rank, child) in children.into_iter().enumerate() {
-                let out = child.wait_with_output()?;
-                if !out.status.success() {
-                    bail!("layers {layers}, stage {stage}: rank {rank} failed ({})", out.status);
-                }
-                let text = String::from_utf8_lossy(&out.stdout);
+            for (rank, text) in outputs.iter().enumerate() {
                 let line = text.lines().rev().find(|l| l.starts_with('{')).unwrap_or("");
                 ranks.push(
                     serde_json::from_str::<Value>(line).with_context(|| format!("rank {rank} printed {text:?}"))?,

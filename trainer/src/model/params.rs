@@ -289,6 +289,14 @@ pub fn gradients_in_order<B: AutodiffBackend, M: Module<B>>(
     gradients_in_order_of_parts::<B, M>(module, std::slice::from_ref(grads))
 }
 
+/// The backward of `loss` through `module`'s one graph: [`gradients_in_order`] of its gradients.
+pub fn backward_in_order<B: AutodiffBackend, M: burn::module::AutodiffModule<B>>(
+    module: &M,
+    loss: Tensor<B, 1>,
+) -> Vec<Tensor<B::InnerBackend, 1>> {
+    gradients_in_order::<B, M>(module, &GradientsParams::from_grads(loss.backward(), module))
+}
+
 /// [`gradients_in_order`] over gradients from several backward passes, each parameter's taken
 /// from the first part that has it (`model::recompute`: every parameter is in one part).
 pub fn gradients_in_order_of_parts<B: AutodiffBackend, M: Module<B>>(

@@ -64,6 +64,20 @@ pub struct LlamaModel<B: Backend> {
 }
 
 impl<B: Backend> LlamaModel<B> {
+    /// The first layer's input [b, s, d]: the token embeddings, with `latent_query` at the Q
+    /// positions (query_mask 1.0).
+    pub fn input(
+        &self,
+        input_ids: Tensor<B, 2, Int>,
+        query_mask: Tensor<B, 2>,
+        latent_query: &Param<Tensor<B, 1>>,
+    ) -> Tensor<B, 3> {
+        let embedded = self.embed_tokens.forward(input_ids); // [b, s, d]
+        let qm = query_mask.unsqueeze_dim::<3>(2); // [b, s, 1]
+        let query = latent_query.val().unsqueeze::<3>(); // [1, 1, d]
+        embedded * (qm.clone().neg() + 1.0) + qm * query
+    }
+
     /// Final hidden states [b, s, d] and every layer's keys/values ([b, kv, s, hd], keys
     /// rotated) of a causal pass; Q positions (query_mask 1.0) take `latent_query` as input.
     pub fn forward(
@@ -86,22 +100,6 @@ impl<B: Backend> LlamaModel<B> {
             kv.push((k, v));
         }
         (self.norm.forward(x), kv)
-    }
-}
-
-impl<B: Backend> LlamaModel<B> {
-    /// The first layer's input [b, s, d]: the token embeddings, with `latent_query` at the Q
-    /// positions (query_mask 1.0).
-    pub fn input(
-        &self,
-        input_ids: Tensor<B, 2, Int>,
-        query_mask: Tensor<B, 2>,
-        latent_query: &Param<Tensor<B, 1>>,
-    ) -> Tensor<B, 3> {
-        let embedded = self.embed_tokens.forward(input_ids); // [b, s, d]
-        let qm = query_mask.unsqueeze_dim::<3>(2); // [b, s, 1]
-        let query = latent_query.val().unsqueeze::<3>(); // [1, 1, d]
-        embedded * (qm.clone().neg() + 1.0) + qm * query
     }
 }
 

@@ -19,7 +19,6 @@ pub mod vae;
 pub mod vq;
 
 use burn::module::AutodiffModule;
-use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 use burn::tensor::backend::AutodiffBackend;
 
@@ -29,7 +28,7 @@ use crate::config::{JobConfig, Stage};
 use crate::data::Progress;
 use crate::data::shards::{Sample, TokenDataset};
 use crate::metrics::LossSums;
-use crate::model::params::gradients_in_order;
+use crate::model::params::backward_in_order;
 use crate::plan::ModelShape;
 use crate::tokenize::vocab::VocabLayout;
 
@@ -71,7 +70,7 @@ pub trait Objective<B: AutodiffBackend> {
         device: &B::Device,
     ) -> (Vec<Tensor<B::InnerBackend, 1>>, LossSums) {
         let (loss, sums) = self.loss(model, batch, norm, device);
-        (gradients_in_order::<B, _>(model, &GradientsParams::from_grads(loss.backward(), model)), sums)
+        (backward_in_order::<B, _>(model, loss), sums)
     }
     /// The logged total of a step's terms (summed over micro-batches and ranks).
     fn total(&self, sums: &LossSums) -> f64;

@@ -8,13 +8,14 @@
 
 use std::collections::BTreeMap;
 
-use burn::tensor::backend::Backend;
+use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{Int, Tensor};
 
 use crate::data::batch::PretrainBatch;
 use crate::metrics::{LossSums, loss_values};
 use crate::model::kernels::token_cross_entropy;
 use crate::model::params::{float_tensor, int_tensor, tensor_to_vec, widen};
+use crate::model::recompute::checkpointed_gradients;
 use crate::model::world_model::WorldModel;
 use crate::stages::Denominators;
 use crate::tokenize::vocab::Modality;
@@ -163,6 +164,23 @@ pub fn pretrain_loss_of_hidden<B: Backend>(
         (host.batch * host.latent_dim) as f64,
     ];
     PretrainLoss { loss, sums, counts }
+}
+
+/// Every parameter's gradient of [`pretrain_loss`] (walk order) and its terms, with each decoder
+/// layer recomputed in the backward (`model::recompute`): the one-graph gradients bit for bit.
+pub fn checkpointed_pretrain_gradients<B: AutodiffBackend>(
+    model: &WorldModel<B>,
+    host: &PretrainBatch,
+    batch: &BatchTensors<B>,
+    norm: &PretrainNorm,
+    lambda_latent: f64,
+) -> (Vec<Tensor<B::InnerBackend, 1>>, LossSums) {
+    let (ids, query_mask) = (batch.input_ids.clone(), batch.query_mask.clone());
+    checkpointed_gradients(model, ids, query_mask, |hidden| {
+        let out = pretrain_loss_of_hidden(model, hidden, host, batch, norm, lambda_latent);
+        let sums = out.sums();
+        (out.loss, sums)
+    })
 }
 
 /// The loss of one batch without gradients, as logged (evaluation, the debug contract): `loss`

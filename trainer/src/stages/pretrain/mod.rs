@@ -8,12 +8,11 @@ pub mod loss;
 #[cfg(test)]
 mod tests;
 
-use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 use burn::tensor::backend::{AutodiffBackend, Backend};
 
 use self::imagine::{ImaginedFrames, evaluate_world_model, imagine_future};
-use self::loss::{BatchTensors, PretrainNorm, pretrain_loss, pretrain_loss_of_hidden};
+use self::loss::{BatchTensors, PretrainNorm, checkpointed_pretrain_gradients, pretrain_loss};
 use super::{Cpu, Draw, EvalRequest, Evaluation, Objective, StageInputs};
 use crate::checkpoint::weights::{HfModelConfig, KeyMap, Missing, restore};
 use crate::checkpoint::{self, CheckpointData};
@@ -25,8 +24,7 @@ use crate::data::sampler::Sampler;
 use crate::data::shards::{Sample, TokenDataset};
 use crate::data::split::{scenes_or_held_out, training_indices};
 use crate::metrics::LossSums;
-use crate::model::params::gradients_in_order;
-use crate::model::recompute::checkpointed_gradients;
+use crate::model::params::backward_in_order;
 use crate::model::world_model::{WorldModel, WorldModelDims};
 use crate::plan::{ModelShape, Tower};
 use crate::storage::Storage;
@@ -114,18 +112,12 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
         norm: &PretrainNorm,
         device: &B::Device,
     ) -> (Vec<Tensor<B::InnerBackend, 1>>, LossSums) {
-        let tensors = BatchTensors::<B>::new(batch, device);
         if !self.checkpoint_layers {
-            let out = pretrain_loss(model, batch, &tensors, norm, self.lambda_latent);
-            let sums = out.sums();
-            return (gradients_in_order::<B, _>(model, &GradientsParams::from_grads(out.loss.backward(), model)), sums);
+            let (loss, sums) = Objective::<B>::loss(self, model, batch, norm, device);
+            return (backward_in_order::<B, _>(model, loss), sums);
         }
-        let (ids, query_mask) = (tensors.input_ids.clone(), tensors.query_mask.clone());
-        checkpointed_gradients(model, ids, query_mask, |hidden| {
-            let out = pretrain_loss_of_hidden(model, hidden, batch, &tensors, norm, self.lambda_latent);
-            let sums = out.sums();
-            (out.loss, sums)
-        })
+        let tensors = BatchTensors::<B>::new(batch, device);
+        checkpointed_pretrain_gradients(model, batch, &tensors, norm, self.lambda_latent)
     }
 
     fn total(&self, sums: &LossSums) -> f64 {
