@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-/var/tmp/hyworld-target}"
 VENV="${HYWORLD_VENV:-/var/tmp/hyworld-venv}"
-if ! "$VENV/bin/python" -c 'import numpy, safetensors, yaml, kubernetes_validate, tensorboard' 2>/dev/null; then
+if ! "$VENV/bin/python" -c 'import numpy, safetensors, yaml, kubernetes_validate, tensorboard, tokenizers, transformers' 2>/dev/null; then
   echo "ops/test.sh: setting up $VENV" >&2
   python3 -m venv "$VENV"
   "$VENV/bin/pip" install --quiet --disable-pip-version-check -r tests/reference/requirements.txt

@@ -388,6 +388,28 @@ pub fn ckpt_inspect(url: &str) -> Result<()> {
     Ok(())
 }
 
+pub fn export(checkpoint_url: &str, out: &str, max_shard_mib: f64, dtype: &str, vocab: &str) -> Result<()> {
+    use trainer::hf::export::{ExportDtype, ExportOptions, ExportVocab, export_checkpoint};
+    if !(max_shard_mib > 0.0) {
+        bail!("--max-shard-mib must be positive, got {max_shard_mib}");
+    }
+    let opts = ExportOptions {
+        max_shard_bytes: (max_shard_mib * 1024.0 * 1024.0) as u64,
+        dtype: if dtype == "bf16" { ExportDtype::Bf16 } else { ExportDtype::F32 },
+        vocab: if vocab == "source" { ExportVocab::Source } else { ExportVocab::Ours },
+    };
+    let summary = export_checkpoint(checkpoint_url, out, &opts)?;
+    println!(
+        "exported {} tensors ({} parameters, vocabulary {}) to {out}: {}{}",
+        summary.tensors,
+        summary.parameters,
+        summary.vocab_size,
+        summary.files.join(", "),
+        if summary.tokenizer { "" } else { " (no tokenizer.json: the data used the word list)" }
+    );
+    Ok(())
+}
+
 /// One process on one GPU (`LOCAL_RANK` picks it), single rank for now.
 #[cfg(feature = "cuda")]
 fn train_cuda(cfg: &JobConfig, resume: Option<String>, stop_after: Option<u64>) -> Result<()> {

@@ -50,8 +50,9 @@ enum Command {
         /// Stop after this many steps of this invocation (the schedule still targets train.steps).
         #[arg(long)]
         stop_after: Option<u64>,
-        /// Co-fine-tuning: start the backbone from this pre-training checkpoint (URL or path);
-        /// the same as `--set cofinetune.init=URL`.
+        /// Start from these weights: a checkpoint of ours (URL or path) or a Hugging Face model
+        /// directory (config.json + safetensors shards, e.g. Emu3's); the same as
+        /// `--set init.url=URL`. Pre-training and co-fine-tuning.
         #[arg(long)]
         init: Option<String>,
         #[command(flatten)]
@@ -85,7 +86,7 @@ enum Command {
         /// Resume from `latest` or a checkpoint URL/path.
         #[arg(long)]
         resume: Option<String>,
-        /// Co-fine-tuning: start the backbone from this pre-training checkpoint.
+        /// Start from these weights (a checkpoint or an HF model directory; `init.url`).
         #[arg(long)]
         init: Option<String>,
         /// Where the Prometheus endpoint listens.
@@ -200,6 +201,27 @@ enum Command {
         #[arg(long, default_value = "scene.png")]
         out: PathBuf,
     },
+    /// Write a pre-training checkpoint as a Hugging Face model directory: config.json
+    /// (LlamaConfig), sharded safetensors + model.safetensors.index.json, the latent head and
+    /// query under their own names, and the language tokenizer.json if the data used one.
+    Export {
+        /// Pre-training checkpoint (URL or path).
+        #[arg(long)]
+        checkpoint: String,
+        /// Output directory (path or URL).
+        #[arg(long)]
+        out: String,
+        /// Largest safetensors file in MiB (a bigger tensor gets a file of its own).
+        #[arg(long, default_value_t = 4096.0)]
+        max_shard_mib: f64,
+        /// Element type on disk.
+        #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
+        dtype: String,
+        /// Token rows in `ours` (our vocabulary's order) or `source` order (the ids of the model
+        /// the run started from, through the vocabulary map it recorded).
+        #[arg(long, default_value = "ours", value_parser = ["ours", "source"])]
+        vocab: String,
+    },
     /// Inspect checkpoints in any store.
     Ckpt {
         #[command(subcommand)]
@@ -242,7 +264,7 @@ enum Command {
 /// `--init URL` as the config override it stands for.
 fn with_init(mut config: ConfigArgs, init: Option<String>) -> ConfigArgs {
     if let Some(url) = init {
-        config.overrides.push(format!("cofinetune.init={url}"));
+        config.overrides.push(format!("init.url={url}"));
     }
     config
 }
@@ -441,6 +463,9 @@ fn run() -> Result<()> {
             let action =
                 if action == "stop" { coordinator::pb::Action::Stop } else { coordinator::pb::Action::Checkpoint };
             cluster::command(&coordinator, &token, action)
+        }
+        Command::Export { checkpoint, out, max_shard_mib, dtype, vocab } => {
+            commands::export(&checkpoint, &out, max_shard_mib, &dtype, &vocab)
         }
         Command::Ckpt { command: CkptCommand::List { job_url } } => commands::ckpt_list(&job_url),
         Command::Ckpt { command: CkptCommand::Verify { url } } => commands::ckpt_verify(&url),

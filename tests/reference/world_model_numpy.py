@@ -8,6 +8,10 @@ computed in float64 from the float32 checkpoint weights.
 Usage:
     world_model_numpy.py --model DIR/model.safetensors --batch BATCH.safetensors \
         --specials 16 --language 32 --visual 64 --action 256 --lambda-latent 0.1
+    world_model_numpy.py --hf-dir HF_DIR [--vocab-map MAP.json] --batch … (the same flags)
+        a Hugging Face directory instead (config.json, shards listed by
+        model.safetensors.index.json, F32/F16/BF16 decoded here), its token rows put in our
+        order by the vocabulary map, which must map every one of our ids.
 
 Prints one JSON line with the keys ce, ce_language, ce_action, ce_vision, latent_mse, total.
 """
@@ -15,6 +19,7 @@ Prints one JSON line with the keys ce, ce_language, ce_action, ce_vision, latent
 import argparse
 import json
 import math
+import os
 import sys
 
 import numpy as np
@@ -33,6 +38,61 @@ def load_model(path):
             sys.exit(f"{path}: no `config` metadata key")
         config = json.loads(meta["config"])
         weights = {name: f.get_tensor(name).astype(np.float64) for name in f.keys()}
+    return config, weights
+
+
+def read_safetensors(path):
+    """{name: float64 array} of F32/F16/BF16 tensors, parsed by hand (numpy has no bf16)."""
+    with open(path, "rb") as f:
+        raw = f.read()
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8:8 + n])
+    out = {}
+    for name, t in header.items():
+        if name == "__metadata__":
+            continue
+        a, b = t["data_offsets"]
+        data = raw[8 + n + a:8 + n + b]
+        if t["dtype"] == "F32":
+            x = np.frombuffer(data, dtype="<f4")
+        elif t["dtype"] == "F16":
+            x = np.frombuffer(data, dtype="<f2")
+        elif t["dtype"] == "BF16":
+            x = (np.frombuffer(data, dtype="<u2").astype(np.uint32) << 16).view(np.float32)
+        else:
+            sys.exit(f"{path}: {name} has dtype {t['dtype']}")
+        out[name] = x.astype(np.float64).reshape(t["shape"])
+    return out
+
+
+def load_hf_dir(path, vocab_map, vocab):
+    """Returns (config dict as load_model's, weights) of an HF model directory."""
+    with open(os.path.join(path, "config.json")) as f:
+        hf = json.load(f)
+    rope = hf.get("rope_theta") or (hf.get("rope_parameters") or {}).get("rope_theta", 10000.0)
+    config = {k: hf[k] for k in ["hidden_size", "num_hidden_layers", "num_attention_heads", "rms_norm_eps"]}
+    config["num_key_value_heads"] = hf.get("num_key_value_heads", hf["num_attention_heads"])
+    config["rope_theta"] = rope
+    index = os.path.join(path, "model.safetensors.index.json")
+    files = sorted(set(json.load(open(index))["weight_map"].values())) if os.path.exists(index) else ["model.safetensors"]
+    weights = {}
+    for file in files:
+        weights.update(read_safetensors(os.path.join(path, file)))
+    ours = sum(vocab)
+    rows = list(range(ours))
+    if vocab_map:
+        with open(vocab_map) as f:
+            m = json.load(f)
+        starts = {"specials": 0, "language": vocab[0], "visual": vocab[0] + vocab[1], "action": sum(vocab[:3])}
+        rows = [None] * ours
+        for span in m["spans"]:
+            for k in range(span["len"]):
+                rows[starts[span["range"]] + span.get("offset", 0) + k] = span["source_start"] + k
+        if any(r is None for r in rows):
+            sys.exit(f"{vocab_map} leaves some of our ids unmapped; the reference needs every row")
+    for name in ["model.embed_tokens.weight", "lm_head.weight"]:
+        weights[name] = weights[name][np.array(rows)]
+    config["vocab_size"] = ours
     return config, weights
 
 
@@ -172,7 +232,9 @@ def losses(logits, z2_hat, batch, vocab, lambda_latent):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--model", required=True, help="path to model.safetensors")
+    ap.add_argument("--model", help="path to model.safetensors")
+    ap.add_argument("--hf-dir", help="a Hugging Face model directory instead of --model")
+    ap.add_argument("--vocab-map", help="with --hf-dir: the source vocabulary's ids mapped onto ours")
     ap.add_argument("--batch", required=True, help="batch file from `hyworld debug dump-batch`")
     ap.add_argument("--specials", type=int, required=True)
     ap.add_argument("--language", type=int, required=True)
@@ -181,9 +243,14 @@ def main():
     ap.add_argument("--lambda-latent", type=float, required=True)
     args = ap.parse_args()
 
-    cfg, weights = load_model(args.model)
-    batch = load_batch(args.batch)
     vocab = (args.specials, args.language, args.visual, args.action)
+    if args.hf_dir:
+        cfg, weights = load_hf_dir(args.hf_dir, args.vocab_map, vocab)
+    elif args.model:
+        cfg, weights = load_model(args.model)
+    else:
+        sys.exit("give --model or --hf-dir")
+    batch = load_batch(args.batch)
     if sum(vocab) != cfg["vocab_size"]:
         sys.exit(f"vocab layout {vocab} sums to {sum(vocab)}, model vocab_size is {cfg['vocab_size']}")
     input_ids = batch["input_ids"].astype(np.int64)

@@ -22,9 +22,23 @@ pub struct JobConfig {
     pub train: TrainConfig,
     pub checkpoint: CheckpointConfig,
     pub cluster: ClusterConfig,
+    pub init: InitConfig,
     pub cofinetune: CofinetuneConfig,
     pub vq: VqConfig,
     pub vae: VaeConfig,
+}
+
+/// Where a job's first weights come from (pre-training and co-fine-tuning; docs/hf.md).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct InitConfig {
+    /// A checkpoint of ours (its model tensors only are read) or a Hugging Face model directory
+    /// (`config.json` + `model.safetensors[.index.json]`, e.g. Emu3's); empty = random weights.
+    /// `--init` sets it.
+    pub url: String,
+    /// JSON file mapping the HF model's token ids onto our vocabulary ranges
+    /// (`hf::vocab`); empty = the source vocabulary is ours, id for id.
+    pub vocab_map: String,
 }
 
 /// Which training stage a job runs.
@@ -128,6 +142,10 @@ pub struct TokensConfig {
     pub fast_scale: f64,
     /// k-means iterations when fitting the VQ codebook.
     pub vq_kmeans_iters: usize,
+    /// The language tokens: `"words"` (the word list of the command texts) or the path/URL of a
+    /// Hugging Face `tokenizer.json` whose vocabulary is the language range (its size must be
+    /// `language_vocab`).
+    pub language_tokenizer: String,
 }
 
 impl Default for TokensConfig {
@@ -139,9 +157,13 @@ impl Default for TokensConfig {
             action_vocab: 256,
             fast_scale: 10.0,
             vq_kmeans_iters: 15,
+            language_tokenizer: WORDS_TOKENIZER.into(),
         }
     }
 }
+
+/// `tokens.language_tokenizer` for the built-in word list.
+pub const WORDS_TOKENIZER: &str = "words";
 
 impl TokensConfig {
     /// Total vocabulary size (rows of the embedding and the LM head).
@@ -781,6 +803,15 @@ impl JobConfig {
         self.train.micro_batch * self.train.grad_accum * self.cluster.world_size()
     }
 
+    /// The job's starting weights: `init.url`, or the older `cofinetune.init` it replaces.
+    pub fn init_url(&self) -> &str {
+        match (self.init.url.is_empty(), self.job.stage) {
+            (false, _) => &self.init.url,
+            (true, Stage::Cofinetune) => &self.cofinetune.init,
+            _ => "",
+        }
+    }
+
     /// Check every value; the error names the first offending field.
     pub fn validate(&self) -> Result<()> {
         let m = &self.model;
@@ -825,6 +856,19 @@ impl JobConfig {
         }
         positive_f("tokens.fast_scale", t.fast_scale)?;
         positive("tokens.vq_kmeans_iters", t.vq_kmeans_iters)?;
+        non_empty("tokens.language_tokenizer", &t.language_tokenizer)?;
+        if !self.init.vocab_map.is_empty() && self.init_url().is_empty() {
+            return Err(Error::config("init.vocab_map", "is set but init.url is empty: there is nothing to remap"));
+        }
+        if !self.init.url.is_empty() && !self.cofinetune.init.is_empty() && self.init.url != self.cofinetune.init {
+            return Err(Error::config(
+                "init.url",
+                format!("is {:?} but cofinetune.init is {:?}: set one", self.init.url, self.cofinetune.init),
+            ));
+        }
+        if !self.init.url.is_empty() && matches!(self.job.stage, Stage::Vq | Stage::Vae) {
+            return Err(Error::config("init.url", "is for the pretrain and cofinetune stages"));
+        }
 
         let d = &self.data;
         non_empty("data.url", &d.url)?;

@@ -16,6 +16,8 @@ pub mod cuda;
 pub mod data;
 pub mod error;
 pub mod flow;
+pub mod hf;
+pub mod init;
 pub mod kmeans;
 pub mod metrics;
 pub mod model;

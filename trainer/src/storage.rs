@@ -53,6 +53,14 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     hex::encode(sha2::Sha256::digest(bytes))
 }
 
+/// One object by its own URL or path (a map or tokenizer file a config names).
+pub fn get_url(location: &str) -> Result<Vec<u8>> {
+    let trimmed = location.trim_end_matches('/');
+    let (dir, name) = trimmed.rsplit_once('/').unwrap_or((".", trimmed));
+    let dir = if dir.is_empty() || dir.ends_with(':') { format!("{dir}/") } else { dir.to_string() };
+    Storage::open(&dir)?.get(name)
+}
+
 /// Turn a plain path (relative to the working directory) or URL into a URL.
 pub fn resolve_url(location: &str) -> Result<url::Url> {
     if location.contains("://") {
@@ -231,6 +239,27 @@ impl Storage {
         let bytes =
             self.runtime.block_on(async { self.store.get(&path).await?.bytes().await }).map_err(self.err(rel))?;
         Ok(bytes.to_vec())
+    }
+
+    /// Read bytes `range` of an object (a ranged GET: how a file's tensors are read one by one
+    /// without fetching the whole file). A range past the end is an error naming the object.
+    pub fn get_range(&self, rel: &str, range: std::ops::Range<u64>) -> Result<Vec<u8>> {
+        let path = self.path(rel);
+        let want = range.end.saturating_sub(range.start);
+        let bytes = self.runtime.block_on(self.store.get_range(&path, range.clone())).map_err(self.err(rel))?;
+        if bytes.len() as u64 != want {
+            return Err(Error::format(
+                self.url_of(rel),
+                format!("bytes {}..{} asked, {} came back (the object is shorter)", range.start, range.end, bytes.len()),
+            ));
+        }
+        Ok(bytes.to_vec())
+    }
+
+    /// Size in bytes of one object.
+    pub fn size(&self, rel: &str) -> Result<u64> {
+        let path = self.path(rel);
+        Ok(self.runtime.block_on(self.store.head(&path)).map_err(self.err(rel))?.size)
     }
 
     /// Whether an object exists.

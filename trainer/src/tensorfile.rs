@@ -13,6 +13,9 @@ pub enum Values {
     F32(Vec<f32>),
     I32(Vec<i32>),
     U8(Vec<u8>),
+    /// bf16 / f16 bit patterns (exported weights; read back as f32 by `hf::files`).
+    BF16(Vec<u16>),
+    F16(Vec<u16>),
 }
 
 impl Values {
@@ -21,6 +24,18 @@ impl Values {
             Values::F32(_) => Dtype::F32,
             Values::I32(_) => Dtype::I32,
             Values::U8(_) => Dtype::U8,
+            Values::BF16(_) => Dtype::BF16,
+            Values::F16(_) => Dtype::F16,
+        }
+    }
+
+    /// Size of the little-endian data in bytes.
+    pub fn byte_len(&self) -> usize {
+        match self {
+            Values::F32(v) => 4 * v.len(),
+            Values::I32(v) => 4 * v.len(),
+            Values::U8(v) => v.len(),
+            Values::BF16(v) | Values::F16(v) => 2 * v.len(),
         }
     }
 
@@ -29,6 +44,7 @@ impl Values {
             Values::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
             Values::I32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
             Values::U8(v) => v.clone(),
+            Values::BF16(v) | Values::F16(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
         }
     }
 }
@@ -75,6 +91,7 @@ pub fn write_tensors(tensors: &[NamedTensor], metadata: &BTreeMap<String, String
         let numel: usize = t.shape.iter().product();
         let elem = match t.values.dtype() {
             Dtype::F32 | Dtype::I32 => 4,
+            Dtype::BF16 | Dtype::F16 => 2,
             _ => 1,
         };
         if bytes.len() != numel * elem {
@@ -86,6 +103,8 @@ pub fn write_tensors(tensors: &[NamedTensor], metadata: &BTreeMap<String, String
         let dtype = match t.values.dtype() {
             Dtype::F32 => "F32",
             Dtype::I32 => "I32",
+            Dtype::BF16 => "BF16",
+            Dtype::F16 => "F16",
             _ => "U8",
         };
         header.insert(

@@ -354,6 +354,52 @@ pub fn load(url: &str) -> Result<CheckpointData> {
     })
 }
 
+/// A checkpoint's model and config, without its optimizer and training state.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CheckpointModel {
+    pub model: Vec<HostTensor>,
+    pub model_config_json: String,
+    pub config_toml: String,
+    pub stage: Option<Stage>,
+}
+
+/// The model tensors of a committed checkpoint, its model config and its job config, and
+/// nothing else: the optimizer and state files are not read (what `--init` and `export` need).
+/// Each file is checked against the manifest on the very bytes that are then parsed.
+pub fn load_model(url: &str) -> Result<CheckpointModel> {
+    let dir = Storage::open(url)?;
+    let location = dir.url_of(MANIFEST);
+    let manifest: CheckpointManifest =
+        serde_json::from_slice(&dir.get(MANIFEST)?).map_err(|e| Error::format(&location, e.to_string()))?;
+    if manifest.format_version != FORMAT_VERSION {
+        return Err(Error::format(&location, format!("format_version {} is not supported", manifest.format_version)));
+    }
+    let verified = |name: &str| -> Result<Vec<u8>> {
+        let entry = manifest
+            .files
+            .iter()
+            .find(|f| f.name == name)
+            .ok_or_else(|| Error::format(&location, format!("lists no {name}")))?;
+        let bytes = dir.get(name)?;
+        if bytes.len() as u64 != entry.size || sha256_hex(&bytes) != entry.sha256 {
+            return Err(Error::format(dir.url_of(name), "size or checksum differs from MANIFEST.json"));
+        }
+        Ok(bytes)
+    };
+    let world = manifest.world_size;
+    let (mut model, mut model_config_json) = (Vec::new(), String::new());
+    for rank in 0..world {
+        let name = model_file(rank, world);
+        let bytes = verified(&name)?;
+        let file = TensorFile::parse(&bytes, &dir.url_of(&name))?;
+        model_config_json = file.meta("config")?.to_string();
+        model.extend(read_host_tensors(&file)?);
+    }
+    let config_toml = String::from_utf8(verified(CONFIG_FILE)?)
+        .map_err(|_| Error::format(dir.url_of(CONFIG_FILE), "not UTF-8"))?;
+    Ok(CheckpointModel { model, model_config_json, config_toml, stage: manifest.stage })
+}
+
 /// Delete committed checkpoints of `job` beyond the newest `keep_last` (0 keeps all), and
 /// uncommitted leftovers older than the oldest one kept. Runs only after a commit; the newest
 /// committed checkpoint is never deleted. Returns the directories deleted.

@@ -95,13 +95,19 @@ impl KeyMap {
         KeyMap::default()
     }
 
-    /// Emu3/Llama files, possibly saved through DDP/DeepSpeed/PEFT wrappers.
+    /// Emu3/Llama files, possibly saved through DDP/DeepSpeed/PEFT wrappers: the original
+    /// Emu3 and Llama names (`model.layers.N.…`, `lm_head.weight`) are ours; transformers'
+    /// native Emu3 nests the decoder (`model.text_model.…` since 4.50, `text_model.model.…`
+    /// and `text_model.lm_head.…` before).
     pub fn emu3() -> Self {
         KeyMap {
             rules: vec![
                 ("module.".into(), String::new()),
                 ("base_model.model.".into(), String::new()),
                 ("_orig_mod.".into(), String::new()),
+                ("model.text_model.".into(), "model.".into()),
+                ("text_model.model.".into(), "model.".into()),
+                ("text_model.lm_head.".into(), "lm_head.".into()),
             ],
         }
     }
@@ -112,13 +118,17 @@ impl KeyMap {
         KeyMap { rules: vec![(prefix.to_string(), String::new())] }
     }
 
+    /// Rewrite `name`: the first matching rule, again on the result (a wrapper's prefix over a
+    /// nested decoder's), until none matches; at most one pass per rule.
     pub fn map(&self, name: &str) -> String {
-        for (from, to) in &self.rules {
-            if let Some(rest) = name.strip_prefix(from.as_str()) {
-                return format!("{to}{rest}");
+        let mut name = name.to_string();
+        for _ in 0..self.rules.len() {
+            match self.rules.iter().find_map(|(from, to)| name.strip_prefix(from.as_str()).map(|rest| format!("{to}{rest}"))) {
+                Some(next) => name = next,
+                None => break,
             }
         }
-        name.to_string()
+        name
     }
 }
 
@@ -205,6 +215,9 @@ mod tests {
         assert_eq!(k.map("module.model.norm.weight"), "model.norm.weight");
         assert_eq!(k.map("base_model.model.lm_head.weight"), "lm_head.weight");
         assert_eq!(k.map("model.norm.weight"), "model.norm.weight");
+        assert_eq!(k.map("module.model.text_model.layers.0.mlp.up_proj.weight"), "model.layers.0.mlp.up_proj.weight");
+        assert_eq!(k.map("text_model.lm_head.weight"), "lm_head.weight");
+        assert_eq!(k.map("model.vqmodel.encoder.conv_in.weight"), "model.vqmodel.encoder.conv_in.weight");
     }
 }
 

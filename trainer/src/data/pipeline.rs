@@ -17,15 +17,16 @@ use super::latent::encode_future_frames;
 use super::raw::{read_raw, synthesize};
 use super::sequence::{ChunkTokens, build_pretrain_sequence};
 use super::shards::{DatasetIndex, FORMAT, INDEX_FILE, Sample, ShardEntry, write_shard};
-use crate::config::JobConfig;
+use crate::config::{JobConfig, WORDS_TOKENIZER};
 use crate::sim::clip::{COMMAND_TEXTS, Clip};
-use crate::storage::{Storage, sha256_hex};
+use crate::storage::{Storage, get_url, sha256_hex};
 use crate::tokenize::actions::{ActionNormalizer, cumulate, relative_deltas};
 use crate::tokenize::fast::FastTokenizer;
 use crate::tokenize::frames::FrameTokenizer;
 use crate::tokenize::latent_encoder::{VAE_FILE, VideoLatentEncoder};
 use crate::tokenize::vocab::VocabLayout;
 use crate::tokenize::vq::{VqCodebook, patch_features};
+use crate::tokenize::language::LanguageTokenizer;
 use crate::tokenize::words::WordTokenizer;
 use crate::{Error, Result};
 
@@ -40,6 +41,10 @@ pub const TOKENIZER_FILE: &str = "tokenizer.json";
 pub struct Tokenizers {
     pub format: String,
     pub words: WordTokenizer,
+    /// The Hugging Face tokenizer.json (its text) the language tokens come from when
+    /// `tokens.language_tokenizer` named one; the word list otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hf_language: Option<String>,
     pub fast: FastTokenizer,
     pub normalizer: ActionNormalizer,
 }
@@ -53,6 +58,36 @@ struct Geometry {
     future_steps: usize,
     latent_frames: usize,
     stride: usize,
+}
+
+impl Tokenizers {
+    /// The language tokenizer the samples were made with.
+    pub fn language(&self) -> Result<LanguageTokenizer<'_>> {
+        match &self.hf_language {
+            Some(json) => LanguageTokenizer::hf(json, "the dataset's tokenizer.json (hf_language)"),
+            None => Ok(LanguageTokenizer::Words(&self.words)),
+        }
+    }
+}
+
+/// The HF tokenizer.json `tokens.language_tokenizer` names (its text), or `None` for the
+/// word list; its vocabulary must be exactly `tokens.language_vocab`.
+pub fn configured_language_tokenizer(cfg: &JobConfig) -> Result<Option<String>> {
+    let path = &cfg.tokens.language_tokenizer;
+    if path == WORDS_TOKENIZER {
+        return Ok(None);
+    }
+    let field = "tokens.language_tokenizer";
+    let bytes = get_url(path).map_err(|e| Error::config(field, format!("cannot read {path}: {e}")))?;
+    let json = String::from_utf8(bytes).map_err(|_| Error::format(path, "not UTF-8"))?;
+    let size = LanguageTokenizer::hf(&json, path)?.vocab_size();
+    if size != cfg.tokens.language_vocab {
+        return Err(Error::config(
+            "tokens.language_vocab",
+            format!("is {}, but {path} has {size} tokens (the language range is its vocabulary)", cfg.tokens.language_vocab),
+        ));
+    }
+    Ok(Some(json))
 }
 
 impl Geometry {
@@ -174,7 +209,8 @@ pub fn tokenize_with(
         ));
     }
     let words = WordTokenizer::fit(COMMAND_TEXTS.iter().copied());
-    if words.vocab_size() > cfg.tokens.language_vocab {
+    let hf_language = configured_language_tokenizer(cfg)?;
+    if hf_language.is_none() && words.vocab_size() > cfg.tokens.language_vocab {
         return Err(Error::config(
             "tokens.language_vocab",
             format!("is {}, but the command texts need {} words", cfg.tokens.language_vocab, words.vocab_size()),
@@ -210,7 +246,11 @@ pub fn tokenize_with(
         source: source.to_string(),
         latent_file: latent.map(|_| VAE_FILE.to_string()),
     };
-    let builder = SampleBuilder { cfg, geo, layout, words: &words, fast: &fast, normalizer: &normalizer, latent };
+    let language = match &hf_language {
+        Some(json) => LanguageTokenizer::hf(json, &cfg.tokens.language_tokenizer)?,
+        None => LanguageTokenizer::Words(&words),
+    };
+    let builder = SampleBuilder { cfg, geo, layout, language, fast: &fast, normalizer: &normalizer, latent };
     let mut pending = Vec::with_capacity(cfg.data.shard_samples);
     for (n, &(ci, k)) in windows.iter().enumerate() {
         pending.push(builder.build(&clips[ci], ci, k, &deltas[ci], &|f| Ok(codes_per_clip[ci][f].clone()))?);
@@ -225,7 +265,8 @@ pub fn tokenize_with(
         }
         progress("tokenize samples", n + 1, windows.len());
     }
-    let tokenizers = Tokenizers { format: TOKENIZER_FORMAT.into(), words, fast, normalizer };
+    drop(builder);
+    let tokenizers = Tokenizers { format: TOKENIZER_FORMAT.into(), words, hf_language, fast, normalizer };
     out.put(TOKENIZER_FILE, serde_json::to_vec_pretty(&tokenizers).map_err(|e| Error::Invalid(e.to_string()))?)?;
     out.put(images.file_name(), images.to_safetensors()?)?;
     if let Some(vae) = latent {
@@ -241,7 +282,7 @@ pub struct SampleBuilder<'a> {
     cfg: &'a JobConfig,
     geo: Geometry,
     layout: VocabLayout,
-    words: &'a WordTokenizer,
+    language: LanguageTokenizer<'a>,
     fast: &'a FastTokenizer,
     normalizer: &'a ActionNormalizer,
     /// z2 from this VAE; the interim encoding when `None`.
@@ -251,16 +292,16 @@ pub struct SampleBuilder<'a> {
 impl<'a> SampleBuilder<'a> {
     /// With a dataset's tokenizers (see [`read_tokenizers`]); z2 is the interim encoding unless
     /// [`SampleBuilder::with_latent`] gives the dataset's VAE ([`read_latent_encoder`]).
-    pub fn new(cfg: &'a JobConfig, tokenizers: &'a Tokenizers) -> Self {
-        SampleBuilder {
+    pub fn new(cfg: &'a JobConfig, tokenizers: &'a Tokenizers) -> Result<Self> {
+        Ok(SampleBuilder {
             cfg,
             geo: Geometry::new(cfg),
             layout: cfg.tokens.layout(),
-            words: &tokenizers.words,
+            language: tokenizers.language()?,
             fast: &tokenizers.fast,
             normalizer: &tokenizers.normalizer,
             latent: None,
-        }
+        })
     }
 
     /// z2 from `latent` (a video VAE) instead of the interim encoding.
@@ -289,7 +330,7 @@ impl<'a> SampleBuilder<'a> {
                 let s = geo.chunk_start(k, j);
                 let text = COMMAND_TEXTS[clip.commands[s] as usize];
                 Ok(ChunkTokens {
-                    language: self.words.encode(text),
+                    language: self.language.encode(text)?,
                     visual: codes(s)?,
                     action: self.fast.encode(&chunk_actions(d, s, geo.steps_per_chunk, self.normalizer))?,
                 })

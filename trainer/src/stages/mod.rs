@@ -120,7 +120,7 @@ pub trait WithObjective<B: AutodiffBackend> {
 /// Build the job's stage and hand it to `then`.
 pub fn build<B: AutodiffBackend, W: WithObjective<B>>(inputs: &StageInputs<'_>, then: W) -> Result<W::Output> {
     match inputs.cfg.job.stage {
-        Stage::Pretrain => then.run(pretrain::PretrainObjective::new(inputs)),
+        Stage::Pretrain => then.run(pretrain::PretrainObjective::new(inputs)?),
         Stage::Cofinetune => then.run(cofinetune::CofinetuneObjective::new(inputs)?),
         Stage::Vq => then.run(vq::VqObjective::new(inputs)?),
         Stage::Vae => then.run(vae::VaeObjective::new(inputs)?),

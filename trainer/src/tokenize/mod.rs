@@ -8,6 +8,7 @@ pub mod actions;
 pub mod bpe;
 pub mod fast;
 pub mod frames;
+pub mod language;
 pub mod latent_encoder;
 pub mod video_vae;
 pub mod vocab;

@@ -149,7 +149,7 @@ pub fn evaluate<B: Backend>(
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(Vec<PlannerScore>, Vec<SceneEval>)> {
     let steps = objective.dims.action_steps;
-    let builder = SampleBuilder::new(inputs.cfg, inputs.tokenizers).with_latent(inputs.latent);
+    let builder = SampleBuilder::new(inputs.cfg, inputs.tokenizers)?.with_latent(inputs.latent);
     let mut totals: Vec<PlannerScore> =
         PLANNERS.iter().map(|p| PlannerScore { planner: p.to_string(), ..PlannerScore::default() }).collect();
     let mut scenes = Vec::with_capacity(indices.len());

@@ -12,7 +12,8 @@ use burn::tensor::{Int, Tensor};
 
 use super::anchors::{Anchors, SUBSCORES, anchors_location};
 use crate::checkpoint::CheckpointData;
-use crate::checkpoint::weights::{HfModelConfig, KeyMap, Missing, restore};
+use crate::init::Init;
+use crate::checkpoint::weights::{KeyMap, Missing, restore};
 use crate::config::{ActionHead, CofinetuneConfig, FlowTarget};
 use crate::data::pipeline::read_tokenizers;
 use crate::data::shards::{Sample, TokenDataset};
@@ -70,6 +71,8 @@ pub struct CofinetuneObjective {
     pub anchors: Option<Anchors>,
     pub encoding: Vec<f32>,
     tau: TauSampling,
+    /// The backbone's starting weights (`init.url`, or `cofinetune.init`).
+    pub init: Option<Init>,
 }
 
 /// Mean and standard deviation of every (waypoint, coordinate) of the training samples' future
@@ -154,6 +157,7 @@ impl CofinetuneObjective {
             dims,
             cfg: c.clone(),
             seed: cfg.job.seed,
+            init: Init::of(cfg)?,
             normalizer: tokenizers.normalizer,
             pose_stats,
             anchors,
@@ -196,16 +200,17 @@ impl CofinetuneObjective {
         Ok(log_softmax_host(&g).into_iter().map(|x| x as f32).collect())
     }
 
-    /// Build the stage's model, filling the backbone from `cofinetune.init` when set.
+    /// Build the stage's model, filling the backbone, latent query and latent head from the
+    /// starting weights when set (a pre-training checkpoint, whose LM head is not used here, or
+    /// an HF model directory); the expert and head keep their fresh weights.
     pub fn build_model<B: Backend>(&self, device: &B::Device) -> Result<VlaModel<B>> {
         let model = VlaModel::<B>::new(&self.dims, self.seed, device);
-        if self.cfg.init.is_empty() {
-            tracing::warn!(
-                "cofinetune.init is empty: the backbone starts from random weights, not a pre-training checkpoint"
-            );
+        let Some(init) = &self.init else {
+            tracing::warn!("init.url is empty: the backbone starts from random weights, not a pre-trained model");
             return Ok(model);
-        }
-        load_pretrained_backbone(model, &self.dims.world, &self.cfg.init)
+        };
+        let new_part = |name: &str| ["action_expert.", "flow_head.", "selection_head."].iter().any(|p| name.starts_with(p));
+        init.restore(model, &self.dims.world, &new_part)
     }
 
     /// The anchors' encoding [K, enc] on the device.
@@ -217,43 +222,6 @@ impl CofinetuneObjective {
     fn is_selection(&self) -> bool {
         self.dims.head == ActionHead::Selection
     }
-}
-
-/// Fill the backbone, latent query and latent head from a pre-training checkpoint (its LM head
-/// is not used in this stage); the expert and head keep their fresh weights.
-pub fn load_pretrained_backbone<B: Backend>(
-    model: VlaModel<B>,
-    world: &WorldModelDims,
-    url: &str,
-) -> Result<VlaModel<B>> {
-    let data = crate::checkpoint::load(url)?;
-    let saved = HfModelConfig::from_json(&data.model_config_json, url)?;
-    if saved != HfModelConfig::from_dims(world) {
-        return Err(Error::Invalid(format!(
-            "--init {url}: its backbone ({} layers, d {}, vocab {}, dim(z2) {}) is not this job's ({} layers, d {}, vocab {}, dim(z2) {})",
-            saved.num_hidden_layers,
-            saved.hidden_size,
-            saved.vocab_size,
-            saved.latent_dim,
-            world.model.num_hidden_layers,
-            world.model.hidden_size,
-            world.vocab_size,
-            world.latent_dim
-        )));
-    }
-    let (model, report) = restore(model, &data.model, &KeyMap::emu3(), Missing::KeepCurrent, url)?;
-    let new_part = |name: &str| ["action_expert.", "flow_head.", "selection_head."].iter().any(|p| name.starts_with(p));
-    if let Some(missing) = report.missing.iter().find(|n| !new_part(n)) {
-        return Err(Error::format(url, format!("no tensor for backbone parameter {missing}")));
-    }
-    tracing::info!(
-        checkpoint = %url,
-        loaded = report.applied.len(),
-        initialised = report.missing.len(),
-        unused = ?report.unused,
-        "backbone initialised from the pre-training checkpoint"
-    );
-    Ok(model)
 }
 
 fn log_softmax_host(x: &[f64]) -> Vec<f64> {

@@ -40,6 +40,8 @@ impl Policy {
         let dataset = TokenDataset::open(Storage::open(&cfg.data.url)?)?;
         // The weights are the checkpoint's: the backbone is not read again from `--init`.
         cfg.cofinetune.init.clear();
+        cfg.init.url.clear();
+        cfg.init.vocab_map.clear();
         let train_ids = training_indices(&cfg, &dataset)?;
         let inputs = StageInputs { cfg: &cfg, dataset: &dataset, train_ids: &train_ids, layout: cfg.tokens.layout() };
         let objective = CofinetuneObjective::new(&inputs)?;

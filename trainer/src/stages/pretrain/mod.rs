@@ -27,6 +27,7 @@ use crate::metrics::LossSums;
 use crate::model::params::backward_in_order;
 use crate::model::world_model::{WorldModel, WorldModelDims};
 use crate::plan::{ModelShape, Tower};
+use crate::init::Init;
 use crate::storage::Storage;
 use crate::tokenize::vocab::VocabLayout;
 use crate::tokenize::vqgan::psnr;
@@ -44,12 +45,14 @@ pub struct PretrainObjective {
     pub lambda_latent: f64,
     /// Recompute each decoder layer in the backward (`train.activation_checkpointing`).
     pub checkpoint_layers: bool,
+    /// The starting weights (`init.url`); random when `None`.
+    pub init: Option<Init>,
 }
 
 impl PretrainObjective {
-    pub fn new(inputs: &StageInputs<'_>) -> Self {
+    pub fn new(inputs: &StageInputs<'_>) -> Result<Self> {
         let cfg = inputs.cfg;
-        PretrainObjective {
+        Ok(PretrainObjective {
             dims: WorldModelDims {
                 model: cfg.model.clone(),
                 vocab_size: inputs.layout.vocab_size() as usize,
@@ -60,7 +63,8 @@ impl PretrainObjective {
             lambda_vision: cfg.loss.lambda_vision,
             lambda_latent: cfg.loss.lambda_latent,
             checkpoint_layers: cfg.train.activation_checkpointing == ActivationCheckpointing::Layer,
-        }
+            init: Init::of(cfg)?,
+        })
     }
 }
 
@@ -70,11 +74,25 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
     type Norm = PretrainNorm;
 
     fn init_model(&self, device: &B::Device) -> Result<WorldModel<B>> {
-        Ok(WorldModel::new(&self.dims, self.seed, device))
+        let model = WorldModel::new(&self.dims, self.seed, device);
+        match &self.init {
+            Some(init) => init.restore(model, &self.dims, &|_| false),
+            None => Ok(model),
+        }
     }
 
+    /// With a vocabulary map, the config also carries it (`hyworld_vocab_map`), so that an
+    /// export can give the token rows back their source ids.
     fn model_config_json(&self) -> String {
-        HfModelConfig::from_dims(&self.dims).to_json()
+        let config = HfModelConfig::from_dims(&self.dims);
+        match self.init.as_ref().and_then(Init::record) {
+            Some(map) => {
+                let mut value = serde_json::to_value(&config).unwrap_or_default();
+                value["hyworld_vocab_map"] = map;
+                value.to_string()
+            }
+            None => config.to_json(),
+        }
     }
 
     fn check_saved_config(&self, json: &str, url: &str) -> Result<()> {
