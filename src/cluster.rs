@@ -76,12 +76,24 @@ async fn serve_metrics(addr: &str, job: std::sync::Arc<std::sync::Mutex<coordina
 }
 
 /// Where a launched job's coordinator can be found (for `hyworld status` and tests).
-fn write_launch_file(cfg: &JobConfig, coordinator: &str, metrics: &str) -> Result<PathBuf> {
+/// `launch.json` beside the run's metrics: where the coordinator and its metrics listen, and
+/// the job token (`hyworld status`/`job` need it), readable by this user only.
+fn write_launch_file(cfg: &JobConfig, coordinator: &str, metrics: &str, token: &str) -> Result<PathBuf> {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
     let dir = PathBuf::from(&cfg.job.run_dir).join(&cfg.job.name);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let path = dir.join("launch.json");
-    let text = serde_json::json!({ "coordinator": coordinator, "metrics": metrics, "pid": std::process::id() });
-    std::fs::write(&path, format!("{text}\n")).with_context(|| format!("writing {}", path.display()))?;
+    let text =
+        serde_json::json!({ "coordinator": coordinator, "metrics": metrics, "pid": std::process::id(), "token": token });
+    let _ = std::fs::remove_file(&path);
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(&path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    file.write_all(format!("{text}\n").as_bytes()).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
 }
 
@@ -125,7 +137,7 @@ pub fn launch(args: &ConfigArgs, launch: &LaunchArgs) -> Result<()> {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let coord = coordinator::serve(job_spec(&cfg, &token), checkpoints, resume_from(launch.resume.clone()), listener)?;
         let metrics = serve_metrics(&launch.metrics_addr, coord.job()).await?;
-        let launch_file = write_launch_file(&cfg, &coord.url(), &metrics)?;
+        let launch_file = write_launch_file(&cfg, &coord.url(), &metrics, &token)?;
         tracing::info!(coordinator = %coord.url(), %metrics, launch = %launch_file.display(), logs = %logs.display(), "job launched");
 
         let spawn = |slot: &mut Slot| -> Result<()> {
@@ -339,12 +351,12 @@ async fn client(url: &str) -> Result<CoordinatorClient<tonic::transport::Channel
 }
 
 /// `hyworld status`: the job as the coordinator sees it.
-pub fn status(url: &str, json: bool, watch: bool) -> Result<()> {
+pub fn status(url: &str, token: &str, json: bool, watch: bool) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     rt.block_on(async {
         let mut c = client(url).await?;
         loop {
-            let s = c.status(pb::StatusRequest {}).await.with_context(|| format!("status from {url}"))?.into_inner();
+            let s = c.status(pb::StatusRequest { token: token.into() }).await.with_context(|| format!("status from {url}"))?.into_inner();
             if json {
                 println!("{}", status_json(&s));
             } else {

@@ -37,13 +37,19 @@ pub fn load_config(args: &ConfigArgs) -> Result<JobConfig> {
     Ok(JobConfig::from_toml_with_overrides(&text, &location, &args.overrides)?)
 }
 
-pub fn train(args: &ConfigArgs, resume: Option<String>, stop_after: Option<u64>, ring: &RingArgs) -> Result<()> {
+pub fn train(
+    args: &ConfigArgs,
+    resume: Option<String>,
+    stop_after: Option<u64>,
+    allow_changes: Vec<String>,
+    ring: &RingArgs,
+) -> Result<()> {
     let cfg = load_config(args)?;
-    if cfg.cluster.backend == trainer::config::Backend::Cuda {
-        return train_cuda(&cfg, resume, stop_after);
-    }
     let resume = resume.map(|r| if r == "latest" { Resume::Latest } else { Resume::At(r) });
-    let opts = TrainOptions { resume, stop_after, ..Default::default() };
+    let opts = TrainOptions { resume, stop_after, allow_changes, ..Default::default() };
+    if cfg.cluster.backend == trainer::config::Backend::Cuda {
+        return train_cuda(&cfg, opts);
+    }
     let started = std::time::Instant::now();
     let world = cfg.cluster.world_size();
     let mut observer = BarObserver::new(cfg.train.log_every);
@@ -412,13 +418,11 @@ pub fn export(checkpoint_url: &str, out: &str, max_shard_mib: f64, dtype: &str, 
 
 /// One process on one GPU (`LOCAL_RANK` picks it), single rank for now.
 #[cfg(feature = "cuda")]
-fn train_cuda(cfg: &JobConfig, resume: Option<String>, stop_after: Option<u64>) -> Result<()> {
+fn train_cuda(cfg: &JobConfig, opts: TrainOptions) -> Result<()> {
     if cfg.cluster.world_size() != 1 {
         bail!("cluster.backend = \"cuda\" runs one GPU per process; multi-GPU jobs come with the NCCL collective");
     }
     let local_rank = local_rank();
-    let resume = resume.map(|r| if r == "latest" { Resume::Latest } else { Resume::At(r) });
-    let opts = TrainOptions { resume, stop_after, ..Default::default() };
     let mut observer = BarObserver::new(cfg.train.log_every);
     let summary = trainer::train::train_on_backend(
         cfg,
@@ -439,6 +443,6 @@ fn train_cuda(cfg: &JobConfig, resume: Option<String>, stop_after: Option<u64>) 
 }
 
 #[cfg(not(feature = "cuda"))]
-fn train_cuda(_: &JobConfig, _: Option<String>, _: Option<u64>) -> Result<()> {
+fn train_cuda(_: &JobConfig, _: TrainOptions) -> Result<()> {
     bail!("cluster.backend = \"cuda\" needs a binary built with `cargo build --release --features cuda`")
 }

@@ -50,6 +50,11 @@ enum Command {
         /// Stop after this many steps of this invocation (the schedule still targets train.steps).
         #[arg(long)]
         stop_after: Option<u64>,
+        /// With --resume: a config field (or a whole section, e.g. `optim`) this run may change
+        /// from the checkpoint's (repeatable). Locations, train.steps, logging, checkpointing,
+        /// [cluster] and [init] may always change; anything else is refused, naming the fields.
+        #[arg(long = "allow-change", value_name = "FIELD")]
+        allow_change: Vec<String>,
         /// Start from these weights: a checkpoint of ours (URL or path) or a Hugging Face model
         /// directory (config.json + safetensors shards, e.g. Emu3's); the same as
         /// `--set init.url=URL`. Pre-training and co-fine-tuning.
@@ -136,6 +141,9 @@ enum Command {
         /// Coordinator `host:port` or URL.
         #[arg(long)]
         coordinator: String,
+        /// The job token (a local launch writes it to `runs/<job>/launch.json`).
+        #[arg(long, env = "HYWORLD_TOKEN", hide_env_values = true, default_value = "")]
+        token: String,
         /// One JSON object instead of the table.
         #[arg(long)]
         json: bool,
@@ -431,8 +439,8 @@ fn run() -> Result<()> {
     // SAFETY: single-threaded here, before any thread is started.
     unsafe { std::env::set_var("HYWORLD_LOG_FORMAT", &cli.log_format) };
     match cli.command {
-        Command::Train { config, resume, stop_after, init, ring } => {
-            commands::train(&with_init(config, init), resume, stop_after, &ring)
+        Command::Train { config, resume, stop_after, allow_change, init, ring } => {
+            commands::train(&with_init(config, init), resume, stop_after, allow_change, &ring)
         }
         Command::Eval { checkpoint, scenes, corrupt, overrides, out } => {
             commands::eval(&checkpoint, &scenes, corrupt.as_deref(), &overrides, out.as_deref())
@@ -458,7 +466,7 @@ fn run() -> Result<()> {
             println!("drew {} series from {} runs to {}", drawn.series, drawn.runs, out.display());
             Ok(())
         }
-        Command::Status { coordinator, json, watch } => cluster::status(&coordinator, json, watch),
+        Command::Status { coordinator, token, json, watch } => cluster::status(&coordinator, &token, json, watch),
         Command::Job { action, coordinator, token } => {
             let action =
                 if action == "stop" { coordinator::pb::Action::Stop } else { coordinator::pb::Action::Checkpoint };

@@ -858,6 +858,23 @@ fn a_failed_final_checkpoint_fails_the_run() {
     assert!(err.contains("step-000000002"), "the error must name the last committed checkpoint:\n{err}");
 }
 
+/// A save that fails part-way (its optimizer file cannot be written) leaves none of its files:
+/// no `model.safetensors` of an uncommitted step stays behind.
+#[test]
+fn a_failed_save_deletes_the_files_it_wrote() {
+    let tmp = tempdir();
+    let job = Job::new(tmp.path(), &tmp.path().join("data")).with("train.steps=3").with("checkpoint.every_steps=2");
+    let step3 = tmp.path().join("ckpt").join(JOB).join("step-000000003");
+    // A directory where the optimizer file goes: the model file is written, then the save fails.
+    fs::create_dir_all(step3.join("optimizer.safetensors")).unwrap();
+    let err = run_fails(&job.args(&["train"], &[]));
+    assert!(err.contains("the final checkpoint failed"), "{err}");
+    for name in ["model.safetensors", "state-rank-00000.json", "config.toml", "MANIFEST.json"] {
+        assert!(!step3.join(name).exists(), "{name} of the failed save stayed");
+    }
+    assert_checkpoint_is_complete(&job.checkpoint(2), 2);
+}
+
 /// A corrupt newest checkpoint (a byte of its model flipped) neither blocks `--resume latest`
 /// nor is overwritten blindly: the run resumes from the newest good one, names the bad one, sets
 /// its manifest aside, follows the uninterrupted curve and commits its own checkpoint there.
@@ -893,6 +910,69 @@ fn a_corrupt_newest_checkpoint_is_passed_over_and_set_aside() {
     assert_same_curve("steps 3..6", &step_range(&curve, 3, 6), &step_range(&read_metrics(&b.metrics_path()), 3, 6));
     assert_checkpoint_is_complete(&b.checkpoint(4), 4);
     assert_checkpoint_is_complete(&b.checkpoint(6), 6);
+}
+
+/// The hex SHA-256 of a file's bytes, by the system's sha256sum (independent of ours).
+fn sha256_of(path: &Path) -> String {
+    let out = Command::new("sha256sum").arg(path).output().expect("sha256sum");
+    String::from_utf8_lossy(&out.stdout).split_whitespace().next().unwrap().to_string()
+}
+
+/// A resume refuses a config that changes what the curve depends on, naming the fields, unless
+/// `--allow-change` says so (a field or a section); where things are stored and how long the
+/// run goes may always change.
+#[test]
+fn a_resume_refuses_a_changed_config_unless_the_change_is_allowed() {
+    let tmp = tempdir();
+    let job = Job::new(tmp.path(), &tmp.path().join("data")).with("train.steps=4").with("checkpoint.every_steps=2");
+    job.run(&["train"], &["--stop-after", "2"]);
+    let err = run_fails(&job.args(&["train"], &["--resume", "latest", "--set", "optim.lr=0.5", "--set", "job.seed=7"]));
+    assert!(err.contains("optim.lr") && err.contains("job.seed") && err.contains("--allow-change"), "{err}");
+    let err = run_fails(&job.args(&["train"], &["--resume", "latest", "--set", "optim.lr=0.5", "--allow-change", "job.seed"]));
+    assert!(err.contains("optim.lr") && !err.contains("job.seed"), "{err}");
+    let out = job.run(
+        &["train"],
+        &["--resume", "latest", "--set", "optim.lr=0.5", "--set", "train.steps=5", "--allow-change", "optim"],
+    );
+    assert!(out.contains("trained steps 3..5"), "{out}");
+}
+
+/// Verification covers the files a checkpoint must have, not only those its manifest lists,
+/// and checks a state file's step against the manifest's even when the manifest was re-hashed.
+#[test]
+fn a_doctored_manifest_or_state_does_not_verify_or_load() {
+    let tmp = tempdir();
+    let job = Job::new(tmp.path(), &tmp.path().join("data")).with("train.steps=2").with("checkpoint.every_steps=2");
+    job.run(&["train"], &[]);
+    let dir = job.checkpoint(2);
+    let manifest_path = dir.join("MANIFEST.json");
+    let original = fs::read(&manifest_path).unwrap();
+    let ckpt = dir.to_str().unwrap();
+
+    let mut m: Value = serde_json::from_slice(&original).unwrap();
+    m["files"].as_array_mut().unwrap().retain(|f| f["name"] != "model.safetensors");
+    fs::write(&manifest_path, m.to_string()).unwrap();
+    let err = run_fails(&strings(&["ckpt", "verify", ckpt]));
+    assert!(err.contains("lists no model.safetensors"), "{err}");
+    let listed = run(&strings(&["ckpt", "list", dir.parent().unwrap().to_str().unwrap()]));
+    assert!(listed.contains("INCOMPLETE"), "{listed}");
+
+    let state_path = dir.join("state-rank-00000.json");
+    let mut state: Value = serde_json::from_slice(&fs::read(&state_path).unwrap()).unwrap();
+    state["step"] = 999.into();
+    fs::write(&state_path, state.to_string()).unwrap();
+    let mut m: Value = serde_json::from_slice(&original).unwrap();
+    for f in m["files"].as_array_mut().unwrap() {
+        if f["name"] == "state-rank-00000.json" {
+            f["size"] = fs::metadata(&state_path).unwrap().len().into();
+            f["sha256"] = sha256_of(&state_path).into();
+        }
+    }
+    fs::write(&manifest_path, m.to_string()).unwrap();
+    let err = run_fails(&strings(&["ckpt", "verify", ckpt]));
+    assert!(err.contains("state-rank-00000.json") && err.contains("step 999"), "{err}");
+    let err = run_fails(&job.args(&["train"], &["--resume", ckpt, "--set", "train.steps=4"]));
+    assert!(err.contains("step 999"), "{err}");
 }
 
 /// A static TCP ring of several ranks refuses to start without a job token (anyone reaching a

@@ -42,22 +42,24 @@ fn launch_args(root: &Path, data: &Path, extra: &[&str]) -> Vec<String> {
     args
 }
 
-/// The coordinator URL a running launch wrote to `launch.json`.
+/// The coordinator URL a running launch wrote to `launch.json`, with its job token after a
+/// space (`status` takes both).
 fn launched_coordinator(root: &Path, deadline: Instant) -> String {
     let path = root.join("runs/tiny-cpu-4w/launch.json");
     loop {
         if let Ok(text) = std::fs::read_to_string(&path)
             && let Ok(v) = serde_json::from_str::<Value>(&text)
         {
-            return v["coordinator"].as_str().unwrap().to_string();
+            return format!("{} {}", v["coordinator"].as_str().unwrap(), v["token"].as_str().unwrap());
         }
         assert!(Instant::now() < deadline, "no {} appeared", path.display());
         std::thread::sleep(Duration::from_millis(50));
     }
 }
 
-fn status(url: &str) -> Option<Value> {
-    let out = output(&strings(&["status", "--coordinator", url, "--json"]));
+fn status(launched: &str) -> Option<Value> {
+    let (url, token) = launched.split_once(' ').unwrap_or((launched, ""));
+    let out = output(&strings(&["status", "--coordinator", url, "--token", token, "--json"]));
     out.status.success().then(|| serde_json::from_slice(&out.stdout).expect("status --json prints JSON"))
 }
 
@@ -179,6 +181,9 @@ fn a_wrong_token_is_refused_and_a_missing_worker_times_the_rendezvous_out() {
         start_coordinator(tmp.path(), &data, "s3cret", &["cluster.rendezvous_timeout_s=4", "cluster.max_restarts=0"]);
     let err = stderr_of_failure(worker(&url, "guess", "node0", 0), "a worker with a wrong token");
     assert!(err.contains("refused") && err.contains("wrong job token"), "{err}");
+    // Status tells who trains where: it needs the token too.
+    assert!(status(&url).is_none() && status(&format!("{url} guess")).is_none(), "status answered without the token");
+    assert!(status(&format!("{url} s3cret")).is_some(), "status refused the right token");
 
     // Three of four arrive; the fourth never does.
     let started = Instant::now();
@@ -212,10 +217,10 @@ fn workers_stop_loudly_when_the_coordinator_dies_and_a_stop_command_ends_a_job_c
     let (coordinator, url) = start_coordinator(&stopped, &data, "t", &one);
     let w = worker(&url, "t", "node0", 0);
     let deadline = Instant::now() + Duration::from_secs(60);
-    wait_status(&url, deadline, "the job never reached step 3", |s| step_of(s) >= 3);
+    wait_status(&format!("{url} t"), deadline, "the job never reached step 3", |s| step_of(s) >= 3);
     // A checkpoint command: committed at the next step rank 0 sees it, off the every-20 schedule.
     succeed(&strings(&["job", "checkpoint", "--coordinator", &url, "--token", "t"]));
-    let committed = wait_status(&url, deadline, "the requested checkpoint was never committed", |s| {
+    let committed = wait_status(&format!("{url} t"), deadline, "the requested checkpoint was never committed", |s| {
         s["last_checkpoint_step"].as_u64().unwrap_or(0) > 0
     });
     let asked = committed["last_checkpoint_step"].as_u64().unwrap();
@@ -236,7 +241,7 @@ fn workers_stop_loudly_when_the_coordinator_dies_and_a_stop_command_ends_a_job_c
         start_coordinator(&orphan, &data, "t", &[&one[..], &["cluster.heartbeat_timeout_s=2"]].concat());
     let w = worker(&url, "t", "node0", 0);
     let deadline = Instant::now() + Duration::from_secs(60);
-    wait_status(&url, deadline, "the job never started", |s| step_of(s) >= 1);
+    wait_status(&format!("{url} t"), deadline, "the job never started", |s| step_of(s) >= 1);
     coordinator.kill().unwrap();
     coordinator.wait().unwrap();
     let killed_at = Instant::now();

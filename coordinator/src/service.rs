@@ -215,7 +215,8 @@ impl Coordinator for Shared {
         Ok(Response::new(pb::CommandReply { message }))
     }
 
-    async fn status(&self, _request: Request<pb::StatusRequest>) -> Result<Response<pb::JobStatus>, Status> {
+    async fn status(&self, request: Request<pb::StatusRequest>) -> Result<Response<pb::JobStatus>, Status> {
+        self.check_token(&request.get_ref().token)?;
         Ok(Response::new(self.lock().status(Instant::now())))
     }
 }

@@ -18,7 +18,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 
 def status(binary, url):
-    out = subprocess.run([binary, "status", "--coordinator", url, "--json"], capture_output=True, text=True)
+    """`url` is "COORDINATOR TOKEN" as launch.json gives them."""
+    coordinator, token = url.split(" ", 1)
+    out = subprocess.run([binary, "status", "--coordinator", coordinator, "--token", token, "--json"],
+                         capture_output=True, text=True)
     return json.loads(out.stdout) if out.returncode == 0 else None
 
 
@@ -49,7 +52,8 @@ def main():
         cmd = [args.bin, "launch", os.path.join(ROOT, "configs/tiny-cpu-4w.toml")] + sum((["--set", s] for s in sets), [])
         launch = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         launch_file = f"{tmp}/runs/tiny-cpu-4w/launch.json"
-        url = wait_for(lambda: os.path.exists(launch_file) and json.load(open(launch_file))["coordinator"], "launch.json")
+        launched = wait_for(lambda: os.path.exists(launch_file) and json.load(open(launch_file)), "launch.json")
+        url = f'{launched["coordinator"]} {launched["token"]}'
         results = []
         for k in range(args.kills):
             target = 20 + 40 * k + rng.randrange(15)

@@ -162,6 +162,28 @@ impl Default for TokensConfig {
     }
 }
 
+/// Fields a resume may change without being told (`field_matches` patterns): the job's name and
+/// where things are stored, how long it runs and how often it logs and saves, how it is spread
+/// over machines (a resume re-slices), and the starting weights (the checkpoint has them).
+pub const RESUME_MAY_CHANGE: &[&str] = &[
+    "job.name",
+    "job.run_dir",
+    "train.steps",
+    "train.log_every",
+    "checkpoint",
+    "cluster",
+    "data.url",
+    "data.raw_url",
+    "data.synthesize_if_missing",
+    "init",
+    "cofinetune.init",
+];
+
+/// Whether dotted `field` is `pattern` or lies in the section `pattern` names.
+pub fn field_matches(field: &str, pattern: &str) -> bool {
+    field == pattern || field.strip_prefix(pattern).is_some_and(|rest| rest.starts_with('.'))
+}
+
 /// `tokens.language_tokenizer` for the built-in word list.
 pub const WORDS_TOKENIZER: &str = "words";
 
@@ -803,6 +825,35 @@ impl JobConfig {
         self.train.micro_batch * self.train.grad_accum * self.cluster.world_size()
     }
 
+    /// Dotted paths of the fields whose values differ between this config and `other`.
+    pub fn changed_fields(&self, other: &JobConfig) -> Vec<String> {
+        fn flatten(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
+            match v {
+                toml::Value::Table(t) => {
+                    for (k, v) in t {
+                        let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                        flatten(&key, v, out);
+                    }
+                }
+                other => {
+                    out.insert(prefix.to_string(), other.to_string());
+                }
+            }
+        }
+        let fields = |c: &JobConfig| {
+            let mut out = std::collections::BTreeMap::new();
+            if let Ok(v) = toml::from_str::<toml::Value>(&c.to_toml()) {
+                flatten("", &v, &mut out);
+            }
+            out
+        };
+        let (a, b) = (fields(self), fields(other));
+        let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+        keys.sort();
+        keys.dedup();
+        keys.into_iter().filter(|k| a.get(*k) != b.get(*k)).cloned().collect()
+    }
+
     /// The job's starting weights: `init.url`, or the older `cofinetune.init` it replaces.
     pub fn init_url(&self) -> &str {
         match (self.init.url.is_empty(), self.job.stage) {
@@ -1223,5 +1274,15 @@ mod tests {
         .unwrap();
         assert_eq!(c.cofinetune.head, ActionHead::Selection);
         assert_eq!(c.cofinetune.tau_sampling(), crate::flow::TauSampling::FlippedBeta { alpha: 1.5, beta: 1.0 });
+    }
+
+    #[test]
+    fn changed_fields_name_every_differing_value_and_patterns_match_fields_or_sections() {
+        let a = JobConfig::default();
+        let b = JobConfig::from_toml_with_overrides("", "t", &["optim.lr=0.5".into(), "job.seed=7".into()]).unwrap();
+        assert_eq!(a.changed_fields(&b), vec!["job.seed".to_string(), "optim.lr".into()]);
+        assert!(a.changed_fields(&a.clone()).is_empty());
+        assert!(field_matches("optim.lr", "optim") && field_matches("optim.lr", "optim.lr"));
+        assert!(!field_matches("optim.lr", "opt") && !field_matches("optim", "optim.lr"));
     }
 }

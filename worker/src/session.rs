@@ -388,6 +388,8 @@ fn train_generation(
             assignment: a.clone(),
             timeout: Duration::from_secs_f64(2.0 * cfg.checkpoint.upload_timeout_s),
         })),
+        // The coordinator restarts from its own job's checkpoints: the config is the job's.
+        allow_changes: Vec::new(),
     };
     let mut reporter = Reporter(progress.clone(), span.clone());
     trainer::train::train_on_backend(&cfg, &opts, device_index, collective.as_mut(), &mut reporter)

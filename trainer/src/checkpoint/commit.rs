@@ -140,7 +140,7 @@ mod tests {
             base: base.clone(),
             job: "j".into(),
             world_size: world,
-            config_hash: "h".into(),
+            config_hash: crate::storage::sha256_hex(b"x = 1\n"),
             stage: Stage::Pretrain,
             keep_last: 0,
             timeout,

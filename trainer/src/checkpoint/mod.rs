@@ -208,6 +208,25 @@ pub fn save_shard(base: &Storage, step: u64, shard: &ShardData) -> Result<Vec<Fi
     Ok(entries)
 }
 
+/// After a failed save: delete the files `shard` wrote (or began to write) for `step`, unless
+/// the checkpoint was committed after all — a partial `model.safetensors` must not stay behind
+/// looking like data. Best effort: what cannot be deleted is logged.
+pub fn discard_uncommitted_shard(base: &Storage, step: u64, shard: &ShardData) {
+    let dir = checkpoint_dir(base, &shard.job, step);
+    if dir.exists(MANIFEST).unwrap_or(true) {
+        return;
+    }
+    let mut names = vec![model_file(shard.rank, shard.world), optimizer_file(shard.rank, shard.world), state_file(shard.rank)];
+    if shard.config_toml.is_some() {
+        names.push(CONFIG_FILE.to_string());
+    }
+    for name in names {
+        if let Err(e) = dir.delete(&name) {
+            tracing::warn!(file = %dir.url_of(&name), error = %e, "could not delete a file of the failed checkpoint");
+        }
+    }
+}
+
 /// What the manifest says besides the files.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CommitInfo {
@@ -278,21 +297,105 @@ pub fn save(base: &Storage, step: u64, data: &CheckpointData) -> Result<String> 
     commit(base, &info, files)
 }
 
-/// Read and verify the manifest of the checkpoint at `dir`; every file must match its entry.
-pub fn verify(dir: &Storage) -> Result<CheckpointManifest> {
-    let location = dir.url_of(MANIFEST);
-    let manifest: CheckpointManifest =
-        serde_json::from_slice(&dir.get(MANIFEST)?).map_err(|e| Error::format(&location, e.to_string()))?;
-    if manifest.format_version != FORMAT_VERSION {
-        return Err(Error::format(&location, format!("format_version {} is not supported", manifest.format_version)));
+/// The files a committed checkpoint of `world` ranks holds: every rank's model, optimizer and
+/// state file, and the config.
+pub fn expected_files(world: usize) -> Vec<String> {
+    let mut names: Vec<String> =
+        (0..world).flat_map(|r| [model_file(r, world), optimizer_file(r, world), state_file(r)]).collect();
+    names.push(CONFIG_FILE.to_string());
+    names
+}
+
+/// A checkpoint directory whose manifest has been read and found to list every expected file;
+/// each file is then read once, checked against the manifest, and parsed from those same bytes.
+struct Verified {
+    dir: Storage,
+    manifest: CheckpointManifest,
+}
+
+impl Verified {
+    fn open(dir: &Storage) -> Result<Self> {
+        let location = dir.url_of(MANIFEST);
+        let manifest: CheckpointManifest =
+            serde_json::from_slice(&dir.get(MANIFEST)?).map_err(|e| Error::format(&location, e.to_string()))?;
+        if manifest.format_version != FORMAT_VERSION {
+            return Err(Error::format(&location, format!("format_version {} is not supported", manifest.format_version)));
+        }
+        if manifest.world_size == 0 {
+            return Err(Error::format(&location, "world_size is 0"));
+        }
+        for name in expected_files(manifest.world_size) {
+            if !manifest.files.iter().any(|f| f.name == name) {
+                return Err(Error::format(
+                    &location,
+                    format!("lists no {name} (a checkpoint of {} ranks has it)", manifest.world_size),
+                ));
+            }
+        }
+        Ok(Verified { dir: dir.clone(), manifest })
     }
-    for entry in &manifest.files {
-        let bytes = dir.get(&entry.name)?;
+
+    /// The bytes of `name`, which must match the manifest's size and checksum.
+    fn read(&self, name: &str) -> Result<Vec<u8>> {
+        let entry = self
+            .manifest
+            .files
+            .iter()
+            .find(|f| f.name == name)
+            .ok_or_else(|| Error::format(self.dir.url_of(MANIFEST), format!("lists no {name}")))?;
+        let bytes = self.dir.get(name)?;
         if bytes.len() as u64 != entry.size || sha256_hex(&bytes) != entry.sha256 {
-            return Err(Error::format(dir.url_of(&entry.name), "size or checksum differs from MANIFEST.json"));
+            return Err(Error::format(self.dir.url_of(name), "size or checksum differs from MANIFEST.json"));
+        }
+        Ok(bytes)
+    }
+
+    /// Rank `rank`'s state, which must be that rank's at the manifest's step.
+    fn state(&self, rank: usize) -> Result<TrainerState> {
+        let name = state_file(rank);
+        let location = self.dir.url_of(&name);
+        let state: TrainerState =
+            serde_json::from_slice(&self.read(&name)?).map_err(|e| Error::format(&location, e.to_string()))?;
+        let m = &self.manifest;
+        if state.step != m.step || state.rank != rank || state.world_size != m.world_size {
+            return Err(Error::format(
+                &location,
+                format!(
+                    "says step {} rank {} of {}; MANIFEST.json says step {} with {} ranks",
+                    state.step, state.rank, state.world_size, m.step, m.world_size
+                ),
+            ));
+        }
+        Ok(state)
+    }
+
+    /// config.toml, whose hash must be the manifest's `config_hash`.
+    fn config(&self) -> Result<String> {
+        let bytes = self.read(CONFIG_FILE)?;
+        let location = self.dir.url_of(CONFIG_FILE);
+        if sha256_hex(&bytes) != self.manifest.config_hash {
+            return Err(Error::format(&location, "its hash is not MANIFEST.json's config_hash"));
+        }
+        String::from_utf8(bytes).map_err(|_| Error::format(location, "not UTF-8"))
+    }
+}
+
+/// Check a checkpoint: its manifest lists every file a checkpoint of its world size has, every
+/// listed file has the recorded size and SHA-256, every rank's state is at the manifest's step,
+/// and config.toml hashes to the recorded config hash.
+pub fn verify(dir: &Storage) -> Result<CheckpointManifest> {
+    let v = Verified::open(dir)?;
+    for entry in &v.manifest.files {
+        let is_state = (0..v.manifest.world_size).any(|r| entry.name == state_file(r));
+        if !is_state && entry.name != CONFIG_FILE {
+            v.read(&entry.name)?;
         }
     }
-    Ok(manifest)
+    for rank in 0..v.manifest.world_size {
+        v.state(rank)?;
+    }
+    v.config()?;
+    Ok(v.manifest)
 }
 
 /// URL of the newest checkpoint of `job` under `base` whose manifest verifies.
@@ -310,21 +413,22 @@ pub fn latest(base: &Storage, job: &str) -> Result<Option<String>> {
     Ok(None)
 }
 
-/// Load a verified checkpoint from its directory URL.
+/// Load a checkpoint from its directory URL, every file verified on the bytes that are parsed
+/// (as [`verify`] checks them).
 pub fn load(url: &str) -> Result<CheckpointData> {
     let dir = Storage::open(url)?;
-    let manifest = verify(&dir)?;
-    let world = manifest.world_size;
+    let v = Verified::open(&dir)?;
+    let world = v.manifest.world_size;
     let (mut model, mut optimizer) = (Vec::new(), Vec::new());
     let (mut model_config_json, mut optimizer_step) = (String::new(), 0);
     for rank in 0..world {
         let name = model_file(rank, world);
-        let bytes = dir.get(&name)?;
+        let bytes = v.read(&name)?;
         let file = TensorFile::parse(&bytes, &dir.url_of(&name))?;
         model_config_json = file.meta("config")?.to_string();
         model.extend(read_host_tensors(&file)?);
         let name = optimizer_file(rank, world);
-        let bytes = dir.get(&name)?;
+        let bytes = v.read(&name)?;
         let file = TensorFile::parse(&bytes, &dir.url_of(&name))?;
         optimizer_step = file
             .meta("step")?
@@ -332,15 +436,9 @@ pub fn load(url: &str) -> Result<CheckpointData> {
             .map_err(|_| Error::format(dir.url_of(&name), "metadata `step` is not an integer"))?;
         optimizer.extend(read_host_tensors(&file)?);
     }
-    let mut states = Vec::with_capacity(manifest.world_size);
-    for rank in 0..manifest.world_size {
-        let name = state_file(rank);
-        let state: TrainerState =
-            serde_json::from_slice(&dir.get(&name)?).map_err(|e| Error::format(dir.url_of(&name), e.to_string()))?;
-        states.push(state);
-    }
-    let config_toml =
-        String::from_utf8(dir.get(CONFIG_FILE)?).map_err(|_| Error::format(dir.url_of(CONFIG_FILE), "not UTF-8"))?;
+    let states = (0..world).map(|rank| v.state(rank)).collect::<Result<Vec<_>>>()?;
+    let config_toml = v.config()?;
+    let Verified { manifest, .. } = v;
     Ok(CheckpointData {
         job: manifest.job,
         model,
@@ -368,36 +466,18 @@ pub struct CheckpointModel {
 /// Each file is checked against the manifest on the very bytes that are then parsed.
 pub fn load_model(url: &str) -> Result<CheckpointModel> {
     let dir = Storage::open(url)?;
-    let location = dir.url_of(MANIFEST);
-    let manifest: CheckpointManifest =
-        serde_json::from_slice(&dir.get(MANIFEST)?).map_err(|e| Error::format(&location, e.to_string()))?;
-    if manifest.format_version != FORMAT_VERSION {
-        return Err(Error::format(&location, format!("format_version {} is not supported", manifest.format_version)));
-    }
-    let verified = |name: &str| -> Result<Vec<u8>> {
-        let entry = manifest
-            .files
-            .iter()
-            .find(|f| f.name == name)
-            .ok_or_else(|| Error::format(&location, format!("lists no {name}")))?;
-        let bytes = dir.get(name)?;
-        if bytes.len() as u64 != entry.size || sha256_hex(&bytes) != entry.sha256 {
-            return Err(Error::format(dir.url_of(name), "size or checksum differs from MANIFEST.json"));
-        }
-        Ok(bytes)
-    };
-    let world = manifest.world_size;
+    let v = Verified::open(&dir)?;
+    let world = v.manifest.world_size;
     let (mut model, mut model_config_json) = (Vec::new(), String::new());
     for rank in 0..world {
         let name = model_file(rank, world);
-        let bytes = verified(&name)?;
+        let bytes = v.read(&name)?;
         let file = TensorFile::parse(&bytes, &dir.url_of(&name))?;
         model_config_json = file.meta("config")?.to_string();
         model.extend(read_host_tensors(&file)?);
     }
-    let config_toml = String::from_utf8(verified(CONFIG_FILE)?)
-        .map_err(|_| Error::format(dir.url_of(CONFIG_FILE), "not UTF-8"))?;
-    Ok(CheckpointModel { model, model_config_json, config_toml, stage: manifest.stage })
+    let config_toml = v.config()?;
+    Ok(CheckpointModel { model, model_config_json, config_toml, stage: v.manifest.stage })
 }
 
 /// Delete committed checkpoints of `job` beyond the newest `keep_last` (0 keeps all), and
@@ -506,10 +586,16 @@ impl AsyncCheckpointer {
             let started = std::time::Instant::now();
             let shard = build();
             let bytes = shard.model.iter().chain(&shard.optimizer).map(|t| 4 * t.data.len() as u64).sum();
-            let files = save_shard(&base, step, &shard)?;
-            let upload_s = started.elapsed().as_secs_f64();
-            let committed = committer.report(step, shard.rank, files)?;
-            Ok(SaveReport { step, url: committed.url, bytes, upload_s, deleted: committed.deleted })
+            let saved = save_shard(&base, step, &shard)
+                .and_then(|files| committer.report(step, shard.rank, files))
+                .map(|committed| {
+                    let upload_s = started.elapsed().as_secs_f64();
+                    SaveReport { step, url: committed.url, bytes, upload_s, deleted: committed.deleted }
+                });
+            if saved.is_err() {
+                discard_uncommitted_shard(&base, step, &shard);
+            }
+            saved
         });
         self.pending = Some((step, handle));
         previous
@@ -521,6 +607,10 @@ mod tests {
     use super::*;
 
     fn sample(job: &str) -> CheckpointData {
+        sample_at(job, 3)
+    }
+
+    fn sample_at(job: &str, step: u64) -> CheckpointData {
         CheckpointData {
             job: job.into(),
             model: vec![HostTensor { name: "w".into(), shape: vec![2], data: vec![1.0, 2.0] }],
@@ -528,7 +618,7 @@ mod tests {
             optimizer: vec![HostTensor { name: "exp_avg.w".into(), shape: vec![2], data: vec![0.5, 0.25] }],
             optimizer_step: 3,
             states: vec![TrainerState {
-                step: 3,
+                step,
                 sampler_position: 24,
                 rng: [1, 2, 3, 4],
                 rank: 0,
@@ -536,7 +626,7 @@ mod tests {
                 last_loss: None,
             }],
             config_toml: "x = 1\n".into(),
-            config_hash: "abc".into(),
+            config_hash: sha256_hex(b"x = 1\n"),
             stage: Some(Stage::Vq),
         }
     }
@@ -564,13 +654,13 @@ mod tests {
             base: base.clone(),
             job: "r".into(),
             world_size: 1,
-            config_hash: "abc".into(),
+            config_hash: sha256_hex(b"x = 1\n"),
             stage: Stage::Pretrain,
             keep_last: 2,
             timeout: std::time::Duration::from_secs(10),
         });
         for step in [2, 4, 6, 8] {
-            let data = sample("r");
+            let data = sample_at("r", step);
             let build = move || ShardData {
                 job: data.job,
                 rank: 0,
@@ -606,5 +696,48 @@ mod tests {
         let err = load(&url).unwrap_err().to_string();
         assert!(err.contains("optimizer.safetensors") && err.contains("checksum"), "{err}");
         assert_eq!(latest(&base, "k").unwrap(), None);
+    }
+
+    /// Rewrite a checkpoint's manifest (and re-hash the files it lists): what a user editing or
+    /// an unlucky tool produces.
+    fn rewrite_manifest(base: &Storage, dir: &str, edit: impl FnOnce(&mut CheckpointManifest)) {
+        let path = format!("{dir}/{MANIFEST}");
+        let mut m: CheckpointManifest = serde_json::from_slice(&base.get(&path).unwrap()).unwrap();
+        edit(&mut m);
+        for f in &mut m.files {
+            let bytes = base.get(&format!("{dir}/{}", f.name)).unwrap();
+            f.size = bytes.len() as u64;
+            f.sha256 = sha256_hex(&bytes);
+        }
+        base.put(&path, serde_json::to_vec(&m).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn a_manifest_missing_a_file_a_state_at_another_step_or_another_config_does_not_verify() {
+        let tmp = tempfile::tempdir().unwrap();
+        let base = Storage::open(tmp.path().to_str().unwrap()).unwrap();
+        let dir = "m/step-000000003";
+        save(&base, 3, &sample("m")).unwrap();
+        verify(&base.child(dir)).unwrap();
+
+        rewrite_manifest(&base, dir, |m| m.files.retain(|f| f.name != MODEL_FILE));
+        let e = verify(&base.child(dir)).unwrap_err().to_string();
+        assert!(e.contains("lists no model.safetensors"), "{e}");
+        assert!(load(&base.child(dir).url().to_string()).is_err());
+
+        save(&base, 4, &sample_at("m", 4)).unwrap();
+        let dir = "m/step-000000004";
+        base.put(&format!("{dir}/{}", state_file(0)), serde_json::to_vec(&sample_at("m", 999).states[0]).unwrap()).unwrap();
+        rewrite_manifest(&base, dir, |_| {});
+        let e = load(&base.child(dir).url().to_string()).unwrap_err().to_string();
+        assert!(e.contains("state-rank-00000.json") && e.contains("step 999") && e.contains("step 4"), "{e}");
+
+        save(&base, 5, &sample_at("m", 5)).unwrap();
+        let dir = "m/step-000000005";
+        base.put(&format!("{dir}/{CONFIG_FILE}"), b"x = 2\n".to_vec()).unwrap();
+        rewrite_manifest(&base, dir, |_| {});
+        let e = verify(&base.child(dir)).unwrap_err().to_string();
+        assert!(e.contains("config.toml") && e.contains("config_hash"), "{e}");
+        assert_eq!(latest(&base, "m").unwrap(), None, "no checkpoint of m verifies");
     }
 }

@@ -14,7 +14,7 @@ use crate::checkpoint::commit::{Committer, StorageCommitter};
 use crate::checkpoint::weights::{KeyMap, match_weights};
 use crate::checkpoint::{self, AsyncCheckpointer, SaveReport, ShardData, TrainerState};
 use crate::collective::ddp::Piece;
-use crate::config::JobConfig;
+use crate::config::{JobConfig, RESUME_MAY_CHANGE, field_matches};
 use crate::metrics::loss_values;
 use crate::model::params::{
     HostTensor, ParamSpec, ParamTable, float_dtype, from_disk_layout, load_values, module_values_where, to_disk_layout,
@@ -86,6 +86,7 @@ impl Checkpointer {
     pub fn resume<B: AutodiffBackend, O: Objective<B>>(
         &self,
         resume: &Resume,
+        allow_changes: &[String],
         objective: &O,
         state: TrainState<B, O::Model>,
         device: &B::Device,
@@ -102,7 +103,28 @@ impl Checkpointer {
             })?,
         };
         let data = checkpoint::load(&url)?;
+        // A checkpoint of another stage or model is named as such first (the stage says why),
+        // then any config change the run was not told to accept.
         objective.check_saved_config(&data.model_config_json, &url)?;
+        let saved_cfg = data.job_config(&url, &[])?;
+        let mut changed = cfg.changed_fields(&saved_cfg);
+        // How the global batch splits over ranks and micro-batches may change with the world;
+        // its size may not (unless allowed as `train.global_batch`).
+        changed.retain(|f| f != "train.micro_batch" && f != "train.grad_accum");
+        if cfg.global_batch() != saved_cfg.global_batch() {
+            changed.push("train.global_batch".to_string());
+        }
+        let changed: Vec<String> = changed
+            .into_iter()
+            .filter(|f| !RESUME_MAY_CHANGE.iter().copied().chain(allow_changes.iter().map(String::as_str)).any(|p| field_matches(f, p)))
+            .collect();
+        if !changed.is_empty() {
+            return Err(Error::Invalid(format!(
+                "--resume {url}: this config differs from the checkpoint's in {}; a resumed run would not continue \
+                 its curve. Resume with --allow-change FIELD (a field or a section, repeatable) for each change you mean",
+                changed.join(", ")
+            )));
+        }
         let (values, _) = match_weights(&state.table, &data.model, &KeyMap::identity(), false, &url)?;
         let values: Vec<Vec<f32>> = values.into_iter().flatten().collect();
         let model = load_values(state.model, values.clone());

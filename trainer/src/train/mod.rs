@@ -59,6 +59,9 @@ pub struct TrainOptions {
     /// Who commits checkpoints once every rank uploaded its share (default: rank 0, through
     /// the store; under a coordinator, the coordinator).
     pub committer: Option<Arc<dyn Committer>>,
+    /// Config fields (or sections) a resume may change beyond `config::RESUME_MAY_CHANGE`
+    /// (`--allow-change`); any other difference from the checkpoint's config is refused.
+    pub allow_changes: Vec<String>,
 }
 
 /// What a run did.
@@ -130,7 +133,7 @@ impl<B: AutodiffBackend> WithObjective<B> for Loop<'_, B> {
         let mut state = TrainState::fresh(&objective, cfg, (rank, world), inputs.train_ids.len(), device)?;
         let mut checkpointer = Checkpointer::new(cfg, opts.committer.clone(), rank, world, &state.table.specs)?;
         if let Some(resume) = &opts.resume {
-            state = checkpointer.resume(resume, &objective, state, device)?;
+            state = checkpointer.resume(resume, &opts.allow_changes, &objective, state, device)?;
         }
         checkpointer.refuse_checkpoints_ahead(state.step)?;
         let start_step = state.step;
