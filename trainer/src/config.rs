@@ -550,6 +550,14 @@ pub struct CofinetuneConfig {
     pub lambda_latent: f64,
     /// Euler steps of flow sampling at inference.
     pub flow_steps: usize,
+    /// Scale s of the sampler's start x_1 = s·ε at inference: 1 draws a plan from the learned
+    /// distribution; 0 starts every plan at the noise mean (one deterministic plan, no residual
+    /// per-waypoint noise).
+    pub flow_start_noise: f64,
+    /// Degree of the least-squares polynomial in time, through the ego at t = 0, that the
+    /// policy's waypoints are projected on before they are returned (each of x, y, heading);
+    /// 0 returns them raw. Comfort is judged on jerk, which waypoint scatter dominates.
+    pub plan_degree: usize,
     pub tau_distribution: TauDistribution,
     pub flow_target: FlowTarget,
     pub tau_alpha: f64,
@@ -567,6 +575,9 @@ pub struct CofinetuneConfig {
     pub selection_decoder_layers: usize,
     /// NeRF positional-encoding frequencies per anchor coordinate.
     pub pe_frequencies: usize,
+    /// Metres per unit of that encoding (the anchor poses are divided by it first, as NeRF
+    /// normalises its inputs to [-1, 1]); 1 encodes raw metres.
+    pub pe_scale: f64,
     /// Weight of log softmax(−‖τ_i − τ_gt‖ / σ) in the target logits.
     pub imitation_weight: f64,
     /// σ of the imitation term (metres).
@@ -584,6 +595,8 @@ impl Default for CofinetuneConfig {
             latent_token: true,
             lambda_latent: 0.1,
             flow_steps: 10,
+            flow_start_noise: 1.0,
+            plan_degree: 0,
             tau_distribution: TauDistribution::Beta,
             flow_target: FlowTarget::Deltas,
             tau_alpha: 1.5,
@@ -595,6 +608,7 @@ impl Default for CofinetuneConfig {
             selection_encoder_layers: 1,
             selection_decoder_layers: 1,
             pe_frequencies: 10,
+            pe_scale: 1.0,
             imitation_weight: 0.1,
             imitation_sigma: 1.0,
             kl: SelectionKl::PredGt,
@@ -617,6 +631,7 @@ impl CofinetuneConfig {
         positive("cofinetune.expert_intermediate_size", self.expert_intermediate_size)?;
         non_negative_f("cofinetune.lambda_latent", self.lambda_latent)?;
         positive("cofinetune.flow_steps", self.flow_steps)?;
+        non_negative_f("cofinetune.flow_start_noise", self.flow_start_noise)?;
         positive_f("cofinetune.tau_alpha", self.tau_alpha)?;
         positive_f("cofinetune.tau_beta", self.tau_beta)?;
         non_empty("cofinetune.anchors_url", &self.anchors_url)?;
@@ -630,6 +645,7 @@ impl CofinetuneConfig {
             ));
         }
         positive("cofinetune.pe_frequencies", self.pe_frequencies)?;
+        positive_f("cofinetune.pe_scale", self.pe_scale)?;
         non_negative_f("cofinetune.imitation_weight", self.imitation_weight)?;
         positive_f("cofinetune.imitation_sigma", self.imitation_sigma)?;
         Ok(())
@@ -1162,6 +1178,8 @@ mod tests {
         for (kv, field) in [
             ("cofinetune.selection_heads=5", "cofinetune.selection_heads"),
             ("cofinetune.flow_steps=0", "cofinetune.flow_steps"),
+            ("cofinetune.flow_start_noise=-1", "cofinetune.flow_start_noise"),
+            ("cofinetune.pe_scale=0", "cofinetune.pe_scale"),
             ("cofinetune.tau_alpha=-1", "cofinetune.tau_alpha"),
             ("data.holdout_clips=48", "data.holdout_clips"),
             ("vae.text_heads=3", "vae.text_heads"),

@@ -253,19 +253,24 @@ fn no_mask<B: Backend>(rows: usize, cols: usize, device: &B::Device) -> Tensor<B
     Tensor::<B, 3, Bool>::from_data(burn::tensor::TensorData::new(vec![false; rows * cols], [1, rows, cols]), device)
 }
 
-/// NeRF-style encoding of anchor coordinates: per value `[sin(2^l π x), cos(2^l π x)]`,
-/// l = 0 … L−1 → `[K, steps·3·2L]` (host-side; the anchors are data, not parameters).
-pub fn anchor_encoding(poses: &[f32], k: usize, frequencies: usize) -> Vec<f32> {
+/// NeRF-style encoding of anchor coordinates: per value x = pose / `scale`,
+/// `[sin(2^l π x), cos(2^l π x)]`, l = 0 … L−1 → `[K, steps·3·2L]` (host-side; the anchors are
+/// data, not parameters). On raw metres (`scale` 1) even the lowest frequency has a 2 m period,
+/// and every period divides 2 m: two anchors whose coordinates differ by whole multiples of 2 m
+/// get the same code. NeRF scales its inputs into [-1, 1] first, where the lowest (sin, cos)
+/// pair is one-to-one.
+pub fn anchor_encoding(poses: &[f32], k: usize, frequencies: usize, scale: f64) -> Vec<f32> {
     let per = poses.len() / k.max(1);
     let mut out = Vec::with_capacity(k * per * 2 * frequencies);
     for anchor in poses.chunks(per) {
-        for &x in anchor {
+        for &pose in anchor {
+            let x = pose as f64 / scale;
             for l in 0..frequencies {
-                let a = (2f64.powi(l as i32) * std::f64::consts::PI * x as f64) as f32;
+                let a = (2f64.powi(l as i32) * std::f64::consts::PI * x) as f32;
                 out.push(a.sin());
             }
             for l in 0..frequencies {
-                let a = (2f64.powi(l as i32) * std::f64::consts::PI * x as f64) as f32;
+                let a = (2f64.powi(l as i32) * std::f64::consts::PI * x) as f32;
                 out.push(a.cos());
             }
         }
@@ -348,5 +353,25 @@ pub fn selection_kl<B: Backend>(log_p: Tensor<B, 2>, log_q: Tensor<B, 2>, kind: 
     match kind {
         SelectionKl::PredGt => pred_gt,
         SelectionKl::Symmetric => (pred_gt + (log_q.clone().exp() * (log_q - log_p)).sum()) * 0.5,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::anchor_encoding;
+
+    #[test]
+    fn raw_metre_anchor_encoding_aliases_whole_multiples_of_two_metres_and_scaling_separates_them() {
+        // Two one-pose "anchors" (x, y, heading) whose x differs by 6 m.
+        let poses = [10.0f32, 1.5, 0.1, 16.0, 1.5, 0.1];
+        let raw = anchor_encoding(&poses, 2, 10, 1.0);
+        let (a, b) = raw.split_at(raw.len() / 2);
+        // (The angles reach 2⁹π·16 ≈ 2.6e4 rad, rounded to f32 before the sine: ~1e-3 apart.)
+        assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 2e-3), "raw metres: {a:?} vs {b:?}");
+        let scaled = anchor_encoding(&poses, 2, 10, 64.0);
+        let (a, b) = scaled.split_at(scaled.len() / 2);
+        assert!(a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max) > 0.1, "{a:?} vs {b:?}");
+        // Scaling is a change of units: 64 m at scale 64 encodes as 1 m at scale 1.
+        assert_eq!(anchor_encoding(&[64.0], 1, 3, 64.0), anchor_encoding(&[1.0], 1, 3, 1.0));
     }
 }

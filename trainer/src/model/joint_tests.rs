@@ -288,7 +288,7 @@ fn the_selection_head_scores_every_anchor_and_its_gradient_reaches_the_backbone(
     let x = inputs();
     let t = tensors::<Cpu64>(&x, 10, &device);
     let anchors: Vec<f32> = (0..4 * STEPS * 3).map(|i| (i % 7) as f32 * 0.5).collect();
-    let enc = crate::model::action_expert::anchor_encoding(&anchors, 4, 2);
+    let enc = crate::model::action_expert::anchor_encoding(&anchors, 4, 2, 1.0);
     assert_eq!(enc.len(), 4 * d.selection.unwrap().encoding_dim);
     let encoding = float_tensor::<Cpu64, 2>(enc, [4, d.selection.unwrap().encoding_dim], &device);
     let ctx = m.backbone(t.ids.clone(), t.query_mask.clone(), t.q.clone(), x.lengths.clone());

@@ -1,6 +1,7 @@
 //! The policy's plans: 8 future poses per scene from a co-fine-tuned model (`flow_steps` Euler
-//! steps of the flow head from seeded noise, or the best-scored anchor of the selection head),
-//! next to the log and NAVSIM's constant-velocity baseline.
+//! steps of the flow head from seeded noise scaled by `flow_start_noise`, or the best-scored
+//! anchor of the selection head; either projected on a polynomial in time when `plan_degree` is
+//! set), next to the log and NAVSIM's constant-velocity baseline.
 
 use burn::tensor::backend::Backend;
 
@@ -16,7 +17,7 @@ use crate::tokenize::actions::cumulate;
 impl CofinetuneObjective {
     /// Predicted trajectories (8 poses in the ego frame, flattened x, y, heading) of a batch:
     /// `flow_steps` Euler steps from seeded noise for the flow head (the backbone runs once),
-    /// the best-scored anchor for the selection head.
+    /// the best-scored anchor for the selection head; then [`smooth_plan`] of `plan_degree`.
     pub fn predict<B: Backend>(
         &self,
         model: &VlaModel<B>,
@@ -35,12 +36,13 @@ impl CofinetuneObjective {
                 .chunks(k)
                 .map(|row| {
                     let best = (0..k).fold(0, |best, a| if row[a] > row[best] { a } else { best });
-                    anchors.anchor(best).to_vec()
+                    smooth_plan(anchors.anchor(best), self.cfg.plan_degree)
                 })
                 .collect();
         }
         let mut rng = Rng::derive(noise_seed, "predict-noise", 0);
-        let start: Vec<f32> = (0..b * steps * 3).map(|_| rng.normal() as f32).collect();
+        let scale = self.cfg.flow_start_noise as f32;
+        let start: Vec<f32> = (0..b * steps * 3).map(|_| scale * rng.normal() as f32).collect();
         let deltas = flow::euler_sample(start, self.cfg.flow_steps, |x, tau| {
             let emb: Vec<f32> =
                 (0..b).flat_map(|_| flow::sincos_embedding(tau as f64, d_e, TAU_MIN_PERIOD, TAU_MAX_PERIOD)).collect();
@@ -58,8 +60,70 @@ impl CofinetuneObjective {
                     cumulate(&d).into_iter().flatten().collect()
                 }
             })
+            .map(|poses| smooth_plan(&poses, self.cfg.plan_degree))
             .collect()
     }
+}
+
+/// The plan (poses 0.5 s apart, flattened x, y, heading) projected on polynomials of `degree`
+/// in time with no constant term, so every coordinate starts at the ego's (0, 0, 0) at t = 0:
+/// each of x, y and heading is replaced by its least-squares fit `Σ_{p=1..degree} c_p t^p`.
+/// Degree 0 returns the plan unchanged; a degree of at least the number of poses interpolates
+/// it. A sampled plan's scatter about its trend is what fails comfort: jerk is a third
+/// difference, so a few centimetres of independent error per waypoint break its bound, while
+/// low-degree polynomials move with bounded jerk.
+pub fn smooth_plan(plan: &[f32], degree: usize) -> Vec<f32> {
+    let n = plan.len() / 3;
+    if degree == 0 || n == 0 {
+        return plan.to_vec();
+    }
+    let degree = degree.min(n);
+    // Time in units of the whole plan keeps the normal equations well conditioned.
+    let basis = |j: usize, p: usize| ((j + 1) as f64 / n as f64).powi(p as i32 + 1);
+    let mut gram = vec![0f64; degree * degree];
+    for j in 0..n {
+        for p in 0..degree {
+            for q in 0..degree {
+                gram[p * degree + q] += basis(j, p) * basis(j, q);
+            }
+        }
+    }
+    let mut out = plan.to_vec();
+    for c in 0..3 {
+        let rhs: Vec<f64> =
+            (0..degree).map(|p| (0..n).map(|j| basis(j, p) * plan[j * 3 + c] as f64).sum()).collect();
+        let coef = solve(gram.clone(), rhs);
+        for j in 0..n {
+            out[j * 3 + c] = (0..degree).map(|p| coef[p] * basis(j, p)).sum::<f64>() as f32;
+        }
+    }
+    out
+}
+
+/// Solve the symmetric positive definite system `a x = b` (row-major, n × n) by Gaussian
+/// elimination with partial pivoting.
+fn solve(mut a: Vec<f64>, mut b: Vec<f64>) -> Vec<f64> {
+    let n = b.len();
+    for col in 0..n {
+        let pivot = (col..n).fold(col, |best, r| if a[r * n + col].abs() > a[best * n + col].abs() { r } else { best });
+        for k in 0..n {
+            a.swap(col * n + k, pivot * n + k);
+        }
+        b.swap(col, pivot);
+        for r in col + 1..n {
+            let f = a[r * n + col] / a[col * n + col];
+            for k in col..n {
+                a[r * n + k] -= f * a[col * n + k];
+            }
+            b[r] -= f * b[col];
+        }
+    }
+    let mut x = vec![0f64; n];
+    for r in (0..n).rev() {
+        let tail: f64 = (r + 1..n).map(|k| a[r * n + k] * x[k]).sum();
+        x[r] = (b[r] - tail) / a[r * n + r];
+    }
+    x
 }
 
 /// One scene's prediction next to the log and the constant-velocity baseline.
@@ -148,5 +212,33 @@ mod tests {
             origin: None,
         };
         assert_eq!(constant_velocity(&sample, 2), vec![5.0, 0.0, 0.0, 10.0, 0.0, 0.0]);
+    }
+
+    /// 8 poses 0.5 s apart of x = 5t + 0.4t², y = 0.1t³, heading = 0.05t².
+    fn cubic_plan() -> Vec<f32> {
+        (1..=8)
+            .flat_map(|j| {
+                let t = j as f32 * 0.5;
+                [5.0 * t + 0.4 * t * t, 0.1 * t * t * t, 0.05 * t * t]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn smoothing_keeps_a_polynomial_plan_and_removes_waypoint_scatter() {
+        let plan = cubic_plan();
+        assert_eq!(smooth_plan(&plan, 0), plan);
+        for degree in [3, 5] {
+            let s = smooth_plan(&plan, degree);
+            assert!(s.iter().zip(&plan).all(|(a, b)| (a - b).abs() < 1e-3), "degree {degree}: {s:?}");
+        }
+        // Degree 2 cannot follow the cubic y: the fit differs.
+        assert!(smooth_plan(&plan, 2).iter().zip(&plan).any(|(a, b)| (a - b).abs() > 1e-2));
+        // Alternating ±0.2 m scatter along x: the cubic fit takes most of it out.
+        let noisy: Vec<f32> =
+            plan.iter().enumerate().map(|(i, v)| if i % 3 == 0 { v + 0.2 * (-1f32).powi(i as i32 / 3) } else { *v }).collect();
+        let fitted = smooth_plan(&noisy, 3);
+        let err = |p: &[f32]| p.iter().zip(&plan).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
+        assert!(err(&fitted) < 0.5 * err(&noisy), "{} vs {}", err(&fitted), err(&noisy));
     }
 }
