@@ -106,6 +106,22 @@ fn the_flow_head_trains_from_a_pretraining_checkpoint_resumes_bit_for_bit_and_pr
         all.iter().all(|p| p["predicted"].as_array().unwrap().len() == 24 && p["origin"][0].as_u64().unwrap() >= 9)
     );
 
+    // The tiny config starts the sampler at the noise mean (`flow_start_noise = 0`): the plan
+    // does not depend on the noise seed (job.seed); at the recipe's unit noise it does.
+    let checkpoint_dir = ft.join("ckpt/ft/step-000000060");
+    let plans = |sets: &[&str]| -> Vec<Value> {
+        let out = tmp.path().join("pred-seeded.json");
+        let mut a =
+            strings(&["predict", "--checkpoint", checkpoint_dir.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        a.extend(sets.iter().flat_map(|kv| ["--set".to_string(), kv.to_string()]));
+        ok(&a);
+        let all: Vec<Value> = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+        all.iter().map(|p| p["predicted"].clone()).collect()
+    };
+    assert_eq!(plans(&["job.seed=1"]), plans(&["job.seed=2"]), "zero start noise: one plan per scene");
+    let noisy = |seed: &str| plans(&["cofinetune.flow_start_noise=1", seed]);
+    assert_ne!(noisy("job.seed=1"), noisy("job.seed=2"), "unit start noise: seeded plans");
+
     // NAVSIM-style scores of the policy and the three baselines, clean and in fog; a picture.
     let checkpoint = ft.join("ckpt/ft/step-000000060");
     let checkpoint = checkpoint.to_str().unwrap();

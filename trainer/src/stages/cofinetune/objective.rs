@@ -144,7 +144,8 @@ impl CofinetuneObjective {
         };
         let k = anchors.as_ref().map_or(0, |a| a.k);
         let dims = VlaDims::new(world, c, index.history_steps, index.future_steps, k);
-        let encoding = anchors.as_ref().map_or(Vec::new(), |a| anchor_encoding(&a.poses, a.k, c.pe_frequencies, c.pe_scale));
+        let encoding =
+            anchors.as_ref().map_or(Vec::new(), |a| anchor_encoding(&a.poses, a.k, c.pe_frequencies, c.pe_scale));
         if c.plan_degree > index.future_steps {
             return Err(Error::config(
                 "cofinetune.plan_degree",

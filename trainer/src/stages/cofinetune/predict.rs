@@ -90,8 +90,7 @@ pub fn smooth_plan(plan: &[f32], degree: usize) -> Vec<f32> {
     }
     let mut out = plan.to_vec();
     for c in 0..3 {
-        let rhs: Vec<f64> =
-            (0..degree).map(|p| (0..n).map(|j| basis(j, p) * plan[j * 3 + c] as f64).sum()).collect();
+        let rhs: Vec<f64> = (0..degree).map(|p| (0..n).map(|j| basis(j, p) * plan[j * 3 + c] as f64).sum()).collect();
         let coef = solve(gram.clone(), rhs);
         for j in 0..n {
             out[j * 3 + c] = (0..degree).map(|p| coef[p] * basis(j, p)).sum::<f64>() as f32;
@@ -235,8 +234,11 @@ mod tests {
         // Degree 2 cannot follow the cubic y: the fit differs.
         assert!(smooth_plan(&plan, 2).iter().zip(&plan).any(|(a, b)| (a - b).abs() > 1e-2));
         // Alternating ±0.2 m scatter along x: the cubic fit takes most of it out.
-        let noisy: Vec<f32> =
-            plan.iter().enumerate().map(|(i, v)| if i % 3 == 0 { v + 0.2 * (-1f32).powi(i as i32 / 3) } else { *v }).collect();
+        let noisy: Vec<f32> = plan
+            .iter()
+            .enumerate()
+            .map(|(i, v)| if i % 3 == 0 { v + 0.2 * (-1f32).powi(i as i32 / 3) } else { *v })
+            .collect();
         let fitted = smooth_plan(&noisy, 3);
         let err = |p: &[f32]| p.iter().zip(&plan).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
         assert!(err(&fitted) < 0.5 * err(&noisy), "{} vs {}", err(&fitted), err(&noisy));
