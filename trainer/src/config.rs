@@ -554,8 +554,8 @@ pub struct CofinetuneConfig {
     /// distribution; 0 starts every plan at the noise mean (one deterministic plan, no residual
     /// per-waypoint noise).
     pub flow_start_noise: f64,
-    /// Degree of the least-squares polynomial in time, through the ego at t = 0, that the
-    /// policy's waypoints are projected on before they are returned (each of x, y, heading);
+    /// Degree of the least-squares polynomial in time, through the ego at t = 0, that the flow
+    /// head's waypoints are projected on before they are returned (each of x, y, heading);
     /// 0 returns them raw. Comfort is judged on jerk, which waypoint scatter dominates.
     pub plan_degree: usize,
     pub tau_distribution: TauDistribution,

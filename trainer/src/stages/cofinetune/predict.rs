@@ -1,7 +1,7 @@
 //! The policy's plans: 8 future poses per scene from a co-fine-tuned model (`flow_steps` Euler
-//! steps of the flow head from seeded noise scaled by `flow_start_noise`, or the best-scored
-//! anchor of the selection head; either projected on a polynomial in time when `plan_degree` is
-//! set), next to the log and NAVSIM's constant-velocity baseline.
+//! steps of the flow head from seeded noise scaled by `flow_start_noise`, projected on a
+//! polynomial in time when `plan_degree` is set, or the best-scored anchor of the selection
+//! head), next to the log and NAVSIM's constant-velocity baseline.
 
 use burn::tensor::backend::Backend;
 
@@ -17,7 +17,8 @@ use crate::tokenize::actions::cumulate;
 impl CofinetuneObjective {
     /// Predicted trajectories (8 poses in the ego frame, flattened x, y, heading) of a batch:
     /// `flow_steps` Euler steps from seeded noise for the flow head (the backbone runs once),
-    /// the best-scored anchor for the selection head; then [`smooth_plan`] of `plan_degree`.
+    /// then [`smooth_plan`] of `plan_degree`; the best-scored anchor for the selection head (an
+    /// anchor is a k-means mean of logged plans, smooth already, and stays one of the anchors).
     pub fn predict<B: Backend>(
         &self,
         model: &VlaModel<B>,
@@ -36,7 +37,7 @@ impl CofinetuneObjective {
                 .chunks(k)
                 .map(|row| {
                     let best = (0..k).fold(0, |best, a| if row[a] > row[best] { a } else { best });
-                    smooth_plan(anchors.anchor(best), self.cfg.plan_degree)
+                    anchors.anchor(best).to_vec()
                 })
                 .collect();
         }
