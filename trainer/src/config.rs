@@ -264,12 +264,27 @@ pub struct LossConfig {
     pub lambda_vision: f64,
     /// λ2: weight of the latent MSE ‖ẑ2 − z2‖².
     pub lambda_latent: f64,
+    pub ce_normalisation: CeNormalisation,
 }
 
 impl Default for LossConfig {
     fn default() -> Self {
-        LossConfig { lambda_vision: 0.5, lambda_latent: 0.1 }
+        LossConfig { lambda_vision: 0.5, lambda_latent: 0.1, ce_normalisation: CeNormalisation::Tokens }
     }
+}
+
+/// How the pre-training CE terms are normalised.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CeNormalisation {
+    /// One token-weighted mean, Σ w·ce / Σ w over every labelled target of the global batch
+    /// (PyTorch's weighted mean, as DriveVLA-W0): vision, most of the targets, dominates.
+    #[default]
+    Tokens,
+    /// The paper's Σ_j CE(L^j) + Σ_j CE(A^j) + λ1 Σ_j CE(V^j), every CE the mean over the
+    /// global batch's targets of that modality in chunk j: each (chunk, modality) weighs the
+    /// same whatever its token count.
+    PerChunk,
 }
 
 /// AdamW and the learning-rate schedule.

@@ -2,9 +2,10 @@
 //! targets plus λ2 · MSE between ẑ2 (latent head at Q) and the z2 target.
 //!
 //! CE uses PyTorch's weighted-mean semantics, Σ w·ce / Σ w over labelled targets (as
-//! DriveVLA-W0). The normaliser is passed in ([`PretrainNorm`]) and is the total over the *global*
-//! batch, so the gradients of micro-batches (and of data-parallel ranks) simply add up to the
-//! gradient of the whole batch.
+//! DriveVLA-W0), or (`loss.ce_normalisation = "per_chunk"`) the paper's sum over chunks j and
+//! modalities m of λ_m × the mean CE of chunk j's m-targets. The normaliser is passed in
+//! ([`PretrainNorm`]) and is the total over the *global* batch, so the gradients of
+//! micro-batches (and of data-parallel ranks) simply add up to the gradient of the whole batch.
 
 use std::collections::BTreeMap;
 
@@ -18,15 +19,18 @@ use crate::model::params::{float_tensor, int_tensor, tensor_to_vec, widen};
 use crate::model::recompute::checkpointed_gradients;
 use crate::model::world_model::WorldModel;
 use crate::stages::Denominators;
-use crate::tokenize::vocab::Modality;
+use crate::tokenize::vocab::{self, Modality};
 
 /// Denominators of the pre-training loss over the whole global batch.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct PretrainNorm {
     /// Σ w over all labelled targets of the global batch.
     pub weight_sum: f64,
     /// Number of z2 values in the global batch (samples × latent_dim).
     pub latent_count: f64,
+    /// Per-chunk normalisation only (empty otherwise): the targets of every (chunk j, modality
+    /// m) at `3 j + m` (language, vision, action), then the samples of the global batch.
+    pub groups: Vec<f64>,
 }
 
 impl PretrainNorm {
@@ -35,17 +39,59 @@ impl PretrainNorm {
         PretrainNorm {
             weight_sum: batches.iter().map(|b| b.weight_sum()).sum(),
             latent_count: batches.iter().map(|b| (b.batch * b.latent_dim) as f64).sum(),
+            groups: Vec::new(),
         }
     }
+
+    /// The per-chunk normaliser of these batches, sequences of `chunks` chunks.
+    pub fn per_chunk(batches: &[&PretrainBatch], chunks: usize) -> Self {
+        let mut groups = vec![0.0; 3 * chunks + 1];
+        for b in batches {
+            for (g, _) in target_groups(b, chunks).into_iter().flatten() {
+                groups[g] += 1.0;
+            }
+            groups[3 * chunks] += b.batch as f64;
+        }
+        PretrainNorm { groups, ..PretrainNorm::of(batches) }
+    }
+
+    fn chunks(&self) -> usize {
+        self.groups.len().saturating_sub(1) / 3
+    }
+}
+
+/// Every target's (chunk, modality) group `3 j + m` and its weight, `None` where there is no
+/// target. A target's chunk is the number of `[eoa]` tokens before it (a chunk's own `[eoa]`
+/// target belongs to it), capped at `chunks − 1`.
+pub fn target_groups(batch: &PretrainBatch, chunks: usize) -> Vec<Option<(usize, f32)>> {
+    let s = batch.seq_len;
+    let mut out = vec![None; batch.batch * s];
+    for row in 0..batch.batch {
+        let mut chunk = 0;
+        for i in 0..s {
+            // The target at i is input_ids[i + 1]: the [eoa] tokens up to i precede it.
+            if batch.input_ids[row * s + i] as u32 == vocab::EOA {
+                chunk += 1;
+            }
+            let slot = match batch.target_modality[row * s + i] {
+                m if m == Modality::Language as u8 => 0,
+                m if m == Modality::Vision as u8 => 1,
+                m if m == Modality::Action as u8 => 2,
+                _ => continue,
+            };
+            out[row * s + i] = Some((3 * chunk.min(chunks.max(1) - 1) + slot, batch.loss_weights[row * s + i]));
+        }
+    }
+    out
 }
 
 impl Denominators for PretrainNorm {
     fn to_vec(&self) -> Vec<f64> {
-        vec![self.weight_sum, self.latent_count]
+        [vec![self.weight_sum, self.latent_count], self.groups.clone()].concat()
     }
 
     fn from_vec(v: &[f64]) -> Self {
-        PretrainNorm { weight_sum: v[0], latent_count: v[1] }
+        PretrainNorm { weight_sum: v[0], latent_count: v[1], groups: v[2..].to_vec() }
     }
 }
 
@@ -97,7 +143,8 @@ pub struct PretrainLoss<B: Backend> {
     pub loss: Tensor<B, 1>,
     /// [Σ w·ce, Σ ce·lang, Σ ce·vision, Σ ce·action, Σ (ẑ2 − z2)²], still on the device.
     sums: Tensor<B, 1>,
-    /// [Σ w, targets of each modality (language, vision, action), z2 values].
+    /// [Σ w (per chunk: the micro-batch's share of the samples), targets of each modality
+    /// (language, vision, action), z2 values].
     counts: [f64; 5],
 }
 
@@ -142,9 +189,21 @@ pub fn pretrain_loss_of_hidden<B: Backend>(
     let sq = (widen(z_hat) - widen(batch.z2.clone())).powi_scalar(2).sum();
     let mask = |m: &Tensor<B, 2>| widen(m.clone());
 
-    let weighted = (ce.clone() * mask(&batch.weights)).sum();
-    let loss =
-        weighted.clone() / norm.weight_sum.max(1e-12) + sq.clone() * (lambda_latent / norm.latent_count.max(1.0));
+    // Token mode: Σ w·ce / Σ w. Per chunk: each target weighs λ_m / (its group's global count),
+    // so Σ w·ce is already the sum of the groups' means, and this micro-batch's share of the
+    // logged value is its share of the samples.
+    let (weighted, divisor, ce_count) = if norm.groups.is_empty() {
+        ((ce.clone() * mask(&batch.weights)).sum(), norm.weight_sum.max(1e-12), host.weight_sum())
+    } else {
+        let chunks = norm.chunks();
+        let w: Vec<f32> = target_groups(host, chunks)
+            .into_iter()
+            .map(|t| t.map_or(0.0, |(g, w)| w / norm.groups[g].max(1.0) as f32))
+            .collect();
+        let w = float_tensor::<B, 2>(w, [host.batch, host.seq_len], &ce.device());
+        ((ce.clone() * mask(&w)).sum(), 1.0, host.batch as f64 / norm.groups[3 * chunks].max(1.0))
+    };
+    let loss = weighted.clone() / divisor + sq.clone() * (lambda_latent / norm.latent_count.max(1.0));
     let sums = Tensor::cat(
         vec![
             weighted,
@@ -157,7 +216,7 @@ pub fn pretrain_loss_of_hidden<B: Backend>(
     );
     let count = |m: Modality| host.target_modality.iter().filter(|&&x| x == m as u8).count() as f64;
     let counts = [
-        host.weight_sum(),
+        ce_count,
         count(Modality::Language),
         count(Modality::Vision),
         count(Modality::Action),

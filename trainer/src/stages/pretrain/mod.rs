@@ -16,7 +16,7 @@ use self::loss::{BatchTensors, PretrainNorm, checkpointed_pretrain_gradients, pr
 use super::{Cpu, Draw, EvalRequest, Evaluation, Objective, StageInputs};
 use crate::checkpoint::weights::{HfModelConfig, KeyMap, Missing, restore};
 use crate::checkpoint::{self, CheckpointData};
-use crate::config::{ActivationCheckpointing, JobConfig};
+use crate::config::{ActivationCheckpointing, CeNormalisation, JobConfig};
 use crate::data::Progress;
 use crate::data::batch::PretrainBatch;
 use crate::data::pipeline::read_tokenizers;
@@ -44,6 +44,8 @@ pub struct PretrainObjective {
     pub lambda_latent: f64,
     /// Recompute each decoder layer in the backward (`train.activation_checkpointing`).
     pub checkpoint_layers: bool,
+    /// `Some(N)`: the paper's per-chunk CE means over N chunks (`loss.ce_normalisation`).
+    pub ce_per_chunk: Option<usize>,
 }
 
 impl PretrainObjective {
@@ -60,6 +62,7 @@ impl PretrainObjective {
             lambda_vision: cfg.loss.lambda_vision,
             lambda_latent: cfg.loss.lambda_latent,
             checkpoint_layers: cfg.train.activation_checkpointing == ActivationCheckpointing::Layer,
+            ce_per_chunk: (cfg.loss.ce_normalisation == CeNormalisation::PerChunk).then_some(cfg.data.chunks),
         }
     }
 }
@@ -89,7 +92,11 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
     }
 
     fn norm(&self, batches: &[PretrainBatch]) -> PretrainNorm {
-        PretrainNorm::of(&batches.iter().collect::<Vec<_>>())
+        let batches: Vec<&PretrainBatch> = batches.iter().collect();
+        match self.ce_per_chunk {
+            Some(chunks) => PretrainNorm::per_chunk(&batches, chunks),
+            None => PretrainNorm::of(&batches),
+        }
     }
 
     fn loss(

@@ -135,3 +135,72 @@ fn layer_checkpointing_gives_the_one_graph_gradients_bit_for_bit() {
         assert_eq!(bits(&g), bits(&e), "{}", spec.name);
     }
 }
+
+/// `loss.ce_normalisation = "per_chunk"`: the CE part of the loss is Σ over (chunk, modality) of
+/// λ_m × the mean CE of that group (here: chunk 0's language, vision and action targets and
+/// chunk 1's language target, after its [eoa]), computed by hand from the per-token CE; split
+/// into micro-batches under the global normaliser, the parts add up to the whole.
+#[test]
+fn per_chunk_cross_entropy_is_the_sum_of_the_groups_means() {
+    use super::loss::target_groups;
+    use crate::data::batch::PretrainBatch;
+    let device = Default::default();
+    let model = WorldModel::<Cpu64>::new(&dims(0.5), 3, &device);
+    let host = batch();
+    let tensors = BatchTensors::<Cpu64>::new(&host, &device);
+    let hidden = model.hidden_states(tensors.input_ids.clone(), tensors.query_mask.clone());
+    let ce = token_cross_entropy(model.logits(hidden), tensors.targets.clone());
+    let ce: Vec<f64> = ce.into_data().convert::<f64>().to_vec::<f64>().unwrap();
+    // Row layout (targets at i are ids[i + 1]): L→[boi]… chunk 0 up to its [eoa] (i = 8), then
+    // the language token after it (i = 9) is chunk 1.
+    let groups = target_groups(&host, 2);
+    assert_eq!(groups[0], Some((0, 1.0)), "[bos] → L: chunk 0 language");
+    assert_eq!(groups[2], Some((1, 0.5)), "[boi] → V: chunk 0 vision, weight λ1");
+    assert_eq!(groups[8], Some((2, 1.0)), "A → [eoa]: chunk 0 action");
+    assert_eq!(groups[9], Some((3, 1.0)), "[eoa] → L: chunk 1 language");
+    let (mut sum, mut count) = (vec![0f64; 6], vec![0f64; 6]);
+    for (i, g) in groups.iter().enumerate() {
+        if let Some((g, w)) = g {
+            sum[*g] += *w as f64 * ce[i];
+            count[*g] += 1.0;
+        }
+    }
+    let expected: f64 = (0..6).filter(|&g| count[g] > 0.0).map(|g| sum[g] / count[g]).sum();
+    let norm = PretrainNorm::per_chunk(&[&host], 2);
+    let out = pretrain_loss(&model, &host, &tensors, &norm, 0.0);
+    // The per-target weights λ_m / count are f32, as the token weights: ~1e-7 relative.
+    let close = |a: f64| (a - expected).abs() < 1e-6 * expected;
+    let got = scalar64(out.loss.clone());
+    assert!(close(got), "per-chunk CE {got} vs by hand {expected}");
+    assert!(close(out.sums().mean_of("ce")));
+    // It differs from the token-weighted mean (whose weights favour the more numerous targets).
+    let tokens = scalar64(pretrain_loss(&model, &host, &tensors, &PretrainNorm::of(&[&host]), 0.0).loss);
+    assert!((tokens - expected).abs() > 1e-3, "{tokens} vs {expected}");
+
+    // One row per micro-batch, the normaliser of both: the losses and the logged CE add up.
+    let row = |r: usize| {
+        let s = host.seq_len;
+        PretrainBatch::from_parts(
+            1,
+            s,
+            host.latent_dim,
+            host.input_ids[r * s..(r + 1) * s].to_vec(),
+            vec![host.q_positions[r]],
+            host.z2[r * host.latent_dim..(r + 1) * host.latent_dim].to_vec(),
+            &layout(),
+            0.5,
+        )
+    };
+    let (a, b) = (row(0), row(1));
+    assert_eq!(PretrainNorm::per_chunk(&[&a, &b], 2), norm);
+    let part = |h: &PretrainBatch| {
+        let t = BatchTensors::<Cpu64>::new(h, &device);
+        let out = pretrain_loss(&model, h, &t, &norm, 0.0);
+        (scalar64(out.loss.clone()), out.sums())
+    };
+    let ((la, sa), (lb, sb)) = (part(&a), part(&b));
+    assert!(close(la + lb), "{la} + {lb} vs {expected}");
+    let mut both = sa;
+    both.add(&sb);
+    assert!(close(both.mean_of("ce")));
+}
