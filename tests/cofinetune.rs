@@ -121,6 +121,10 @@ fn the_flow_head_trains_from_a_pretraining_checkpoint_resumes_bit_for_bit_and_pr
     assert_eq!(plans(&["job.seed=1"]), plans(&["job.seed=2"]), "zero start noise: one plan per scene");
     let noisy = |seed: &str| plans(&["cofinetune.flow_start_noise=1", seed]);
     assert_ne!(noisy("job.seed=1"), noisy("job.seed=2"), "unit start noise: seeded plans");
+    // Eight waypoints determine at most a degree-8 fit.
+    let checkpoint_arg = checkpoint_dir.to_str().unwrap();
+    let too_high = fails(&strings(&["predict", "--checkpoint", checkpoint_arg, "--set", "cofinetune.plan_degree=9"]));
+    assert!(too_high.contains("cofinetune.plan_degree"), "{too_high}");
 
     // NAVSIM-style scores of the policy and the three baselines, clean and in fog; a picture.
     let checkpoint = ft.join("ckpt/ft/step-000000060");
