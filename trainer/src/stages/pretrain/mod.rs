@@ -16,7 +16,7 @@ use self::loss::{BatchTensors, PretrainNorm, checkpointed_pretrain_gradients, pr
 use super::{Cpu, Draw, EvalRequest, Evaluation, Objective, StageInputs};
 use crate::checkpoint::weights::{HfModelConfig, KeyMap, Missing, restore};
 use crate::checkpoint::{self, CheckpointData};
-use crate::config::{ActivationCheckpointing, JobConfig};
+use crate::config::{ActivationCheckpointing, CeNormalisation, JobConfig};
 use crate::data::Progress;
 use crate::data::batch::PretrainBatch;
 use crate::data::pipeline::read_tokenizers;
@@ -47,6 +47,8 @@ pub struct PretrainObjective {
     pub checkpoint_layers: bool,
     /// The starting weights (`init.url`); random when `None`.
     pub init: Option<Init>,
+    /// `Some(N)`: the paper's per-chunk CE means over N chunks (`loss.ce_normalisation`).
+    pub ce_per_chunk: Option<usize>,
 }
 
 impl PretrainObjective {
@@ -64,6 +66,7 @@ impl PretrainObjective {
             lambda_latent: cfg.loss.lambda_latent,
             checkpoint_layers: cfg.train.activation_checkpointing == ActivationCheckpointing::Layer,
             init: Init::of(cfg)?,
+            ce_per_chunk: (cfg.loss.ce_normalisation == CeNormalisation::PerChunk).then_some(cfg.data.chunks),
         })
     }
 }
@@ -107,7 +110,11 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
     }
 
     fn norm(&self, batches: &[PretrainBatch]) -> PretrainNorm {
-        PretrainNorm::of(&batches.iter().collect::<Vec<_>>())
+        let batches: Vec<&PretrainBatch> = batches.iter().collect();
+        match self.ce_per_chunk {
+            Some(chunks) => PretrainNorm::per_chunk(&batches, chunks),
+            None => PretrainNorm::of(&batches),
+        }
     }
 
     fn loss(
