@@ -21,13 +21,18 @@ fn python() -> String {
 
 /// A free port whose successor is free too (coordinator + metrics).
 fn free_port_pair() -> u16 {
-    loop {
-        let a = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-        let port = a.local_addr().unwrap().port();
-        if port < u16::MAX && std::net::TcpListener::bind(("127.0.0.1", port + 1)).is_ok() {
-            return port;
-        }
-    }
+    // Below the kernel's ephemeral range (32768 and up), so that no outgoing connection made in
+    // the meantime takes one of them as its local port (it once took the metrics port, and the
+    // coordinator's 0.0.0.0 bind failed); both checked on 0.0.0.0 as the job binds them.
+    let start = 20000 + (std::process::id() % 5000) as u16 * 2;
+    (0..5000u16)
+        .map(|i| 20000 + (start - 20000 + 2 * i) % 10000)
+        .find(|&port| {
+            let a = std::net::TcpListener::bind(("0.0.0.0", port));
+            let b = std::net::TcpListener::bind(("0.0.0.0", port + 1));
+            a.is_ok() && b.is_ok()
+        })
+        .expect("no free port pair in 20000..30000")
 }
 
 #[test]

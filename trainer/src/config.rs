@@ -308,6 +308,7 @@ pub struct LossConfig {
     pub lambda_vision: f64,
     /// λ2: weight of the latent MSE ‖ẑ2 − z2‖².
     pub lambda_latent: f64,
+    /// Token-weighted CE mean (`tokens`) or the paper's per-chunk means (`per_chunk`).
     pub ce_normalisation: CeNormalisation,
 }
 
