@@ -226,6 +226,14 @@ fn an_hf_llama_directory_starts_pretraining_at_the_reference_loss_and_exports_ba
     let source_start = language_span["source_start"].as_u64().unwrap() as usize;
     let ours = specials as usize;
     assert_eq!(&rows[source_start * d..(source_start + 1) * d], &our_rows[ours * d..(ours + 1) * d]);
+
+    // A resumed run takes its weights from its checkpoint: the starting weights are not read
+    // again (their shards may be gone by then).
+    for i in 1..=3 {
+        std::fs::remove_file(hf.join(format!("model-{i:05}-of-00003.safetensors"))).unwrap();
+    }
+    let resumed = run_ok(BIN, &job.args(&["train"], &[init, strings(&["--resume", "latest", "--set", "train.steps=2"])].concat()));
+    assert!(resumed.contains("trained steps 2..2"), "{resumed}");
 }
 
 #[test]
@@ -287,4 +295,8 @@ fn broken_hf_directories_are_refused_naming_the_file_the_tensor_or_the_field() {
     // A bigger vocabulary without a map.
     let e = hyworld_fails(&job.args(&["train"], &strings(&["--init", &path(&good)])));
     assert!(e.contains("vocab_size") && e.contains("init.vocab_map"), "{e}");
+
+    // Data tokenized by the tokenizer.json is refused by a job naming the word list.
+    let e = hyworld_fails(&job.args(&["train"], &strings(&["--set", "tokens.language_tokenizer=words"])));
+    assert!(e.contains("tokens.language_tokenizer") && e.contains("another tokenizer.json"), "{e}");
 }

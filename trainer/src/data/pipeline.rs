@@ -358,6 +358,18 @@ impl<'a> SampleBuilder<'a> {
     }
 }
 
+/// The HF tokenizer.json a dataset's language tokens came from (`None`: the word list, or a
+/// dataset without tokenizers).
+pub fn dataset_language_tokenizer(dataset: &Storage) -> Result<Option<String>> {
+    if !dataset.exists(TOKENIZER_FILE)? {
+        return Ok(None);
+    }
+    let location = dataset.url_of(TOKENIZER_FILE);
+    let tokenizers: Tokenizers =
+        serde_json::from_slice(&dataset.get(TOKENIZER_FILE)?).map_err(|e| Error::format(&location, e.to_string()))?;
+    Ok(tokenizers.hf_language)
+}
+
 /// Read the tokenizers stored next to a dataset (the image tokenizer the index names).
 pub fn read_tokenizers(dataset: &Storage) -> Result<(Tokenizers, FrameTokenizer)> {
     let location = dataset.url_of(TOKENIZER_FILE);

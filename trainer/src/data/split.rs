@@ -68,6 +68,19 @@ pub fn check_dataset(cfg: &JobConfig, dataset: &TokenDataset) -> Result<VocabLay
             format!("describe vocabulary {layout:?}, but {url} was tokenized with {:?}", index.vocab),
         ));
     }
+    // The same ranges filled by another language tokenizer would train on ids that mean other
+    // words.
+    let theirs = super::pipeline::dataset_language_tokenizer(dataset.storage())?;
+    if theirs != super::pipeline::configured_language_tokenizer(cfg)? {
+        return Err(Error::config(
+            "tokens.language_tokenizer",
+            format!(
+                "is {:?}, but {url} was tokenized with {}; re-tokenize it (`hyworld data tokenize --set data.url=NEW`)",
+                cfg.tokens.language_tokenizer,
+                if theirs.is_some() { "another tokenizer.json (the one its tokenizer.json holds)" } else { "the word list" }
+            ),
+        ));
+    }
     Ok(layout)
 }
 

@@ -41,8 +41,9 @@ pub trait Objective<B: AutodiffBackend> {
     type Batch;
     type Norm: Denominators;
 
-    /// A freshly built model (a stage that starts from another stage's checkpoint loads it here).
-    fn init_model(&self, device: &B::Device) -> Result<Self::Model>;
+    /// A freshly built model (a stage that starts from other weights, `init.url`, loads them
+    /// here — only for [`Start::Fresh`]: a resumed run's weights come from its checkpoint next).
+    fn init_model(&self, device: &B::Device, start: Start) -> Result<Self::Model>;
     /// The model config stored in checkpoints.
     fn model_config_json(&self) -> String;
     /// Refuse a checkpoint whose model config is not this job's.
@@ -76,6 +77,13 @@ pub trait Objective<B: AutodiffBackend> {
     fn total(&self, sums: &LossSums) -> f64;
     /// Backbone tokens (or latent positions) of a batch, for tokens/s.
     fn tokens(&self, batch: &Self::Batch) -> usize;
+}
+
+/// Whether a run starts fresh or resumes a checkpoint (which then overwrites every weight).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Start {
+    Fresh,
+    Resume,
 }
 
 /// The denominators of a stage's loss over the whole global batch (target counts, weight sums,

@@ -22,7 +22,7 @@ use burn::module::Module;
 use burn::tensor::Tensor;
 use burn::tensor::backend::{AutodiffBackend, Backend};
 
-use super::{Denominators, Draw, EvalRequest, Evaluation, Objective, StageInputs};
+use super::{Denominators, Draw, EvalRequest, Evaluation, Objective, StageInputs, Start};
 use crate::checkpoint::CheckpointData;
 use crate::data::Progress;
 use crate::data::raw::read_raw;
@@ -157,7 +157,7 @@ impl<B: AutodiffBackend> Objective<B> for VaeObjective {
     type Batch = VideoBatch;
     type Norm = VaeNorm;
 
-    fn init_model(&self, device: &B::Device) -> Result<VaeModel<B>> {
+    fn init_model(&self, device: &B::Device, _start: Start) -> Result<VaeModel<B>> {
         Ok(VaeModel::new(&self.dims, self.seed, device))
     }
 

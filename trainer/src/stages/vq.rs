@@ -7,7 +7,7 @@ use burn::module::Param;
 use burn::tensor::Tensor;
 use burn::tensor::backend::AutodiffBackend;
 
-use super::{Denominators, Draw, EvalRequest, Evaluation, Objective, StageInputs};
+use super::{Denominators, Draw, EvalRequest, Evaluation, Objective, StageInputs, Start};
 use crate::checkpoint::CheckpointData;
 use crate::data::pipeline::read_tokenizers;
 use crate::data::raw::read_raw;
@@ -112,7 +112,7 @@ impl<B: AutodiffBackend> Objective<B> for VqObjective {
     type Batch = FrameBatch;
     type Norm = VqNorm;
 
-    fn init_model(&self, device: &B::Device) -> Result<Vqgan<B>> {
+    fn init_model(&self, device: &B::Device, _start: Start) -> Result<Vqgan<B>> {
         let mut model = Vqgan::<B>::new(&self.dims, self.seed, device);
         // k-means over the fresh encoder's outputs on spread-out training frames, so no code
         // starts far from every input.

@@ -29,7 +29,7 @@ use crate::data::pipeline::ensure_dataset;
 use crate::data::shards::TokenDataset;
 use crate::data::split::{check_dataset, training_indices};
 use crate::plan;
-use crate::stages::{self, Objective, StageInputs, WithObjective};
+use crate::stages::{self, Objective, StageInputs, Start, WithObjective};
 use crate::storage::Storage;
 use crate::straggler::StragglerWatch;
 use crate::{Error, Result};
@@ -130,7 +130,8 @@ impl<B: AutodiffBackend> WithObjective<B> for Loop<'_, B> {
         let Loop { opts, device, collective, observer, inputs } = self;
         let cfg = inputs.cfg;
         let (rank, world) = (collective.rank(), collective.world_size());
-        let mut state = TrainState::fresh(&objective, cfg, (rank, world), inputs.train_ids.len(), device)?;
+        let start = if opts.resume.is_some() { Start::Resume } else { Start::Fresh };
+        let mut state = TrainState::fresh(&objective, cfg, (rank, world), inputs.train_ids.len(), start, device)?;
         let mut checkpointer = Checkpointer::new(cfg, opts.committer.clone(), rank, world, &state.table.specs)?;
         if let Some(resume) = &opts.resume {
             state = checkpointer.resume(resume, &opts.allow_changes, &objective, state, device)?;

@@ -22,7 +22,7 @@ use crate::metrics::LossSums;
 use crate::model::params::{ParamTable, assign_in_order, values_in_order};
 use crate::optim::{AdamW, Optimizer, ShardedAdamW, clip_coefficient, global_norm, learning_rate};
 use crate::rng::Rng;
-use crate::stages::{Denominators, Draw, Objective};
+use crate::stages::{Denominators, Draw, Objective, Start};
 use crate::straggler::StragglerWatch;
 use crate::{Error, Result};
 
@@ -41,16 +41,18 @@ pub struct TrainState<B: AutodiffBackend, M> {
 }
 
 impl<B: AutodiffBackend, M: burn::module::AutodiffModule<B>> TrainState<B, M> {
-    /// A fresh run of rank `rank` of `world`: the stage's new model, fresh moments (of the
-    /// rank's slice when `cluster.zero_stage` shards them), the sampler at the start.
+    /// A fresh run of rank `rank` of `world`: the stage's new model (its starting weights read
+    /// only when `start` is fresh), fresh moments (of the rank's slice when `cluster.zero_stage`
+    /// shards them), the sampler at the start.
     pub fn fresh<O: Objective<B, Model = M>>(
         objective: &O,
         cfg: &JobConfig,
         (rank, world): (usize, usize),
         samples: usize,
+        start: Start,
         device: &B::Device,
     ) -> Result<Self> {
-        let model = objective.init_model(device)?;
+        let model = objective.init_model(device, start)?;
         let table = ParamTable::of(&model);
         let sizes: Vec<usize> = table.specs.iter().map(|s| s.numel()).collect();
         let layout = FlatLayout::new(&sizes, cfg.cluster.bucket_elems(), world);

@@ -24,7 +24,7 @@ use crate::model::params::{float_tensor, int_tensor, tensor_to_vec};
 use crate::model::vla::{BackboneContext, VlaDims, VlaModel};
 use crate::model::world_model::WorldModelDims;
 use crate::rng::Rng;
-use crate::stages::{Denominators, Draw, Objective, StageInputs};
+use crate::stages::{Denominators, Draw, Objective, StageInputs, Start};
 use crate::tokenize::actions::ActionNormalizer;
 use crate::tokenize::vocab;
 use crate::{Error, Result};
@@ -375,8 +375,11 @@ impl<B: AutodiffBackend> Objective<B> for CofinetuneObjective {
     type Batch = CofinetuneBatch;
     type Norm = CofinetuneNorm;
 
-    fn init_model(&self, device: &B::Device) -> Result<VlaModel<B>> {
-        self.build_model(device)
+    fn init_model(&self, device: &B::Device, start: Start) -> Result<VlaModel<B>> {
+        match start {
+            Start::Fresh => self.build_model(device),
+            Start::Resume => Ok(VlaModel::<B>::new(&self.dims, self.seed, device)),
+        }
     }
 
     fn model_config_json(&self) -> String {

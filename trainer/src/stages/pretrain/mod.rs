@@ -13,7 +13,7 @@ use burn::tensor::backend::{AutodiffBackend, Backend};
 
 use self::imagine::{ImaginedFrames, evaluate_world_model, imagine_future};
 use self::loss::{BatchTensors, PretrainNorm, checkpointed_pretrain_gradients, pretrain_loss};
-use super::{Cpu, Draw, EvalRequest, Evaluation, Objective, StageInputs};
+use super::{Cpu, Draw, EvalRequest, Evaluation, Objective, StageInputs, Start};
 use crate::checkpoint::weights::{HfModelConfig, KeyMap, Missing, restore};
 use crate::checkpoint::{self, CheckpointData};
 use crate::config::{ActivationCheckpointing, CeNormalisation, JobConfig};
@@ -76,11 +76,11 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
     type Batch = PretrainBatch;
     type Norm = PretrainNorm;
 
-    fn init_model(&self, device: &B::Device) -> Result<WorldModel<B>> {
+    fn init_model(&self, device: &B::Device, start: Start) -> Result<WorldModel<B>> {
         let model = WorldModel::new(&self.dims, self.seed, device);
-        match &self.init {
-            Some(init) => init.restore(model, &self.dims, &|_| false),
-            None => Ok(model),
+        match (&self.init, start) {
+            (Some(init), Start::Fresh) => init.restore(model, &self.dims, &|_| false),
+            _ => Ok(model),
         }
     }
 
