@@ -858,6 +858,17 @@ fn a_failed_final_checkpoint_fails_the_run() {
     assert!(err.contains("step-000000002"), "the error must name the last committed checkpoint:\n{err}");
 }
 
+/// Clips logged at another rate than `data.hz` are refused by name: every chunk, future and
+/// stride is counted in log steps, so they would be cut at the wrong lengths.
+#[test]
+fn clips_at_another_rate_than_data_hz_are_refused() {
+    let tmp = tempdir();
+    let job = Job::new(tmp.path(), &tmp.path().join("data"));
+    job.run(&["data", "synth"], &[]);
+    let err = run_fails(&job.args(&["data", "tokenize"], &["--set", "data.hz=4"]));
+    assert!(err.contains("data.hz is 4") && err.contains("logged at 2 Hz"), "{err}");
+}
+
 /// A save that fails part-way (its optimizer file cannot be written) leaves none of its files:
 /// no `model.safetensors` of an uncommitted step stays behind.
 #[test]

@@ -157,6 +157,14 @@ pub fn tokenize_with(
                 format!("× data.image_width is {h}×{w}, but clip {i} ({}) is {}×{}", clip.id, clip.height, clip.width),
             ));
         }
+        // The geometry (steps per chunk, future steps, sample stride) is in log steps at
+        // data.hz: a clip logged at another rate would be cut into chunks of the wrong length.
+        if (clip.hz - cfg.data.hz).abs() > 1e-6 * cfg.data.hz {
+            return Err(Error::config(
+                "data.hz",
+                format!("is {}, but clip {i} ({}) is logged at {} Hz: resample it, or set data.hz", cfg.data.hz, clip.id, clip.hz),
+            ));
+        }
     }
     let deltas: Vec<Vec<[f32; 3]>> = clips.iter().map(|c| relative_deltas(&c.poses)).collect();
     let windows: Vec<(usize, usize)> = clips

@@ -126,7 +126,8 @@ pub fn interpolate(plan: &[Pose], start_speed: f64) -> Vec<Pose> {
         )
     } else {
         let after = if n == 2 { std::array::from_fn(|c| 2.0 * k(1, c) - k(0, c)) } else { knots[0] };
-        ([-start_speed * PLAN_DT, 0.0, 0.0], after)
+        // A reversing start (signed speeds, docs/data-format.md) is scored as standing.
+        ([-start_speed.max(0.0) * PLAN_DT, 0.0, 0.0], after)
     };
     let at = |i: isize| -> Pose {
         if i < 0 {
@@ -401,6 +402,15 @@ pub fn score_with_progress(scene: &Scene, plan: &[Pose], reference_progress: f64
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_reversing_start_is_tracked_as_standing() {
+        let one = vec![[2.0, 0.0, 0.0]];
+        let eight: Vec<Pose> = (1..=8).map(|i| [i as f64 * 1.5, 0.0, 0.0]).collect();
+        for plan in [one, eight] {
+            assert_eq!(track(&plan, -3.0), track(&plan, 0.0));
+        }
+    }
+
     use super::*;
 
     const CAR: Footprint = Footprint { length: 4.5, width: 1.9 };
