@@ -99,12 +99,13 @@ pub fn draw(
 
     // Bird's-eye view: x forward (up the picture), y to the left.
     let pdms: Vec<String> = PLANNERS.iter().zip(&eval.pdms).map(|(p, s)| format!("{p} {s:.2}")).collect();
+    let (ahead, side) = view_extent(&eval.plans);
     let mut chart = ChartBuilder::on(&right)
         .caption(format!("bird's-eye view, PDMS: {}", pdms.join(", ")), ("sans-serif", 15))
         .margin(10)
         .x_label_area_size(30)
         .y_label_area_size(40)
-        .build_cartesian_2d(25.0f64..-25.0f64, -10.0f64..70.0f64)?;
+        .build_cartesian_2d(side..-side, -10.0f64..ahead)?;
     chart.configure_mesh().x_desc("y (m, left)").y_desc("x (m, forward)").draw()?;
     for poly in &geometry.drivable {
         let mut ring: Vec<(f64, f64)> = poly.iter().map(|p| (p[1], p[0])).collect();
@@ -141,6 +142,17 @@ pub fn draw(
     let policy_score = scores.first().map_or(0.0, |s| s.mean.pdms);
     println!("wrote {} (scene {index}: policy PDMS {policy_score:.3})", out.display());
     Ok(())
+}
+
+/// How far the bird's-eye view reaches (metres ahead, metres to each side): 70 and 25, or
+/// further with a margin when a plan goes further (a 4 s plan at 21 m/s ends ~85 m ahead).
+fn view_extent(plans: &[Vec<f32>]) -> (f64, f64) {
+    let (mut ahead, mut side) = (70.0f64, 25.0f64);
+    for p in plans.iter().flat_map(|p| p.chunks_exact(3)) {
+        ahead = ahead.max(p[0] as f64 + 10.0);
+        side = side.max(p[1].abs() as f64 + 5.0);
+    }
+    (ahead, side)
 }
 
 /// Pixels of an [h, w, 3] image at `scale`, top-left corner at `at`.
@@ -251,4 +263,17 @@ fn draw_world_model_only(run: &WorldModelRun, checkpoint: &str, scene: Option<us
         out.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_view_reaches_past_the_furthest_plan() {
+        assert_eq!(view_extent(&[vec![10.0, 1.0, 0.0]]), (70.0, 25.0));
+        let fast: Vec<f32> = (1..=8).flat_map(|i| [i as f32 * 10.6, -0.1 * i as f32, 0.0]).collect();
+        let (ahead, side) = view_extent(&[vec![5.0, 0.0, 0.0], fast]);
+        assert!(ahead >= 84.8 + 10.0 - 1e-3 && side == 25.0, "{ahead} {side}");
+    }
 }

@@ -226,11 +226,17 @@ pub fn tensor_to_frames<B: Backend>(x: Tensor<B, 4>) -> Vec<Vec<u8>> {
         .collect()
 }
 
-/// Peak signal-to-noise ratio (dB) of reconstructions against originals (8-bit).
+/// What [`psnr`] gives identical images: finite, so that means over frames stay numbers (JSON
+/// has no infinity; an exact frame printed `null`). Above any real 8-bit error: one unit of
+/// error in one value of a 32 × 64 × 3 frame is 96.7 dB.
+pub const PSNR_CAP_DB: f64 = 100.0;
+
+/// Peak signal-to-noise ratio (dB) of reconstructions against originals (8-bit), at most
+/// [`PSNR_CAP_DB`].
 pub fn psnr(original: &[u8], reconstructed: &[u8]) -> f64 {
     let mse = original.iter().zip(reconstructed).map(|(&a, &b)| (a as f64 - b as f64).powi(2)).sum::<f64>()
         / original.len().max(1) as f64;
-    if mse == 0.0 { f64::INFINITY } else { 10.0 * (255.0f64 * 255.0 / mse).log10() }
+    if mse == 0.0 { PSNR_CAP_DB } else { (10.0 * (255.0f64 * 255.0 / mse).log10()).min(PSNR_CAP_DB) }
 }
 
 #[cfg(test)]
@@ -303,6 +309,6 @@ mod tests {
         let a = vec![100u8; 300];
         let b = vec![110u8; 300];
         assert!((psnr(&a, &b) - 10.0 * (65025.0f64 / 100.0).log10()).abs() < 1e-9);
-        assert!(psnr(&a, &a).is_infinite());
+        assert_eq!(psnr(&a, &a), PSNR_CAP_DB, "identical images give a finite figure");
     }
 }
