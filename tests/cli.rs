@@ -869,6 +869,17 @@ fn clips_at_another_rate_than_data_hz_are_refused() {
     assert!(err.contains("data.hz is 4") && err.contains("logged at 2 Hz"), "{err}");
 }
 
+/// The held-out clips are the dataset's last ones, counted in the dataset: a `data.num_clips`
+/// that says another count is refused, naming both (it once held out the wrong clips silently).
+#[test]
+fn the_held_out_split_counts_the_datasets_clips_and_refuses_another_num_clips() {
+    let tmp = tempdir();
+    let job = Job::new(tmp.path(), &tmp.path().join("data")).with("data.holdout_clips=2").with("train.steps=1");
+    job.run(&["train"], &[]);
+    let err = run_fails(&job.args(&["train"], &["--set", "data.num_clips=6", "--set", "job.name=other"]));
+    assert!(err.contains("data.num_clips is 6") && err.contains("holds samples of 8 clips"), "{err}");
+}
+
 /// A save that fails part-way (its optimizer file cannot be written) leaves none of its files:
 /// no `model.safetensors` of an uncommitted step stays behind.
 #[test]

@@ -12,14 +12,16 @@ pub fn training_indices(cfg: &JobConfig, dataset: &TokenDataset) -> Result<Vec<u
     split_holdout(cfg, dataset).map(|(train, _)| train)
 }
 
-/// (training, held-out) dataset indices by `data.holdout_clips`.
+/// (training, held-out) dataset indices by `data.holdout_clips`: the samples of the dataset's
+/// last clips are held out. The clip count is the dataset's own (its samples know their clip),
+/// and a `data.num_clips` that disagrees is refused: it would say the data is another one (a
+/// converted dataset of 64 clips once had clips 40–63 "held out" by the default 48).
 pub fn split_holdout(cfg: &JobConfig, dataset: &TokenDataset) -> Result<(Vec<usize>, Vec<usize>)> {
     let holdout = cfg.data.holdout_clips;
     if holdout == 0 {
         return Ok(((0..dataset.len()).collect(), Vec::new()));
     }
-    let first_held = cfg.data.num_clips.saturating_sub(holdout) as u32;
-    let (mut train, mut held) = (Vec::new(), Vec::new());
+    let mut clips = Vec::with_capacity(dataset.len());
     for i in 0..dataset.len() {
         let (clip, _) = dataset.get(i)?.origin.ok_or_else(|| {
             Error::config(
@@ -30,6 +32,22 @@ pub fn split_holdout(cfg: &JobConfig, dataset: &TokenDataset) -> Result<(Vec<usi
                 ),
             )
         })?;
+        clips.push(clip);
+    }
+    let count = clips.iter().max().map_or(0, |&c| c as usize + 1);
+    if count != cfg.data.num_clips {
+        return Err(Error::config(
+            "data.num_clips",
+            format!(
+                "is {}, but {} holds samples of {count} clips: set data.num_clips = {count} (the held-out clips are the last data.holdout_clips of them)",
+                cfg.data.num_clips,
+                dataset.storage().url()
+            ),
+        ));
+    }
+    let first_held = count.saturating_sub(holdout) as u32;
+    let (mut train, mut held) = (Vec::new(), Vec::new());
+    for (i, &clip) in clips.iter().enumerate() {
         if clip >= first_held { held.push(i) } else { train.push(i) }
     }
     if train.is_empty() || held.is_empty() {
