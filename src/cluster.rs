@@ -84,8 +84,7 @@ fn write_launch_file(cfg: &JobConfig, coordinator: &str, metrics: &str, token: &
     let dir = PathBuf::from(&cfg.job.run_dir).join(&cfg.job.name);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let path = dir.join("launch.json");
-    let text =
-        serde_json::json!({ "coordinator": coordinator, "metrics": metrics, "pid": std::process::id(), "token": token });
+    let text = serde_json::json!({ "coordinator": coordinator, "metrics": metrics, "pid": std::process::id(), "token": token });
     let _ = std::fs::remove_file(&path);
     let mut file = std::fs::OpenOptions::new()
         .write(true)
@@ -356,7 +355,11 @@ pub fn status(url: &str, token: &str, json: bool, watch: bool) -> Result<()> {
     rt.block_on(async {
         let mut c = client(url).await?;
         loop {
-            let s = c.status(pb::StatusRequest { token: token.into() }).await.with_context(|| format!("status from {url}"))?.into_inner();
+            let s = c
+                .status(pb::StatusRequest { token: token.into() })
+                .await
+                .with_context(|| format!("status from {url}"))?
+                .into_inner();
             if json {
                 println!("{}", status_json(&s));
             } else {

@@ -950,7 +950,9 @@ fn a_resume_refuses_a_changed_config_unless_the_change_is_allowed() {
     job.run(&["train"], &["--stop-after", "2"]);
     let err = run_fails(&job.args(&["train"], &["--resume", "latest", "--set", "optim.lr=0.5", "--set", "job.seed=7"]));
     assert!(err.contains("optim.lr") && err.contains("job.seed") && err.contains("--allow-change"), "{err}");
-    let err = run_fails(&job.args(&["train"], &["--resume", "latest", "--set", "optim.lr=0.5", "--allow-change", "job.seed"]));
+    let err = run_fails(
+        &job.args(&["train"], &["--resume", "latest", "--set", "optim.lr=0.5", "--allow-change", "job.seed"]),
+    );
     assert!(err.contains("optim.lr") && !err.contains("job.seed"), "{err}");
     let out = job.run(
         &["train"],

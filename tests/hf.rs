@@ -41,7 +41,8 @@ fn py(script_name: &str, args: &[String]) -> Value {
         args.join(" "),
         String::from_utf8_lossy(&out.stderr)
     );
-    let line = stdout.lines().rev().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("no JSON from {script_name}"));
+    let line =
+        stdout.lines().rev().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("no JSON from {script_name}"));
     serde_json::from_str(line).unwrap()
 }
 
@@ -147,7 +148,8 @@ fn an_hf_llama_directory_starts_pretraining_at_the_reference_loss_and_exports_ba
         .concat(),
     );
     let vocab_map = hf.join("vocab_map.json");
-    let init = [strings(&["--init", &path(&hf), "--set"]), vec![format!("init.vocab_map={}", vocab_map.display())]].concat();
+    let init =
+        [strings(&["--init", &path(&hf), "--set"]), vec![format!("init.vocab_map={}", vocab_map.display())]].concat();
     run_ok(BIN, &job.args(&["train"], &init));
     let first = &job.metrics("from-hf")[0];
 
@@ -165,18 +167,31 @@ fn an_hf_llama_directory_starts_pretraining_at_the_reference_loss_and_exports_ba
     }
     args.extend(strings(&["--lambda-latent", "0.1"]));
     let reference = py("world_model_numpy.py", &args);
-    for (ours, theirs) in
-        [("loss", "total"), ("ce", "ce"), ("ce_language", "ce_language"), ("ce_vision", "ce_vision"), ("latent_mse", "latent_mse")]
-    {
+    for (ours, theirs) in [
+        ("loss", "total"),
+        ("ce", "ce"),
+        ("ce_language", "ce_language"),
+        ("ce_vision", "ce_vision"),
+        ("latent_mse", "latent_mse"),
+    ] {
         let (a, b) = (number(first, ours), reference[theirs].as_f64().unwrap());
         assert!((a - b).abs() <= 1e-4 * b.abs().max(1e-12), "{ours}: hyworld {a} vs numpy {b}");
     }
     // The language tokens are the HF tokenizer's: ids past the 32 words the word list has.
     let bytes = std::fs::read(&batch).unwrap();
     let file = SafeTensors::deserialize(&bytes).unwrap();
-    let ids: Vec<i32> = file.tensor("input_ids").unwrap().data().chunks(4).map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    let ids: Vec<i32> = file
+        .tensor("input_ids")
+        .unwrap()
+        .data()
+        .chunks(4)
+        .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
     let specials = job.config_value("tokens.specials") as i32;
-    assert!(ids.iter().any(|&i| i >= specials + 32 && i < specials + language as i32), "no BPE language id in the batch");
+    assert!(
+        ids.iter().any(|&i| i >= specials + 32 && i < specials + language as i32),
+        "no BPE language id in the batch"
+    );
     assert_eq!(made["source_vocab_size"].as_u64().unwrap(), job.config_value("derived.vocab_size") + 37);
 
     // Export: several shards, read back by transformers and safetensors, every tensor equal.
@@ -207,7 +222,11 @@ fn an_hf_llama_directory_starts_pretraining_at_the_reference_loss_and_exports_ba
     run_ok(BIN, &via_export.args(&["train"], &strings(&["--init", &path(&exported)])));
     let via_checkpoint = Job::new(&t.join("c"), &data, &tokenizer, language, "via-checkpoint");
     run_ok(BIN, &via_checkpoint.args(&["train"], &strings(&["--init", &path(&checkpoint)])));
-    assert_same_curve("export round trip", &via_export.metrics("via-export"), &via_checkpoint.metrics("via-checkpoint"));
+    assert_same_curve(
+        "export round trip",
+        &via_export.metrics("via-export"),
+        &via_checkpoint.metrics("via-checkpoint"),
+    );
 
     // In source order the rows go back to the source ids the map took them from.
     let source_order = t.join("export-source");
@@ -215,10 +234,12 @@ fn an_hf_llama_directory_starts_pretraining_at_the_reference_loss_and_exports_ba
         BIN,
         &strings(&["export", "--checkpoint", &path(&checkpoint), "--out", &path(&source_order), "--vocab", "source"]),
     );
-    let index: Value = serde_json::from_slice(&std::fs::read(source_order.join("model.safetensors.index.json")).unwrap()).unwrap();
+    let index: Value =
+        serde_json::from_slice(&std::fs::read(source_order.join("model.safetensors.index.json")).unwrap()).unwrap();
     let embed_file = index["weight_map"]["model.embed_tokens.weight"].as_str().unwrap();
     let (shape, rows) = f32s(&std::fs::read(source_order.join(embed_file)).unwrap(), "model.embed_tokens.weight");
-    let (our_shape, our_rows) = f32s(&std::fs::read(checkpoint.join("model.safetensors")).unwrap(), "model.embed_tokens.weight");
+    let (our_shape, our_rows) =
+        f32s(&std::fs::read(checkpoint.join("model.safetensors")).unwrap(), "model.embed_tokens.weight");
     let d = our_shape[1];
     assert_eq!(shape, vec![made["source_vocab_size"].as_u64().unwrap() as usize, d]);
     let map: Value = serde_json::from_slice(&std::fs::read(&vocab_map).unwrap()).unwrap();
@@ -232,7 +253,10 @@ fn an_hf_llama_directory_starts_pretraining_at_the_reference_loss_and_exports_ba
     for i in 1..=3 {
         std::fs::remove_file(hf.join(format!("model-{i:05}-of-00003.safetensors"))).unwrap();
     }
-    let resumed = run_ok(BIN, &job.args(&["train"], &[init, strings(&["--resume", "latest", "--set", "train.steps=2"])].concat()));
+    let resumed = run_ok(
+        BIN,
+        &job.args(&["train"], &[init, strings(&["--resume", "latest", "--set", "train.steps=2"])].concat()),
+    );
     assert!(resumed.contains("trained steps 2..2"), "{resumed}");
 }
 
@@ -264,8 +288,11 @@ fn broken_hf_directories_are_refused_naming_the_file_the_tensor_or_the_field() {
         py("hf_interop.py", &[strings(&["make", "--out", &path(dir)]), shape, extra].concat());
     };
     let init = |dir: &Path| {
-        [strings(&["--init", &path(dir), "--set"]), vec![format!("init.vocab_map={}", dir.join("vocab_map.json").display())]]
-            .concat()
+        [
+            strings(&["--init", &path(dir), "--set"]),
+            vec![format!("init.vocab_map={}", dir.join("vocab_map.json").display())],
+        ]
+        .concat()
     };
     let inter = job.config_value("model.intermediate_size");
 
@@ -289,8 +316,15 @@ fn broken_hf_directories_are_refused_naming_the_file_the_tensor_or_the_field() {
     // The job's [model] differs from config.json.
     let good = t.join("good");
     make(&good, inter);
-    let e = hyworld_fails(&job.args(&["train"], &[init(&good), strings(&["--set", "model.intermediate_size=96"])].concat()));
-    assert!(e.contains("config.json") && e.contains("`intermediate_size` is") && e.contains("model.intermediate_size is 96"), "{e}");
+    let e = hyworld_fails(
+        &job.args(&["train"], &[init(&good), strings(&["--set", "model.intermediate_size=96"])].concat()),
+    );
+    assert!(
+        e.contains("config.json")
+            && e.contains("`intermediate_size` is")
+            && e.contains("model.intermediate_size is 96"),
+        "{e}"
+    );
 
     // A bigger vocabulary without a map.
     let e = hyworld_fails(&job.args(&["train"], &strings(&["--init", &path(&good)])));

@@ -79,7 +79,12 @@ pub fn starting_weights(
                 world.latent_dim
             )));
         }
-        return Ok(StartingWeights { url: url.to_string(), source: Source::Checkpoint { model_config }, tensors, unused: Vec::new() });
+        return Ok(StartingWeights {
+            url: url.to_string(),
+            source: Source::Checkpoint { model_config },
+            tensors,
+            unused: Vec::new(),
+        });
     }
 
     let dir = HfModelDir::open(&storage)?;
@@ -106,7 +111,12 @@ pub fn starting_weights(
     if map.source_vocab_size as usize != dir.config.vocab_size {
         return Err(Error::config(
             "init.vocab_map",
-            format!("says source_vocab_size {}, {} says {}", map.source_vocab_size, dir.config_location(), dir.config.vocab_size),
+            format!(
+                "says source_vocab_size {}, {} says {}",
+                map.source_vocab_size,
+                dir.config_location(),
+                dir.config.vocab_size
+            ),
         ));
     }
     let ours = map.resolve(&layout, &cfg.init.vocab_map)?;
@@ -118,7 +128,12 @@ pub fn starting_weights(
         let location = dir.files.location_of(&t.name);
         *t = remap_rows(t, &ours, cfg.model.initializer_range, &mut rng, &location)?;
     }
-    Ok(StartingWeights { url: url.to_string(), source: Source::HfDir, tensors: weights.tensors, unused: weights.unused })
+    Ok(StartingWeights {
+        url: url.to_string(),
+        source: Source::HfDir,
+        tensors: weights.tensors,
+        unused: weights.unused,
+    })
 }
 
 /// A job's `init.url` with its vocabulary map read: what a stage's `init_model` fills its

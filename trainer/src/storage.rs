@@ -250,7 +250,12 @@ impl Storage {
         if bytes.len() as u64 != want {
             return Err(Error::format(
                 self.url_of(rel),
-                format!("bytes {}..{} asked, {} came back (the object is shorter)", range.start, range.end, bytes.len()),
+                format!(
+                    "bytes {}..{} asked, {} came back (the object is shorter)",
+                    range.start,
+                    range.end,
+                    bytes.len()
+                ),
             ));
         }
         Ok(bytes.to_vec())

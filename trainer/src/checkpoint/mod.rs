@@ -216,7 +216,8 @@ pub fn discard_uncommitted_shard(base: &Storage, step: u64, shard: &ShardData) {
     if dir.exists(MANIFEST).unwrap_or(true) {
         return;
     }
-    let mut names = vec![model_file(shard.rank, shard.world), optimizer_file(shard.rank, shard.world), state_file(shard.rank)];
+    let mut names =
+        vec![model_file(shard.rank, shard.world), optimizer_file(shard.rank, shard.world), state_file(shard.rank)];
     if shard.config_toml.is_some() {
         names.push(CONFIG_FILE.to_string());
     }
@@ -319,7 +320,10 @@ impl Verified {
         let manifest: CheckpointManifest =
             serde_json::from_slice(&dir.get(MANIFEST)?).map_err(|e| Error::format(&location, e.to_string()))?;
         if manifest.format_version != FORMAT_VERSION {
-            return Err(Error::format(&location, format!("format_version {} is not supported", manifest.format_version)));
+            return Err(Error::format(
+                &location,
+                format!("format_version {} is not supported", manifest.format_version),
+            ));
         }
         if manifest.world_size == 0 {
             return Err(Error::format(&location, "world_size is 0"));
@@ -727,7 +731,8 @@ mod tests {
 
         save(&base, 4, &sample_at("m", 4)).unwrap();
         let dir = "m/step-000000004";
-        base.put(&format!("{dir}/{}", state_file(0)), serde_json::to_vec(&sample_at("m", 999).states[0]).unwrap()).unwrap();
+        base.put(&format!("{dir}/{}", state_file(0)), serde_json::to_vec(&sample_at("m", 999).states[0]).unwrap())
+            .unwrap();
         rewrite_manifest(&base, dir, |_| {});
         let e = load(&base.child(dir).url().to_string()).unwrap_err().to_string();
         assert!(e.contains("state-rank-00000.json") && e.contains("step 999") && e.contains("step 4"), "{e}");

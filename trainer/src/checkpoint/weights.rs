@@ -123,7 +123,11 @@ impl KeyMap {
     pub fn map(&self, name: &str) -> String {
         let mut name = name.to_string();
         for _ in 0..self.rules.len() {
-            match self.rules.iter().find_map(|(from, to)| name.strip_prefix(from.as_str()).map(|rest| format!("{to}{rest}"))) {
+            match self
+                .rules
+                .iter()
+                .find_map(|(from, to)| name.strip_prefix(from.as_str()).map(|rest| format!("{to}{rest}")))
+            {
                 Some(next) => name = next,
                 None => break,
             }

@@ -23,10 +23,10 @@ use crate::storage::{Storage, get_url, sha256_hex};
 use crate::tokenize::actions::{ActionNormalizer, cumulate, relative_deltas};
 use crate::tokenize::fast::FastTokenizer;
 use crate::tokenize::frames::FrameTokenizer;
+use crate::tokenize::language::LanguageTokenizer;
 use crate::tokenize::latent_encoder::{VAE_FILE, VideoLatentEncoder};
 use crate::tokenize::vocab::VocabLayout;
 use crate::tokenize::vq::{VqCodebook, patch_features};
-use crate::tokenize::language::LanguageTokenizer;
 use crate::tokenize::words::WordTokenizer;
 use crate::{Error, Result};
 
@@ -84,7 +84,10 @@ pub fn configured_language_tokenizer(cfg: &JobConfig) -> Result<Option<String>> 
     if size != cfg.tokens.language_vocab {
         return Err(Error::config(
             "tokens.language_vocab",
-            format!("is {}, but {path} has {size} tokens (the language range is its vocabulary)", cfg.tokens.language_vocab),
+            format!(
+                "is {}, but {path} has {size} tokens (the language range is its vocabulary)",
+                cfg.tokens.language_vocab
+            ),
         ));
     }
     Ok(Some(json))
@@ -162,7 +165,10 @@ pub fn tokenize_with(
         if (clip.hz - cfg.data.hz).abs() > 1e-6 * cfg.data.hz {
             return Err(Error::config(
                 "data.hz",
-                format!("is {}, but clip {i} ({}) is logged at {} Hz: resample it, or set data.hz", cfg.data.hz, clip.id, clip.hz),
+                format!(
+                    "is {}, but clip {i} ({}) is logged at {} Hz: resample it, or set data.hz",
+                    cfg.data.hz, clip.id, clip.hz
+                ),
             ));
         }
     }

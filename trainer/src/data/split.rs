@@ -95,7 +95,11 @@ pub fn check_dataset(cfg: &JobConfig, dataset: &TokenDataset) -> Result<VocabLay
             format!(
                 "is {:?}, but {url} was tokenized with {}; re-tokenize it (`hyworld data tokenize --set data.url=NEW`)",
                 cfg.tokens.language_tokenizer,
-                if theirs.is_some() { "another tokenizer.json (the one its tokenizer.json holds)" } else { "the word list" }
+                if theirs.is_some() {
+                    "another tokenizer.json (the one its tokenizer.json holds)"
+                } else {
+                    "the word list"
+                }
             ),
         ));
     }

@@ -45,11 +45,8 @@ impl HfConfig {
         }
         let hidden_size = count("hidden_size")?;
         let num_attention_heads = count("num_attention_heads")?;
-        let num_key_value_heads = if v["num_key_value_heads"].is_null() {
-            num_attention_heads
-        } else {
-            count("num_key_value_heads")?
-        };
+        let num_key_value_heads =
+            if v["num_key_value_heads"].is_null() { num_attention_heads } else { count("num_key_value_heads")? };
         let act = v["hidden_act"].as_str().unwrap_or("silu");
         if act != "silu" {
             return Err(field("hidden_act", &format!("is {act:?}; the MLP is SwiGLU (silu)")));
@@ -67,8 +64,7 @@ impl HfConfig {
         {
             return Err(field("rope_scaling", &format!("is {kind:?}; only plain RoPE is computed")));
         }
-        let rope_theta =
-            v["rope_theta"].as_f64().or(v["rope_parameters"]["rope_theta"].as_f64()).unwrap_or(10000.0);
+        let rope_theta = v["rope_theta"].as_f64().or(v["rope_parameters"]["rope_theta"].as_f64()).unwrap_or(10000.0);
         if let Some(hd) = v["head_dim"].as_u64()
             && num_attention_heads > 0
             && hd as usize * num_attention_heads != hidden_size
@@ -191,7 +187,10 @@ mod tests {
         c.check(&job(), "config.json").unwrap();
         let other = ModelConfig { intermediate_size: 100, ..job() };
         let e = c.check(&other, "dir/config.json").unwrap_err().to_string();
-        assert!(e.contains("dir/config.json") && e.contains("`intermediate_size` is 176") && e.contains("is 100"), "{e}");
+        assert!(
+            e.contains("dir/config.json") && e.contains("`intermediate_size` is 176") && e.contains("is 100"),
+            "{e}"
+        );
     }
 
     #[test]

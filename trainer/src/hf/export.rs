@@ -98,8 +98,11 @@ pub fn export_checkpoint(url: &str, out: &str, opts: &ExportOptions) -> Result<E
         }
     };
 
-    let extra: Vec<&str> =
-        tensors.iter().map(|t| t.name.as_str()).filter(|n| !n.starts_with("model.") && *n != "lm_head.weight").collect();
+    let extra: Vec<&str> = tensors
+        .iter()
+        .map(|t| t.name.as_str())
+        .filter(|n| !n.starts_with("model.") && *n != "lm_head.weight")
+        .collect();
     let parameters = tensors.iter().map(|t| t.data.len()).sum();
     let info = ExportInfo {
         vocab_size,

@@ -45,9 +45,7 @@ impl DiskDtype {
     fn decode(self, bytes: &[u8]) -> Vec<f32> {
         match self {
             DiskDtype::F32 => bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
-            DiskDtype::F16 => {
-                bytes.chunks_exact(2).map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()).collect()
-            }
+            DiskDtype::F16 => bytes.chunks_exact(2).map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
             DiskDtype::BF16 => {
                 bytes.chunks_exact(2).map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32()).collect()
             }
@@ -118,7 +116,8 @@ impl LazyTensorFile {
             };
             let dtype = DiskDtype::parse(&dtype_name);
             let elem = dtype.map_or_else(|| elem_bytes(&dtype_name), |d| Some(d.bytes()));
-            let numel = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).ok_or_else(|| bad("shape overflows"))?;
+            let numel =
+                shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).ok_or_else(|| bad("shape overflows"))?;
             if b < a || data_start.checked_add(b).is_none_or(|end| end > size) {
                 return Err(bad(&format!("bytes {a}..{b} lie outside the file's {} data bytes", size - data_start)));
             }
@@ -138,10 +137,8 @@ impl LazyTensorFile {
 
     /// One tensor as f32 (file layout), read by itself.
     pub fn read(&self, tensor: &str) -> Result<HostTensor> {
-        let entry = self
-            .tensors
-            .get(tensor)
-            .ok_or_else(|| Error::format(self.location(), format!("no tensor `{tensor}`")))?;
+        let entry =
+            self.tensors.get(tensor).ok_or_else(|| Error::format(self.location(), format!("no tensor `{tensor}`")))?;
         let dtype = entry.dtype.ok_or_else(|| {
             Error::format(
                 self.location(),
@@ -181,14 +178,13 @@ impl WeightFiles {
             let location = storage.url_of(INDEX_FILE);
             let index: serde_json::Value = serde_json::from_slice(&storage.get(INDEX_FILE)?)
                 .map_err(|e| Error::format(&location, format!("not JSON: {e}")))?;
-            let map = index["weight_map"]
-                .as_object()
-                .ok_or_else(|| Error::format(&location, "no `weight_map` object"))?;
+            let map =
+                index["weight_map"].as_object().ok_or_else(|| Error::format(&location, "no `weight_map` object"))?;
             for (tensor, file) in map {
-                let file = file
-                    .as_str()
-                    .filter(|f| !f.is_empty() && !f.contains("..") && !f.starts_with('/'))
-                    .ok_or_else(|| Error::format(&location, format!("`{tensor}`: not a file name in this directory")))?;
+                let file =
+                    file.as_str().filter(|f| !f.is_empty() && !f.contains("..") && !f.starts_with('/')).ok_or_else(
+                        || Error::format(&location, format!("`{tensor}`: not a file name in this directory")),
+                    )?;
                 weight_map.insert(tensor.clone(), file.to_string());
             }
             for file in weight_map.values() {
@@ -322,8 +318,12 @@ mod tests {
     #[test]
     fn a_missing_shard_or_a_tensor_outside_its_file_is_named() {
         let (_d, s) = storage();
-        write_shards(&s, vec![NamedTensor::f32("x", vec![4], vec![1.0; 4]), NamedTensor::f32("y", vec![4], vec![2.0; 4])], 16)
-            .unwrap();
+        write_shards(
+            &s,
+            vec![NamedTensor::f32("x", vec![4], vec![1.0; 4]), NamedTensor::f32("y", vec![4], vec![2.0; 4])],
+            16,
+        )
+        .unwrap();
         s.delete("model-00002-of-00002.safetensors").unwrap();
         let e = WeightFiles::open(&s).err().unwrap().to_string();
         assert!(e.contains("model-00002-of-00002.safetensors") && e.contains("`y`"), "{e}");

@@ -45,8 +45,8 @@ pub struct HfWeights {
 impl HfModelDir {
     pub fn open(storage: &Storage) -> Result<Self> {
         let config_location = storage.url_of(CONFIG_FILE);
-        let text = String::from_utf8(storage.get(CONFIG_FILE)?)
-            .map_err(|_| Error::format(&config_location, "not UTF-8"))?;
+        let text =
+            String::from_utf8(storage.get(CONFIG_FILE)?).map_err(|_| Error::format(&config_location, "not UTF-8"))?;
         let config = HfConfig::parse(&text, &config_location)?;
         Ok(HfModelDir { config, files: WeightFiles::open(storage)?, config_location })
     }
@@ -81,7 +81,8 @@ impl HfModelDir {
             let entry = self.files.entry(file_name).expect("mapped names come from the weight map");
             let want = spec.disk_shape();
             let vocab = VOCAB_TENSORS.contains(&spec.name.as_str());
-            let shape_ok = if vocab { entry.shape.len() == 2 && entry.shape[1] == want[1] } else { entry.shape == want };
+            let shape_ok =
+                if vocab { entry.shape.len() == 2 && entry.shape[1] == want[1] } else { entry.shape == want };
             if !shape_ok {
                 return Err(Error::format(
                     self.files.location_of(file_name),

@@ -59,9 +59,7 @@ impl VocabMap {
     pub fn identity(layout: &VocabLayout) -> Self {
         VocabMap {
             source_vocab_size: layout.vocab_size(),
-            spans: vec![
-                Span { range: VocabRange::Specials, source_start: 0, len: layout.vocab_size(), offset: 0 },
-            ],
+            spans: vec![Span { range: VocabRange::Specials, source_start: 0, len: layout.vocab_size(), offset: 0 }],
         }
     }
 
@@ -108,7 +106,13 @@ impl VocabMap {
 /// Rows of a [V_source, d] tensor (file layout: embed_tokens and lm_head both keep a row per
 /// token) rearranged into our vocabulary: mapped rows copied, the others the mean of all
 /// source rows plus N(0, std²) noise from `rng`.
-pub fn remap_rows(tensor: &HostTensor, ours: &[Option<u32>], std: f64, rng: &mut Rng, location: &str) -> Result<HostTensor> {
+pub fn remap_rows(
+    tensor: &HostTensor,
+    ours: &[Option<u32>],
+    std: f64,
+    rng: &mut Rng,
+    location: &str,
+) -> Result<HostTensor> {
     let [v, d] = tensor.shape[..] else {
         return Err(Error::format(location, format!("tensor `{}` is not 2-D: {:?}", tensor.name, tensor.shape)));
     };

@@ -14,9 +14,8 @@ pub enum LanguageTokenizer<'a> {
 impl<'a> LanguageTokenizer<'a> {
     /// Parse a `tokenizer.json` (its text; `location` names it in errors).
     pub fn hf(json: &str, location: &str) -> Result<Self> {
-        let tokenizer: tokenizers::Tokenizer = json
-            .parse()
-            .map_err(|e| Error::format(location, format!("not a Hugging Face tokenizer.json: {e}")))?;
+        let tokenizer: tokenizers::Tokenizer =
+            json.parse().map_err(|e| Error::format(location, format!("not a Hugging Face tokenizer.json: {e}")))?;
         Ok(LanguageTokenizer::Hf(Box::new(tokenizer)))
     }
 

@@ -116,7 +116,13 @@ impl Checkpointer {
         }
         let changed: Vec<String> = changed
             .into_iter()
-            .filter(|f| !RESUME_MAY_CHANGE.iter().copied().chain(allow_changes.iter().map(String::as_str)).any(|p| field_matches(f, p)))
+            .filter(|f| {
+                !RESUME_MAY_CHANGE
+                    .iter()
+                    .copied()
+                    .chain(allow_changes.iter().map(String::as_str))
+                    .any(|p| field_matches(f, p))
+            })
             .collect();
         if !changed.is_empty() {
             return Err(Error::Invalid(format!(

@@ -12,12 +12,12 @@ use burn::tensor::{Int, Tensor};
 
 use super::anchors::{Anchors, SUBSCORES, anchors_location};
 use crate::checkpoint::CheckpointData;
-use crate::init::Init;
 use crate::checkpoint::weights::{KeyMap, Missing, restore};
 use crate::config::{ActionHead, CofinetuneConfig, FlowTarget};
 use crate::data::pipeline::read_tokenizers;
 use crate::data::shards::{Sample, TokenDataset};
 use crate::flow::{self, TauSampling};
+use crate::init::Init;
 use crate::metrics::LossSums;
 use crate::model::action_expert::{anchor_encoding, selection_kl};
 use crate::model::params::{float_tensor, int_tensor, tensor_to_vec};
@@ -216,7 +216,8 @@ impl CofinetuneObjective {
             tracing::warn!("init.url is empty: the backbone starts from random weights, not a pre-trained model");
             return Ok(model);
         };
-        let new_part = |name: &str| ["action_expert.", "flow_head.", "selection_head."].iter().any(|p| name.starts_with(p));
+        let new_part =
+            |name: &str| ["action_expert.", "flow_head.", "selection_head."].iter().any(|p| name.starts_with(p));
         init.restore(model, &self.dims.world, &new_part)
     }
 
