@@ -60,6 +60,8 @@ fn path(p: &Path) -> String {
 struct Job {
     sets: Vec<String>,
     root: PathBuf,
+    /// `hyworld config print` of the job, run once.
+    printed: std::cell::OnceCell<String>,
 }
 
 impl Job {
@@ -77,7 +79,7 @@ impl Job {
                 "data.seq_len=320",
             ],
         );
-        Job { sets, root: root.to_path_buf() }
+        Job { sets, root: root.to_path_buf(), printed: Default::default() }
     }
 
     fn args(&self, command: &[&str], extra: &[String]) -> Vec<String> {
@@ -92,18 +94,40 @@ impl Job {
         self.root.join("ckpt").join(name).join("step-000000001")
     }
 
+    /// `flag value` pairs with the values of this job's effective config.
+    fn flags(&self, pairs: &[(&str, &str)]) -> Vec<String> {
+        pairs.iter().flat_map(|(flag, key)| [flag.to_string(), self.config_value(key).to_string()]).collect()
+    }
+
     fn config_value(&self, key: &str) -> u64 {
-        let stdout = run_ok(BIN, &self.args(&["config", "print"], &[]));
+        let stdout = self.printed.get_or_init(|| run_ok(BIN, &self.args(&["config", "print"], &[])));
         let (section, field) = key.split_once('.').unwrap();
         if section == "derived" {
             let line = stdout.lines().find(|l| l.starts_with("# derived:")).unwrap();
             let part = line.split([',', ':']).find(|p| p.trim().starts_with(field)).unwrap();
             return part.split('=').nth(1).unwrap().trim().parse().unwrap();
         }
-        let value: toml::Table = toml::from_str(&stdout).unwrap();
+        let value: toml::Table = toml::from_str(stdout).unwrap();
         value[section][field].as_integer().unwrap() as u64
     }
 }
+
+/// The reference scripts' flags for the model's shape (all but the MLP width, which the tests
+/// vary) and for the vocabulary ranges, with the config keys they come from.
+const MODEL_FLAGS: &[(&str, &str)] = &[
+    ("--hidden", "model.hidden_size"),
+    ("--layers", "model.num_hidden_layers"),
+    ("--heads", "model.num_attention_heads"),
+    ("--kv", "model.num_key_value_heads"),
+    ("--latent-dim", "derived.latent_dim"),
+    ("--latent-hidden", "model.latent_hidden_size"),
+];
+const VOCAB_FLAGS: &[(&str, &str)] = &[
+    ("--specials", "tokens.specials"),
+    ("--language", "tokens.language_vocab"),
+    ("--visual", "tokens.visual_codebook"),
+    ("--action", "tokens.action_vocab"),
+];
 
 fn f32s(bytes: &[u8], name: &str) -> (Vec<usize>, Vec<f32>) {
     let file = SafeTensors::deserialize(bytes).unwrap();
@@ -127,22 +151,9 @@ fn an_hf_llama_directory_starts_pretraining_at_the_reference_loss_and_exports_ba
         "hf_interop.py",
         &[
             strings(&["make", "--out", &path(&hf)]),
-            [
-                ("--hidden", "model.hidden_size"),
-                ("--layers", "model.num_hidden_layers"),
-                ("--heads", "model.num_attention_heads"),
-                ("--kv", "model.num_key_value_heads"),
-                ("--inter", "model.intermediate_size"),
-                ("--latent-dim", "derived.latent_dim"),
-                ("--latent-hidden", "model.latent_hidden_size"),
-                ("--specials", "tokens.specials"),
-                ("--language", "tokens.language_vocab"),
-                ("--visual", "tokens.visual_codebook"),
-                ("--action", "tokens.action_vocab"),
-            ]
-            .iter()
-            .flat_map(|(flag, key)| [flag.to_string(), job.config_value(key).to_string()])
-            .collect(),
+            job.flags(MODEL_FLAGS),
+            job.flags(&[("--inter", "model.intermediate_size")]),
+            job.flags(VOCAB_FLAGS),
             strings(&["--extra", "37", "--seed", "1"]),
         ]
         .concat(),
@@ -157,14 +168,7 @@ fn an_hf_llama_directory_starts_pretraining_at_the_reference_loss_and_exports_ba
     let batch = t.join("batch.safetensors");
     run_ok(BIN, &job.args(&["debug", "dump-batch"], &strings(&["--out", &path(&batch)])));
     let mut args = strings(&["--hf-dir", &path(&hf), "--vocab-map", &path(&vocab_map), "--batch", &path(&batch)]);
-    for (flag, key) in [
-        ("--specials", "tokens.specials"),
-        ("--language", "tokens.language_vocab"),
-        ("--visual", "tokens.visual_codebook"),
-        ("--action", "tokens.action_vocab"),
-    ] {
-        args.extend([flag.to_string(), job.config_value(key).to_string()]);
-    }
+    args.extend(job.flags(VOCAB_FLAGS));
     args.extend(strings(&["--lambda-latent", "0.1"]));
     let reference = py("world_model_numpy.py", &args);
     for (ours, theirs) in [
@@ -269,23 +273,9 @@ fn broken_hf_directories_are_refused_naming_the_file_the_tensor_or_the_field() {
     let language = tok["vocab_size"].as_u64().unwrap();
     let job = Job::new(&t.join("a"), &t.join("data"), &tokenizer, language, "bad");
     let make = |dir: &Path, inter: u64| {
-        let shape: Vec<String> = [
-            ("--hidden", "model.hidden_size"),
-            ("--layers", "model.num_hidden_layers"),
-            ("--heads", "model.num_attention_heads"),
-            ("--kv", "model.num_key_value_heads"),
-            ("--latent-dim", "derived.latent_dim"),
-            ("--latent-hidden", "model.latent_hidden_size"),
-            ("--specials", "tokens.specials"),
-            ("--language", "tokens.language_vocab"),
-            ("--visual", "tokens.visual_codebook"),
-            ("--action", "tokens.action_vocab"),
-        ]
-        .iter()
-        .flat_map(|(flag, key)| [flag.to_string(), job.config_value(key).to_string()])
-        .collect();
         let extra = strings(&["--inter", &inter.to_string(), "--extra", "5", "--seed", "2"]);
-        py("hf_interop.py", &[strings(&["make", "--out", &path(dir)]), shape, extra].concat());
+        let make = strings(&["make", "--out", &path(dir)]);
+        py("hf_interop.py", &[make, job.flags(MODEL_FLAGS), job.flags(VOCAB_FLAGS), extra].concat());
     };
     let init = |dir: &Path| {
         [

@@ -14,17 +14,16 @@ use crate::storage::{Storage, get_url};
 use crate::{Error, Result};
 
 /// Where the weights came from.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Source {
-    /// A checkpoint of ours, with the model config it was saved with.
-    Checkpoint { model_config: HfModelConfig },
+    /// A checkpoint of ours (its backbone checked against the job's).
+    Checkpoint,
     /// An HF model directory.
     HfDir,
 }
 
 /// The tensors (our names, file layout) a model is filled from.
 pub struct StartingWeights {
-    pub url: String,
     pub source: Source,
     pub tensors: Vec<HostTensor>,
     /// File tensors that fill nothing.
@@ -79,12 +78,7 @@ pub fn starting_weights(
                 world.latent_dim
             )));
         }
-        return Ok(StartingWeights {
-            url: url.to_string(),
-            source: Source::Checkpoint { model_config },
-            tensors,
-            unused: Vec::new(),
-        });
+        return Ok(StartingWeights { source: Source::Checkpoint, tensors, unused: Vec::new() });
     }
 
     let dir = HfModelDir::open(&storage)?;
@@ -128,12 +122,7 @@ pub fn starting_weights(
         let location = dir.files.location_of(&t.name);
         *t = remap_rows(t, &ours, cfg.model.initializer_range, &mut rng, &location)?;
     }
-    Ok(StartingWeights {
-        url: url.to_string(),
-        source: Source::HfDir,
-        tensors: weights.tensors,
-        unused: weights.unused,
-    })
+    Ok(StartingWeights { source: Source::HfDir, tensors: weights.tensors, unused: weights.unused })
 }
 
 /// A job's `init.url` with its vocabulary map read: what a stage's `init_model` fills its

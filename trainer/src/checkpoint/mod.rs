@@ -373,6 +373,20 @@ impl Verified {
         Ok(state)
     }
 
+    /// Every rank's model file, parsed: the tensors and the model config JSON.
+    fn model(&self) -> Result<(Vec<HostTensor>, String)> {
+        let world = self.manifest.world_size;
+        let (mut model, mut model_config_json) = (Vec::new(), String::new());
+        for rank in 0..world {
+            let name = model_file(rank, world);
+            let bytes = self.read(&name)?;
+            let file = TensorFile::parse(&bytes, &self.dir.url_of(&name))?;
+            model_config_json = file.meta("config")?.to_string();
+            model.extend(read_host_tensors(&file)?);
+        }
+        Ok((model, model_config_json))
+    }
+
     /// config.toml, whose hash must be the manifest's `config_hash`.
     fn config(&self) -> Result<String> {
         let bytes = self.read(CONFIG_FILE)?;
@@ -423,14 +437,9 @@ pub fn load(url: &str) -> Result<CheckpointData> {
     let dir = Storage::open(url)?;
     let v = Verified::open(&dir)?;
     let world = v.manifest.world_size;
-    let (mut model, mut optimizer) = (Vec::new(), Vec::new());
-    let (mut model_config_json, mut optimizer_step) = (String::new(), 0);
+    let (model, model_config_json) = v.model()?;
+    let (mut optimizer, mut optimizer_step) = (Vec::new(), 0);
     for rank in 0..world {
-        let name = model_file(rank, world);
-        let bytes = v.read(&name)?;
-        let file = TensorFile::parse(&bytes, &dir.url_of(&name))?;
-        model_config_json = file.meta("config")?.to_string();
-        model.extend(read_host_tensors(&file)?);
         let name = optimizer_file(rank, world);
         let bytes = v.read(&name)?;
         let file = TensorFile::parse(&bytes, &dir.url_of(&name))?;
@@ -469,17 +478,8 @@ pub struct CheckpointModel {
 /// nothing else: the optimizer and state files are not read (what `--init` and `export` need).
 /// Each file is checked against the manifest on the very bytes that are then parsed.
 pub fn load_model(url: &str) -> Result<CheckpointModel> {
-    let dir = Storage::open(url)?;
-    let v = Verified::open(&dir)?;
-    let world = v.manifest.world_size;
-    let (mut model, mut model_config_json) = (Vec::new(), String::new());
-    for rank in 0..world {
-        let name = model_file(rank, world);
-        let bytes = v.read(&name)?;
-        let file = TensorFile::parse(&bytes, &dir.url_of(&name))?;
-        model_config_json = file.meta("config")?.to_string();
-        model.extend(read_host_tensors(&file)?);
-    }
+    let v = Verified::open(&Storage::open(url)?)?;
+    let (model, model_config_json) = v.model()?;
     let config_toml = v.config()?;
     Ok(CheckpointModel { model, model_config_json, config_toml, stage: v.manifest.stage })
 }

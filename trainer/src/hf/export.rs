@@ -14,7 +14,7 @@
 use serde_json::json;
 
 use super::files::{CONFIG_FILE, TOKENIZER_FILE, write_shards};
-use super::vocab::VocabMap;
+use super::vocab::{VocabMap, mean_row};
 use super::{VOCAB_TENSORS, config::ExportInfo, config::export_config};
 use crate::checkpoint::weights::HfModelConfig;
 use crate::config::{JobConfig, Stage};
@@ -165,11 +165,7 @@ fn source_placement(ours: &[Option<u32>], source_size: usize) -> Vec<u32> {
 /// Rows of our [V_ours, d] tensor at their export ids; rows no id of ours lands on get the mean.
 fn place_rows(t: &HostTensor, placement: &[u32], size: usize) -> HostTensor {
     let d = t.shape[1];
-    let mut mean = vec![0f64; d];
-    for row in t.data.chunks_exact(d) {
-        mean.iter_mut().zip(row).for_each(|(m, &x)| *m += x as f64);
-    }
-    let mean: Vec<f32> = mean.iter().map(|m| (m / placement.len().max(1) as f64) as f32).collect();
+    let mean: Vec<f32> = mean_row(&t.data, d).into_iter().map(|m| m as f32).collect();
     let mut data: Vec<f32> = mean.iter().copied().cycle().take(size * d).collect();
     for (i, &p) in placement.iter().enumerate() {
         data[p as usize * d..(p as usize + 1) * d].copy_from_slice(&t.data[i * d..(i + 1) * d]);

@@ -103,6 +103,17 @@ impl VocabMap {
     }
 }
 
+/// The mean of the `d`-wide rows of `data` (f64 sums): what rows no token maps to start from.
+pub fn mean_row(data: &[f32], d: usize) -> Vec<f64> {
+    let rows = (data.len() / d.max(1)).max(1) as f64;
+    let mut mean = vec![0f64; d];
+    for row in data.chunks_exact(d) {
+        mean.iter_mut().zip(row).for_each(|(m, &x)| *m += x as f64);
+    }
+    mean.iter_mut().for_each(|m| *m /= rows);
+    mean
+}
+
 /// Rows of a [V_source, d] tensor (file layout: embed_tokens and lm_head both keep a row per
 /// token) rearranged into our vocabulary: mapped rows copied, the others the mean of all
 /// source rows plus N(0, std²) noise from `rng`.
@@ -124,13 +135,7 @@ pub fn remap_rows(
             format!("tensor `{}` has {v} rows; the vocabulary map reads source id {max}", tensor.name),
         ));
     }
-    let mut mean = vec![0f64; d];
-    for row in tensor.data.chunks_exact(d) {
-        for (m, &x) in mean.iter_mut().zip(row) {
-            *m += x as f64;
-        }
-    }
-    mean.iter_mut().for_each(|m| *m /= v.max(1) as f64);
+    let mean = mean_row(&tensor.data, d);
     let mut data = Vec::with_capacity(ours.len() * d);
     for source in ours {
         match source {
