@@ -185,6 +185,65 @@ pub fn eval(
     Ok(())
 }
 
+/// `hyworld sweep`: run (or finish) the sweep, one line per cell, then the table.
+pub fn sweep(path: &Path) -> Result<()> {
+    let sweep = trainer::sweep::Sweep::open(path)?;
+    let started = std::time::Instant::now();
+    let mut observer = SweepLines { bar: BarObserver::new(100) };
+    let report = trainer::sweep::run(&sweep, &mut observer)?;
+    observer.bar.finish();
+    for (cell, outcome) in &report.outcomes {
+        println!("cell {cell}: {}", describe(outcome));
+    }
+    for line in &report.table {
+        println!("{line}");
+    }
+    println!("table: {} ({:.0} s)", report.table_path.display(), started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn describe(outcome: &trainer::sweep::CellOutcome) -> String {
+    use trainer::sweep::{CellOutcome, StageRun};
+    let stage = |s: &StageRun| match s {
+        StageRun::Trained => "trained".to_string(),
+        StageRun::Resumed(step) => format!("resumed from step {step}"),
+        StageRun::Done => "done earlier".to_string(),
+    };
+    match outcome {
+        CellOutcome::Reused => "finished earlier, reused".to_string(),
+        CellOutcome::Ran { pretrain, cofinetune } => {
+            format!("ran (pre-training {}, co-fine-tuning {})", stage(pretrain), stage(cofinetune))
+        }
+    }
+}
+
+/// The training bars of every cell, and a log line when a cell moves on.
+struct SweepLines {
+    bar: BarObserver,
+}
+
+impl trainer::train::TrainObserver for SweepLines {
+    fn on_data_progress(&mut self, stage: &str, done: usize, total: usize) {
+        self.bar.on_data_progress(stage, done, total);
+    }
+    fn on_start(&mut self, info: &trainer::train::RunInfo) {
+        self.bar.on_start(info);
+    }
+    fn on_step(&mut self, report: &trainer::train::StepReport) {
+        self.bar.on_step(report);
+    }
+    fn on_checkpoint(&mut self, url: &str, step: u64) {
+        self.bar.on_checkpoint(url, step);
+    }
+}
+
+impl trainer::sweep::SweepObserver for SweepLines {
+    fn on_cell(&mut self, cell: &trainer::sweep::Cell, message: &str) {
+        self.bar.finish();
+        tracing::info!(cell = %cell.name, "{message}");
+    }
+}
+
 pub fn data_synth(args: &ConfigArgs) -> Result<()> {
     let cfg = load_config(args)?;
     let raw = Storage::open(&cfg.data.raw_url)?;

@@ -230,6 +230,14 @@ enum Command {
         #[arg(long, default_value = "ours", value_parser = ["ours", "source"])]
         vocab: String,
     },
+    /// The paper's ablation on this machine: every variant × seed of a sweep file pre-trains,
+    /// co-fine-tunes and is scored on the held-out scenes (clean and corrupted), then one table
+    /// of means ± std over the seeds. Resumable: run it again after an interruption and only
+    /// unfinished cells run (a cut-off stage resumes from its newest checkpoint).
+    Sweep {
+        /// Sweep file (TOML), e.g. configs/ablation-tiny.toml.
+        config: PathBuf,
+    },
     /// Inspect checkpoints in any store.
     Ckpt {
         #[command(subcommand)]
@@ -475,6 +483,7 @@ fn run() -> Result<()> {
         Command::Export { checkpoint, out, max_shard_mib, dtype, vocab } => {
             commands::export(&checkpoint, &out, max_shard_mib, &dtype, &vocab)
         }
+        Command::Sweep { config } => commands::sweep(&config),
         Command::Ckpt { command: CkptCommand::List { job_url } } => commands::ckpt_list(&job_url),
         Command::Ckpt { command: CkptCommand::Verify { url } } => commands::ckpt_verify(&url),
         Command::Ckpt { command: CkptCommand::Inspect { url } } => commands::ckpt_inspect(&url),

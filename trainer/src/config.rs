@@ -18,6 +18,7 @@ pub struct JobConfig {
     pub tokens: TokensConfig,
     pub data: DataConfig,
     pub loss: LossConfig,
+    pub pretrain: PretrainConfig,
     pub optim: OptimConfig,
     pub train: TrainConfig,
     pub checkpoint: CheckpointConfig,
@@ -315,6 +316,26 @@ pub struct LossConfig {
 impl Default for LossConfig {
     fn default() -> Self {
         LossConfig { lambda_vision: 0.5, lambda_latent: 0.1, ce_normalisation: CeNormalisation::Tokens }
+    }
+}
+
+/// What the pre-training sequences hold: the whole layout (the hybrid model), or the paper's
+/// ablation variants (docs/eval.md): without Q, the pure world-action model; without the future
+/// frames' vision tokens, the pure latent world model. The stored dataset is the same for all.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainConfig {
+    /// The query token Q after the current frame, where the latent head predicts ẑ2 (false:
+    /// no Q and no latent head; needs `loss.lambda_latent = 0`).
+    pub query_token: bool,
+    /// The vision tokens of the future frames (false: the backbone never sees or predicts
+    /// them; the history frames stay).
+    pub future_vision: bool,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        PretrainConfig { query_token: true, future_vision: true }
     }
 }
 
@@ -999,6 +1020,15 @@ impl JobConfig {
         let l = &self.loss;
         non_negative_f("loss.lambda_vision", l.lambda_vision)?;
         non_negative_f("loss.lambda_latent", l.lambda_latent)?;
+        if !self.pretrain.query_token && l.lambda_latent != 0.0 {
+            return Err(Error::config(
+                "loss.lambda_latent",
+                format!(
+                    "is {} but pretrain.query_token = false leaves no Q for the latent head: set it to 0",
+                    l.lambda_latent
+                ),
+            ));
+        }
         if d.holdout_clips >= d.num_clips {
             return Err(Error::config(
                 "data.holdout_clips",

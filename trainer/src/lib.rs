@@ -29,6 +29,7 @@ pub mod sim;
 pub mod stages;
 pub mod storage;
 pub mod straggler;
+pub mod sweep;
 pub mod tensorfile;
 pub mod tfevents;
 pub mod tokenize;

@@ -1,6 +1,7 @@
 //! Host-side training batches: next-token labels and per-target loss weights from the id
 //! ranges, the Q positions and the z2 targets.
 
+use super::sequence::{SequenceParts, drop_parts};
 use super::shards::Sample;
 use crate::tokenize::vocab::{Modality, VocabLayout};
 
@@ -21,7 +22,7 @@ pub struct PretrainBatch {
     pub loss_weights: Vec<f32>,
     /// [batch, seq] modality code of each target.
     pub target_modality: Vec<u8>,
-    /// [batch] index of Q in each row.
+    /// [batch] index of Q in each row (0 in a sequence without Q).
     pub q_positions: Vec<i32>,
     /// [batch, latent_dim] z2 targets.
     pub z2: Vec<f32>,
@@ -30,15 +31,37 @@ pub struct PretrainBatch {
 impl PretrainBatch {
     /// Batch `samples` (all of the same `seq_len`).
     pub fn from_samples(samples: &[&Sample], layout: &VocabLayout, lambda_vision: f64) -> Self {
+        Self::from_samples_with(samples, layout, lambda_vision, SequenceParts::default())
+    }
+
+    /// Batch `samples` with only the sequence parts `parts` keeps (the ablation variants).
+    pub fn from_samples_with(
+        samples: &[&Sample],
+        layout: &VocabLayout,
+        lambda_vision: f64,
+        parts: SequenceParts,
+    ) -> Self {
         let seq_len = samples.first().map_or(0, |s| s.input_ids.len());
         let latent_dim = samples.first().map_or(0, |s| s.z2.len());
-        let input_ids: Vec<i32> = samples.iter().flat_map(|s| s.input_ids.iter().map(|&x| x as i32)).collect();
-        let q_positions = samples.iter().map(|s| s.q_pos as i32).collect();
+        let (input_ids, q_positions): (Vec<i32>, Vec<i32>) = if parts.is_full() {
+            let ids = samples.iter().flat_map(|s| s.input_ids.iter().map(|&x| x as i32)).collect();
+            (ids, samples.iter().map(|s| s.q_pos as i32).collect())
+        } else {
+            let mut ids = Vec::with_capacity(samples.len() * seq_len);
+            let mut qs = Vec::with_capacity(samples.len());
+            for s in samples {
+                let (kept, q) = drop_parts(&s.input_ids, s.q_pos, parts);
+                ids.extend(kept.iter().map(|&x| x as i32));
+                qs.push(q.unwrap_or(0) as i32);
+            }
+            (ids, qs)
+        };
         let z2 = samples.iter().flat_map(|s| s.z2.iter().copied()).collect();
         Self::from_parts(samples.len(), seq_len, latent_dim, input_ids, q_positions, z2, layout, lambda_vision)
     }
 
     /// Build labels and weights from ids (used for data read back from a dumped batch too).
+    /// With λ1 = 0 vision tokens are no targets at all, so no vision CE is computed or logged.
     #[allow(clippy::too_many_arguments)]
     pub fn from_parts(
         batch: usize,
@@ -59,6 +82,7 @@ impl PretrainBatch {
                 let modality = layout.modality(target as u32);
                 let weight = match modality {
                     Modality::None => continue,
+                    Modality::Vision if lambda_vision == 0.0 => continue,
                     Modality::Language | Modality::Action => 1.0,
                     Modality::Vision => lambda_vision as f32,
                 };
@@ -107,6 +131,11 @@ mod tests {
         assert_eq!(b.loss_weights, vec![1.0, 0.0, 0.5, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0]);
         assert_eq!(b.weight_sum(), 4.5);
         assert_eq!(b.real_tokens(), 9);
+        // λ1 = 0 (the pure latent world model): the vision code is no target at all.
+        let b = PretrainBatch::from_parts(1, ids.len(), 1, ids.clone(), vec![5], vec![0.0], &l, 0.0);
+        assert_eq!(b.labels[2], IGNORE);
+        assert_eq!(b.target_modality[2], Modality::None as u8);
+        assert_eq!(b.weight_sum(), 4.0);
     }
 }
 

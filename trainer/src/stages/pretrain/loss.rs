@@ -184,9 +184,15 @@ pub fn pretrain_loss_of_hidden<B: Backend>(
     lambda_latent: f64,
 ) -> PretrainLoss<B> {
     let ce = token_cross_entropy(model.logits(hidden.clone()), batch.targets.clone()); // [b, s]
-    let z_hat = model.latent(hidden, batch.q_positions.clone()); // [b, Z]
     // The loss and its sums are reduced in f32 on a bf16 model (`widen`; no-ops otherwise).
-    let sq = (widen(z_hat) - widen(batch.z2.clone())).powi_scalar(2).sum();
+    // λ2 = 0 (the pure world-action model has no Q at all): no latent head, nothing logged.
+    let latent_on = lambda_latent != 0.0;
+    let sq = if latent_on {
+        let z_hat = model.latent(hidden, batch.q_positions.clone()); // [b, Z]
+        (widen(z_hat) - widen(batch.z2.clone())).powi_scalar(2).sum()
+    } else {
+        widen(batch.z2.clone()).sum() * 0.0
+    };
     let mask = |m: &Tensor<B, 2>| widen(m.clone());
 
     // Token mode: Σ w·ce / Σ w. Per chunk: each target weighs λ_m / (its group's global count),
@@ -220,7 +226,7 @@ pub fn pretrain_loss_of_hidden<B: Backend>(
         count(Modality::Language),
         count(Modality::Vision),
         count(Modality::Action),
-        (host.batch * host.latent_dim) as f64,
+        if latent_on { (host.batch * host.latent_dim) as f64 } else { 0.0 },
     ];
     PretrainLoss { loss, sums, counts }
 }

@@ -21,6 +21,7 @@ use crate::data::Progress;
 use crate::data::batch::PretrainBatch;
 use crate::data::pipeline::read_tokenizers;
 use crate::data::sampler::Sampler;
+use crate::data::sequence::SequenceParts;
 use crate::data::shards::{Sample, TokenDataset};
 use crate::data::split::{scenes_or_held_out, training_indices};
 use crate::init::Init;
@@ -49,6 +50,8 @@ pub struct PretrainObjective {
     pub init: Option<Init>,
     /// `Some(N)`: the paper's per-chunk CE means over N chunks (`loss.ce_normalisation`).
     pub ce_per_chunk: Option<usize>,
+    /// What the sequences keep (`[pretrain]`: the ablation variants drop Q or future frames).
+    pub parts: SequenceParts,
 }
 
 impl PretrainObjective {
@@ -67,6 +70,7 @@ impl PretrainObjective {
             checkpoint_layers: cfg.train.activation_checkpointing == ActivationCheckpointing::Layer,
             init: Init::of(cfg)?,
             ce_per_chunk: (cfg.loss.ce_normalisation == CeNormalisation::PerChunk).then_some(cfg.data.chunks),
+            parts: sequence_parts(cfg),
         })
     }
 }
@@ -106,7 +110,7 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
     }
 
     fn batch(&self, draw: &Draw<'_>) -> Result<PretrainBatch> {
-        Ok(PretrainBatch::from_samples(draw.samples, &self.layout, self.lambda_vision))
+        Ok(PretrainBatch::from_samples_with(draw.samples, &self.layout, self.lambda_vision, self.parts))
     }
 
     fn norm(&self, batches: &[PretrainBatch]) -> PretrainNorm {
@@ -152,6 +156,11 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
     fn tokens(&self, batch: &PretrainBatch) -> usize {
         batch.real_tokens()
     }
+}
+
+/// The sequence parts `cfg`'s pre-training keeps (`[pretrain]`).
+pub fn sequence_parts(cfg: &JobConfig) -> SequenceParts {
+    SequenceParts { query: cfg.pretrain.query_token, future_vision: cfg.pretrain.future_vision }
 }
 
 /// How a pre-training run went: the last step's terms.
@@ -332,7 +341,8 @@ pub fn first_global_batch(cfg: &JobConfig, dataset: &TokenDataset) -> Result<Pre
         .map(|i| train_ids[i])
         .collect();
     let samples = indices.iter().map(|&i| dataset.get(i)).collect::<Result<Vec<Sample>>>()?;
-    Ok(PretrainBatch::from_samples(&samples.iter().collect::<Vec<_>>(), &cfg.tokens.layout(), cfg.loss.lambda_vision))
+    let samples: Vec<&Sample> = samples.iter().collect();
+    Ok(PretrainBatch::from_samples_with(&samples, &cfg.tokens.layout(), cfg.loss.lambda_vision, sequence_parts(cfg)))
 }
 
 /// The world model a checkpoint URL holds (for the debug contract's `eval-loss`).

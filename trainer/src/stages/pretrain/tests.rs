@@ -204,3 +204,55 @@ fn per_chunk_cross_entropy_is_the_sum_of_the_groups_means() {
     both.add(&sb);
     assert!(close(both.mean_of("ce")));
 }
+
+/// The ablation variants: without Q (λ2 = 0) no latent head runs — its parameters get no
+/// gradient and the logged latent MSE is 0 — and the loss is the CE alone; with λ1 = 0 the vision
+/// tokens are no targets, so `ce_vision` is 0 and the CE is the language and action mean.
+#[test]
+fn the_ablation_variants_switch_their_terms_off() {
+    use crate::data::batch::PretrainBatch;
+    use crate::data::sequence::{SequenceParts, drop_parts};
+    let device = Default::default();
+    let model = WorldModel::<Cpu64>::new(&dims(0.5), 5, &device);
+    let full = batch();
+    let s = full.seq_len;
+    let rows = |parts: SequenceParts, lambda_vision: f64| {
+        let mut ids = Vec::new();
+        let mut qs = Vec::new();
+        for r in 0..full.batch {
+            let row: Vec<u32> = full.input_ids[r * s..(r + 1) * s].iter().map(|&x| x as u32).collect();
+            let (kept, q) = drop_parts(&row, full.q_positions[r] as usize, parts);
+            ids.extend(kept.iter().map(|&x| x as i32));
+            qs.push(q.unwrap_or(0) as i32);
+        }
+        PretrainBatch::from_parts(full.batch, s, full.latent_dim, ids, qs, full.z2.clone(), &layout(), lambda_vision)
+    };
+
+    let no_q = rows(SequenceParts { query: false, future_vision: true }, 0.5);
+    assert!(!no_q.input_ids.contains(&(crate::tokenize::vocab::QUERY as i32)));
+    let tensors = BatchTensors::<Cpu64>::new(&no_q, &device);
+    let out = pretrain_loss(&model, &no_q, &tensors, &PretrainNorm::of(&[&no_q]), 0.0);
+    let sums = out.sums();
+    assert_eq!(sums.mean_of("latent_mse"), 0.0);
+    assert!(sums.mean_of("ce_vision") > 0.0);
+    let loss = scalar64(out.loss.clone());
+    // The logged sums come to the host as f32.
+    assert!((loss - sums.mean_of("ce")).abs() < 1e-6 * loss, "loss {loss} vs ce {}", sums.mean_of("ce"));
+    let grads = GradientsParams::from_grads(out.loss.backward(), &model);
+    let fc1 = grads.get::<Cpu64Inner, 2>(model.latent_head.fc1.weight.id);
+    assert!(fc1.is_none(), "the latent head took part in the loss without Q");
+
+    let no_vision = rows(SequenceParts { query: true, future_vision: false }, 0.0);
+    let tensors = BatchTensors::<Cpu64>::new(&no_vision, &device);
+    let out = pretrain_loss(&model, &no_vision, &tensors, &PretrainNorm::of(&[&no_vision]), 0.1);
+    let sums = out.sums();
+    assert_eq!(sums.mean_of("ce_vision"), 0.0);
+    assert!(sums.mean_of("latent_mse") > 0.0);
+    // Language and action targets weigh 1: the CE is their count-weighted mean.
+    let count = |m: crate::tokenize::vocab::Modality| {
+        no_vision.target_modality.iter().filter(|&&x| x == m as u8).count() as f64
+    };
+    let (nl, na) = (count(crate::tokenize::vocab::Modality::Language), count(crate::tokenize::vocab::Modality::Action));
+    let mixed = (sums.mean_of("ce_language") * nl + sums.mean_of("ce_action") * na) / (nl + na);
+    assert!((sums.mean_of("ce") - mixed).abs() < 1e-6 * mixed, "{} vs {mixed}", sums.mean_of("ce"));
+}
