@@ -1049,7 +1049,7 @@ fn layer_checkpointing_keeps_the_loss_curve_and_the_weights_bit_for_bit() {
         "config",
         "validate",
         "--set",
-        "job.stage=cofinetune",
+        "job.stage=vq",
         "--set",
         "train.activation_checkpointing=layer",
     ]));

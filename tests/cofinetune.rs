@@ -253,3 +253,41 @@ fn the_cofinetune_step_runs_under_the_launcher_as_in_one_process() {
     assert!(m.iter().all(|l| number(l, "action_loss") > 0.0));
     assert_same_curve("4 launched workers vs 4 threads", &m, &metrics(&threads, "tiny-cpu-4w"));
 }
+
+/// Co-fine-tuning with every backbone layer recomputed in the backward (the expert's gradient
+/// entering each layer through its keys/values) trains exactly as the one-graph backward: the
+/// same curve and the same final weights, bit for bit, for both heads.
+#[test]
+fn layer_checkpointing_keeps_the_cofinetune_curve_and_weights_bit_for_bit() {
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let init = pretrain(&tmp.path().join("pt"), &data);
+    let init = init.to_str().unwrap();
+    for head in ["flow", "selection"] {
+        let run = |name: &str, extra: &[&str]| {
+            let root = tmp.path().join(format!("{head}-{name}"));
+            let head_set = format!("cofinetune.head={head:?}");
+            let anchors =
+                format!("cofinetune.anchors_url={:?}", data.join("anchors.safetensors").display().to_string());
+            let sets = [
+                &[
+                    "job.name=ft",
+                    "train.steps=3",
+                    "train.grad_accum=2",
+                    "checkpoint.every_steps=3",
+                    "cofinetune.num_anchors=8",
+                    &head_set,
+                    &anchors,
+                ][..],
+                extra,
+            ]
+            .concat();
+            ok(&[args(&["train", "--config", FT_CONFIG], &root, &data, &sets), strings(&["--init", init])].concat());
+            (metrics(&root, "ft"), std::fs::read(root.join("ckpt/ft/step-000000003/model.safetensors")).unwrap())
+        };
+        let (plain, plain_weights) = run("plain", &[]);
+        let (recomputed, recomputed_weights) = run("recomputed", &["train.activation_checkpointing=layer"]);
+        assert_same_curve(&format!("{head} head, checkpointed"), &plain, &recomputed);
+        assert!(plain_weights == recomputed_weights, "{head} head: the final weights differ");
+    }
+}

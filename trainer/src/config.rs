@@ -425,7 +425,8 @@ pub enum ActivationCheckpointing {
     /// Every activation of the graph (fastest, most memory).
     #[default]
     None,
-    /// Each decoder layer's input only; the backward re-runs one layer at a time (pre-training).
+    /// Each backbone layer's input only; the backward re-runs one layer at a time (pre-training
+    /// and co-fine-tuning; the action expert keeps its graph).
     Layer,
 }
 
@@ -1063,11 +1064,13 @@ impl JobConfig {
         positive("train.micro_batch", tr.micro_batch)?;
         positive("train.grad_accum", tr.grad_accum)?;
         positive("train.log_every", tr.log_every as usize)?;
-        if tr.activation_checkpointing == ActivationCheckpointing::Layer && self.job.stage != Stage::Pretrain {
+        if tr.activation_checkpointing == ActivationCheckpointing::Layer
+            && !matches!(self.job.stage, Stage::Pretrain | Stage::Cofinetune)
+        {
             return Err(Error::config(
                 "train.activation_checkpointing",
                 format!(
-                    "\"layer\" is implemented for job.stage = \"pretrain\" only (this job is {:?})",
+                    "\"layer\" recomputes backbone layers: job.stage = \"pretrain\" or \"cofinetune\" (this job is {:?})",
                     self.job.stage
                 ),
             ));

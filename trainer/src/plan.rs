@@ -39,6 +39,12 @@ pub struct Tower {
     /// Tokens per sample its queries run over, and the keys they attend to.
     pub tokens: usize,
     pub keys: usize,
+    /// Whether `train.activation_checkpointing = "layer"` recomputes its layers (the action
+    /// expert keeps its graph).
+    pub recomputed: bool,
+    /// Values per token and layer the checkpointed forward keeps besides the layer's input (the
+    /// co-fine-tuning backbone's keys and values, which the expert attends to).
+    pub kept_per_token: usize,
 }
 
 /// Which attention the activation terms assume.
@@ -222,13 +228,16 @@ pub fn plan(cfg: &JobConfig, shape: &ModelShape, attention: AttentionKind, fused
     for tower in &shape.towers {
         let (per_layer, how) = layer_activations(tower, b, param_bytes, attention);
         let layers = tower.layers as f64;
-        let inputs = layers * b * tower.tokens as f64 * tower.hidden as f64 * param_bytes;
-        checkpointed_activations += inputs + per_layer;
-        device.push(if checkpointing {
+        let kept = (tower.hidden + tower.kept_per_token) as f64;
+        let inputs = layers * b * tower.tokens as f64 * kept * param_bytes;
+        let recomputed = if tower.recomputed { inputs + per_layer } else { layers * per_layer };
+        checkpointed_activations += recomputed;
+        device.push(if checkpointing && tower.recomputed {
+            let what = if tower.kept_per_token > 0 { "layer inputs and keys/values" } else { "layer inputs" };
             Term {
                 name: format!("activations: {}", tower.name),
-                bytes: inputs + per_layer,
-                how: format!("checkpointed: {} layer inputs + one layer's graph ({how})", tower.layers),
+                bytes: recomputed,
+                how: format!("checkpointed: {} {what} + one layer's graph ({how})", tower.layers),
             }
         } else {
             Term {
@@ -329,6 +338,8 @@ mod tests {
                 head_dim: 16,
                 tokens: 256,
                 keys: 256,
+                recomputed: true,
+                kept_per_token: 0,
             }],
             logits_vocab: 1000,
             logits_tokens: 256,

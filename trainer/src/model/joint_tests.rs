@@ -356,3 +356,46 @@ fn the_parameter_count_without_building_is_the_built_models_for_both_heads() {
         assert_eq!(d.parameter_count(), ParamTable::of(&model).numel(), "{head:?}");
     }
 }
+
+/// `model::recompute`'s co-fine-tuning path: the backbone layers recomputed one at a time, the
+/// expert's gradient entering them through their keys/values, give the one-graph gradients of
+/// a flow loss bit for bit — backbone layers included (which only the keys/values reach: the
+/// flow head reads no backbone hidden state but ẑ2's).
+#[test]
+fn checkpointed_backbone_gradients_are_the_one_graph_gradients() {
+    let device = Default::default();
+    let model = randomised(VlaModel::<Cpu64>::new(&dims(ActionHead::Flow), 3, &device), 17);
+    let x = inputs();
+    let t = tensors::<Cpu64>(&x, 5, &device);
+    let loss_of = |ctx: &super::vla::BackboneContext<Cpu64>| {
+        let v = model.velocity(ctx, t.state.clone(), t.x_tau.clone(), t.tau_emb.clone());
+        v.powi_scalar(2).sum() + ctx.z_hat.clone().powi_scalar(2).sum() * 0.1
+    };
+    let whole = {
+        let ctx = model.backbone(t.ids.clone(), t.query_mask.clone(), t.q.clone(), x.lengths.clone());
+        let loss = loss_of(&ctx);
+        gradients_in_order::<Cpu64, _>(&model, &GradientsParams::from_grads(loss.backward(), &model))
+    };
+    let (recomputed, ()) = super::recompute::checkpointed_vla_gradients(
+        &model,
+        t.ids.clone(),
+        t.query_mask.clone(),
+        t.q.clone(),
+        x.lengths.clone(),
+        |ctx| (loss_of(&ctx), ()),
+    );
+    let table = ParamTable::of(&model);
+    assert_eq!(whole.len(), recomputed.len());
+    let mut reached = 0;
+    for ((spec, a), b) in table.specs.iter().zip(&whole).zip(&recomputed) {
+        let f64s = |t: &Tensor<NdArray<f64>, 1>| t.clone().into_data().convert::<f64>().to_vec::<f64>().unwrap();
+        let (a, b) = (f64s(a), f64s(b));
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&a), bits(&b), "{}", spec.name);
+        if spec.name.starts_with("model.layers.1.self_attn.v_proj") {
+            assert!(a.iter().any(|&g| g != 0.0), "{}: no gradient reached the last backbone layer", spec.name);
+            reached += 1;
+        }
+    }
+    assert_eq!(reached, 1, "no parameter named model.layers.1.self_attn.v_proj*");
+}

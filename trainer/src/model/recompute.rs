@@ -1,5 +1,5 @@
-//! Per-layer activation checkpointing of the world model (`train.activation_checkpointing =
-//! "layer"`): the forward runs the decoder layers without an autodiff graph and keeps only each
+//! Per-layer activation checkpointing of the backbone (`train.activation_checkpointing =
+//! "layer"`), in pre-training and co-fine-tuning: the forward runs the decoder layers without an autodiff graph and keeps only each
 //! layer's input; the backward re-runs one layer at a time under autodiff, from its kept input
 //! as a leaf, and backpropagates the gradient of its output through it. Activation memory is
 //! then the layers' inputs plus one layer's graph, not every layer's graph.
@@ -11,13 +11,14 @@
 //! `Σ y ⊙ g`, whose gradient with respect to y is g exactly, so the gradients are the whole
 //! graph's bit for bit (`stages::pretrain::tests`).
 
-use burn::module::AutodiffModule;
+use burn::module::{AutodiffModule, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::backend::AutodiffBackend;
 use burn::tensor::{Int, Tensor};
 
 use super::params::gradients_in_order_of_parts;
-use super::world_model::WorldModel;
+use super::vla::{BackboneContext, VlaModel};
+use super::world_model::{LlamaModel, WorldModel, rows_at};
 
 /// The gradients of `loss_of(hidden)` with respect to every parameter of `model` (walk order,
 /// flattened, as [`super::params::gradients_in_order`] gives them), where `hidden` is the
@@ -29,39 +30,116 @@ pub fn checkpointed_gradients<B: AutodiffBackend, T>(
     query_mask: Tensor<B, 2>,
     loss_of: impl FnOnce(Tensor<B, 3>) -> (Tensor<B, 1>, T),
 ) -> (Vec<Tensor<B::InnerBackend, 1>>, T) {
-    let [_, s] = input_ids.dims();
+    let s = input_ids.dims()[1];
+    let stack = Stack { llama: &model.model, latent_query: &model.latent_query };
     let device = input_ids.device();
-    let llama = &model.model;
-    // The first layer's input, in a graph of its own (the embedding and the latent query).
-    let first = llama.input(input_ids, query_mask, &model.latent_query);
-    // The layers without a graph, keeping each one's input.
-    let (rope, mask) = model.layer_context::<B::InnerBackend>(s, &device);
-    let mut inputs = Vec::with_capacity(llama.layers.len());
-    let mut x = first.clone().inner();
-    for layer in &llama.layers {
-        inputs.push(x.clone());
-        x = layer.valid().forward(x, &rope, &mask);
+    stack.gradients(
+        model,
+        input_ids,
+        query_mask,
+        (model.layer_context::<B::InnerBackend>(s, &device), model.layer_context::<B>(s, &device)),
+        false,
+        |last, _no_kv| loss_of(model.model.norm.forward(last)),
+    )
+}
+
+/// The co-fine-tuning model's gradients with its backbone layers recomputed in the backward:
+/// `loss_of` gets the backbone's context (ẑ2 from the final hidden state at Q, every layer's
+/// keys/values) built from the kept layer outputs as leaves; the action expert, which attends
+/// to those keys/values, keeps its graph (its tokens are few). What the expert's gradient
+/// sends into a layer's keys/values enters that layer's recomputed backward as `Σ k ⊙ g_k`.
+pub fn checkpointed_vla_gradients<B: AutodiffBackend, T>(
+    model: &VlaModel<B>,
+    input_ids: Tensor<B, 2, Int>,
+    query_mask: Tensor<B, 2>,
+    q_positions: Tensor<B, 1, Int>,
+    lengths: Vec<usize>,
+    loss_of: impl FnOnce(BackboneContext<B>) -> (Tensor<B, 1>, T),
+) -> (Vec<Tensor<B::InnerBackend, 1>>, T) {
+    let s = input_ids.dims()[1];
+    let stack = Stack { llama: &model.model, latent_query: &model.latent_query };
+    let device = input_ids.device();
+    stack.gradients(
+        model,
+        input_ids,
+        query_mask,
+        (model.layer_context::<B::InnerBackend>(s, &device), model.layer_context::<B>(s, &device)),
+        true,
+        |last, kv| {
+            let z_hat = model.latent_head.forward(rows_at(model.model.norm.forward(last), q_positions));
+            loss_of(BackboneContext { z_hat, kv, lengths, seq_len: s })
+        },
+    )
+}
+
+/// RoPE angles and the causal mask, on one backend.
+type LayerContext<C> = (super::layers::RotaryHalf<C>, Tensor<C, 2, burn::tensor::Bool>);
+
+/// A decoder stack and its Q embedding, as both models hold them.
+struct Stack<'a, B: AutodiffBackend> {
+    llama: &'a LlamaModel<B>,
+    latent_query: &'a Param<Tensor<B, 1>>,
+}
+
+impl<B: AutodiffBackend> Stack<'_, B> {
+    /// The gradients of every parameter of `module` (which holds the stack) of
+    /// `loss_of(last layer's output, every layer's keys/values)`, each layer recomputed; the
+    /// keys/values are kept (and handed over) only with `keep_kv`.
+    fn gradients<M: AutodiffModule<B>, T>(
+        &self,
+        module: &M,
+        input_ids: Tensor<B, 2, Int>,
+        query_mask: Tensor<B, 2>,
+        (inner_context, context): (LayerContext<B::InnerBackend>, LayerContext<B>),
+        keep_kv: bool,
+        loss_of: impl FnOnce(Tensor<B, 3>, Vec<(Tensor<B, 4>, Tensor<B, 4>)>) -> (Tensor<B, 1>, T),
+    ) -> (Vec<Tensor<B::InnerBackend, 1>>, T) {
+        let device = input_ids.device();
+        // The first layer's input, in a graph of its own (the embedding and the latent query).
+        let first = self.llama.input(input_ids, query_mask, self.latent_query);
+        // The layers without a graph, keeping each one's input and keys/values.
+        let (rope, mask) = inner_context;
+        let mut inputs = Vec::with_capacity(self.llama.layers.len());
+        let mut kv = Vec::with_capacity(self.llama.layers.len());
+        let mut x = first.clone().inner();
+        for layer in &self.llama.layers {
+            inputs.push(x.clone());
+            let (out, k, v) = layer.valid().forward_kv(x, &rope, &mask);
+            if keep_kv {
+                kv.push((Tensor::<B, 4>::from_inner(k).require_grad(), Tensor::<B, 4>::from_inner(v).require_grad()));
+            }
+            x = out;
+        }
+        drop((rope, mask));
+        // The loss, from the last layer's output and the keys/values as leaves.
+        let last = Tensor::<B, 3>::from_inner(x).require_grad();
+        let dims = last.dims();
+        let (loss, extra) = loss_of(last.clone(), kv.clone());
+        let grads = loss.backward();
+        let mut g = last.grad(&grads).unwrap_or_else(|| Tensor::zeros(dims, &device));
+        // Only the keys/values something used have a gradient (none in pre-training).
+        let mut kv_grads: Vec<_> = kv.iter().map(|(k, v)| (k.grad(&grads), v.grad(&grads))).collect();
+        kv_grads.resize_with(self.llama.layers.len(), || (None, None));
+        drop(kv);
+        let mut parts = vec![GradientsParams::from_grads(grads, module)];
+        // Back through the layers, one recomputed at a time.
+        let (rope, mask) = context;
+        for ((layer, x), (gk, gv)) in self.llama.layers.iter().zip(inputs).zip(kv_grads).rev() {
+            let x = Tensor::<B, 3>::from_inner(x).require_grad();
+            let (y, k, v) = layer.forward_kv(x.clone(), &rope, &mask);
+            let mut seed = (y * Tensor::from_inner(g)).sum();
+            if let Some(gk) = gk {
+                seed = seed + (k * Tensor::from_inner(gk)).sum();
+            }
+            if let Some(gv) = gv {
+                seed = seed + (v * Tensor::from_inner(gv)).sum();
+            }
+            let grads = seed.backward();
+            g = x.grad(&grads).unwrap_or_else(|| Tensor::zeros(dims, &device));
+            parts.push(GradientsParams::from_grads(grads, layer));
+        }
+        let grads = (first * Tensor::from_inner(g)).sum().backward();
+        parts.push(GradientsParams::from_grads(grads, module));
+        (gradients_in_order_of_parts::<B, _>(module, &parts), extra)
     }
-    drop((rope, mask));
-    // The final norm and the loss, from the last layer's output as a leaf.
-    let last = Tensor::<B, 3>::from_inner(x).require_grad();
-    let dims = last.dims();
-    let (loss, extra) = loss_of(llama.norm.forward(last.clone()));
-    let grads = loss.backward();
-    let leaf_grad =
-        |x: &Tensor<B, 3>, grads: &B::Gradients| x.grad(grads).unwrap_or_else(|| Tensor::zeros(dims, &device));
-    let mut g = leaf_grad(&last, &grads);
-    let mut parts = vec![GradientsParams::from_grads(grads, model)];
-    // Back through the layers, one recomputed at a time.
-    let (rope, mask) = model.layer_context::<B>(s, &device);
-    for (layer, x) in llama.layers.iter().zip(inputs).rev() {
-        let x = Tensor::<B, 3>::from_inner(x).require_grad();
-        let y = layer.forward(x.clone(), &rope, &mask);
-        let grads = (y * Tensor::from_inner(g)).sum().backward();
-        g = leaf_grad(&x, &grads);
-        parts.push(GradientsParams::from_grads(grads, layer));
-    }
-    let grads = (first * Tensor::from_inner(g)).sum().backward();
-    parts.push(GradientsParams::from_grads(grads, model));
-    (gradients_in_order_of_parts::<B, _>(model, &parts), extra)
 }

@@ -159,6 +159,18 @@ impl<B: Backend> VlaModel<B> {
         }
     }
 
+    /// RoPE angles and the causal mask of a backbone sequence of `s` tokens.
+    pub fn layer_context<C: Backend>(
+        &self,
+        s: usize,
+        device: &C::Device,
+    ) -> (super::layers::RotaryHalf<C>, Tensor<C, 2, burn::tensor::Bool>) {
+        (
+            super::layers::RotaryHalf::sequential(s, self.head_dim, self.rope_theta, device),
+            super::layers::causal_mask::<C>(s, device),
+        )
+    }
+
     /// The backbone over the history `[bos] L1 V1 A1 L2 V2 Q` (right-padded).
     pub fn backbone(
         &self,

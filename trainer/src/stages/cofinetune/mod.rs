@@ -66,11 +66,17 @@ pub fn model_shape(cfg: &JobConfig) -> ModelShape {
         head_dim: e.head_dim,
         tokens: expert_tokens,
         keys: s + expert_tokens,
+        recomputed: false,
+        kept_per_token: 0,
     };
+    // Checkpointed, the backbone keeps each layer's keys and values too: the expert reads them.
+    let m = &cfg.model;
+    let backbone =
+        Tower { kept_per_token: 2 * m.num_key_value_heads * m.head_dim(), ..super::pretrain::backbone_tower(cfg, s) };
     ModelShape {
         parameters: dims.parameter_count(),
         largest_parameter: world.largest_parameter(),
-        towers: vec![super::pretrain::backbone_tower(cfg, s), expert],
+        towers: vec![backbone, expert],
         logits_vocab: 0,
         logits_tokens: 0,
     }

@@ -13,14 +13,15 @@ use burn::tensor::{Int, Tensor};
 use super::anchors::{Anchors, SUBSCORES, anchors_location};
 use crate::checkpoint::CheckpointData;
 use crate::checkpoint::weights::{KeyMap, Missing, restore};
-use crate::config::{ActionHead, CofinetuneConfig, FlowTarget};
+use crate::config::{ActionHead, ActivationCheckpointing, CofinetuneConfig, FlowTarget};
 use crate::data::pipeline::read_tokenizers;
 use crate::data::shards::{Sample, TokenDataset};
 use crate::flow::{self, TauSampling};
 use crate::init::Init;
 use crate::metrics::LossSums;
 use crate::model::action_expert::{anchor_encoding, selection_kl};
-use crate::model::params::{float_tensor, int_tensor, tensor_to_vec};
+use crate::model::params::{backward_in_order, float_tensor, int_tensor, tensor_to_vec};
+use crate::model::recompute::checkpointed_vla_gradients;
 use crate::model::vla::{BackboneContext, VlaDims, VlaModel};
 use crate::model::world_model::WorldModelDims;
 use crate::rng::Rng;
@@ -73,6 +74,8 @@ pub struct CofinetuneObjective {
     tau: TauSampling,
     /// The backbone's starting weights (`init.url`, or `cofinetune.init`).
     pub init: Option<Init>,
+    /// Recompute each backbone layer in the backward (`train.activation_checkpointing`).
+    pub checkpoint_layers: bool,
 }
 
 /// Mean and standard deviation of every (waypoint, coordinate) of the training samples' future
@@ -165,6 +168,7 @@ impl CofinetuneObjective {
             cfg: c.clone(),
             seed: cfg.job.seed,
             init: Init::of(cfg)?,
+            checkpoint_layers: cfg.train.activation_checkpointing == ActivationCheckpointing::Layer,
             normalizer: tokenizers.normalizer,
             pose_stats,
             anchors,
@@ -322,8 +326,20 @@ impl CofinetuneObjective {
         norm: &CofinetuneNorm,
         device: &B::Device,
     ) -> (Tensor<B, 1>, LossSums) {
-        let (b, steps, d_e) = (batch.batch, self.dims.action_steps, self.dims.expert.hidden_size);
         let ctx = BackboneInputs::new(batch, device).run(model, batch);
+        self.loss_of_context(model, batch, norm, ctx, device)
+    }
+
+    /// [`Self::batch_loss`] from the backbone's context (what the expert and the latent MSE see).
+    fn loss_of_context<B: Backend>(
+        &self,
+        model: &VlaModel<B>,
+        batch: &CofinetuneBatch,
+        norm: &CofinetuneNorm,
+        ctx: BackboneContext<B>,
+        device: &B::Device,
+    ) -> (Tensor<B, 1>, LossSums) {
+        let (b, steps, d_e) = (batch.batch, self.dims.action_steps, self.dims.expert.hidden_size);
         let z2 = float_tensor::<B, 2>(batch.z2.clone(), [b, batch.latent_dim], device);
         let latent_sq = (ctx.z_hat.clone() - z2).powi_scalar(2).sum();
         let state = float_tensor::<B, 2>(batch.state.clone(), [b, self.dims.expert.state_dim], device);
@@ -419,6 +435,24 @@ impl<B: AutodiffBackend> Objective<B> for CofinetuneObjective {
         device: &B::Device,
     ) -> (Tensor<B, 1>, LossSums) {
         self.batch_loss(model, batch, norm, device)
+    }
+
+    fn gradients(
+        &self,
+        model: &VlaModel<B>,
+        batch: &CofinetuneBatch,
+        norm: &CofinetuneNorm,
+        device: &B::Device,
+    ) -> (Vec<Tensor<B::InnerBackend, 1>>, LossSums) {
+        if !self.checkpoint_layers {
+            let (loss, sums) = self.batch_loss(model, batch, norm, device);
+            return (backward_in_order::<B, _>(model, loss), sums);
+        }
+        let inputs = BackboneInputs::<B>::new(batch, device);
+        let (ids, qm, q) = (inputs.input_ids, inputs.query_mask, inputs.q_positions);
+        checkpointed_vla_gradients(model, ids, qm, q, batch.lengths.clone(), |ctx| {
+            self.loss_of_context(model, batch, norm, ctx, device)
+        })
     }
 
     /// `action + λ3 · latent_mse`.

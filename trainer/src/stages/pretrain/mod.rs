@@ -205,6 +205,8 @@ pub fn backbone_tower(cfg: &JobConfig, tokens: usize) -> Tower {
         head_dim: m.head_dim(),
         tokens,
         keys: tokens,
+        recomputed: true,
+        kept_per_token: 0,
     }
 }
 
