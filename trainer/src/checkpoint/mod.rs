@@ -431,6 +431,23 @@ pub fn latest(base: &Storage, job: &str) -> Result<Option<String>> {
     Ok(None)
 }
 
+/// The newest checkpoint of `job` under `base` that loads, and its URL: each file read once and
+/// verified on the bytes that are parsed (where [`latest`] then [`load`] reads every file
+/// twice); a newer checkpoint that fails is named in a warning and the next older one tried.
+pub fn load_latest(base: &Storage, job: &str) -> Result<Option<(String, CheckpointData)>> {
+    let job_dir = base.child(job);
+    let mut steps = job_dir.list_dirs("")?;
+    steps.retain(|d| d.starts_with("step-"));
+    for name in steps.iter().rev() {
+        let url = job_dir.child(name).url().to_string();
+        match load(&url) {
+            Ok(data) => return Ok(Some((url, data))),
+            Err(e) => tracing::warn!(checkpoint = %url, error = %e, "skipping a checkpoint that does not load"),
+        }
+    }
+    Ok(None)
+}
+
 /// Load a checkpoint from its directory URL, every file verified on the bytes that are parsed
 /// (as [`verify`] checks them).
 pub fn load(url: &str) -> Result<CheckpointData> {
@@ -744,5 +761,11 @@ mod tests {
         let e = verify(&base.child(dir)).unwrap_err().to_string();
         assert!(e.contains("config.toml") && e.contains("config_hash"), "{e}");
         assert_eq!(latest(&base, "m").unwrap(), None, "no checkpoint of m verifies");
+        assert!(load_latest(&base, "m").unwrap().is_none(), "no checkpoint of m loads");
+        // A good older one under broken newer ones is the one loaded.
+        save(&base, 2, &sample_at("m", 2)).unwrap();
+        let (url, data) = load_latest(&base, "m").unwrap().unwrap();
+        assert!(url.ends_with("m/step-000000002"), "{url}");
+        assert_eq!(data.states[0].step, 2);
     }
 }

@@ -92,9 +92,9 @@ impl Checkpointer {
         device: &B::Device,
     ) -> Result<TrainState<B, O::Model>> {
         let cfg = &self.cfg;
-        let url = match resume {
-            Resume::At(url) => url.clone(),
-            Resume::Latest => checkpoint::latest(&self.base, &cfg.job.name)?.ok_or_else(|| {
+        let (url, data) = match resume {
+            Resume::At(url) => (url.clone(), checkpoint::load(url)?),
+            Resume::Latest => checkpoint::load_latest(&self.base, &cfg.job.name)?.ok_or_else(|| {
                 Error::Invalid(format!(
                     "--resume latest: no checkpoint of job {} under {}",
                     cfg.job.name,
@@ -102,7 +102,6 @@ impl Checkpointer {
                 ))
             })?,
         };
-        let data = checkpoint::load(&url)?;
         // A checkpoint of another stage or model is named as such first (the stage says why),
         // then any config change the run was not told to accept.
         objective.check_saved_config(&data.model_config_json, &url)?;
