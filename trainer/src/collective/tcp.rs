@@ -1,9 +1,12 @@
 //! The `tcp` backend: one process per rank on any hosts. Each rank connects to its ring
 //! successor and accepts its predecessor, after a handshake (job token, generation, rank, world,
-//! and the group id the coordinator handed out) that refuses strangers and stale generations. A writer thread sends while the caller receives
-//! and adds, and every read and write has a timeout, so a dead peer is an error naming its rank
-//! and address, never a hang. The ring algorithms (all-reduce, reduce-scatter, all-gather,
-//! broadcast) are `ring`'s, the same as `local`'s.
+//! and the group id the coordinator handed out) that refuses strangers and stale generations.
+//! Every accepted connection's hello is read on its own thread under its own short deadline, so
+//! a silent or dripping stranger on the ring port is dropped without delaying the real peer. A
+//! writer thread sends while the caller receives and adds, and every read and write has a
+//! timeout, so a dead peer is an error naming its rank and address, never a hang. The ring
+//! algorithms (all-reduce, reduce-scatter, all-gather, broadcast) are `ring`'s, the same as
+//! `local`'s.
 
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
@@ -18,6 +21,13 @@ use crate::{Error, Result};
 
 const MAGIC: &[u8; 4] = b"HYWR";
 const VERSION: u32 = 2;
+
+/// How long an accepted connection has, in total, to deliver its hello; a real peer sends it
+/// right after connecting. (Capped by the collective timeout.)
+const HELLO_DEADLINE: Duration = Duration::from_secs(5);
+/// Hellos read at once; further connections wait in the listen backlog until one is done, so
+/// a flood of strangers costs threads only up to this.
+const HELLOS_IN_FLIGHT: usize = 16;
 
 /// How to join a TCP group.
 #[derive(Clone, Debug)]
@@ -56,8 +66,39 @@ enum Verdict {
     Refused = 1,
 }
 
+/// An I/O error in words: a socket timeout (`WouldBlock`/`TimedOut`, which std reports as
+/// "Resource temporarily unavailable (os error 11)") reads as a timeout.
+fn describe(e: &std::io::Error) -> String {
+    match e.kind() {
+        ErrorKind::WouldBlock | ErrorKind::TimedOut => "timed out".to_string(),
+        ErrorKind::UnexpectedEof => "closed the connection".to_string(),
+        _ => e.to_string(),
+    }
+}
+
 fn io_err(what: String) -> impl Fn(std::io::Error) -> Error {
-    move |e| Error::Invalid(format!("{what}: {e}"))
+    move |e| Error::Invalid(format!("{what}: {}", describe(&e)))
+}
+
+/// Reads from a socket until `deadline` in total, however the bytes trickle in: every read gets
+/// the time left as its socket timeout. Running out is a `TimedOut` error.
+struct ReadUntil<'a> {
+    socket: &'a TcpStream,
+    deadline: Instant,
+}
+
+impl Read for ReadUntil<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let left = self.deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(std::io::Error::new(ErrorKind::TimedOut, "timed out"));
+        }
+        self.socket.set_read_timeout(Some(left))?;
+        match (&mut &*self.socket).read(buf) {
+            Err(e) if e.kind() == ErrorKind::WouldBlock => Err(std::io::Error::new(ErrorKind::TimedOut, "timed out")),
+            other => other,
+        }
+    }
 }
 
 fn write_hello(s: &mut TcpStream, cfg: &TcpGroupConfig) -> std::io::Result<()> {
@@ -82,13 +123,13 @@ struct Hello {
     group_id: Vec<u8>,
 }
 
-fn read_u32(s: &mut TcpStream) -> std::io::Result<u32> {
+fn read_u32(s: &mut impl Read) -> std::io::Result<u32> {
     let mut b = [0u8; 4];
     s.read_exact(&mut b)?;
     Ok(u32::from_le_bytes(b))
 }
 
-fn read_hello(s: &mut TcpStream) -> std::io::Result<std::result::Result<Hello, String>> {
+fn read_hello(s: &mut impl Read) -> std::io::Result<std::result::Result<Hello, String>> {
     let mut magic = [0u8; 4];
     s.read_exact(&mut magic)?;
     if &magic != MAGIC {
@@ -130,62 +171,117 @@ fn write_verdict(s: &mut TcpStream, verdict: Verdict, reason: &str) -> std::io::
     s.write_all(&msg)
 }
 
-/// Accept connections until the right predecessor arrives (refusing and logging others).
+/// Accept connections until the right predecessor arrives. Each connection's hello is read and
+/// checked on its own thread ([`screen_hello`]); strangers are refused or dropped there, with a
+/// warning naming their address, while this loop goes on accepting.
 fn accept_predecessor(listener: TcpListener, cfg: &TcpGroupConfig, deadline: Instant) -> Result<TcpStream> {
     let world = cfg.peers.len();
     let prev = (cfg.rank + world - 1) % world;
     listener.set_nonblocking(true).map_err(io_err("collective: listener".into()))?;
+    let shared = Arc::new(cfg.clone());
+    let (found, predecessor) = channel::<(TcpStream, SocketAddr)>();
+    let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
     loop {
-        match listener.accept() {
-            Ok((mut s, from)) => {
-                s.set_nonblocking(false).map_err(io_err(format!("collective: connection from {from}")))?;
-                s.set_read_timeout(Some(cfg.timeout)).ok();
-                s.set_write_timeout(Some(cfg.timeout)).ok();
-                let hello = match read_hello(&mut s) {
-                    Ok(h) => h,
-                    Err(e) => {
-                        tracing::warn!(%from, error = %e, "ring handshake: unreadable hello, refused");
-                        continue;
+        if let Ok((mut s, from)) = predecessor.try_recv() {
+            s.set_write_timeout(Some(cfg.timeout)).ok();
+            write_verdict(&mut s, Verdict::Accepted, "")
+                .map_err(io_err(format!("collective: rank {prev} at {from}")))?;
+            s.set_nodelay(true).ok();
+            return Ok(s);
+        }
+        let accepted = if in_flight.load(Ordering::SeqCst) < HELLOS_IN_FLIGHT {
+            match listener.accept() {
+                Ok(connection) => Some(connection),
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        ErrorKind::WouldBlock | ErrorKind::ConnectionAborted | ErrorKind::Interrupted
+                    ) =>
+                {
+                    None
+                }
+                Err(e) => return Err(Error::Invalid(format!("collective: accept on {}: {e}", cfg.peers[cfg.rank]))),
+            }
+        } else {
+            None
+        };
+        match accepted {
+            Some((s, from)) => {
+                let hello_deadline = Instant::now() + HELLO_DEADLINE.min(cfg.timeout);
+                let (cfg, found, in_flight) = (shared.clone(), found.clone(), in_flight.clone());
+                in_flight.fetch_add(1, Ordering::SeqCst);
+                let spawned = std::thread::Builder::new().name(format!("ring-hello-{}", cfg.rank)).spawn({
+                    let in_flight = in_flight.clone();
+                    move || {
+                        if let Some(s) = screen_hello(s, from, &cfg, prev, hello_deadline) {
+                            let _ = found.send((s, from));
+                        }
+                        in_flight.fetch_sub(1, Ordering::SeqCst);
                     }
-                };
-                let refusal = match &hello {
-                    Err(why) => Some(why.clone()),
-                    Ok(h) if !crate::secret::tokens_match(&h.token, &cfg.token) => Some("wrong job token".to_string()),
-                    Ok(h) if h.generation != cfg.generation => {
-                        Some(format!("generation {} is not the current generation {}", h.generation, cfg.generation))
-                    }
-                    Ok(h) if h.world != world => Some(format!("world size {} differs from {world}", h.world)),
-                    Ok(h) if h.group_id != cfg.group_id => {
-                        Some("another communicator group (its group id is not the one the coordinator gave)".into())
-                    }
-                    Ok(h) if h.rank != prev => Some(format!("rank {} is not my predecessor {prev}", h.rank)),
-                    Ok(_) => None,
-                };
-                match refusal {
-                    Some(why) => {
-                        tracing::warn!(%from, rank = cfg.rank, reason = %why, "ring handshake refused");
-                        let _ = write_verdict(&mut s, Verdict::Refused, &why);
-                    }
-                    None => {
-                        write_verdict(&mut s, Verdict::Accepted, "")
-                            .map_err(io_err(format!("collective: rank {prev} at {from}")))?;
-                        s.set_nodelay(true).ok();
-                        return Ok(s);
-                    }
+                });
+                if let Err(e) = spawned {
+                    in_flight.fetch_sub(1, Ordering::SeqCst);
+                    tracing::warn!(%from, error = %e, "ring handshake: cannot start a thread for the hello; dropped");
                 }
             }
-            Err(e) if e.kind() == ErrorKind::WouldBlock => {
+            None => {
                 cfg.cancelled()?;
                 if Instant::now() > deadline {
                     return Err(Error::Invalid(format!(
-                        "collective: rank {prev} ({}) did not connect within {:?}",
+                        "collective: rank {prev} ({}) did not connect: timed out after {:?}",
                         cfg.peers[prev], cfg.timeout
                     )));
                 }
                 std::thread::sleep(Duration::from_millis(5));
             }
-            Err(e) => return Err(Error::Invalid(format!("collective: accept on {}: {e}", cfg.peers[cfg.rank]))),
         }
+    }
+}
+
+/// Read and check the hello of a connection from `from` within `deadline`: the stream if it is
+/// the predecessor `prev` of this generation's ring; otherwise it is refused (with the reason
+/// written back) or dropped, and named in a warning.
+fn screen_hello(
+    s: TcpStream,
+    from: SocketAddr,
+    cfg: &TcpGroupConfig,
+    prev: usize,
+    deadline: Instant,
+) -> Option<TcpStream> {
+    let world = cfg.peers.len();
+    if let Err(e) = s.set_nonblocking(false) {
+        tracing::warn!(%from, error = %e, "ring handshake: unusable connection, dropped");
+        return None;
+    }
+    let hello = match read_hello(&mut ReadUntil { socket: &s, deadline }) {
+        Ok(h) => h,
+        Err(e) => {
+            tracing::warn!(%from, rank = cfg.rank, error = %describe(&e), "ring handshake: no complete hello, dropped");
+            return None;
+        }
+    };
+    let refusal = match &hello {
+        Err(why) => Some(why.clone()),
+        Ok(h) if !crate::secret::tokens_match(&h.token, &cfg.token) => Some("wrong job token".to_string()),
+        Ok(h) if h.generation != cfg.generation => {
+            Some(format!("generation {} is not the current generation {}", h.generation, cfg.generation))
+        }
+        Ok(h) if h.world != world => Some(format!("world size {} differs from {world}", h.world)),
+        Ok(h) if h.group_id != cfg.group_id => {
+            Some("another communicator group (its group id is not the one the coordinator gave)".into())
+        }
+        Ok(h) if h.rank != prev => Some(format!("rank {} is not my predecessor {prev}", h.rank)),
+        Ok(_) => None,
+    };
+    match refusal {
+        Some(why) => {
+            tracing::warn!(%from, rank = cfg.rank, reason = %why, "ring handshake refused");
+            let mut s = s;
+            s.set_write_timeout(Some(HELLO_DEADLINE)).ok();
+            let _ = write_verdict(&mut s, Verdict::Refused, &why);
+            None
+        }
+        None => Some(s),
     }
 }
 
@@ -203,14 +299,19 @@ fn connect_successor(cfg: &TcpGroupConfig, deadline: Instant) -> Result<TcpStrea
         match TcpStream::connect_timeout(&addr, Duration::from_millis(500)) {
             Ok(mut s) => {
                 let peer = format!("collective: rank {next} ({addr_text})");
-                s.set_read_timeout(Some(cfg.timeout)).ok();
                 s.set_write_timeout(Some(cfg.timeout)).ok();
                 write_hello(&mut s, cfg).map_err(io_err(peer.clone()))?;
+                // The whole verdict within the timeout, not each of its reads.
+                let mut answer = ReadUntil { socket: &s, deadline: Instant::now() + cfg.timeout };
+                let verdict_err = |e: std::io::Error| {
+                    Error::Invalid(format!("{peer}: no handshake verdict: {} (after {:?})", describe(&e), cfg.timeout))
+                };
                 let mut verdict = [0u8; 1];
-                s.read_exact(&mut verdict).map_err(io_err(peer.clone()))?;
-                let len = read_u32(&mut s).map_err(io_err(peer.clone()))? as usize;
+                answer.read_exact(&mut verdict).map_err(verdict_err)?;
+                let len = read_u32(&mut answer).map_err(verdict_err)? as usize;
                 let mut reason = vec![0u8; len.min(4096)];
-                s.read_exact(&mut reason).map_err(io_err(peer.clone()))?;
+                answer.read_exact(&mut reason).map_err(verdict_err)?;
+                s.set_read_timeout(Some(cfg.timeout)).ok();
                 if verdict[0] != Verdict::Accepted as u8 {
                     return Err(Error::Invalid(format!(
                         "{peer} refused the connection: {}",
@@ -303,7 +404,7 @@ fn writer_loop(mut stream: TcpStream, rx: Receiver<ToWriter>, error: Arc<Mutex<O
                 let header = (len as u32).to_le_bytes();
                 if let Err(e) = stream.write_all(&header).and_then(|_| stream.write_all(as_bytes(chunk))) {
                     if let Ok(mut slot) = error.lock() {
-                        *slot = Some(format!("collective: sending to {next}: {e}"));
+                        *slot = Some(format!("collective: sending to {next}: {}", describe(&e)));
                     }
                     return;
                 }
@@ -339,13 +440,7 @@ pub(super) fn reader_loop(
             buf.resize(len, 0.0);
             stream.read_exact(as_bytes_mut(&mut buf)).map(|_| buf)
         });
-        let msg = read.map_err(|e| {
-            let what = match e.kind() {
-                ErrorKind::UnexpectedEof => "closed the connection".to_string(),
-                _ => e.to_string(),
-            };
-            format!("collective: receiving from {prev}: {what}")
-        });
+        let msg = read.map_err(|e| format!("collective: receiving from {prev}: {}", describe(&e)));
         let failed = msg.is_err();
         if frames.send(msg).is_err() || failed {
             return;
@@ -360,7 +455,7 @@ impl TcpLink {
             Ok(Err(msg)) => return Err(Error::Invalid(msg)),
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
                 return Err(Error::Invalid(format!(
-                    "collective: receiving from {}: no data within {:?}",
+                    "collective: receiving from {}: timed out, no data within {:?}",
                     self.prev, self.timeout
                 )));
             }

@@ -781,3 +781,75 @@ fn a_frame_longer_than_a_chunk_is_refused_before_it_is_allocated() {
     assert!(msg.contains("receiving from rank 1") && msg.contains("over the 262144 of a ring chunk"), "{msg}");
     reader.join().unwrap();
 }
+
+/// Strangers reach a rank's ring port before its predecessor does: one connects and says
+/// nothing, one drips a plausible hello a byte every 300 ms (longer than the 5 s hello deadline
+/// in all). Their hellos are read on their own threads, so the ring forms as fast as without
+/// them, both are dropped at the deadline, and the sum is right.
+#[test]
+fn a_silent_stranger_and_a_dripping_one_neither_delay_nor_break_the_ring() {
+    use std::io::{Read, Write};
+    let cfgs = tcp_configs(2, "secret", Duration::from_secs(30));
+    let port = cfgs[0].1.local_addr().unwrap();
+    let mut silent = std::net::TcpStream::connect(port).unwrap();
+    let mut dripper = std::net::TcpStream::connect(port).unwrap();
+    let drip = std::thread::spawn(move || {
+        let mut hello = b"HYWR".to_vec();
+        for v in [2u32, 1, 2] {
+            hello.extend_from_slice(&v.to_le_bytes());
+        }
+        hello.extend_from_slice(&[0; 8]);
+        hello.extend_from_slice(&6u32.to_le_bytes());
+        hello.extend_from_slice(b"secret");
+        let started = Instant::now();
+        for b in hello {
+            if dripper.write_all(&[b]).is_err() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(300));
+        }
+        // How long it was kept: until its writes failed, or it ran out of bytes.
+        (started.elapsed(), dripper)
+    });
+    std::thread::sleep(Duration::from_millis(100));
+
+    let started = Instant::now();
+    let group: Vec<TcpCollective> = cfgs
+        .into_iter()
+        .map(|(cfg, l)| std::thread::spawn(move || TcpCollective::connect_with(&cfg, l)))
+        .collect::<Vec<_>>()
+        .into_iter()
+        .map(|h| h.join().unwrap().expect("the ring forms despite the strangers"))
+        .collect();
+    let formed = started.elapsed();
+    assert!(formed < Duration::from_secs(2), "the ring took {formed:?} to form");
+    let data = vec![vec![1.0f32; 1000], vec![2.0f32; 1000]];
+    for got in all_reduce_on(group, &data) {
+        assert!(got.iter().all(|&v| v == 3.0), "wrong sum: {:?}", &got[..4]);
+    }
+
+    // Both strangers were dropped at their hello deadline (EOF here), not kept for the 30 s.
+    silent.set_read_timeout(Some(Duration::from_secs(15))).unwrap();
+    let dropped = silent.read(&mut [0u8; 64]);
+    assert!(matches!(dropped, Ok(0) | Err(_)), "the silent stranger got {dropped:?}");
+    assert!(started.elapsed() < Duration::from_secs(8), "the silent stranger was kept {:?}", started.elapsed());
+    let (kept, mut dripper) = drip.join().unwrap();
+    dripper.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    assert!(matches!(dripper.read(&mut [0u8; 64]), Ok(0) | Err(_)), "the dripper got a verdict");
+    assert!(kept < Duration::from_secs(9), "the dripper was kept {kept:?}");
+}
+
+/// A successor that accepts the connection and never answers the hello: the error says it
+/// timed out and names the rank, instead of "Resource temporarily unavailable (os error 11)".
+#[test]
+fn a_successor_that_never_answers_is_a_timeout_naming_it() {
+    let mut cfgs = tcp_configs(2, "secret", Duration::from_millis(800));
+    let (cfg, listener) = cfgs.remove(0);
+    // Rank 1's port accepts (the kernel does) but nobody reads or answers.
+    let _mute = cfgs.remove(0);
+    let started = Instant::now();
+    let err = TcpCollective::connect_with(&cfg, listener).map(|_| ()).expect_err("no ring without rank 1").to_string();
+    assert!(err.contains("rank 1 (127.0.0.1:") && err.contains("timed out"), "{err}");
+    assert!(!err.contains("os error"), "{err}");
+    assert!(started.elapsed() < Duration::from_secs(5), "took {:?}", started.elapsed());
+}
