@@ -1,13 +1,14 @@
 //! The multi-process commands: `launch` (a coordinator and every worker on this machine),
 //! `coordinator` and `worker` (the two halves, for clusters), `status` and `job`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use coordinator::accept::GrpcLimits;
 use coordinator::pb::coordinator_client::CoordinatorClient;
-use coordinator::{JobSpec, ResumeFrom, pb};
+use coordinator::{JobSpec, ResumeFrom, ServeOptions, TlsIdentity, pb};
 use indicatif::{ProgressBar, ProgressStyle};
 use trainer::config::{CollectiveBackend, JobConfig};
 use trainer::data::pipeline;
@@ -34,6 +35,21 @@ fn job_spec(cfg: &JobConfig, token: &str) -> JobSpec {
         config_hash: cfg.hash(),
         stage: cfg.job.stage,
         keep_last: cfg.checkpoint.keep_last,
+    }
+}
+
+/// How the gRPC server guards itself for this job: calls may wait as long as the job's own
+/// timers let them (a `Register` through the rendezvous, a `ReportCheckpoint` through the
+/// slowest rank's upload), and every worker needs a connection.
+fn serve_options(cfg: &JobConfig, tls: Option<TlsIdentity>) -> ServeOptions {
+    let longest_wait = cfg.cluster.rendezvous_timeout_s.max(2.0 * cfg.checkpoint.upload_timeout_s);
+    let defaults = ServeOptions::default();
+    let max_connections = defaults.limits.max_connections.max(2 * cfg.cluster.world_size() + 64);
+    ServeOptions {
+        tls,
+        request_timeout: Duration::from_secs_f64(longest_wait + 60.0),
+        limits: GrpcLimits { max_connections, ..defaults.limits.clone() },
+        ..defaults
     }
 }
 
@@ -131,10 +147,18 @@ pub fn launch(args: &ConfigArgs, launch: &LaunchArgs) -> Result<()> {
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
     let exe = std::env::current_exe().context("finding the hyworld binary")?;
 
+    if !cfg.cluster.tls_cert.is_empty() {
+        tracing::warn!(
+            "cluster.tls_cert is set, but `hyworld launch` serves its workers on 127.0.0.1 only, in plaintext; \
+             TLS is for `hyworld coordinator`"
+        );
+    }
+
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let status = rt.block_on(async {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-        let coord = coordinator::serve(job_spec(&cfg, &token), checkpoints, resume_from(launch.resume.clone()), listener)?;
+        let resume = resume_from(launch.resume.clone());
+        let coord = coordinator::serve(job_spec(&cfg, &token), checkpoints, resume, listener, serve_options(&cfg, None))?;
         let metrics = serve_metrics(&launch.metrics_addr, coord.job()).await?;
         let launch_file = write_launch_file(&cfg, &coord.url(), &metrics, &token)?;
         tracing::info!(coordinator = %coord.url(), %metrics, launch = %launch_file.display(), logs = %logs.display(), "job launched");
@@ -146,6 +170,9 @@ pub fn launch(args: &ConfigArgs, launch: &LaunchArgs) -> Result<()> {
                 .args(["worker", "--coordinator", &coord.url(), "--ring-host", "127.0.0.1"])
                 .args(["--node-id", &format!("node{}", slot.node), "--device", &slot.device.to_string()])
                 .env("HYWORLD_TOKEN", &token)
+                // Its coordinator is plaintext on 127.0.0.1 (see above), whatever CA the user's
+                // environment names for other coordinators.
+                .env_remove("HYWORLD_TLS_CA")
                 .env("HYWORLD_LOG_FORMAT", std::env::var("HYWORLD_LOG_FORMAT").unwrap_or_default())
                 .env("RUST_BACKTRACE", "0")
                 .stdout(Stdio::from(log.try_clone()?))
@@ -286,13 +313,16 @@ pub fn coordinator(args: &ConfigArgs, c: &CoordinatorArgs) -> Result<()> {
     if c.token.is_empty() {
         bail!("the coordinator needs a job token: --token or HYWORLD_TOKEN");
     }
+    let tls = cfg.cluster.read_tls_files()?.map(|(cert_pem, key_pem)| TlsIdentity { cert_pem, key_pem });
     let checkpoints = Storage::open_with(&cfg.checkpoint.url, &cfg.checkpoint.storage_options())?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let status = rt.block_on(async {
         let listener = tokio::net::TcpListener::bind(&c.listen)
             .await
             .with_context(|| format!("coordinator: cannot listen on {}", c.listen))?;
-        let coord = coordinator::serve(job_spec(&cfg, &c.token), checkpoints, resume_from(c.resume.clone()), listener)?;
+        let resume = resume_from(c.resume.clone());
+        let coord =
+            coordinator::serve(job_spec(&cfg, &c.token), checkpoints, resume, listener, serve_options(&cfg, tls))?;
         let metrics = serve_metrics(&c.metrics_listen, coord.job()).await?;
         // The one line a script needs to find us.
         println!("coordinator {} metrics {metrics}", coord.url());
@@ -310,6 +340,7 @@ pub fn coordinator(args: &ConfigArgs, c: &CoordinatorArgs) -> Result<()> {
 
 pub struct WorkerArgs {
     pub coordinator: Option<String>,
+    pub tls_ca: Option<PathBuf>,
     pub token: String,
     pub node_id: Option<String>,
     pub device: Option<u32>,
@@ -330,6 +361,7 @@ pub fn worker(w: &WorkerArgs) -> Result<()> {
     let device = w.device.or(env.local_rank.map(|r| r as u32)).unwrap_or(0);
     let opts = worker::WorkerOptions {
         coordinator,
+        tls_ca: w.tls_ca.clone(),
         token: w.token.clone(),
         node_id,
         device_index: device,
@@ -345,15 +377,15 @@ pub fn worker(w: &WorkerArgs) -> Result<()> {
     Ok(())
 }
 
-async fn client(url: &str) -> Result<CoordinatorClient<tonic::transport::Channel>> {
-    Ok(worker::session::connect(url, Duration::from_secs(5)).await?)
+async fn client(url: &str, tls_ca: Option<&Path>) -> Result<CoordinatorClient<tonic::transport::Channel>> {
+    Ok(worker::session::connect(url, tls_ca, Duration::from_secs(5)).await?)
 }
 
 /// `hyworld status`: the job as the coordinator sees it.
-pub fn status(url: &str, token: &str, json: bool, watch: bool) -> Result<()> {
+pub fn status(url: &str, token: &str, tls_ca: Option<&Path>, json: bool, watch: bool) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     rt.block_on(async {
-        let mut c = client(url).await?;
+        let mut c = client(url, tls_ca).await?;
         loop {
             let s = c
                 .status(pb::StatusRequest { token: token.into() })
@@ -474,10 +506,10 @@ fn status_table(s: &pb::JobStatus) -> String {
 }
 
 /// `hyworld job stop|checkpoint`.
-pub fn command(url: &str, token: &str, action: pb::Action) -> Result<()> {
+pub fn command(url: &str, token: &str, tls_ca: Option<&Path>, action: pb::Action) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     rt.block_on(async {
-        let mut c = client(url).await?;
+        let mut c = client(url, tls_ca).await?;
         let reply = c
             .command(pb::CommandRequest { token: token.into(), action: action as i32 })
             .await

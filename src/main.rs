@@ -135,6 +135,9 @@ enum Command {
         /// Seconds to keep trying to reach the coordinator at start.
         #[arg(long, default_value_t = 120.0)]
         connect_timeout_s: f64,
+        /// CA certificate (PEM) of a TLS coordinator (`cluster.tls_cert`); connects with https.
+        #[arg(long, env = "HYWORLD_TLS_CA")]
+        tls_ca: Option<PathBuf>,
     },
     /// Show a job's state: generation, step, per-rank heartbeats, throughput, last checkpoint.
     Status {
@@ -150,6 +153,9 @@ enum Command {
         /// Redraw every second until the job ends.
         #[arg(long)]
         watch: bool,
+        /// CA certificate (PEM) of a TLS coordinator; connects with https.
+        #[arg(long, env = "HYWORLD_TLS_CA")]
+        tls_ca: Option<PathBuf>,
     },
     /// Ask a running job to stop (after a final checkpoint) or to checkpoint now.
     Job {
@@ -159,6 +165,9 @@ enum Command {
         coordinator: String,
         #[arg(long, env = "HYWORLD_TOKEN", hide_env_values = true, default_value = "")]
         token: String,
+        /// CA certificate (PEM) of a TLS coordinator; connects with https.
+        #[arg(long, env = "HYWORLD_TLS_CA")]
+        tls_ca: Option<PathBuf>,
     },
     /// Draw PNG curves from runs' metrics: loss terms (log axis), learning rate, tokens/s;
     /// several runs are overlaid.
@@ -458,19 +467,29 @@ fn run() -> Result<()> {
         Command::Coordinator { config, listen, metrics_listen, token, resume } => {
             cluster::coordinator(&config, &cluster::CoordinatorArgs { listen, metrics_listen, token, resume })
         }
-        Command::Worker { coordinator, token, node_id, device, ring_host, connect_timeout_s } => {
-            cluster::worker(&cluster::WorkerArgs { coordinator, token, node_id, device, ring_host, connect_timeout_s })
+        Command::Worker { coordinator, token, node_id, device, ring_host, connect_timeout_s, tls_ca } => {
+            cluster::worker(&cluster::WorkerArgs {
+                coordinator,
+                tls_ca,
+                token,
+                node_id,
+                device,
+                ring_host,
+                connect_timeout_s,
+            })
         }
         Command::Plot { runs, out } => {
             let drawn = plot::plot(&runs, &out)?;
             println!("drew {} series from {} runs to {}", drawn.series, drawn.runs, out.display());
             Ok(())
         }
-        Command::Status { coordinator, token, json, watch } => cluster::status(&coordinator, &token, json, watch),
-        Command::Job { action, coordinator, token } => {
+        Command::Status { coordinator, token, json, watch, tls_ca } => {
+            cluster::status(&coordinator, &token, tls_ca.as_deref(), json, watch)
+        }
+        Command::Job { action, coordinator, token, tls_ca } => {
             let action =
                 if action == "stop" { coordinator::pb::Action::Stop } else { coordinator::pb::Action::Checkpoint };
-            cluster::command(&coordinator, &token, action)
+            cluster::command(&coordinator, &token, tls_ca.as_deref(), action)
         }
         Command::Export { checkpoint, out, max_shard_mib, dtype, vocab } => {
             commands::export(&checkpoint, &out, max_shard_mib, &dtype, &vocab)

@@ -5,8 +5,10 @@
 //! - [`job`]: the state and its rules (pure, unit-tested with time passed in);
 //! - [`service`]: that state behind the gRPC service of `proto/coordinator.proto`;
 //! - [`metrics`]: the Prometheus text endpoint;
-//! - [`ranks`]: rank assignment with a node's workers adjacent in the ring.
+//! - [`ranks`]: rank assignment with a node's workers adjacent in the ring;
+//! - [`accept`]: the accept loops of both listeners, which idle or slow clients cannot stall.
 
+pub mod accept;
 pub mod job;
 pub mod metrics;
 pub mod ranks;
@@ -14,7 +16,7 @@ pub mod service;
 
 pub use job::{Job, JobSpec, Phase};
 pub use ranks::{RankAssignment, WorkerSlot, assign_ranks};
-pub use service::{CoordinatorHandle, ResumeFrom, serve};
+pub use service::{CoordinatorHandle, ResumeFrom, ServeOptions, TlsIdentity, serve};
 
 /// The generated protocol types and gRPC client/server.
 pub mod pb {

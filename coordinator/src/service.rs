@@ -15,6 +15,7 @@ use tonic::{Request, Response, Status};
 use trainer::checkpoint;
 use trainer::storage::Storage;
 
+use crate::accept::{GrpcLimits, grpc_incoming};
 use crate::job::{Job, JobSpec, Refusal, ReportOutcome};
 use crate::pb::coordinator_server::{Coordinator, CoordinatorServer};
 use crate::{Error, pb};
@@ -221,18 +222,65 @@ impl Coordinator for Shared {
     }
 }
 
+/// The certificate chain and private key (PEM) the gRPC server presents.
+#[derive(Clone)]
+pub struct TlsIdentity {
+    pub cert_pem: Vec<u8>,
+    pub key_pem: Vec<u8>,
+}
+
+impl std::fmt::Debug for TlsIdentity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TlsIdentity")
+            .field("cert_pem", &format!("{} bytes", self.cert_pem.len()))
+            .finish_non_exhaustive()
+    }
+}
+
+/// How the gRPC server guards itself, and whether it speaks TLS.
+#[derive(Clone, Debug)]
+pub struct ServeOptions {
+    /// Serve TLS with this identity; `None` serves plaintext HTTP/2.
+    pub tls: Option<TlsIdentity>,
+    /// The longest any call may run before it fails with `CANCELLED`. Calls wait on purpose
+    /// (a `Register` until the world is complete, a `ReportCheckpoint` until the commit), so
+    /// this must be longer than the job's rendezvous timeout and its checkpoint uploads.
+    pub request_timeout: Duration,
+    /// Calls in flight on one connection; more wait. A worker has at most four at once
+    /// (register or report, heartbeat, command, status).
+    pub calls_per_connection: usize,
+    /// HTTP/2 keep-alive: a ping this often, and a connection whose peer does not answer one
+    /// within as long again is closed (a hung or vanished client frees its slot).
+    pub keepalive: Duration,
+    /// Connection cap, and the deadline on a new connection's first bytes.
+    pub limits: GrpcLimits,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        ServeOptions {
+            tls: None,
+            request_timeout: Duration::from_secs(600),
+            calls_per_connection: 32,
+            keepalive: Duration::from_secs(10),
+            limits: GrpcLimits::default(),
+        }
+    }
+}
+
 /// A running coordinator.
 pub struct CoordinatorHandle {
     pub addr: SocketAddr,
+    tls: bool,
     shared: Shared,
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
     server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
 }
 
 impl CoordinatorHandle {
-    /// `http://addr`, for clients.
+    /// `http://addr`, or `https://addr` when serving TLS, for clients.
     pub fn url(&self) -> String {
-        format!("http://{}", self.addr)
+        format!("{}://{}", if self.tls { "https" } else { "http" }, self.addr)
     }
 
     /// The job right now.
@@ -272,6 +320,7 @@ pub fn serve(
     checkpoints: Storage,
     first: ResumeFrom,
     listener: tokio::net::TcpListener,
+    options: ServeOptions,
 ) -> Result<CoordinatorHandle, Error> {
     let addr = listener.local_addr().map_err(|e| Error::Server(e.to_string()))?;
     let job = Arc::new(Mutex::new(Job::new(spec, Instant::now())));
@@ -298,15 +347,25 @@ pub fn serve(
 
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let service = CoordinatorServer::new(shared.clone());
-    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    let server = tokio::spawn(tonic::transport::Server::builder().add_service(service).serve_with_incoming_shutdown(
-        incoming,
-        async {
-            let _ = rx.await;
-        },
-    ));
-    tracing::info!(%addr, "coordinator listening");
-    Ok(CoordinatorHandle { addr, shared, shutdown: Some(tx), server })
+    let mut builder = tonic::transport::Server::builder()
+        .timeout(options.request_timeout)
+        .concurrency_limit_per_connection(options.calls_per_connection)
+        .http2_keepalive_interval(Some(options.keepalive))
+        .http2_keepalive_timeout(Some(options.keepalive));
+    let tls = options.tls.is_some();
+    if let Some(identity) = options.tls {
+        // The handshake deadline: a client that stops halfway through it is dropped.
+        let config = tonic::transport::ServerTlsConfig::new()
+            .identity(tonic::transport::Identity::from_pem(identity.cert_pem, identity.key_pem))
+            .timeout(options.limits.first_bytes_within);
+        builder = builder.tls_config(config).map_err(|e| Error::Server(format!("TLS: {e}")))?;
+    }
+    let incoming = grpc_incoming(listener, options.limits);
+    let server = tokio::spawn(builder.add_service(service).serve_with_incoming_shutdown(incoming, async {
+        let _ = rx.await;
+    }));
+    tracing::info!(%addr, tls, "coordinator listening");
+    Ok(CoordinatorHandle { addr, tls, shared, shutdown: Some(tx), server })
 }
 
 impl CoordinatorHandle {

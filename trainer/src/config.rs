@@ -523,6 +523,12 @@ pub struct ClusterConfig {
     /// A rank whose compute time stays above this multiple of the median for a whole window is
     /// named in a warning.
     pub straggler_factor: f64,
+    /// PEM certificate chain `hyworld coordinator` presents on its gRPC port; with
+    /// `tls_key` it serves TLS only (clients pass `--tls-ca`). Empty: plaintext. Read when the
+    /// coordinator starts; workers receive the path with the config but never open it.
+    pub tls_cert: String,
+    /// PEM private key of `tls_cert`.
+    pub tls_key: String,
 }
 
 impl Default for ClusterConfig {
@@ -543,6 +549,8 @@ impl Default for ClusterConfig {
             max_restarts: 3,
             straggler_window: 20,
             straggler_factor: 1.5,
+            tls_cert: String::new(),
+            tls_key: String::new(),
         }
     }
 }
@@ -809,6 +817,23 @@ impl ClusterConfig {
 
     pub fn collective_timeout(&self) -> std::time::Duration {
         std::time::Duration::from_secs_f64(self.collective_timeout_s)
+    }
+
+    /// The coordinator's TLS certificate chain and key (PEM), `None` for plaintext. The error
+    /// names the field whose file is missing or is not PEM.
+    pub fn read_tls_files(&self) -> Result<Option<(Vec<u8>, Vec<u8>)>> {
+        if self.tls_cert.is_empty() && self.tls_key.is_empty() {
+            return Ok(None);
+        }
+        let read = |field: &str, path: &str| {
+            let bytes =
+                std::fs::read(path).map_err(|e| Error::config(field, format!("{path}: cannot read it: {e}")))?;
+            if !String::from_utf8_lossy(&bytes).contains("-----BEGIN ") {
+                return Err(Error::config(field, format!("{path} is not a PEM file (no -----BEGIN line)")));
+            }
+            Ok(bytes)
+        };
+        Ok(Some((read("cluster.tls_cert", &self.tls_cert)?, read("cluster.tls_key", &self.tls_key)?)))
     }
 }
 
@@ -1089,6 +1114,13 @@ impl JobConfig {
                 ),
             ));
         }
+        // TLS needs both halves; whether the files exist is checked where they are read (the
+        // coordinator), since workers validate the same config on hosts without them.
+        match (self.cluster.tls_cert.is_empty(), self.cluster.tls_key.is_empty()) {
+            (false, true) => return Err(Error::config("cluster.tls_key", "is empty but cluster.tls_cert is set")),
+            (true, false) => return Err(Error::config("cluster.tls_cert", "is empty but cluster.tls_key is set")),
+            _ => {}
+        }
         Ok(())
     }
 }
@@ -1318,5 +1350,34 @@ mod tests {
         assert!(a.changed_fields(&a.clone()).is_empty());
         assert!(field_matches("optim.lr", "optim") && field_matches("optim.lr", "optim.lr"));
         assert!(!field_matches("optim.lr", "opt") && !field_matches("optim", "optim.lr"));
+    }
+
+    #[test]
+    fn tls_needs_both_files_and_a_missing_or_non_pem_one_is_named() {
+        for (kv, field) in
+            [("cluster.tls_cert=/c.pem", "cluster.tls_key"), ("cluster.tls_key=/k.pem", "cluster.tls_cert")]
+        {
+            let err = JobConfig::from_toml_with_overrides("", "t", &[kv.into()]).unwrap_err().to_string();
+            assert!(err.starts_with(field), "{kv}: {err}");
+        }
+        assert_eq!(JobConfig::default().cluster.read_tls_files().unwrap(), None);
+        let dir = tempfile::tempdir().unwrap();
+        let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
+        std::fs::write(&cert, "-----BEGIN CERTIFICATE-----\nMIIB\n-----END CERTIFICATE-----\n").unwrap();
+        let mut c = ClusterConfig {
+            tls_cert: cert.display().to_string(),
+            tls_key: key.display().to_string(),
+            ..ClusterConfig::default()
+        };
+        let err = c.read_tls_files().unwrap_err().to_string();
+        assert!(err.starts_with("cluster.tls_key") && err.contains("key.pem: cannot read it"), "{err}");
+        std::fs::write(&key, "not a key").unwrap();
+        let err = c.read_tls_files().unwrap_err().to_string();
+        assert!(err.starts_with("cluster.tls_key") && err.contains("is not a PEM file"), "{err}");
+        std::fs::write(&key, "-----BEGIN PRIVATE KEY-----\nMC4\n-----END PRIVATE KEY-----\n").unwrap();
+        let (cert_pem, key_pem) = c.read_tls_files().unwrap().expect("both files");
+        assert!(cert_pem.starts_with(b"-----BEGIN CERTIFICATE") && key_pem.starts_with(b"-----BEGIN PRIVATE KEY"));
+        c.tls_cert = dir.path().join("missing.pem").display().to_string();
+        assert!(c.read_tls_files().unwrap_err().to_string().starts_with("cluster.tls_cert"));
     }
 }

@@ -7,12 +7,13 @@
 //! sockets down), the training loop fails fast with `Aborted`, and the worker rejoins.
 
 use std::net::TcpListener;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use coordinator::pb;
 use coordinator::pb::coordinator_client::CoordinatorClient;
-use tonic::transport::Channel;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 use trainer::checkpoint;
 use trainer::checkpoint::commit::{Committed, Committer};
 use trainer::collective::Collective;
@@ -27,8 +28,11 @@ use crate::Error;
 /// How this worker joins a job.
 #[derive(Clone, Debug)]
 pub struct WorkerOptions {
-    /// `http://host:port` (or `host:port`) of the coordinator.
+    /// `http://host:port`, `https://host:port` (or `host:port`) of the coordinator.
     pub coordinator: String,
+    /// The CA certificate (PEM) that signed a TLS coordinator's certificate; with it the
+    /// worker speaks TLS (`host:port` means `https://host:port`).
+    pub tls_ca: Option<PathBuf>,
     pub token: String,
     /// The host this worker runs on; a node's workers get adjacent ranks.
     pub node_id: String,
@@ -106,25 +110,51 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// `host:port` → `http://host:port`.
-pub fn coordinator_url(address: &str) -> String {
-    if address.contains("://") { address.to_string() } else { format!("http://{address}") }
+/// `host:port` → `http://host:port`, or `https://host:port` for a TLS client.
+pub fn coordinator_url(address: &str, tls: bool) -> String {
+    match (address.contains("://"), tls) {
+        (true, _) => address.to_string(),
+        (false, false) => format!("http://{address}"),
+        (false, true) => format!("https://{address}"),
+    }
 }
 
-/// Connect to the coordinator, retrying until `timeout` (it may start after the workers).
+/// Connect to the coordinator, retrying until `timeout` (it may start after the workers); with
+/// `tls_ca`, over TLS, trusting the coordinator's certificate if that CA signed it for the host
+/// in `url`.
 ///
 /// HTTP/2 keep-alive pings (every 5 s, 5 s to answer, also while idle) make any call in flight
 /// fail when the coordinator is hung or cut off — a long-polling `Register` included — instead of
 /// waiting forever on a connection that looks open.
-pub async fn connect(url: &str, timeout: Duration) -> Result<CoordinatorClient<Channel>, Error> {
+pub async fn connect(url: &str, tls_ca: Option<&Path>, timeout: Duration) -> Result<CoordinatorClient<Channel>, Error> {
     let deadline = Instant::now() + timeout;
-    let url = coordinator_url(url);
-    let endpoint = Channel::from_shared(url.clone())
+    let url = coordinator_url(url, tls_ca.is_some());
+    let mut endpoint = Channel::from_shared(url.clone())
         .map_err(|e| Error::Coordinator(format!("coordinator address {url}: {e}")))?
         .http2_keep_alive_interval(Duration::from_secs(5))
         .keep_alive_timeout(Duration::from_secs(5))
         .keep_alive_while_idle(true)
         .connect_timeout(Duration::from_secs(5));
+    match (url.starts_with("https://"), tls_ca) {
+        (true, Some(ca)) => {
+            let pem = std::fs::read(ca).map_err(|e| Error::Refused(format!("--tls-ca {}: {e}", ca.display())))?;
+            let tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem));
+            endpoint =
+                endpoint.tls_config(tls).map_err(|e| Error::Refused(format!("--tls-ca {}: {e}", ca.display())))?;
+        }
+        (true, None) => {
+            return Err(Error::Refused(format!(
+                "{url} is TLS: pass --tls-ca (or HYWORLD_TLS_CA) with the CA certificate that signed the coordinator's"
+            )));
+        }
+        (false, Some(ca)) => {
+            return Err(Error::Refused(format!(
+                "--tls-ca {} is set but the coordinator address {url} is plaintext: use https://",
+                ca.display()
+            )));
+        }
+        (false, None) => {}
+    }
     loop {
         match endpoint.connect().await {
             Ok(channel) => return Ok(CoordinatorClient::new(channel)),
@@ -162,8 +192,8 @@ pub fn run(opts: &WorkerOptions) -> Result<TrainSummary, Error> {
         .enable_all()
         .build()
         .map_err(|e| Error::Coordinator(format!("cannot start the runtime: {e}")))?;
-    let url = coordinator_url(&opts.coordinator);
-    let client = rt.block_on(connect(&url, opts.connect_timeout))?;
+    let url = coordinator_url(&opts.coordinator, opts.tls_ca.is_some());
+    let client = rt.block_on(connect(&url, opts.tls_ca.as_deref(), opts.connect_timeout))?;
     let mut reason = String::new();
     loop {
         // A fresh ring port per generation: the old one may still be in TIME_WAIT on a peer.
