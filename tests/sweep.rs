@@ -156,8 +156,11 @@ fn each_variant_drops_its_tokens_and_switches_its_loss_terms_off() {
     let curve = metrics(root, "t-lwm-s1-cofinetune");
     std::fs::remove_file(&cell).unwrap();
     std::fs::remove_dir_all(root.join("sweep/checkpoints/t-lwm-s1-cofinetune/step-000000004")).unwrap();
+    // A cell killed while it was being evaluated trains nothing again.
+    std::fs::remove_file(root.join("sweep/cells/wam-s1.json")).unwrap();
     let stdout = sweep_ok(&path);
     assert_eq!(outcome(&stdout, "hybrid-s1"), "finished earlier, reused");
+    assert_eq!(outcome(&stdout, "wam-s1"), "ran (pre-training done earlier, co-fine-tuning done earlier)");
     assert_eq!(outcome(&stdout, "lwm-s1"), "ran (pre-training done earlier, co-fine-tuning resumed from step 2)");
     assert_same_curve("resumed co-fine-tuning", &curve, &metrics(root, "t-lwm-s1-cofinetune"));
     let scores = |text: &str| serde_json::from_str::<serde_json::Value>(text).unwrap()["conditions"].clone();
