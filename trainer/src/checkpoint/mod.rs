@@ -14,7 +14,7 @@
 pub mod commit;
 pub mod weights;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
 
@@ -328,8 +328,22 @@ impl Verified {
         if manifest.world_size == 0 {
             return Err(Error::format(&location, "world_size is 0"));
         }
+        // A checkpoint of N ranks lists 3N + 1 files: a world_size beyond the length of the
+        // list is refused before anything is sized by it (one of 2^63 ranks made
+        // `expected_files` ask for 300 GB); below that, the first missing file is named.
+        let listed = manifest.files.len();
+        if manifest.world_size > listed {
+            return Err(Error::format(
+                &location,
+                format!(
+                    "world_size {} but only {listed} files listed (a checkpoint of N ranks lists 3N + 1)",
+                    manifest.world_size
+                ),
+            ));
+        }
+        let names: BTreeSet<&str> = manifest.files.iter().map(|f| f.name.as_str()).collect();
         for name in expected_files(manifest.world_size) {
-            if !manifest.files.iter().any(|f| f.name == name) {
+            if !names.contains(name.as_str()) {
                 return Err(Error::format(
                     &location,
                     format!("lists no {name} (a checkpoint of {} ranks has it)", manifest.world_size),
@@ -403,9 +417,9 @@ impl Verified {
 /// and config.toml hashes to the recorded config hash.
 pub fn verify(dir: &Storage) -> Result<CheckpointManifest> {
     let v = Verified::open(dir)?;
+    let states: BTreeSet<String> = (0..v.manifest.world_size).map(state_file).collect();
     for entry in &v.manifest.files {
-        let is_state = (0..v.manifest.world_size).any(|r| entry.name == state_file(r));
-        if !is_state && entry.name != CONFIG_FILE {
+        if !states.contains(&entry.name) && entry.name != CONFIG_FILE {
             v.read(&entry.name)?;
         }
     }
@@ -434,8 +448,12 @@ pub fn latest(base: &Storage, job: &str) -> Result<Option<String>> {
 /// Load a checkpoint from its directory URL, every file verified on the bytes that are parsed
 /// (as [`verify`] checks them).
 pub fn load(url: &str) -> Result<CheckpointData> {
-    let dir = Storage::open(url)?;
-    let v = Verified::open(&dir)?;
+    load_from(&Storage::open(url)?)
+}
+
+/// [`load`] from an opened checkpoint directory.
+pub fn load_from(dir: &Storage) -> Result<CheckpointData> {
+    let v = Verified::open(dir)?;
     let world = v.manifest.world_size;
     let (model, model_config_json) = v.model()?;
     let (mut optimizer, mut optimizer_step) = (Vec::new(), 0);
@@ -478,7 +496,12 @@ pub struct CheckpointModel {
 /// nothing else: the optimizer and state files are not read (what `--init` and `export` need).
 /// Each file is checked against the manifest on the very bytes that are then parsed.
 pub fn load_model(url: &str) -> Result<CheckpointModel> {
-    let v = Verified::open(&Storage::open(url)?)?;
+    load_model_from(&Storage::open(url)?)
+}
+
+/// [`load_model`] from an opened checkpoint directory.
+pub fn load_model_from(dir: &Storage) -> Result<CheckpointModel> {
+    let v = Verified::open(dir)?;
     let (model, model_config_json) = v.model()?;
     let config_toml = v.config()?;
     Ok(CheckpointModel { model, model_config_json, config_toml, stage: v.manifest.stage })
@@ -714,6 +737,27 @@ mod tests {
             f.sha256 = sha256_hex(&bytes);
         }
         base.put(&path, serde_json::to_vec(&m).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn a_manifest_claiming_more_ranks_than_it_lists_files_for_is_refused_before_sizing_anything() {
+        // Found by tests/fuzz.rs: `"world_size": 9223372036854775807` made verification build
+        // the list of 3 × 2^63 expected file names (a capacity-overflow panic, or with a smaller
+        // number an allocation of hundreds of GB).
+        let tmp = tempfile::tempdir().unwrap();
+        let base = Storage::open(tmp.path().to_str().unwrap()).unwrap();
+        let dir = "w/step-000000003";
+        save(&base, 3, &sample("w")).unwrap();
+        for world in [i64::MAX as usize, 1 << 36, 5] {
+            rewrite_manifest(&base, dir, |m| m.world_size = world);
+            let e = verify(&base.child(dir)).unwrap_err().to_string();
+            assert!(e.contains(&format!("world_size {world} but only 4 files listed")), "{e}");
+            assert!(load(base.child(dir).url()).is_err());
+        }
+        // Within the list's length, the first file such a world would have is named.
+        rewrite_manifest(&base, dir, |m| m.world_size = 2);
+        let e = verify(&base.child(dir)).unwrap_err().to_string();
+        assert!(e.contains("lists no model-00001-of-00002.safetensors"), "{e}");
     }
 
     #[test]

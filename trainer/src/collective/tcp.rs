@@ -300,8 +300,7 @@ fn writer_loop(mut stream: TcpStream, rx: Receiver<ToWriter>, error: Arc<Mutex<O
                 // Safety: `RingLink::send`'s contract keeps the memory alive and unchanged
                 // until the flush that follows it, which waits for this write.
                 let chunk = unsafe { std::slice::from_raw_parts(ptr, len) };
-                let header = (len as u32).to_le_bytes();
-                if let Err(e) = stream.write_all(&header).and_then(|_| stream.write_all(as_bytes(chunk))) {
+                if let Err(e) = write_frame(&mut stream, chunk) {
                     if let Ok(mut slot) = error.lock() {
                         *slot = Some(format!("collective: sending to {next}: {e}"));
                     }
@@ -315,6 +314,33 @@ fn writer_loop(mut stream: TcpStream, rx: Receiver<ToWriter>, error: Arc<Mutex<O
     }
 }
 
+/// One frame of the ring's wire format: the value count (u32 LE), then the values (f32 LE).
+pub fn write_frame(stream: &mut impl Write, chunk: &[f32]) -> std::io::Result<()> {
+    stream.write_all(&(chunk.len() as u32).to_le_bytes())?;
+    stream.write_all(as_bytes(chunk))
+}
+
+/// The next frame written by [`write_frame`], into the buffer `buffer` gives (resized); it is
+/// asked for only once the header has arrived, so that the reader thread, blocked on the header
+/// meanwhile, gets the buffer the caller has handed back by then.
+pub fn read_frame(stream: &mut impl Read, buffer: impl FnOnce() -> Vec<f32>) -> std::io::Result<Vec<f32>> {
+    let mut header = [0u8; 4];
+    stream.read_exact(&mut header)?;
+    let len = u32::from_le_bytes(header) as usize;
+    // Every frame is at most one ring chunk: refuse a larger length before allocating what the
+    // wire says (4 bytes could otherwise ask for 16 GiB).
+    if len > ring::CHUNK_ELEMS {
+        return Err(std::io::Error::new(
+            ErrorKind::InvalidData,
+            format!("a frame of {len} values, over the {} of a ring chunk", ring::CHUNK_ELEMS),
+        ));
+    }
+    let mut buf = buffer();
+    buf.resize(len, 0.0);
+    stream.read_exact(as_bytes_mut(&mut buf))?;
+    Ok(buf)
+}
+
 /// Frames from the predecessor, read ahead on their own thread so that receiving overlaps the
 /// adding and forwarding done by the caller. Buffers come back through `recycle`.
 pub(super) fn reader_loop(
@@ -324,21 +350,7 @@ pub(super) fn reader_loop(
     prev: String,
 ) {
     loop {
-        let mut header = [0u8; 4];
-        let read = stream.read_exact(&mut header).and_then(|_| {
-            let len = u32::from_le_bytes(header) as usize;
-            // Every frame is at most one ring chunk: refuse a larger length before allocating
-            // what the wire says (4 bytes could otherwise ask for 16 GiB).
-            if len > ring::CHUNK_ELEMS {
-                return Err(std::io::Error::new(
-                    ErrorKind::InvalidData,
-                    format!("a frame of {len} values, over the {} of a ring chunk", ring::CHUNK_ELEMS),
-                ));
-            }
-            let mut buf = recycle.try_recv().unwrap_or_default();
-            buf.resize(len, 0.0);
-            stream.read_exact(as_bytes_mut(&mut buf)).map(|_| buf)
-        });
+        let read = read_frame(&mut stream, || recycle.try_recv().unwrap_or_default());
         let msg = read.map_err(|e| {
             let what = match e.kind() {
                 ErrorKind::UnexpectedEof => "closed the connection".to_string(),

@@ -203,6 +203,20 @@ pub fn read_shard(bytes: &[u8], location: &str, index: &DatasetIndex) -> Result<
         .collect()
 }
 
+/// The bytes every sample of `index`'s shape takes in a shard at least (the tensors
+/// [`write_shard`] always writes, without the file header); `None` if it overflows.
+fn sample_bytes(index: &DatasetIndex) -> Option<u64> {
+    let latent = index.latent_shape.iter().try_fold(1u64, |a, &d| a.checked_mul(d as u64))?;
+    let steps = (index.future_steps as u64).checked_mul(2)?.checked_add(index.history_steps as u64)?;
+    // input_ids (i32) and modality (u8) per position, z2 (f32), 3 f32 per history, future and
+    // future_poses step, q_pos and length (i32) and command (u8).
+    (index.seq_len as u64)
+        .checked_mul(5)?
+        .checked_add(latent.checked_mul(4)?)?
+        .checked_add(steps.checked_mul(12)?)?
+        .checked_add(9)
+}
+
 /// A tokenized dataset opened through object storage; shards load on first use and stay cached.
 pub struct TokenDataset {
     storage: Storage,
@@ -227,12 +241,23 @@ impl TokenDataset {
         if index.format != FORMAT {
             return Err(Error::format(&location, format!("format is `{}`, expected `{FORMAT}`", index.format)));
         }
-        // Counts are bounded by the bytes that hold them before anything is sized by them (an
-        // index claiming 3e9 samples made the sampler allocate 24 GB): every sample stores at
-        // least its token ids (i32) and modalities (u8), 5 bytes per position.
+        // Counts and sizes are bounded by the bytes that hold them before anything is sized by
+        // them (an index claiming 3e9 samples made the sampler allocate 24 GB).
         if index.seq_len == 0 {
             return Err(Error::format(&location, "seq_len is 0"));
         }
+        // Token ids are I32 in the shards and the stages size the model by these sums and
+        // products, which overflowed silently in a release build (and panicked in a debug one).
+        let v = &index.vocab;
+        let vocab = [v.specials, v.language, v.visual, v.action].into_iter().try_fold(0u32, u32::checked_add);
+        if !vocab.is_some_and(|n| n <= i32::MAX as u32) {
+            return Err(Error::format(
+                &location,
+                format!("vocab {:?} has more ids than an i32 token id can name", index.vocab),
+            ));
+        }
+        let bytes_per_sample = sample_bytes(&index)
+            .ok_or_else(|| Error::format(&location, "seq_len, latent_shape and the step counts overflow"))?;
         let sizes = storage.object_sizes("")?;
         let mut starts = Vec::with_capacity(index.shards.len());
         let mut total: usize = 0;
@@ -240,13 +265,19 @@ impl TokenDataset {
             let size = *sizes
                 .get(&shard.file)
                 .ok_or_else(|| Error::format(&location, format!("lists shard {}, which is not there", shard.file)))?;
-            let at_most = size / (5 * index.seq_len as u64);
+            let at_most = size / bytes_per_sample;
             if shard.samples as u64 > at_most {
                 return Err(Error::format(
                     &location,
                     format!(
-                        "says {} holds {} samples; its {size} bytes hold at most {at_most} of seq_len {}",
-                        shard.file, shard.samples, index.seq_len
+                        "says {} holds {} samples; its {size} bytes hold at most {at_most} of {bytes_per_sample} \
+                         bytes each (seq_len {}, latent_shape {:?}, history_steps {}, future_steps {})",
+                        shard.file,
+                        shard.samples,
+                        index.seq_len,
+                        index.latent_shape,
+                        index.history_steps,
+                        index.future_steps
                     ),
                 ));
             }
@@ -306,5 +337,89 @@ impl TokenDataset {
         }
         let s = self.starts.partition_point(|&start| start <= i) - 1;
         Ok(self.shard(s)?[i - self.starts[s]].clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn index() -> DatasetIndex {
+        DatasetIndex {
+            format: FORMAT.into(),
+            seq_len: 6,
+            latent_shape: [1, 1, 1, 2],
+            vocab: VocabLayout { specials: 8, language: 4, visual: 4, action: 4 },
+            history_steps: 1,
+            future_steps: 2,
+            num_samples: 3,
+            shards: Vec::new(),
+            tokenizer_file: "tokenizer.json".into(),
+            vq_codebook_file: "vq_codebook.safetensors".into(),
+            source: "memory:///raw".into(),
+            latent_file: None,
+        }
+    }
+
+    /// A dataset of one shard of three samples in a memory store, with `edit` applied to its
+    /// index after the shard was written.
+    fn dataset(edit: impl FnOnce(&mut DatasetIndex)) -> Result<TokenDataset> {
+        let storage = Storage::open("memory:///").unwrap();
+        let mut index = index();
+        let samples: Vec<Sample> = (0..3)
+            .map(|i| Sample {
+                input_ids: vec![1, 9, 13, 17, 2, 0],
+                modality: vec![0, 1, 2, 3, 0, 0],
+                q_pos: 3,
+                length: 5,
+                z2: vec![i as f32, 0.5],
+                history: vec![[1.0, 0.0, 0.0]],
+                future: vec![[1.0, 0.0, 0.0]; 2],
+                future_poses: vec![[1.0, 0.0, 0.0]; 2],
+                command: 1,
+                origin: Some((0, i)),
+            })
+            .collect();
+        let bytes = write_shard(&samples, &index).unwrap();
+        index.shards.push(ShardEntry {
+            file: "shard-00000.safetensors".into(),
+            samples: 3,
+            sha256: sha256_hex(&bytes),
+        });
+        storage.put("shard-00000.safetensors", bytes).unwrap();
+        edit(&mut index);
+        storage.put(INDEX_FILE, serde_json::to_vec(&index).unwrap()).unwrap();
+        TokenDataset::open(storage)
+    }
+
+    #[test]
+    fn a_written_dataset_opens_and_reads_back() {
+        let d = dataset(|_| {}).unwrap();
+        assert_eq!(d.len(), 3);
+        assert_eq!(d.get(2).unwrap().z2, vec![2.0, 0.5]);
+        assert!(d.get(3).is_err());
+    }
+
+    #[test]
+    fn an_index_whose_vocabulary_or_latent_shape_overflows_is_refused_by_field() {
+        // Accepted before: the stages then sized the model by a wrapped sum or product.
+        let e = dataset(|i| i.vocab.action = u32::MAX).err().unwrap().to_string();
+        assert!(e.contains("index.json") && e.contains("vocab") && e.contains("i32"), "{e}");
+        let e = dataset(|i| i.latent_shape = [1 << 32, 1 << 32, 1, 1]).err().unwrap().to_string();
+        assert!(e.contains("latent_shape") && e.contains("overflow"), "{e}");
+    }
+
+    #[test]
+    fn an_index_whose_sample_shape_the_shard_cannot_hold_is_refused_before_reading_it() {
+        // A latent of 2^40 values per sample was accepted (the shard is only read on first
+        // use) and handed to the stages to size the model by.
+        for edit in [
+            (|i: &mut DatasetIndex| i.latent_shape = [1 << 10, 1 << 10, 1 << 10, 1 << 10]) as fn(&mut DatasetIndex),
+            |i| i.history_steps = 1 << 40,
+            |i| i.seq_len = 1 << 30,
+        ] {
+            let e = dataset(edit).err().unwrap().to_string();
+            assert!(e.contains("shard-00000.safetensors holds 3 samples") && e.contains("hold at most 0"), "{e}");
+        }
     }
 }
