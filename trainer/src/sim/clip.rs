@@ -1,6 +1,8 @@
 //! The raw driving clip: what a simulator (or a converter from a real driving log) hands to the
 //! tokenizer, and its on-disk safetensors form ("hyworld-raw-clip-v2", see docs/data-format.md;
-//! "hyworld-raw-clip-v1" files, without oncoming lanes, junctions and agent kinds, still read).
+//! "hyworld-raw-clip-v1" files, without oncoming lanes, junctions and agent kinds, still read;
+//! the per-frame presence of agents and the ego box are optional in both and default to what
+//! clips meant before they existed: every agent in every frame, the built-in car on the rear axle).
 //!
 //! The reader is strict on purpose: clips are written by other programs, and a shape or dtype
 //! mistake should fail loudly here, naming the file and tensor, rather than surface later as a
@@ -36,6 +38,25 @@ pub const AGENT_MOVING: u8 = 0;
 pub const AGENT_ONCOMING: u8 = 1;
 /// A parked or broken-down vehicle (zero speed all clip), on the shoulder or in a lane.
 pub const AGENT_PARKED: u8 = 2;
+/// A vehicle driving across the ego's route (on a cross street, through a junction): the
+/// scorer counts a collision with it only where the ego runs into it (`sim::pdms`).
+pub const AGENT_CROSSING: u8 = 3;
+
+/// The ego's scored box. Poses are the rear axle's; the box's centre lies
+/// `rear_axle_to_centre` metres ahead of it along the heading. The defaults (the built-in
+/// world's car, centred on the rear axle) are what clips without the metadata keys get.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EgoBox {
+    pub length: f64,
+    pub width: f64,
+    pub rear_axle_to_centre: f64,
+}
+
+impl Default for EgoBox {
+    fn default() -> Self {
+        EgoBox { length: super::world::VEHICLE_LENGTH, width: super::world::VEHICLE_WIDTH, rear_axle_to_centre: 0.0 }
+    }
+}
 
 /// Road geometry of a clip, enough to rasterise and to score driving: the ego's route (a road
 /// with `num_lanes` lanes in its direction and `oncoming_lanes` the other way, left of them)
@@ -203,6 +224,12 @@ pub struct Clip {
     pub num_agents: usize,
     /// `[num_agents]` `AGENT_*` (all `AGENT_MOVING` in v1 files).
     pub agent_kinds: Vec<u8>,
+    /// `[num_frames * num_agents]` whether agent `a` is in the scene at frame `f` (at
+    /// `f * num_agents + a`); its box at a frame where it is not is meaningless. All true for
+    /// files without an `agents_present` tensor.
+    pub agents_present: Vec<bool>,
+    /// The ego's box relative to its poses.
+    pub ego: EgoBox,
     pub road: Road,
     /// One short sentence describing the scene.
     pub description: String,
@@ -230,6 +257,11 @@ impl Clip {
     /// The `num_agents` agent boxes of frame `i`.
     pub fn frame_agents(&self, i: usize) -> &[[f32; 5]] {
         &self.agents[i * self.num_agents..(i + 1) * self.num_agents]
+    }
+
+    /// Whether agent `a` is in the scene at frame `i`.
+    pub fn present(&self, i: usize, a: usize) -> bool {
+        self.agents_present[i * self.num_agents + a]
     }
 
     /// Checks that every array agrees with `num_frames`, `height`, `width` and `num_agents`,
@@ -298,8 +330,23 @@ impl Clip {
         if self.agent_kinds.len() != self.num_agents {
             return Err(bad("agent_kinds", format!("{} kinds for {} agents", self.agent_kinds.len(), self.num_agents)));
         }
-        if let Some(k) = self.agent_kinds.iter().find(|&&k| k > AGENT_PARKED) {
-            return Err(bad("agent_kinds", format!("unknown kind {k} (must be 0..=2)")));
+        if let Some(k) = self.agent_kinds.iter().find(|&&k| k > AGENT_CROSSING) {
+            return Err(bad("agent_kinds", format!("unknown kind {k} (must be 0..=3)")));
+        }
+        if self.agents_present.len() != self.agents.len() {
+            return Err(bad(
+                "agents_present",
+                format!("{} flags, expected {frames} frames x {} agents", self.agents_present.len(), self.num_agents),
+            ));
+        }
+        let ego = &self.ego;
+        for (key, v) in [("ego_length", ego.length), ("ego_width", ego.width)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(key, format!("must be positive, got {v}")));
+            }
+        }
+        if !ego.rear_axle_to_centre.is_finite() {
+            return Err(bad("ego_rear_axle_to_centre", format!("must be finite, got {}", ego.rear_axle_to_centre)));
         }
         for j in &road.junctions {
             if j.centre.iter().chain([&j.station]).any(|v| !v.is_finite()) {
@@ -357,6 +404,22 @@ impl Clip {
             ),
             NamedTensor::f32("road_strips", vec![self.road.strips.len(), 6], strips),
         ];
+        // The optional parts are written only where they say something, so that a clip without
+        // them is the same bytes as before they existed.
+        let mut tensors = tensors;
+        if self.agents_present.contains(&false) {
+            tensors.push(NamedTensor::u8(
+                "agents_present",
+                vec![frames, self.num_agents],
+                self.agents_present.iter().map(|&p| p as u8).collect(),
+            ));
+        }
+        let default_ego = EgoBox::default();
+        let ego_keys = [
+            ("ego_length", self.ego.length, default_ego.length),
+            ("ego_width", self.ego.width, default_ego.width),
+            ("ego_rear_axle_to_centre", self.ego.rear_axle_to_centre, default_ego.rear_axle_to_centre),
+        ];
         // Written by `write_tensors` (metadata in key order), so a clip's bytes — and the
         // checksums of everything built from it — are a function of its contents.
         let metadata: BTreeMap<String, String> = [
@@ -371,6 +434,7 @@ impl Clip {
         ]
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
+        .chain(ego_keys.iter().filter(|(_, v, default)| v != default).map(|(k, v, _)| (k.to_string(), v.to_string())))
         .collect();
         write_tensors(&tensors, &metadata).map_err(|e| Error::format(format!("clip {}", self.id), e.to_string()))
     }
@@ -425,6 +489,13 @@ impl Clip {
         };
         let num_lanes = parse_u32("num_lanes")?;
         let oncoming_lanes = if v2 { parse_u32("oncoming_lanes")? } else { 0 };
+        let default_ego = EgoBox::default();
+        let optional = |key: &str, default: f64| if metadata.contains_key(key) { parse_meta(key) } else { Ok(default) };
+        let ego = EgoBox {
+            length: optional("ego_length", default_ego.length)?,
+            width: optional("ego_width", default_ego.width)?,
+            rear_axle_to_centre: optional("ego_rear_axle_to_centre", default_ego.rear_axle_to_centre)?,
+        };
 
         let frames_t = tensor(&file, location, "frames", Dtype::U8, 4)?;
         let (num_frames, height, width) = (frames_t.shape[0], frames_t.shape[1], frames_t.shape[2]);
@@ -498,6 +569,21 @@ impl Clip {
         } else {
             (vec![AGENT_MOVING; num_agents], Vec::new(), Vec::new())
         };
+        let agents_present = if file.tensor("agents_present").is_ok() {
+            let present_t = tensor(&file, location, "agents_present", Dtype::U8, 2)?;
+            if present_t.shape != [num_frames, num_agents] {
+                return Err(shape_error(location, "agents_present", &present_t.shape, "[F, A] (A from `agents`)"));
+            }
+            if let Some(v) = present_t.data.iter().find(|&&v| v > 1) {
+                return Err(Error::format(
+                    format!("{location}: agents_present"),
+                    format!("flag {v} is neither 0 (absent) nor 1 (present)"),
+                ));
+            }
+            present_t.data.iter().map(|&v| v == 1).collect()
+        } else {
+            vec![true; num_frames * num_agents]
+        };
 
         let clip = Clip {
             id: meta("id")?.to_string(),
@@ -512,6 +598,8 @@ impl Clip {
             agents: f32_arrays(agents_t.data),
             num_agents,
             agent_kinds,
+            agents_present,
+            ego,
             road: Road {
                 centerline: f32_arrays(road_t.data),
                 lane_width,
@@ -594,6 +682,8 @@ mod tests {
             agents: (0..f * a).map(|i| [i as f32, 1.0, 0.0, 4.5, 1.9]).collect(),
             num_agents: a,
             agent_kinds: vec![AGENT_MOVING, AGENT_PARKED],
+            agents_present: vec![true; f * a],
+            ego: EgoBox::default(),
             road: Road {
                 centerline: (0..10).map(|i| [i as f32, 0.0]).collect(),
                 lane_width: 3.5,
@@ -656,6 +746,7 @@ mod tests {
         let mut clip = small_clip();
         clip.agents.clear();
         clip.agent_kinds.clear();
+        clip.agents_present.clear();
         clip.num_agents = 0;
         let back = Clip::from_safetensors(&clip.to_safetensors().unwrap(), "mem").unwrap();
         assert_eq!(back, clip);
@@ -734,6 +825,93 @@ mod tests {
         let bad_turns = rewrite(&small_clip(), Some(("junction_turns", Dtype::U8, vec![2], vec![0, 1])), None, None);
         let err = Clip::from_safetensors(&bad_turns, "k").unwrap_err().to_string();
         assert!(err.contains("junction_turns") && err.contains("shape"), "{err}");
+    }
+
+    fn tensor_names(bytes: &[u8]) -> Vec<String> {
+        SafeTensors::deserialize(bytes).unwrap().names().into_iter().map(str::to_string).collect()
+    }
+
+    fn metadata_keys(bytes: &[u8]) -> Vec<String> {
+        let (_, header) = SafeTensors::read_metadata(bytes).unwrap();
+        header.metadata().clone().unwrap().into_keys().collect()
+    }
+
+    #[test]
+    fn a_presence_mask_round_trips_and_a_file_without_one_is_present_everywhere() {
+        let clip = small_clip();
+        // Present everywhere and the default ego: written as before the mask and the ego keys
+        // existed.
+        let plain = clip.to_safetensors().unwrap();
+        assert!(!tensor_names(&plain).contains(&"agents_present".to_string()));
+        assert!(!metadata_keys(&plain).iter().any(|k| k.starts_with("ego_")));
+        assert!(Clip::from_safetensors(&plain, "mem").unwrap().agents_present.iter().all(|&p| p));
+        // Agent 1 leaves after frame 0.
+        let mut leaving = clip.clone();
+        leaving.agents_present = vec![true, true, true, false, true, false];
+        let bytes = leaving.to_safetensors().unwrap();
+        assert!(tensor_names(&bytes).contains(&"agents_present".to_string()));
+        let back = Clip::from_safetensors(&bytes, "mem").unwrap();
+        assert_eq!(back, leaving);
+        assert!(back.present(0, 1) && !back.present(1, 1) && back.present(2, 0));
+    }
+
+    /// `small_clip` with one agent absent at one frame, its `agents_present` tensor then
+    /// replaced by `shape` and `data`.
+    fn with_mask(shape: Vec<usize>, data: Vec<u8>) -> Vec<u8> {
+        let mut clip = small_clip();
+        clip.agents_present[3] = false;
+        let bytes = clip.to_safetensors().unwrap();
+        let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
+        let file = SafeTensors::deserialize(&bytes).unwrap();
+        let tensors: Vec<(String, TensorView)> = file
+            .tensors()
+            .into_iter()
+            .map(|(n, v)| {
+                if n == "agents_present" {
+                    (n, TensorView::new(Dtype::U8, shape.clone(), &data).unwrap())
+                } else {
+                    (n, v)
+                }
+            })
+            .collect();
+        safetensors::serialize(tensors, header.metadata().clone()).unwrap()
+    }
+
+    #[test]
+    fn a_presence_mask_of_another_shape_or_with_other_flags_is_rejected_by_name() {
+        assert!(Clip::from_safetensors(&with_mask(vec![3, 2], vec![1, 1, 1, 0, 1, 1]), "l").is_ok());
+        let err = Clip::from_safetensors(&with_mask(vec![3, 2], vec![1, 1, 1, 2, 1, 1]), "m").unwrap_err().to_string();
+        assert!(err.contains("agents_present") && err.contains("flag 2"), "{err}");
+        let err = Clip::from_safetensors(&with_mask(vec![2, 3], vec![1, 1, 1, 0, 1, 1]), "n").unwrap_err().to_string();
+        assert!(err.contains("agents_present") && err.contains("shape"), "{err}");
+    }
+
+    #[test]
+    fn crossing_agents_are_a_kind_of_their_own() {
+        let mut clip = small_clip();
+        clip.agent_kinds = vec![AGENT_CROSSING, AGENT_MOVING];
+        assert_eq!(Clip::from_safetensors(&clip.to_safetensors().unwrap(), "mem").unwrap(), clip);
+        let bad = rewrite(&small_clip(), Some(("agent_kinds", Dtype::U8, vec![2], vec![0, 4])), None, None);
+        let err = Clip::from_safetensors(&bad, "o").unwrap_err().to_string();
+        assert!(err.contains("agent_kinds") && err.contains("unknown kind 4"), "{err}");
+    }
+
+    #[test]
+    fn the_ego_box_comes_from_the_metadata_with_the_built_in_car_as_default() {
+        let mut clip = small_clip();
+        assert_eq!(clip.ego, EgoBox { length: 4.5, width: 1.9, rear_axle_to_centre: 0.0 });
+        clip.ego = EgoBox { length: 4.9, width: 2.05, rear_axle_to_centre: 1.45 };
+        let bytes = clip.to_safetensors().unwrap();
+        assert_eq!(Clip::from_safetensors(&bytes, "mem").unwrap(), clip);
+        // One key alone: the others keep their defaults.
+        let only_offset = rewrite(&small_clip(), None, None, Some(("ego_rear_axle_to_centre", "1.5")));
+        let ego = Clip::from_safetensors(&only_offset, "p").unwrap().ego;
+        assert_eq!(ego, EgoBox { rear_axle_to_centre: 1.5, ..EgoBox::default() });
+        for (key, value) in [("ego_length", "-4"), ("ego_width", "wide"), ("ego_rear_axle_to_centre", "inf")] {
+            let bytes = rewrite(&small_clip(), None, None, Some((key, value)));
+            let err = Clip::from_safetensors(&bytes, "q").unwrap_err().to_string();
+            assert!(err.contains(key), "{key} = {value}: {err}");
+        }
     }
 
     #[test]

@@ -5,7 +5,10 @@
 //! ego's start pose and interpolated to 10 Hz (41 states over 4 s) by a Catmull-Rom spline; that
 //! is the reference a kinematic bicycle tracks from the ego's start speed ([`track`]), as
 //! NAVSIM's `PDMSimulator` does, and the 41 simulated states are scored:
-//! - NC (no collision): the ego box overlapping a vehicle gives 0, a static object ½ (min);
+//! - NC (no collision): the ego box overlapping a vehicle gives 0, a static object ½ (min); a
+//!   vehicle crossing the ego's route counts only where the ego's front edge meets it or while
+//!   it stands (one driving into the ego's side or rear is not the ego's fault: NAVSIM's
+//!   at-fault rule, kept here for the crossing traffic it is most about);
 //! - DAC (drivable area): 0 if any ego corner leaves every drivable polygon;
 //! - TTC: the ego box projected ahead at its speed and heading by 0, 0.3, 0.6, 0.9 s meeting an
 //!   object that is in front of the ego gives 0 (ignored below 5e-3 m/s);
@@ -21,7 +24,7 @@
 //! ego cannot reverse; the start steering angle is the plan's own initial curvature (the scene
 //! carries no logged yaw rate); comfort uses plain finite differences of the simulated poses
 //! instead of Savitzky–Golay filters; and "at fault" collision types are not distinguished (any
-//! overlap counts).
+//! overlap counts) except for crossing vehicles.
 
 use crate::sim::world::WHEELBASE;
 
@@ -38,6 +41,9 @@ pub struct Footprint {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ObjectKind {
     Vehicle,
+    /// A vehicle driving across the ego's route: a collision counts only where the ego's front
+    /// edge meets it or while it stands.
+    Crossing,
     Static,
 }
 
@@ -47,11 +53,27 @@ pub struct Object {
     pub kind: ObjectKind,
     pub footprint: Footprint,
     pub poses: Vec<Pose>,
+    /// Per state, whether the object is in the scene (it entered or left it during the clip);
+    /// empty: at every state. Beyond its end the last entry holds, as for `poses`.
+    pub present: Vec<bool>,
 }
 
+/// Below this speed (m/s) an object stands (NAVSIM's stopped-track threshold).
+const STOPPED_SPEED: f64 = 5e-2;
+
 impl Object {
-    fn pose_at(&self, i: usize) -> Pose {
-        self.poses[i.min(self.poses.len() - 1)]
+    /// Its pose at state `i`, if it is in the scene then.
+    fn pose_at(&self, i: usize) -> Option<Pose> {
+        let present = self.present.is_empty() || self.present[i.min(self.present.len() - 1)];
+        present.then(|| self.poses[i.min(self.poses.len() - 1)])
+    }
+
+    /// Its speed at state `i` from its poses (0 for a single pose).
+    fn speed_at(&self, i: usize) -> f64 {
+        let last = self.poses.len() - 1;
+        let (a, b) = if i < last { (i, i + 1) } else { (last.saturating_sub(1), last) };
+        let (p, q) = (self.poses[a], self.poses[b]);
+        ((q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2)).sqrt() / DT
     }
 }
 
@@ -59,6 +81,9 @@ impl Object {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Scene {
     pub ego: Footprint,
+    /// How far ahead of the ego's pose (its rear axle, which the tracker moves) along the
+    /// heading the centre of its box lies.
+    pub ego_centre_ahead: f64,
     /// Ego speed at t = 0 (m/s): the knot before the start of a plan too short to extrapolate.
     pub start_speed: f64,
     /// Drivable area: polygons (vertices in order).
@@ -263,6 +288,16 @@ fn corners(p: Pose, f: Footprint) -> [[f64; 2]; 4] {
     [(hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw)].map(|(dx, dy)| [p[0] + c * dx - s * dy, p[1] + s * dx + c * dy])
 }
 
+/// The centre of a box `ahead` metres ahead of pose `p` along its heading.
+fn ahead_of(p: Pose, ahead: f64) -> Pose {
+    if ahead == 0.0 { p } else { [p[0] + ahead * p[2].cos(), p[1] + ahead * p[2].sin(), p[2]] }
+}
+
+/// Whether the front edge of the box `f` centred on `p` meets the box `fb` centred on `b`.
+fn front_edge_meets(p: Pose, f: Footprint, b: Pose, fb: Footprint) -> bool {
+    boxes_overlap(ahead_of(p, f.length / 2.0), Footprint { length: 0.0, width: f.width }, b, fb)
+}
+
 /// Separating-axis test of two oriented boxes (centred on the poses).
 pub fn boxes_overlap(a: Pose, fa: Footprint, b: Pose, fb: Footprint) -> bool {
     let (ca, cb) = (corners(a, fa), corners(b, fb));
@@ -366,22 +401,34 @@ pub fn score_with_progress(scene: &Scene, plan: &[Pose], reference_progress: f64
     let mut nc: f64 = 1.0;
     let mut dac = 1.0;
     let mut ttc = 1.0;
-    for (i, &ego) in states.iter().enumerate() {
+    for (i, &pose) in states.iter().enumerate() {
+        // The speed comes from the poses; the geometry from the box around them.
+        let ego = ahead_of(pose, scene.ego_centre_ahead);
         for o in &scene.objects {
-            if boxes_overlap(ego, scene.ego, o.pose_at(i), o.footprint) {
-                nc = nc.min(if o.kind == ObjectKind::Vehicle { 0.0 } else { 0.5 });
+            let Some(op) = o.pose_at(i) else { continue };
+            if boxes_overlap(ego, scene.ego, op, o.footprint) {
+                let at_fault = match o.kind {
+                    ObjectKind::Crossing => {
+                        front_edge_meets(ego, scene.ego, op, o.footprint) || o.speed_at(i) < STOPPED_SPEED
+                    }
+                    ObjectKind::Vehicle | ObjectKind::Static => true,
+                };
+                if at_fault {
+                    nc = nc.min(if o.kind == ObjectKind::Static { 0.5 } else { 0.0 });
+                }
             }
         }
         if corners(ego, scene.ego).iter().any(|c| !scene.drivable.iter().any(|poly| inside(*c, poly))) {
             dac = 0.0;
         }
-        let speed = states.get(i + 1).map_or(0.0, |n| ((n[0] - ego[0]).powi(2) + (n[1] - ego[1]).powi(2)).sqrt() / DT);
+        let speed =
+            states.get(i + 1).map_or(0.0, |n| ((n[0] - pose[0]).powi(2) + (n[1] - pose[1]).powi(2)).sqrt() / DT);
         if speed >= 5e-3 {
             for k in 0..4 {
                 let ahead = k as f64 * 0.3;
                 let projected = [ego[0] + ahead * speed * ego[2].cos(), ego[1] + ahead * speed * ego[2].sin(), ego[2]];
                 for o in &scene.objects {
-                    let op = o.pose_at(i + 3 * k);
+                    let Some(op) = o.pose_at(i + 3 * k) else { continue };
                     let in_front = (op[0] - ego[0]) * ego[2].cos() + (op[1] - ego[1]) * ego[2].sin() > 0.0;
                     if in_front && boxes_overlap(projected, scene.ego, op, o.footprint) {
                         ttc = 0.0;
@@ -419,6 +466,7 @@ mod tests {
     fn road(objects: Vec<Object>) -> Scene {
         Scene {
             ego: CAR,
+            ego_centre_ahead: 0.0,
             start_speed: 5.0,
             drivable: vec![vec![[-10.0, -1.75], [100.0, -1.75], [100.0, 5.25], [-10.0, 5.25]]],
             centerline: vec![[-10.0, 0.0], [100.0, 0.0]],
@@ -440,14 +488,75 @@ mod tests {
 
     #[test]
     fn a_collision_gives_nc_0_and_a_static_obstacle_one_half() {
-        let stopped = |kind| Object { kind, footprint: CAR, poses: vec![[12.0, 0.0, 0.0]] };
+        let stopped = |kind| Object { kind, footprint: CAR, poses: vec![[12.0, 0.0, 0.0]], present: Vec::new() };
         let s = score(&road(vec![stopped(ObjectKind::Vehicle)]), &cruise(5.0, 0.0), 20.0);
         assert_eq!((s.nc, s.ttc, s.pdms), (0.0, 0.0, 0.0));
         let s = score(&road(vec![stopped(ObjectKind::Static)]), &cruise(5.0, 0.0), 20.0);
         assert_eq!(s.nc, 0.5);
         // The same car in the next lane is passed without contact.
-        let beside = Object { kind: ObjectKind::Vehicle, footprint: CAR, poses: vec![[12.0, 3.5, 0.0]] };
+        let beside =
+            Object { kind: ObjectKind::Vehicle, footprint: CAR, poses: vec![[12.0, 3.5, 0.0]], present: Vec::new() };
         assert_eq!(score(&road(vec![beside]), &cruise(5.0, 0.0), 20.0).nc, 1.0);
+    }
+
+    /// A car driving along +y (across the ego's road) at `speed` through x = `x`, at `y0` at
+    /// t = 0, for the 41 states.
+    fn crossing(kind: ObjectKind, x: f64, y0: f64, speed: f64) -> Object {
+        let poses = (0..41).map(|i| [x, y0 + speed * DT * i as f64, std::f64::consts::FRAC_PI_2]).collect();
+        Object { kind, footprint: CAR, poses, present: Vec::new() }
+    }
+
+    #[test]
+    fn a_crossing_car_driving_into_the_egos_side_is_not_the_egos_collision_but_running_into_one_is() {
+        // At 5 m/s its front reaches the ego's right side at t = 2 s, beside the ego's middle
+        // (x = 10); the ego's front edge is past it by then.
+        let side = |kind| crossing(kind, 10.0, -13.2, 5.0);
+        assert_eq!(score(&road(vec![side(ObjectKind::Vehicle)]), &cruise(5.0, 0.0), 20.0).nc, 0.0);
+        assert_eq!(score(&road(vec![side(ObjectKind::Crossing)]), &cruise(5.0, 0.0), 20.0).nc, 1.0);
+        // A crossing car that the ego's front runs into, slowly crossing or standing, counts.
+        let ahead = crossing(ObjectKind::Crossing, 15.0, -2.0, 1.0);
+        assert_eq!(score(&road(vec![ahead]), &cruise(5.0, 0.0), 20.0).nc, 0.0);
+        let standing = crossing(ObjectKind::Crossing, 10.0, -2.0, 0.0);
+        assert_eq!(score(&road(vec![standing]), &cruise(5.0, 0.0), 20.0).nc, 0.0);
+    }
+
+    #[test]
+    fn an_object_counts_only_at_the_states_where_it_is_present() {
+        // The stopped car of the collision test, in the scene only from state 30 (3 s) on: the
+        // ego's box still overlaps it then.
+        let stopped = |present: Vec<bool>| Object {
+            kind: ObjectKind::Vehicle,
+            footprint: CAR,
+            poses: vec![[12.0, 0.0, 0.0]],
+            present,
+        };
+        let s = score(&road(vec![stopped(vec![false])]), &cruise(5.0, 0.0), 20.0);
+        assert_eq!((s.nc, s.ttc), (1.0, 1.0), "{s:?}");
+        let late: Vec<bool> = (0..41).map(|i| i >= 30).collect();
+        assert_eq!(score(&road(vec![stopped(late)]), &cruise(5.0, 0.0), 20.0).nc, 0.0);
+        let gone: Vec<bool> = (0..41).map(|i| i >= 34).collect();
+        assert_eq!(score(&road(vec![stopped(gone)]), &cruise(5.0, 0.0), 20.0).nc, 1.0);
+    }
+
+    #[test]
+    fn the_ego_box_sits_ahead_of_the_pose_by_the_scenes_offset() {
+        // Standing still, a car whose rear is 0.5 m ahead of the ego's front with the box centred
+        // on the rear axle; with the centre 1.5 m ahead of the axle, the boxes overlap.
+        let car =
+            Object { kind: ObjectKind::Vehicle, footprint: CAR, poses: vec![[5.0, 0.0, 0.0]], present: Vec::new() };
+        let mut scene = road(vec![car]);
+        scene.start_speed = 0.0;
+        let still = [[0.0, 0.0, 0.0]; 8];
+        assert_eq!(score(&scene, &still, 20.0).nc, 1.0);
+        scene.ego_centre_ahead = 1.5;
+        assert_eq!(score(&scene, &still, 20.0).nc, 0.0);
+        // The box, not the axle, is what must stay on the road, here starting 1 m behind the axle.
+        let mut scene = road(vec![]);
+        scene.start_speed = 0.0;
+        scene.drivable = vec![vec![[-1.0, -1.75], [100.0, -1.75], [100.0, 5.25], [-1.0, 5.25]]];
+        assert_eq!(score(&scene, &still, 20.0).dac, 0.0);
+        scene.ego_centre_ahead = 1.5;
+        assert_eq!(score(&scene, &still, 20.0).dac, 1.0);
     }
 
     #[test]
@@ -484,7 +593,8 @@ mod tests {
     fn a_lead_car_braking_ahead_is_a_ttc_infraction_before_any_contact() {
         // The lead car 9 m ahead stops; the ego brakes hard enough not to touch it, but its
         // projection 0.9 s ahead reaches it.
-        let lead = Object { kind: ObjectKind::Vehicle, footprint: CAR, poses: vec![[9.5, 0.0, 0.0]] };
+        let lead =
+            Object { kind: ObjectKind::Vehicle, footprint: CAR, poses: vec![[9.5, 0.0, 0.0]], present: Vec::new() };
         let mut x = 0.0;
         let mut v = 5.0;
         let braking: Vec<Pose> = (1..=8)

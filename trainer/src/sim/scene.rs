@@ -5,10 +5,14 @@
 //! the ego frame of that frame. Used to score anchor trajectories for the selection head's
 //! target and to evaluate plans.
 //!
-//! Approximations, stated: the ego box is centred on the logged pose (the rear axle), and the
-//! agents' 10 Hz poses are linear interpolations of the 2 Hz log.
+//! The ego box is the clip's (`Clip::ego`: by default the built-in world's car centred on the
+//! logged pose, the rear axle; converted clips may put its centre ahead of the axle). An agent
+//! is in the scene only at the states where the log has it (`agents_present`).
+//!
+//! Approximation, stated: the agents' 10 Hz poses are linear interpolations of the 2 Hz log;
+//! a state between two log frames has a box only if the agent is present at both.
 
-use super::clip::Clip;
+use super::clip::{AGENT_CROSSING, Clip};
 use crate::sim::pdms::{self, Footprint, Object, ObjectKind, Pose, Scene};
 use crate::tokenize::actions::to_frame;
 use crate::{Error, Result};
@@ -69,16 +73,24 @@ pub fn scene_at(clip: &Clip, k: usize, steps: usize) -> Result<Scene> {
     // Agents at every 10 Hz state over the horizon.
     let states = steps * (pdms::PLAN_DT / pdms::DT).round() as usize + 1;
     let mut objects = Vec::with_capacity(clip.num_agents);
+    let last_frame = clip.num_frames() - 1;
     for a in 0..clip.num_agents {
-        let first = clip.frame_agents(k)[a];
+        // Its box from the first frame of the horizon where it is in the scene.
+        let Some(first) = (k..=frames_needed).find(|&f| clip.present(f, a)).map(|f| clip.frame_agents(f)[a]) else {
+            continue;
+        };
         if first[3] <= 0.0 {
             continue;
         }
+        let mut present = Vec::with_capacity(states);
         let poses: Vec<Pose> = (0..states)
             .map(|i| {
                 let t = i as f64 * pdms::DT / per_frame;
                 let (f0, frac) = (k + t.floor() as usize, t.fract() as f32);
-                let (p, q) = (clip.frame_agents(f0)[a], clip.frame_agents((f0 + 1).min(clip.num_frames() - 1))[a]);
+                let f1 = (f0 + 1).min(last_frame);
+                // Between two log frames only if it is in both: no box across an absent frame.
+                present.push(clip.present(f0, a) && (frac == 0.0 || clip.present(f1, a)));
+                let (p, q) = (clip.frame_agents(f0)[a], clip.frame_agents(f1)[a]);
                 let lerp = |u: f32, v: f32| u + frac * (v - u);
                 let yaw = p[2] + frac * wrap32(q[2] - p[2]);
                 let local = to_frame(origin, &[[lerp(p[0], q[0]), lerp(p[1], q[1]), yaw]])[0];
@@ -86,13 +98,16 @@ pub fn scene_at(clip: &Clip, k: usize, steps: usize) -> Result<Scene> {
             })
             .collect();
         objects.push(Object {
-            kind: ObjectKind::Vehicle,
+            kind: if clip.agent_kinds[a] == AGENT_CROSSING { ObjectKind::Crossing } else { ObjectKind::Vehicle },
             footprint: Footprint { length: first[3] as f64, width: first[4] as f64 },
             poses,
+            // Always present is said by an empty list, as for objects of other sources.
+            present: if present.contains(&false) { present } else { Vec::new() },
         });
     }
     Ok(Scene {
-        ego: Footprint { length: super::world::VEHICLE_LENGTH, width: super::world::VEHICLE_WIDTH },
+        ego: Footprint { length: clip.ego.length, width: clip.ego.width },
+        ego_centre_ahead: clip.ego.rear_axle_to_centre,
         start_speed: clip.speeds[k] as f64,
         drivable,
         centerline: centre,
@@ -138,5 +153,59 @@ mod tests {
         let off: Vec<Pose> = (1..=8).map(|i| [2.0 * i as f64, 4.0 * i as f64, 1.1]).collect();
         assert_eq!(pdms::score(&scene, &off, reference).dac, 0.0);
         assert!(scene_at(&clip, clip.num_frames() - 3, 8).is_err());
+    }
+
+    /// A world clip with at least one agent, and a frame of it with 8 steps ahead.
+    fn clip_with_agents() -> (Clip, usize) {
+        let clip =
+            (0..50).map(|seed| synth_clip(&WorldConfig::default(), seed, "c")).find(|c| c.num_agents >= 2).unwrap();
+        (clip, 4)
+    }
+
+    #[test]
+    fn an_agent_absent_at_a_frame_has_no_box_there_nor_across_it() {
+        let (mut clip, k) = clip_with_agents();
+        let everywhere = scene_at(&clip, k, 8).unwrap();
+        assert!(everywhere.objects.iter().all(|o| o.present.is_empty()));
+        // Agent 0 is not in the log at frame k + 2 (1 s ahead, state 10).
+        let a = clip.num_agents;
+        clip.agents_present[(k + 2) * a] = false;
+        let scene = scene_at(&clip, k, 8).unwrap();
+        let present = &scene.objects[0].present;
+        assert_eq!(present.len(), 41);
+        // States 5 (frame k + 1 exactly) and 15 (k + 3) are logged; 6..=14 lie between a frame
+        // and the absent one, or on it.
+        let expected: Vec<bool> = (0..41).map(|i| !(6..=14).contains(&i)).collect();
+        assert_eq!(present, &expected);
+        // Its other states and the other agents are as before.
+        assert_eq!(scene.objects[0].poses, everywhere.objects[0].poses);
+        assert_eq!(scene.objects[1..], everywhere.objects[1..]);
+        // Absent over the whole horizon: not in the scene at all; absent at frame k only: its
+        // box comes from the first frame it is in.
+        for f in k..clip.num_frames() {
+            clip.agents_present[f * a] = false;
+        }
+        assert_eq!(scene_at(&clip, k, 8).unwrap().objects.len(), everywhere.objects.len() - 1);
+        for f in k + 1..clip.num_frames() {
+            clip.agents_present[f * a] = true;
+        }
+        let late = scene_at(&clip, k, 8).unwrap();
+        assert_eq!(late.objects[0].footprint, everywhere.objects[0].footprint);
+        assert_eq!(late.objects[0].present[..6], [false, false, false, false, false, true]);
+    }
+
+    #[test]
+    fn crossing_agents_are_crossing_objects_and_the_ego_box_is_the_clips() {
+        let (mut clip, k) = clip_with_agents();
+        let scene = scene_at(&clip, k, 8).unwrap();
+        assert!(scene.objects.iter().all(|o| o.kind == ObjectKind::Vehicle));
+        assert_eq!(scene.ego, Footprint { length: 4.5, width: 1.9 });
+        assert_eq!(scene.ego_centre_ahead, 0.0);
+        clip.agent_kinds[1] = crate::sim::clip::AGENT_CROSSING;
+        clip.ego = crate::sim::clip::EgoBox { length: 4.9, width: 2.1, rear_axle_to_centre: 1.4 };
+        let scene = scene_at(&clip, k, 8).unwrap();
+        assert_eq!(scene.objects[1].kind, ObjectKind::Crossing);
+        assert_eq!(scene.objects[0].kind, ObjectKind::Vehicle);
+        assert_eq!((scene.ego, scene.ego_centre_ahead), (Footprint { length: 4.9, width: 2.1 }, 1.4));
     }
 }

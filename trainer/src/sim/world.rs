@@ -19,8 +19,8 @@ use serde::{Deserialize, Serialize};
 
 use super::camera::{Camera, render_front};
 use super::clip::{
-    AGENT_MOVING, AGENT_ONCOMING, AGENT_PARKED, COMMAND_LEFT, COMMAND_RIGHT, COMMAND_STRAIGHT, Clip, Junction, Road,
-    Strip,
+    AGENT_MOVING, AGENT_ONCOMING, AGENT_PARKED, COMMAND_LEFT, COMMAND_RIGHT, COMMAND_STRAIGHT, Clip, EgoBox, Junction,
+    Road, Strip,
 };
 use crate::rng::Rng;
 use crate::{Error, Result};
@@ -738,6 +738,9 @@ pub fn synth_clip(cfg: &WorldConfig, seed: u64, id: &str) -> Clip {
         commands,
         num_agents: agents.len(),
         agent_kinds: agents.iter().map(|a| a.kind).collect(),
+        // The world's agents drive the whole clip, and its ego is the default car.
+        agents_present: vec![true; agent_boxes.len()],
+        ego: EgoBox::default(),
         agents: agent_boxes,
         road: geometry.road.clone(),
         description,
