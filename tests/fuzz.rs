@@ -27,9 +27,12 @@ use trainer::config::Stage;
 use trainer::data::raw::{RAW_INDEX_FORMAT, RawIndex, read_raw};
 use trainer::data::shards::{self, DatasetIndex, INDEX_FILE, Sample, ShardEntry, TokenDataset};
 use trainer::model::params::HostTensor;
-use trainer::sim::clip::Clip;
+use trainer::sim::clip::{AGENT_CROSSING, Clip, EgoBox};
+use trainer::sim::pdms;
+use trainer::sim::scene::scene_at;
 use trainer::sim::world::{WorldConfig, synth_clip};
 use trainer::storage::{Storage, sha256_hex};
+use trainer::tensorfile::{NamedTensor, TensorFile, write_tensors};
 use trainer::tokenize::vocab::VocabLayout;
 
 /// Inputs per target when `HYWORLD_FUZZ_ITERS` is unset.
@@ -393,27 +396,46 @@ fn memory_storage() -> Storage {
 // Seeds, from the real writers.
 
 /// Clips of the procedural world, small images so that mutations mostly land in the header and
-/// the geometry rather than in pixels; one of them also as a v1 file.
+/// the geometry rather than in pixels; one of them also as a v1 file, and one with every
+/// optional part a converted clip may have.
 fn clip_seeds() -> Vec<Vec<u8>> {
     let world = WorldConfig { height: 8, width: 8, seconds: 3.0, ..WorldConfig::default() };
-    let mut seeds: Vec<Vec<u8>> =
-        (0..4).map(|s| synth_clip(&world, s, &format!("c{s}")).to_safetensors().expect("clip")).collect();
+    let clips: Vec<Clip> = (0..4).map(|s| synth_clip(&world, s, &format!("c{s}"))).collect();
+    let mut seeds: Vec<Vec<u8>> = clips.iter().map(|c| c.to_safetensors().expect("clip")).collect();
     seeds.push(as_v1(&seeds[0]));
+    // And one with the optional parts: agents that enter or leave, a crossing agent, an ego box.
+    let mut converted = clips.into_iter().find(|c| c.num_agents >= 2).expect("a clip with agents");
+    for (i, present) in converted.agents_present.iter_mut().enumerate() {
+        *present = i % 3 != 1;
+    }
+    converted.agent_kinds[1] = AGENT_CROSSING;
+    converted.ego = EgoBox { length: 4.9, width: 2.05, rear_axle_to_centre: 1.45 };
+    seeds.push(converted.to_safetensors().expect("converted clip"));
     seeds
 }
 
 /// A v2 clip file rewritten in the v1 layout (no v2 tensors, the v1 tag).
 fn as_v1(bytes: &[u8]) -> Vec<u8> {
-    use safetensors::tensor::{SafeTensors, TensorView};
-    let (_, header) = SafeTensors::read_metadata(bytes).unwrap();
-    let file = SafeTensors::deserialize(bytes).unwrap();
-    let mut metadata = header.metadata().clone().unwrap();
+    // Through `write_tensors` (metadata in key order), so that the seed, and with it the whole
+    // mutation stream, is the same in every run; `safetensors::serialize` orders a HashMap.
+    let file = TensorFile::parse(bytes, "seed").unwrap();
+    let mut metadata = file.metadata().clone();
     metadata.insert("format".into(), "hyworld-raw-clip-v1".into());
     metadata.remove("oncoming_lanes");
     let v2_only = ["agent_kinds", "junctions", "junction_turns", "road_strips"];
-    let tensors: Vec<(String, TensorView)> =
-        file.tensors().into_iter().filter(|(name, _)| !v2_only.contains(&name.as_str())).collect();
-    safetensors::serialize(tensors, Some(metadata)).unwrap()
+    let tensors: Vec<NamedTensor> = file
+        .names()
+        .into_iter()
+        .filter(|name| !v2_only.contains(&name.as_str()))
+        .map(|name| match file.u8(&name) {
+            Ok((shape, values)) => NamedTensor::u8(name, shape, values),
+            Err(_) => {
+                let (shape, values) = file.f32(&name).unwrap();
+                NamedTensor::f32(name, shape, values)
+            }
+        })
+        .collect();
+    write_tensors(&tensors, &metadata).unwrap()
 }
 
 fn shard_index(samples: usize) -> DatasetIndex {
@@ -575,7 +597,17 @@ fn raw_clip_reader_survives_mutated_clips() {
     for seed in &corpus {
         Clip::from_safetensors(seed, "seed").expect("the seed clips parse");
     }
-    let findings = fuzz("raw-clip", corpus, |_, bytes| Clip::from_safetensors(bytes, "fuzz").is_ok());
+    // 2 s of straight driving, scored in each clip that reads.
+    let plan: Vec<[f64; 3]> = (1..=4).map(|i| [2.5 * i as f64, 0.0, 0.0]).collect();
+    let findings = fuzz("raw-clip", corpus, |_, bytes| {
+        let Ok(clip) = Clip::from_safetensors(bytes, "fuzz") else { return false };
+        // What reads must also build a scene and score: the presence flags, kinds and ego box
+        // the reader let through are used there.
+        if let Ok(scene) = scene_at(&clip, 1, 4) {
+            pdms::score(&scene, &plan, 5.0);
+        }
+        true
+    });
     assert_clean("raw-clip", findings);
 }
 
