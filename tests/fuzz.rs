@@ -72,11 +72,11 @@ fn note_allocation(size: usize) -> bool {
     // Disarmed first, so that writing the input allocates through the plain path.
     let _ = ARMED.try_with(|a| a.set(false));
     let _ = CURRENT.try_with(|c| {
-        if let Ok(current) = c.try_borrow() {
-            if let Some((path, bytes)) = current.as_ref() {
-                let _ = std::fs::write(path, bytes);
-                eprintln!("fuzz: a request for {size} bytes was refused; the input is {}", path.display());
-            }
+        if let Ok(current) = c.try_borrow()
+            && let Some((path, bytes)) = current.as_ref()
+        {
+            let _ = std::fs::write(path, bytes);
+            eprintln!("fuzz: a request for {size} bytes was refused; the input is {}", path.display());
         }
     });
     true

@@ -250,7 +250,7 @@ impl TokenDataset {
         // products, which overflowed silently in a release build (and panicked in a debug one).
         let v = &index.vocab;
         let vocab = [v.specials, v.language, v.visual, v.action].into_iter().try_fold(0u32, u32::checked_add);
-        if !vocab.is_some_and(|n| n <= i32::MAX as u32) {
+        if vocab.is_none_or(|n| n > i32::MAX as u32) {
             return Err(Error::format(
                 &location,
                 format!("vocab {:?} has more ids than an i32 token id can name", index.vocab),
