@@ -115,7 +115,14 @@ pub fn draw(
     }
     chart.draw_series(LineSeries::new(geometry.centerline.iter().map(|p| (p[1], p[0])), RGBColor(150, 150, 150)))?;
     let boxes = std::iter::once(([0.0, 0.0, 0.0], geometry.ego, BLACK))
-        .chain(geometry.objects.iter().map(|o| (o.poses[0], o.footprint, RGBColor(120, 60, 160))));
+        // An agent that is not in the scene at t = 0 (it enters later) is not drawn.
+        .chain(
+            geometry
+                .objects
+                .iter()
+                .filter(|o| o.present.first().copied().unwrap_or(true))
+                .map(|o| (o.poses[0], o.footprint, RGBColor(120, 60, 160))),
+        );
     for (pose, fp, color) in boxes {
         let (c, s) = (pose[2].cos(), pose[2].sin());
         let corners: Vec<(f64, f64)> = [(1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0), (1.0, 1.0)]
