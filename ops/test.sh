@@ -14,6 +14,11 @@ if ! "$VENV/bin/python" -c 'import numpy, safetensors, yaml, kubernetes_validate
   "$VENV/bin/pip" install --quiet --disable-pip-version-check -r tests/reference/requirements.txt
 fi
 export HYWORLD_PYTHON="$VENV/bin/python"
+# tests/network.rs makes its TLS certificates with the openssl command line.
+if ! command -v openssl >/dev/null; then
+  echo "ops/test.sh: installing openssl" >&2
+  DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends openssl >/dev/null
+fi
 # Ordinary user errors must not print backtraces in the tests' captured output.
 export RUST_BACKTRACE=0
 
