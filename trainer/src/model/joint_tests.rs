@@ -364,6 +364,10 @@ fn the_parameter_count_without_building_is_the_built_models_for_both_heads() {
 #[test]
 fn checkpointed_backbone_gradients_are_the_one_graph_gradients() {
     let device = Default::default();
+    // The first default-dtype tensor on the CPU device fixes that device's default float dtype
+    // for the whole process (burn 0.21); the masks below are created without one, so this f64
+    // test must not be the first (the f32 tests would then get f64 tensors): settle it as f32.
+    let _ = Tensor::<Cpu, 1>::zeros([1], &device);
     let model = randomised(VlaModel::<Cpu64>::new(&dims(ActionHead::Flow), 3, &device), 17);
     let x = inputs();
     let t = tensors::<Cpu64>(&x, 5, &device);

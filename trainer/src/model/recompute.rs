@@ -16,7 +16,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::backend::AutodiffBackend;
 use burn::tensor::{Int, Tensor};
 
-use super::params::gradients_in_order_of_parts;
+use super::params::{float_zeros, gradients_in_order_of_parts};
 use super::vla::{BackboneContext, VlaModel};
 use super::world_model::{LlamaModel, WorldModel, rows_at};
 
@@ -116,7 +116,7 @@ impl<B: AutodiffBackend> Stack<'_, B> {
         let dims = last.dims();
         let (loss, extra) = loss_of(last.clone(), kv.clone());
         let grads = loss.backward();
-        let mut g = last.grad(&grads).unwrap_or_else(|| Tensor::zeros(dims, &device));
+        let mut g = last.grad(&grads).unwrap_or_else(|| float_zeros(dims, &device));
         // Only the keys/values something used have a gradient (none in pre-training).
         let mut kv_grads: Vec<_> = kv.iter().map(|(k, v)| (k.grad(&grads), v.grad(&grads))).collect();
         kv_grads.resize_with(self.llama.layers.len(), || (None, None));
@@ -135,7 +135,7 @@ impl<B: AutodiffBackend> Stack<'_, B> {
                 seed = seed + (v * Tensor::from_inner(gv)).sum();
             }
             let grads = seed.backward();
-            g = x.grad(&grads).unwrap_or_else(|| Tensor::zeros(dims, &device));
+            g = x.grad(&grads).unwrap_or_else(|| float_zeros(dims, &device));
             parts.push(GradientsParams::from_grads(grads, layer));
         }
         let grads = (first * Tensor::from_inner(g)).sum().backward();

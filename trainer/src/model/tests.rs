@@ -8,7 +8,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Int, Tensor, TensorData};
 
 use super::layers::{RotaryHalf, causal_mask};
-use super::params::{ParamTable, tensor_to_vec};
+use super::params::{ParamTable, float_zeros, tensor_to_vec};
 use super::world_model::{WorldModel, WorldModelDims};
 use crate::config::ModelConfig;
 use crate::data::batch::PretrainBatch;
@@ -189,7 +189,7 @@ fn changing_a_later_token_leaves_earlier_logits_bit_identical() {
     let logits_of = |ids: Vec<i64>| {
         let s = ids.len();
         let input = Tensor::<Cpu, 2, Int>::from_data(TensorData::new(ids, [1, s]), &device);
-        tensor_to_vec(model.logits(model.hidden_states(input, Tensor::zeros([1, s], &device))))
+        tensor_to_vec(model.logits(model.hidden_states(input, float_zeros([1, s], &device))))
     };
     let base: Vec<i64> = vec![1, 9, 3, 14, 15, 4, 5, 20, 6, 10];
     let mut changed = base.clone();
