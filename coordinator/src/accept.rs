@@ -240,15 +240,7 @@ async fn accept_grpc(listener: TcpListener, limits: GrpcLimits, tx: mpsc::Sender
             _ = tx.closed() => return,
             connection = accept(&listener, &mut backoff, &mut accept_warnings, "gRPC") => connection,
         };
-        let Ok(slot) = slots.clone().try_acquire_owned() else {
-            if let Some(refused) = over_cap.hit(Instant::now()) {
-                tracing::warn!(
-                    %peer,
-                    refused,
-                    max_connections = limits.max_connections,
-                    "gRPC connection cap reached; closing new connections at once"
-                );
-            }
+        let Some(slot) = take_slot(&slots, &mut over_cap, peer, limits.max_connections, "gRPC") else {
             continue;
         };
         let (id, closed, evicted) = lock(&silent).enter(peer, limits.max_silent);
@@ -287,6 +279,24 @@ async fn accept_grpc(listener: TcpListener, limits: GrpcLimits, tx: mpsc::Sender
             }
         });
     }
+}
+
+/// A connection slot for `peer` of a listener capped at `max` (`what` names it), or `None` when
+/// all are taken: the connection is then closed at once, with a throttled warning.
+pub fn take_slot(
+    slots: &Arc<Semaphore>,
+    over_cap: &mut Throttle,
+    peer: SocketAddr,
+    max: usize,
+    what: &str,
+) -> Option<OwnedSemaphorePermit> {
+    let slot = slots.clone().try_acquire_owned().ok();
+    if slot.is_none()
+        && let Some(refused) = over_cap.hit(Instant::now())
+    {
+        tracing::warn!(%peer, refused, max_connections = max, "{what} connection cap reached; closing new connections at once");
+    }
+    slot
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::Semaphore;
 
-use crate::accept::{AcceptBackoff, Throttle, accept};
+use crate::accept::{AcceptBackoff, Throttle, accept, take_slot};
 use crate::job::Job;
 use crate::pb;
 
@@ -116,15 +116,7 @@ pub async fn serve_with(listener: tokio::net::TcpListener, job: Arc<Mutex<Job>>,
         (AcceptBackoff::default(), Throttle::default(), Throttle::default());
     loop {
         let (socket, peer) = accept(&listener, &mut backoff, &mut accept_warnings, "metrics").await;
-        let Ok(slot) = slots.clone().try_acquire_owned() else {
-            if let Some(refused) = over_cap.hit(Instant::now()) {
-                tracing::warn!(
-                    %peer,
-                    refused,
-                    max_connections = limits.max_connections,
-                    "metrics connection cap reached; closing new connections at once"
-                );
-            }
+        let Some(slot) = take_slot(&slots, &mut over_cap, peer, limits.max_connections, "metrics") else {
             continue;
         };
         let job = job.clone();

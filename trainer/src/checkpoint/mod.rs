@@ -432,13 +432,18 @@ pub fn verify(dir: &Storage) -> Result<CheckpointManifest> {
 
 /// URL of the newest checkpoint of `job` under `base` whose manifest verifies.
 pub fn latest(base: &Storage, job: &str) -> Result<Option<String>> {
+    Ok(latest_verified(base, job)?.map(|(url, _)| url))
+}
+
+/// [`latest`] with the manifest its verification read.
+pub fn latest_verified(base: &Storage, job: &str) -> Result<Option<(String, CheckpointManifest)>> {
     let job_dir = base.child(job);
     let mut steps = job_dir.list_dirs("")?;
     steps.retain(|d| d.starts_with("step-"));
     for name in steps.iter().rev() {
         let dir = job_dir.child(name);
         match verify(&dir) {
-            Ok(_) => return Ok(Some(dir.url().to_string())),
+            Ok(manifest) => return Ok(Some((dir.url().to_string(), manifest))),
             Err(e) => tracing::warn!(checkpoint = %dir.url(), error = %e, "skipping incomplete checkpoint"),
         }
     }

@@ -1,8 +1,9 @@
 //! Host-side training batches: next-token labels and per-target loss weights from the id
 //! ranges, the Q positions and the z2 targets.
 
-use super::sequence::{SequenceParts, drop_parts};
+use super::sequence::drop_parts;
 use super::shards::Sample;
+use crate::config::PretrainConfig;
 use crate::tokenize::vocab::{Modality, VocabLayout};
 
 /// Label value of a position that carries no loss (PyTorch's ignore_index).
@@ -31,7 +32,7 @@ pub struct PretrainBatch {
 impl PretrainBatch {
     /// Batch `samples` (all of the same `seq_len`).
     pub fn from_samples(samples: &[&Sample], layout: &VocabLayout, lambda_vision: f64) -> Self {
-        Self::from_samples_with(samples, layout, lambda_vision, SequenceParts::default())
+        Self::from_samples_with(samples, layout, lambda_vision, &PretrainConfig::default())
     }
 
     /// Batch `samples` with only the sequence parts `parts` keeps (the ablation variants).
@@ -39,11 +40,11 @@ impl PretrainBatch {
         samples: &[&Sample],
         layout: &VocabLayout,
         lambda_vision: f64,
-        parts: SequenceParts,
+        parts: &PretrainConfig,
     ) -> Self {
         let seq_len = samples.first().map_or(0, |s| s.input_ids.len());
         let latent_dim = samples.first().map_or(0, |s| s.z2.len());
-        let (input_ids, q_positions): (Vec<i32>, Vec<i32>) = if parts.is_full() {
+        let (input_ids, q_positions): (Vec<i32>, Vec<i32>) = if parts.query_token && parts.future_vision {
             let ids = samples.iter().flat_map(|s| s.input_ids.iter().map(|&x| x as i32)).collect();
             (ids, samples.iter().map(|s| s.q_pos as i32).collect())
         } else {

@@ -1,8 +1,9 @@
 //! The pre-training token sequence (SPEC §2):
 //! `S = [bos] L1 [boi] V1 [eoi] [boa] A1 [eoa]  L2 [boi] V2 [eoi] Q [boa] A2 [eoa] … LN VN AN`,
 //! right-padded to a fixed length; the query Q sits right after the current frame V2. The
-//! paper's ablation variants drop parts of it at batch time ([`SequenceParts`]).
+//! paper's ablation variants drop parts of it at batch time ([`drop_parts`], `[pretrain]`).
 
+use crate::config::PretrainConfig;
 use crate::tokenize::vocab::{self, VocabLayout};
 use crate::{Error, Result};
 
@@ -64,39 +65,15 @@ pub fn build_pretrain_sequence(
     Ok(BuiltSequence { input_ids: ids, modality, q_pos, length })
 }
 
-/// Which optional parts of the pre-training sequence a job trains on (`[pretrain]`): the
-/// paper's ablation removes Q for the pure world-action model and the future frames' vision
-/// tokens for the pure latent world model. Dropping happens on the stored sequences, so one
-/// tokenized dataset serves every variant.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct SequenceParts {
-    /// The query token Q (the latent head's position).
-    pub query: bool,
-    /// `[boi] V [eoi]` of the chunks after the current one (the frames the world model predicts).
-    pub future_vision: bool,
-}
-
-impl Default for SequenceParts {
-    fn default() -> Self {
-        SequenceParts { query: true, future_vision: true }
-    }
-}
-
-impl SequenceParts {
-    pub fn is_full(&self) -> bool {
-        self.query && self.future_vision
-    }
-}
-
 /// A built sequence (`ids`, padded, Q at `q_pos`) without the parts `parts` switches off,
 /// padded again to its length; the new Q position, `None` without Q.
-pub fn drop_parts(ids: &[u32], q_pos: usize, parts: SequenceParts) -> (Vec<u32>, Option<usize>) {
+pub fn drop_parts(ids: &[u32], q_pos: usize, parts: &PretrainConfig) -> (Vec<u32>, Option<usize>) {
     let mut out = Vec::with_capacity(ids.len());
     let mut new_q = None;
     let mut in_future_frame = false;
     for (i, &id) in ids.iter().enumerate().take_while(|&(_, &id)| id != vocab::PAD) {
         if i == q_pos && id == vocab::QUERY {
-            if parts.query {
+            if parts.query_token {
                 new_q = Some(out.len());
                 out.push(id);
             }
@@ -166,10 +143,10 @@ mod tests {
         let l = layout();
         let s = build_pretrain_sequence(&l, &chunks(6), 1, 80).unwrap();
         let count = |ids: &[u32], x: u32| ids.iter().filter(|&&t| t == x).count();
-        let (full, q) = drop_parts(&s.input_ids, s.q_pos, SequenceParts::default());
+        let (full, q) = drop_parts(&s.input_ids, s.q_pos, &PretrainConfig::default());
         assert_eq!((full.as_slice(), q), (s.input_ids.as_slice(), Some(s.q_pos)));
 
-        let (no_q, q) = drop_parts(&s.input_ids, s.q_pos, SequenceParts { query: false, future_vision: true });
+        let (no_q, q) = drop_parts(&s.input_ids, s.q_pos, &PretrainConfig { query_token: false, future_vision: true });
         assert_eq!(q, None);
         assert_eq!(count(&no_q, vocab::QUERY), 0);
         let mut expected = s.input_ids.clone();
@@ -177,7 +154,8 @@ mod tests {
         expected.push(vocab::PAD);
         assert_eq!(no_q, expected);
 
-        let (no_future, q) = drop_parts(&s.input_ids, s.q_pos, SequenceParts { query: true, future_vision: false });
+        let (no_future, q) =
+            drop_parts(&s.input_ids, s.q_pos, &PretrainConfig { query_token: true, future_vision: false });
         let q = q.unwrap();
         assert_eq!((q, no_future[q]), (s.q_pos, vocab::QUERY));
         // Only the history's two frames are left; every chunk keeps its language and actions.
@@ -191,7 +169,8 @@ mod tests {
         // Each future chunk lost [boi] + 4 codes + [eoi].
         assert_eq!(no_future.iter().filter(|&&t| t != vocab::PAD).count(), s.length - 4 * 6);
 
-        let (neither, q) = drop_parts(&s.input_ids, s.q_pos, SequenceParts { query: false, future_vision: false });
+        let (neither, q) =
+            drop_parts(&s.input_ids, s.q_pos, &PretrainConfig { query_token: false, future_vision: false });
         assert_eq!(q, None);
         assert_eq!(neither.iter().filter(|&&t| t != vocab::PAD).count(), s.length - 4 * 6 - 1);
     }

@@ -16,6 +16,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::backend::AutodiffBackend;
 use burn::tensor::{Int, Tensor};
 
+use super::layers::{RotaryHalf, causal_mask};
 use super::params::{float_zeros, gradients_in_order_of_parts};
 use super::vla::{BackboneContext, VlaModel};
 use super::world_model::{LlamaModel, WorldModel, rows_at};
@@ -30,17 +31,13 @@ pub fn checkpointed_gradients<B: AutodiffBackend, T>(
     query_mask: Tensor<B, 2>,
     loss_of: impl FnOnce(Tensor<B, 3>) -> (Tensor<B, 1>, T),
 ) -> (Vec<Tensor<B::InnerBackend, 1>>, T) {
-    let s = input_ids.dims()[1];
-    let stack = Stack { llama: &model.model, latent_query: &model.latent_query };
-    let device = input_ids.device();
-    stack.gradients(
-        model,
-        input_ids,
-        query_mask,
-        (model.layer_context::<B::InnerBackend>(s, &device), model.layer_context::<B>(s, &device)),
-        false,
-        |last, _no_kv| loss_of(model.model.norm.forward(last)),
-    )
+    let stack = Stack {
+        llama: &model.model,
+        latent_query: &model.latent_query,
+        rope_theta: model.rope_theta,
+        head_dim: model.head_dim,
+    };
+    stack.gradients(model, input_ids, query_mask, false, |last, _no_kv| loss_of(model.model.norm.forward(last)))
 }
 
 /// The co-fine-tuning model's gradients with its backbone layers recomputed in the backward:
@@ -57,28 +54,24 @@ pub fn checkpointed_vla_gradients<B: AutodiffBackend, T>(
     loss_of: impl FnOnce(BackboneContext<B>) -> (Tensor<B, 1>, T),
 ) -> (Vec<Tensor<B::InnerBackend, 1>>, T) {
     let s = input_ids.dims()[1];
-    let stack = Stack { llama: &model.model, latent_query: &model.latent_query };
-    let device = input_ids.device();
-    stack.gradients(
-        model,
-        input_ids,
-        query_mask,
-        (model.layer_context::<B::InnerBackend>(s, &device), model.layer_context::<B>(s, &device)),
-        true,
-        |last, kv| {
-            let z_hat = model.latent_head.forward(rows_at(model.model.norm.forward(last), q_positions));
-            loss_of(BackboneContext { z_hat, kv, lengths, seq_len: s })
-        },
-    )
+    let stack = Stack {
+        llama: &model.model,
+        latent_query: &model.latent_query,
+        rope_theta: model.rope_theta,
+        head_dim: model.head_dim,
+    };
+    stack.gradients(model, input_ids, query_mask, true, |last, kv| {
+        let z_hat = model.latent_head.forward(rows_at(model.model.norm.forward(last), q_positions));
+        loss_of(BackboneContext { z_hat, kv, lengths, seq_len: s })
+    })
 }
 
-/// RoPE angles and the causal mask, on one backend.
-type LayerContext<C> = (super::layers::RotaryHalf<C>, Tensor<C, 2, burn::tensor::Bool>);
-
-/// A decoder stack and its Q embedding, as both models hold them.
+/// A decoder stack, its Q embedding and its RoPE, as both models hold them.
 struct Stack<'a, B: AutodiffBackend> {
     llama: &'a LlamaModel<B>,
     latent_query: &'a Param<Tensor<B, 1>>,
+    rope_theta: f64,
+    head_dim: usize,
 }
 
 impl<B: AutodiffBackend> Stack<'_, B> {
@@ -90,15 +83,15 @@ impl<B: AutodiffBackend> Stack<'_, B> {
         module: &M,
         input_ids: Tensor<B, 2, Int>,
         query_mask: Tensor<B, 2>,
-        (inner_context, context): (LayerContext<B::InnerBackend>, LayerContext<B>),
         keep_kv: bool,
         loss_of: impl FnOnce(Tensor<B, 3>, Vec<(Tensor<B, 4>, Tensor<B, 4>)>) -> (Tensor<B, 1>, T),
     ) -> (Vec<Tensor<B::InnerBackend, 1>>, T) {
-        let device = input_ids.device();
+        let (s, device) = (input_ids.dims()[1], input_ids.device());
         // The first layer's input, in a graph of its own (the embedding and the latent query).
         let first = self.llama.input(input_ids, query_mask, self.latent_query);
         // The layers without a graph, keeping each one's input and keys/values.
-        let (rope, mask) = inner_context;
+        let rope = RotaryHalf::<B::InnerBackend>::sequential(s, self.head_dim, self.rope_theta, &device);
+        let mask = causal_mask::<B::InnerBackend>(s, &device);
         let mut inputs = Vec::with_capacity(self.llama.layers.len());
         let mut kv = Vec::with_capacity(self.llama.layers.len());
         let mut x = first.clone().inner();
@@ -123,7 +116,8 @@ impl<B: AutodiffBackend> Stack<'_, B> {
         drop(kv);
         let mut parts = vec![GradientsParams::from_grads(grads, module)];
         // Back through the layers, one recomputed at a time.
-        let (rope, mask) = context;
+        let rope = RotaryHalf::<B>::sequential(s, self.head_dim, self.rope_theta, &device);
+        let mask = causal_mask::<B>(s, &device);
         for ((layer, x), (gk, gv)) in self.llama.layers.iter().zip(inputs).zip(kv_grads).rev() {
             let x = Tensor::<B, 3>::from_inner(x).require_grad();
             let (y, k, v) = layer.forward_kv(x.clone(), &rope, &mask);

@@ -132,8 +132,8 @@ pub struct VlaModel<B: Backend> {
     pub action_expert: ActionExpert<B>,
     pub flow_head: Option<FlowHead<B>>,
     pub selection_head: Option<SelectionHead<B>>,
-    rope_theta: f64,
-    head_dim: usize,
+    pub(super) rope_theta: f64,
+    pub(super) head_dim: usize,
 }
 
 impl<B: Backend> VlaModel<B> {
@@ -157,18 +157,6 @@ impl<B: Backend> VlaModel<B> {
             rope_theta: dims.world.model.rope_theta,
             head_dim: dims.world.model.head_dim(),
         }
-    }
-
-    /// RoPE angles and the causal mask of a backbone sequence of `s` tokens.
-    pub fn layer_context<C: Backend>(
-        &self,
-        s: usize,
-        device: &C::Device,
-    ) -> (super::layers::RotaryHalf<C>, Tensor<C, 2, burn::tensor::Bool>) {
-        (
-            super::layers::RotaryHalf::sequential(s, self.head_dim, self.rope_theta, device),
-            super::layers::causal_mask::<C>(s, device),
-        )
     }
 
     /// The backbone over the history `[bos] L1 V1 A1 L2 V2 Q` (right-padded).

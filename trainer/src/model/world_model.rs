@@ -7,7 +7,7 @@
 use burn::module::{Module, Param};
 use burn::nn::{Embedding, Linear};
 use burn::tensor::backend::Backend;
-use burn::tensor::{Bool, Int, Tensor};
+use burn::tensor::{Int, Tensor};
 
 use super::init::Initializer;
 use super::layers::{Attention, DecoderLayer, Mlp, RmsNorm, RotaryHalf, causal_mask, token_linear};
@@ -137,8 +137,8 @@ pub struct WorldModel<B: Backend> {
     pub lm_head: Linear<B>,
     pub latent_query: Param<Tensor<B, 1>>,
     pub latent_head: LatentHead<B>,
-    rope_theta: f64,
-    head_dim: usize,
+    pub(super) rope_theta: f64,
+    pub(super) head_dim: usize,
 }
 
 impl<B: Backend> WorldModel<B> {
@@ -189,11 +189,6 @@ impl<B: Backend> WorldModel<B> {
     /// ẑ2 from the hidden state at Q. hidden: [batch, seq, d]; q_positions: [batch].
     pub fn latent(&self, hidden: Tensor<B, 3>, q_positions: Tensor<B, 1, Int>) -> Tensor<B, 2> {
         self.latent_head.forward(rows_at(hidden, q_positions))
-    }
-
-    /// RoPE angles and the causal mask of a sequence of `s` tokens, as the layers take them.
-    pub fn layer_context<C: Backend>(&self, s: usize, device: &C::Device) -> (RotaryHalf<C>, Tensor<C, 2, Bool>) {
-        (RotaryHalf::sequential(s, self.head_dim, self.rope_theta, device), causal_mask::<C>(s, device))
     }
 
     /// Split into its parts (co-fine-tuning keeps all but the LM head).

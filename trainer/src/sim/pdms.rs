@@ -94,7 +94,7 @@ pub struct Scene {
 }
 
 /// The sub-scores and the PDMS (of one plan, or their means over scenes).
-#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Pdm {
     pub nc: f64,
     pub dac: f64,
@@ -118,7 +118,8 @@ impl Pdm {
         self
     }
 
-    fn fields(&self) -> [f64; 6] {
+    /// NC, DAC, TTC, C, EP, PDMS.
+    pub fn fields(&self) -> [f64; 6] {
         [self.nc, self.dac, self.ttc, self.c, self.ep, self.pdms]
     }
 

@@ -70,8 +70,7 @@ pub trait Objective<B: AutodiffBackend> {
         norm: &Self::Norm,
         device: &B::Device,
     ) -> (Vec<Tensor<B::InnerBackend, 1>>, LossSums) {
-        let (loss, sums) = self.loss(model, batch, norm, device);
-        (backward_in_order::<B, _>(model, loss), sums)
+        one_graph_gradients(self, model, batch, norm, device)
     }
     /// The logged total of a step's terms (summed over micro-batches and ranks).
     fn total(&self, sums: &LossSums) -> f64;
@@ -154,6 +153,19 @@ fn terms_of(stage: Stage) -> &'static [&'static str] {
         Stage::Vq => vq::TERMS,
         Stage::Vae => vae::TERMS,
     }
+}
+
+/// [`Objective::gradients`] by the backward of [`Objective::loss`]'s one graph (the default,
+/// and what a recomputing stage does with checkpointing off).
+pub fn one_graph_gradients<B: AutodiffBackend, O: Objective<B> + ?Sized>(
+    objective: &O,
+    model: &O::Model,
+    batch: &O::Batch,
+    norm: &O::Norm,
+    device: &B::Device,
+) -> (Vec<Tensor<B::InnerBackend, 1>>, LossSums) {
+    let (loss, sums) = objective.loss(model, batch, norm, device);
+    (backward_in_order::<B, _>(model, loss), sums)
 }
 
 /// Every stage's loss terms, each once, in registry order: the keys every metrics line carries

@@ -27,32 +27,16 @@ use crate::storage::Storage;
 use crate::train::{CpuBackend, Resume, TrainObserver, TrainOptions};
 use crate::{Error, Result};
 
-/// The scores of one planner in one condition (mean over the scenes).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct Scores {
-    pub nc: f64,
-    pub dac: f64,
-    pub ttc: f64,
-    pub c: f64,
-    pub ep: f64,
-    pub pdms: f64,
-}
-
-impl From<&Pdm> for Scores {
-    fn from(p: &Pdm) -> Self {
-        Scores { nc: p.nc, dac: p.dac, ttc: p.ttc, c: p.c, ep: p.ep, pdms: p.pdms }
-    }
-}
-
 /// One condition's evaluation: `clean` or a corruption, the planners' scores.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ConditionResult {
     pub condition: String,
     pub scenes: usize,
-    pub policy: Scores,
-    pub constant_velocity: Scores,
-    pub reference: Scores,
-    pub human: Scores,
+    /// Each planner's mean scores over the scenes.
+    pub policy: Pdm,
+    pub constant_velocity: Pdm,
+    pub reference: Pdm,
+    pub human: Pdm,
 }
 
 /// A finished cell, as `<dir>/cells/<cell>.json` holds it.
@@ -188,15 +172,13 @@ fn run_cell(sweep: &Sweep, cell: &Cell, observer: &mut dyn SweepObserver) -> Res
 /// checkpoint's URL.
 fn train_stage(cfg: &JobConfig, observer: &mut dyn SweepObserver) -> Result<(String, StageRun)> {
     let base = Storage::open(&cfg.checkpoint.url)?;
-    let latest = checkpoint::latest(&base, &cfg.job.name)?;
-    let (resume, run) = match &latest {
-        Some(url) => {
-            let manifest = checkpoint::verify(&Storage::open(url)?)?;
+    let (resume, run) = match checkpoint::latest_verified(&base, &cfg.job.name)? {
+        Some((url, manifest)) => {
             if manifest.step >= cfg.train.steps {
                 if manifest.config_hash != cfg.hash() {
-                    return Err(changed_config(url, cfg));
+                    return Err(changed_config(&url, cfg));
                 }
-                return Ok((url.clone(), StageRun::Done));
+                return Ok((url, StageRun::Done));
             }
             (Some(Resume::Latest), StageRun::Resumed(manifest.step))
         }
@@ -238,7 +220,7 @@ fn evaluate_policy(sweep: &Sweep, url: &str, observer: &mut dyn SweepObserver) -
         let stage = format!("evaluate {condition}");
         let (scores, _) =
             policy.evaluate(&scenes, &indices, corruption, &mut |d, t| observer.on_data_progress(&stage, d, t))?;
-        let of = |planner: &str| scores.iter().find(|s| s.planner == planner).map(|s| Scores::from(&s.mean));
+        let of = |planner: &str| scores.iter().find(|s| s.planner == planner).map(|s| s.mean);
         let missing = || Error::Invalid(format!("{url}: the evaluation has no score of a planner"));
         out.push(ConditionResult {
             condition,

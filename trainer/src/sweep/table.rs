@@ -5,7 +5,8 @@
 use serde::Serialize;
 
 use super::config::Sweep;
-use super::{CellResult, ConditionResult, Scores};
+use super::{CellResult, ConditionResult};
+use crate::sim::pdms::Pdm;
 
 /// Mean and sample standard deviation (n − 1; 0 for one value) of some values.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -45,13 +46,9 @@ pub struct Row {
     pub corrupted_mean: MeanStd,
 }
 
-fn fields(s: &Scores) -> [f64; 6] {
-    [s.nc, s.dac, s.ttc, s.c, s.ep, s.pdms]
-}
-
 /// A row from each cell's scores of one planner (`pick`).
-fn row(name: &str, label: &str, cells: &[&CellResult], pick: &dyn Fn(&ConditionResult) -> Scores) -> Row {
-    let clean: Vec<[f64; 6]> = cells.iter().map(|c| fields(&pick(&c.conditions[0]))).collect();
+fn row(name: &str, label: &str, cells: &[&CellResult], pick: &dyn Fn(&ConditionResult) -> Pdm) -> Row {
+    let clean: Vec<[f64; 6]> = cells.iter().map(|c| pick(&c.conditions[0]).fields()).collect();
     let column = |i: usize| MeanStd::of(&clean.iter().map(|f| f[i]).collect::<Vec<_>>());
     let names: Vec<String> =
         cells.first().map(|c| c.conditions[1..].iter().map(|k| k.condition.clone()).collect()).unwrap_or_default();

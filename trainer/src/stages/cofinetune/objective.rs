@@ -20,12 +20,12 @@ use crate::flow::{self, TauSampling};
 use crate::init::Init;
 use crate::metrics::LossSums;
 use crate::model::action_expert::{anchor_encoding, selection_kl};
-use crate::model::params::{backward_in_order, float_tensor, int_tensor, tensor_to_vec};
+use crate::model::params::{float_tensor, int_tensor, tensor_to_vec};
 use crate::model::recompute::checkpointed_vla_gradients;
 use crate::model::vla::{BackboneContext, VlaDims, VlaModel};
 use crate::model::world_model::WorldModelDims;
 use crate::rng::Rng;
-use crate::stages::{Denominators, Draw, Objective, StageInputs, Start};
+use crate::stages::{Denominators, Draw, Objective, StageInputs, Start, one_graph_gradients};
 use crate::tokenize::actions::ActionNormalizer;
 use crate::tokenize::vocab;
 use crate::{Error, Result};
@@ -445,8 +445,7 @@ impl<B: AutodiffBackend> Objective<B> for CofinetuneObjective {
         device: &B::Device,
     ) -> (Vec<Tensor<B::InnerBackend, 1>>, LossSums) {
         if !self.checkpoint_layers {
-            let (loss, sums) = self.batch_loss(model, batch, norm, device);
-            return (backward_in_order::<B, _>(model, loss), sums);
+            return one_graph_gradients(self, model, batch, norm, device);
         }
         let inputs = BackboneInputs::<B>::new(batch, device);
         let (ids, qm, q) = (inputs.input_ids, inputs.query_mask, inputs.q_positions);

@@ -16,17 +16,15 @@ use self::loss::{BatchTensors, PretrainNorm, checkpointed_pretrain_gradients, pr
 use super::{Cpu, Draw, EvalRequest, Evaluation, Objective, StageInputs, Start};
 use crate::checkpoint::weights::{HfModelConfig, KeyMap, Missing, restore};
 use crate::checkpoint::{self, CheckpointData};
-use crate::config::{ActivationCheckpointing, CeNormalisation, JobConfig};
+use crate::config::{ActivationCheckpointing, CeNormalisation, JobConfig, PretrainConfig};
 use crate::data::Progress;
 use crate::data::batch::PretrainBatch;
 use crate::data::pipeline::read_tokenizers;
 use crate::data::sampler::Sampler;
-use crate::data::sequence::SequenceParts;
 use crate::data::shards::{Sample, TokenDataset};
 use crate::data::split::{scenes_or_held_out, training_indices};
 use crate::init::Init;
 use crate::metrics::LossSums;
-use crate::model::params::backward_in_order;
 use crate::model::world_model::{WorldModel, WorldModelDims};
 use crate::plan::{ModelShape, Tower};
 use crate::storage::Storage;
@@ -51,7 +49,7 @@ pub struct PretrainObjective {
     /// `Some(N)`: the paper's per-chunk CE means over N chunks (`loss.ce_normalisation`).
     pub ce_per_chunk: Option<usize>,
     /// What the sequences keep (`[pretrain]`: the ablation variants drop Q or future frames).
-    pub parts: SequenceParts,
+    pub parts: PretrainConfig,
 }
 
 impl PretrainObjective {
@@ -70,7 +68,7 @@ impl PretrainObjective {
             checkpoint_layers: cfg.train.activation_checkpointing == ActivationCheckpointing::Layer,
             init: Init::of(cfg)?,
             ce_per_chunk: (cfg.loss.ce_normalisation == CeNormalisation::PerChunk).then_some(cfg.data.chunks),
-            parts: sequence_parts(cfg),
+            parts: cfg.pretrain.clone(),
         })
     }
 }
@@ -110,7 +108,7 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
     }
 
     fn batch(&self, draw: &Draw<'_>) -> Result<PretrainBatch> {
-        Ok(PretrainBatch::from_samples_with(draw.samples, &self.layout, self.lambda_vision, self.parts))
+        Ok(PretrainBatch::from_samples_with(draw.samples, &self.layout, self.lambda_vision, &self.parts))
     }
 
     fn norm(&self, batches: &[PretrainBatch]) -> PretrainNorm {
@@ -142,8 +140,7 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
         device: &B::Device,
     ) -> (Vec<Tensor<B::InnerBackend, 1>>, LossSums) {
         if !self.checkpoint_layers {
-            let (loss, sums) = Objective::<B>::loss(self, model, batch, norm, device);
-            return (backward_in_order::<B, _>(model, loss), sums);
+            return super::one_graph_gradients(self, model, batch, norm, device);
         }
         let tensors = BatchTensors::<B>::new(batch, device);
         checkpointed_pretrain_gradients(model, batch, &tensors, norm, self.lambda_latent)
@@ -156,11 +153,6 @@ impl<B: AutodiffBackend> Objective<B> for PretrainObjective {
     fn tokens(&self, batch: &PretrainBatch) -> usize {
         batch.real_tokens()
     }
-}
-
-/// The sequence parts `cfg`'s pre-training keeps (`[pretrain]`).
-pub fn sequence_parts(cfg: &JobConfig) -> SequenceParts {
-    SequenceParts { query: cfg.pretrain.query_token, future_vision: cfg.pretrain.future_vision }
 }
 
 /// How a pre-training run went: the last step's terms.
@@ -344,7 +336,7 @@ pub fn first_global_batch(cfg: &JobConfig, dataset: &TokenDataset) -> Result<Pre
         .collect();
     let samples = indices.iter().map(|&i| dataset.get(i)).collect::<Result<Vec<Sample>>>()?;
     let samples: Vec<&Sample> = samples.iter().collect();
-    Ok(PretrainBatch::from_samples_with(&samples, &cfg.tokens.layout(), cfg.loss.lambda_vision, sequence_parts(cfg)))
+    Ok(PretrainBatch::from_samples_with(&samples, &cfg.tokens.layout(), cfg.loss.lambda_vision, &cfg.pretrain))
 }
 
 /// The world model a checkpoint URL holds (for the debug contract's `eval-loss`).

@@ -210,25 +210,26 @@ fn per_chunk_cross_entropy_is_the_sum_of_the_groups_means() {
 /// tokens are no targets, so `ce_vision` is 0 and the CE is the language and action mean.
 #[test]
 fn the_ablation_variants_switch_their_terms_off() {
+    use crate::config::PretrainConfig;
     use crate::data::batch::PretrainBatch;
-    use crate::data::sequence::{SequenceParts, drop_parts};
+    use crate::data::sequence::drop_parts;
     let device = Default::default();
     let model = WorldModel::<Cpu64>::new(&dims(0.5), 5, &device);
     let full = batch();
     let s = full.seq_len;
-    let rows = |parts: SequenceParts, lambda_vision: f64| {
+    let rows = |parts: PretrainConfig, lambda_vision: f64| {
         let mut ids = Vec::new();
         let mut qs = Vec::new();
         for r in 0..full.batch {
             let row: Vec<u32> = full.input_ids[r * s..(r + 1) * s].iter().map(|&x| x as u32).collect();
-            let (kept, q) = drop_parts(&row, full.q_positions[r] as usize, parts);
+            let (kept, q) = drop_parts(&row, full.q_positions[r] as usize, &parts);
             ids.extend(kept.iter().map(|&x| x as i32));
             qs.push(q.unwrap_or(0) as i32);
         }
         PretrainBatch::from_parts(full.batch, s, full.latent_dim, ids, qs, full.z2.clone(), &layout(), lambda_vision)
     };
 
-    let no_q = rows(SequenceParts { query: false, future_vision: true }, 0.5);
+    let no_q = rows(PretrainConfig { query_token: false, future_vision: true }, 0.5);
     assert!(!no_q.input_ids.contains(&(crate::tokenize::vocab::QUERY as i32)));
     let tensors = BatchTensors::<Cpu64>::new(&no_q, &device);
     let out = pretrain_loss(&model, &no_q, &tensors, &PretrainNorm::of(&[&no_q]), 0.0);
@@ -242,7 +243,7 @@ fn the_ablation_variants_switch_their_terms_off() {
     let fc1 = grads.get::<Cpu64Inner, 2>(model.latent_head.fc1.weight.id);
     assert!(fc1.is_none(), "the latent head took part in the loss without Q");
 
-    let no_vision = rows(SequenceParts { query: true, future_vision: false }, 0.0);
+    let no_vision = rows(PretrainConfig { query_token: true, future_vision: false }, 0.0);
     let tensors = BatchTensors::<Cpu64>::new(&no_vision, &device);
     let out = pretrain_loss(&model, &no_vision, &tensors, &PretrainNorm::of(&[&no_vision]), 0.1);
     let sums = out.sums();
