@@ -35,6 +35,10 @@ pub struct KernelsArgs {
     /// Matmul [m, k] × [k, n].
     #[arg(long, num_args = 3, value_names = ["M", "K", "N"], default_values_t = [256, 128, 192])]
     pub matmul: Vec<usize>,
+    /// Matmul shapes to time only (no host reference: the checked shape is `--matmul`), forward
+    /// and both backward products, ours against burn's; repeat for several (the model's GEMMs).
+    #[arg(long = "time-matmul", num_args = 3, value_names = ["M", "K", "N"], action = clap::ArgAction::Append)]
+    pub time_matmul: Vec<usize>,
     /// Token cross-entropy over [tokens, vocab] logits.
     #[arg(long, num_args = 2, value_names = ["TOKENS", "VOCAB"], default_values_t = [64, 1000])]
     pub ce: Vec<usize>,
@@ -175,6 +179,7 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
     let matmul_ms = median_s::<B>(device, args.iters, || run_matmul(true))?;
     let matmul_burn_ms = median_s::<B>(device, args.iters, || run_matmul(false))?;
     let flops = 3.0 * 2.0 * (m * k * n) as f64; // forward and the two backward products
+    let timed_matmuls = time_matmuls::<B>(args, device)?;
 
     // Cross-entropy ce_t = lse_t − x[t, target_t], loss Σ w ⊙ ce: ∂/∂x = w_t (softmax(x_t) − onehot).
     let [tokens, vocab] = <[usize; 2]>::try_from(args.ce.as_slice())?;
@@ -235,6 +240,7 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
             "burn_fwd_bwd_ms": ms(matmul_burn_ms),
             "tflops": (flops / matmul_ms / 1e12 * 100.0).round() / 100.0,
             "burn_tflops": (flops / matmul_burn_ms / 1e12 * 100.0).round() / 100.0,
+            "timed": timed_matmuls,
         },
         "cross_entropy": {
             "kernel": kernels::cross_entropy_kernel_name(),
@@ -246,6 +252,30 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
         },
         "attention": attention,
     }))
+}
+
+/// Every `--time-matmul` shape, forward + both backward products (loss Σ g ⊙ a·b), ours and
+/// burn's: milliseconds and TFLOP/s.
+fn time_matmuls<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<Vec<Value>> {
+    let mut out = Vec::new();
+    for (i, shape) in args.time_matmul.chunks(3).enumerate() {
+        let &[m, k, n] = shape else { bail!("--time-matmul takes M K N, got {shape:?}") };
+        let seed = 100 + 3 * i as u64;
+        let tensor = |v: Vec<f32>, dims: [usize; 3]| Tensor::<B, 3>::from_data(TensorData::new(v, dims), device);
+        let a = tensor(values(m * k, seed, 1.0), [1, m, k]).require_grad();
+        let b = tensor(values(k * n, seed + 1, 1.0), [1, k, n]).require_grad();
+        let g = tensor(values(m * n, seed + 2, 1.0), [1, m, n]);
+        let run = |ours: bool| {
+            let c = if ours { kernels::matmul(a.clone(), b.clone()) } else { a.clone().matmul(b.clone()) };
+            let _ = (c * g.clone()).sum().backward();
+        };
+        let (ours, burn) = (median_s::<B>(device, args.iters, || run(true))?, median_s::<B>(device, args.iters, || run(false))?);
+        let flops = 3.0 * 2.0 * (m * k * n) as f64;
+        let tflops = |s: f64| (flops / s / 1e12 * 100.0).round() / 100.0;
+        out.push(json!({"mkn": [m, k, n], "fwd_bwd_ms": ms(ours), "burn_fwd_bwd_ms": ms(burn),
+                        "tflops": tflops(ours), "burn_tflops": tflops(burn)}));
+    }
+    Ok(out)
 }
 
 /// One attention check: its sizes and mask.

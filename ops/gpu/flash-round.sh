@@ -24,28 +24,7 @@ set -uo pipefail
 BIN=${1:?hyworld binary}; L=${2:?output dir}; ROOT=$(cd "$(dirname "$0")/../.." && pwd)
 TORCH_REF=${3:-}
 T0=$(date +%s); mkdir -p "$L"
-for c in /usr/local/cuda /opt/cuda /usr; do
-  if [ -f "$c/include/cuda_runtime.h" ]; then export CUDA_PATH=$c; break; fi
-done
-lib_dir() { dirname "$(ldconfig -p 2>/dev/null | grep -m1 -o "/[^ ]*$1[^ ]*" || find / -name "$1*" 2>/dev/null | head -1)"; }
-export LD_LIBRARY_PATH="$(lib_dir libnvrtc.so):$(lib_dir libcublas.so):${CUDA_PATH:-/usr/local/cuda}/lib64:${LD_LIBRARY_PATH:-}" RUST_LOG=${RUST_LOG:-warn}
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
-left() { echo $(( ${LIMIT:-480} - ($(date +%s) - T0) )); }
-# Samples the card's memory.used (MiB) every 0.2 s into $1 while a run goes on.
-sample() { while :; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits 2>/dev/null | head -1; sleep 0.2; done > "$1"; }
-# Each run prints one line: name, exit code, wall time, sampled peak and the JSON figures that matter.
-run() {
-  local name=$1 lim=$2; shift 2; local l; l=$(left); [ "$l" -lt 25 ] && { echo "== $name skipped (time)"; return 1; }
-  [ "$lim" -gt $((l - 5)) ] && lim=$((l - 5)); local t; t=$(date +%s)
-  sample "$L/$name.mem" & local sp=$!
-  timeout "$lim" "$@" > "$L/$name.log" 2>&1; local rc=$?
-  kill "$sp" 2>/dev/null; wait "$sp" 2>/dev/null
-  local peak; peak=$(sort -n "$L/$name.mem" 2>/dev/null | tail -1)
-  echo "== $name rc=$rc wall=$(( $(date +%s) - t ))s sampled_peak_mib=${peak:-?} $(grep -E '^\{' "$L/$name.log" | tail -1 \
-    | grep -o '"\(step_ms_median\|tokens_per_s\|mfu_vs_peak\|peak_memory_gib\|first_loss\|final_loss\)":[^,]*' | tr '\n' ' ')"
-  [ $rc = 0 ] || grep -v '^\s*[0-9]*: \|^\s*at \|^note\|^stack\|^No backtrace\|^$' "$L/$name.log" | tail -3 | cut -c1-300
-  return $rc
-}
+source "$ROOT/ops/gpu/lib.sh"
 # The attention part of a `bench kernels` log, one line per check and the timings.
 summary() {
   grep -E '^\{' "$1" | tail -1 | python3 -c '

@@ -1331,6 +1331,14 @@ mod tests {
             (1024, 16, 43008, 2048)
         );
         assert_eq!(bench.data.latent_dim(), 5832);
+        // bench-1b: the torch reference's `--config bench-1b`, on the bench data shape.
+        let bench_1b = JobConfig::from_file(&root.join("bench-1b-h100.toml")).unwrap();
+        let m = &bench_1b.model;
+        assert_eq!(
+            (m.hidden_size, m.num_hidden_layers, m.intermediate_size, m.latent_hidden_size, bench_1b.train.micro_batch),
+            (2048, 20, 5632, 2048, 4)
+        );
+        assert_eq!((bench_1b.data, bench_1b.tokens), (bench.data.clone(), bench.tokens.clone()));
 
         // Co-fine-tuning: the tiny job shares its data with the 192-clip pre-training job; the
         // paper-scale job is the paper's recipe.

@@ -1,0 +1,26 @@
+# Shared by the one-call GPU round scripts (flash-round.sh, steps-round.sh): sourced after BIN,
+# L (output dir) and T0 are set. Finds the CUDA libraries cubecl and cuBLAS load at run time and
+# gives `run`, which times one command under the round's LIMIT and prints its figures on a line.
+for c in /usr/local/cuda /opt/cuda /usr; do
+  if [ -f "$c/include/cuda_runtime.h" ]; then export CUDA_PATH=$c; break; fi
+done
+lib_dir() { dirname "$(ldconfig -p 2>/dev/null | grep -m1 -o "/[^ ]*$1[^ ]*" || find / -name "$1*" 2>/dev/null | head -1)"; }
+export LD_LIBRARY_PATH="$(lib_dir libnvrtc.so):$(lib_dir libcublas.so):${CUDA_PATH:-/usr/local/cuda}/lib64:${LD_LIBRARY_PATH:-}" RUST_LOG=${RUST_LOG:-warn}
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+left() { echo $(( ${LIMIT:-480} - ($(date +%s) - T0) )); }
+# Samples the card's memory.used (MiB) every 0.2 s into $1 while a run goes on.
+sample() { while :; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits 2>/dev/null | head -1; sleep 0.2; done > "$1"; }
+# `run NAME SECONDS CMD...`: one line with the name, exit code, wall time, sampled peak and the
+# JSON figures that matter; the log in $L/NAME.log. Skipped when the round's time is nearly out.
+run() {
+  local name=$1 lim=$2; shift 2; local l; l=$(left); [ "$l" -lt 25 ] && { echo "== $name skipped (time)"; return 1; }
+  [ "$lim" -gt $((l - 5)) ] && lim=$((l - 5)); local t; t=$(date +%s)
+  sample "$L/$name.mem" & local sp=$!
+  timeout "$lim" "$@" > "$L/$name.log" 2>&1; local rc=$?
+  kill "$sp" 2>/dev/null; wait "$sp" 2>/dev/null
+  local peak; peak=$(sort -n "$L/$name.mem" 2>/dev/null | tail -1)
+  echo "== $name rc=$rc wall=$(( $(date +%s) - t ))s sampled_peak_mib=${peak:-?} $(grep -E '^\{' "$L/$name.log" | tail -1 \
+    | grep -o '"\(step_ms_median\|tokens_per_s\|mfu_vs_peak\|mfu\|peak_memory_gib\|first_loss\|final_loss\)":[^,]*' | tr '\n' ' ')"
+  [ $rc = 0 ] || grep -v '^\s*[0-9]*: \|^\s*at \|^note\|^stack\|^No backtrace\|^$' "$L/$name.log" | tail -3 | cut -c1-300
+  return $rc
+}
