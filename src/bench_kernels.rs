@@ -269,7 +269,8 @@ fn time_matmuls<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> R
             let c = if ours { kernels::matmul(a.clone(), b.clone()) } else { a.clone().matmul(b.clone()) };
             let _ = (c * g.clone()).sum().backward();
         };
-        let (ours, burn) = (median_s::<B>(device, args.iters, || run(true))?, median_s::<B>(device, args.iters, || run(false))?);
+        let (ours, burn) =
+            (median_s::<B>(device, args.iters, || run(true))?, median_s::<B>(device, args.iters, || run(false))?);
         let flops = 3.0 * 2.0 * (m * k * n) as f64;
         let tflops = |s: f64| (flops / s / 1e12 * 100.0).round() / 100.0;
         out.push(json!({"mkn": [m, k, n], "fwd_bwd_ms": ms(ours), "burn_fwd_bwd_ms": ms(burn),

@@ -135,7 +135,7 @@ pub fn memory_rank(args: &MemoryRankArgs) -> Result<()> {
             let optim = sharded.insert(ShardedAdamW::<Inner>::new(&cfg.optim, &table, &layout, rank, &device));
             let mine = optim.update(&params, &shard, 1.0, lr, &device);
             drop((shard, params));
-            all_gather_parameters(&mut collective, &layout, &mine, &device)?
+            all_gather_parameters(&mut collective, &layout, mine, &device)?
         }
     };
     let state_elems = match &sharded {

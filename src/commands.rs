@@ -475,21 +475,27 @@ pub fn export(checkpoint_url: &str, out: &str, max_shard_mib: f64, dtype: &str, 
     Ok(())
 }
 
-/// One process on one GPU (`LOCAL_RANK` picks it), single rank for now.
+/// One process on one GPU (`LOCAL_RANK` picks it), a single rank: `hyworld train` runs a
+/// multi-GPU job through the coordinator and its workers. With `cluster.collective = "nccl"`
+/// the rank still joins an NCCL communicator (of one), so the gradient exchange, and with a
+/// `cluster.zero_stage` the sharded optimizer, take their device path as on a multi-GPU job.
 #[cfg(feature = "cuda")]
 fn train_cuda(cfg: &JobConfig, opts: TrainOptions) -> Result<()> {
     if cfg.cluster.world_size() != 1 {
-        bail!("cluster.backend = \"cuda\" runs one GPU per process; multi-GPU jobs come with the NCCL collective");
+        bail!(
+            "cluster.backend = \"cuda\" trains one GPU per `hyworld train`; run a multi-GPU job through the coordinator and workers (docs/coordinator.md)"
+        );
     }
     let local_rank = local_rank();
+    let mut collective: Box<dyn trainer::collective::Collective> = match cfg.cluster.collective {
+        CollectiveBackend::Nccl => {
+            let id = trainer::collective::nccl::unique_id()?;
+            Box::new(trainer::collective::nccl::NcclCollective::join(0, 1, &id, local_rank)?)
+        }
+        _ => Box::new(trainer::collective::Solo::default()),
+    };
     let mut observer = BarObserver::new(cfg.train.log_every);
-    let summary = trainer::train::train_on_backend(
-        cfg,
-        &opts,
-        local_rank,
-        &mut trainer::collective::Solo::default(),
-        &mut observer,
-    )?;
+    let summary = trainer::train::train_on_backend(cfg, &opts, local_rank, collective.as_mut(), &mut observer)?;
     observer.finish();
     if let (Some(first), Some(last)) = (summary.steps.first(), summary.steps.last()) {
         println!(

@@ -728,8 +728,29 @@ fn resume_on_a_smaller_world_continues_the_data_order() {
 #[test]
 fn bench_kernels_checks_outputs_and_gradients_against_an_f64_reference() {
     let out = run(&strings(&[
-        "bench", "kernels", "--heads", "2", "--seq", "48", "--matmul", "40", "24", "56", "--ce", "24", "300",
-        "--iters", "2", "--time-matmul", "32", "16", "8", "--time-matmul", "8", "16", "32",
+        "bench",
+        "kernels",
+        "--heads",
+        "2",
+        "--seq",
+        "48",
+        "--matmul",
+        "40",
+        "24",
+        "56",
+        "--ce",
+        "24",
+        "300",
+        "--iters",
+        "2",
+        "--time-matmul",
+        "32",
+        "16",
+        "8",
+        "--time-matmul",
+        "8",
+        "16",
+        "32",
     ]));
     let line = out.lines().rev().find(|l| l.starts_with('{')).expect("a JSON line");
     let v: Value = serde_json::from_str(line).unwrap();
@@ -743,8 +764,17 @@ fn bench_kernels_checks_outputs_and_gradients_against_an_f64_reference() {
     assert_eq!(v["matmul"]["mkn"], serde_json::json!([40, 24, 56]), "{v}");
     // The timed-only shapes, each with both figures.
     let timed = v["matmul"]["timed"].as_array().expect("matmul.timed");
-    assert_eq!(timed.iter().map(|t| t["mkn"].clone()).collect::<Vec<_>>(), [[32, 16, 8], [8, 16, 32]].map(|s| serde_json::json!(s)));
-    assert!(timed.iter().all(|t| t["tflops"].as_f64().is_some_and(|x| x > 0.0) && t["burn_fwd_bwd_ms"].as_f64().is_some_and(|x| x > 0.0)), "{v}");
+    assert_eq!(
+        timed.iter().map(|t| t["mkn"].clone()).collect::<Vec<_>>(),
+        [[32, 16, 8], [8, 16, 32]].map(|s| serde_json::json!(s))
+    );
+    assert!(
+        timed
+            .iter()
+            .all(|t| t["tflops"].as_f64().is_some_and(|x| x > 0.0)
+                && t["burn_fwd_bwd_ms"].as_f64().is_some_and(|x| x > 0.0)),
+        "{v}"
+    );
 }
 
 #[test]

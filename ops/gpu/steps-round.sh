@@ -6,13 +6,13 @@
 #   2. bench-1b (d 2048, 20 layers, batch 4): the whole issue-21 stack (flash attention, cuBLAS,
 #      fused CE), torch eager and torch.compile; torch.compile at bench (batch 8);
 #   3. the tiny job, 50 steps, on cuda (f32, flash) beside the same job on this machine's CPU:
-#      the loss every 10 steps of both;
+#      the loss every 10 steps of both; then on cuda with NCCL at world size 1 and ZeRO stage 2
+#      (the sharded optimizer's device path: reduce-scatter and all-gather on burn's buffers);
 #   4. the co-fine-tuning step on cuda (tiny shape from random weights, 4 steps): burn's
 #      attention, then flash: first loss of each and tokens/s; then at the bench width;
 #   5. bench-1b with burn's kernels and with activation checkpointing, time permitting.
-# Usage, on the GPU machine, with a `--features cuda` binary, torch_pretrain_ref.py and the tiny
-# datasets (runs/data/tiny-v2, runs/data/tiny-192-v2, made by any `hyworld train` of the tiny
-# configs) under the repository root:
+# Usage, on the GPU machine, with a `--features cuda` binary and torch_pretrain_ref.py (the tiny
+# datasets are synthesized under runs/data/ by the first run that needs them, seconds):
 #   ops/gpu/steps-round.sh path/to/hyworld OUT_DIR TORCH_REF
 # LIMIT (seconds, default 480) bounds the whole run; later steps are skipped when it runs out.
 set -uo pipefail
@@ -58,24 +58,26 @@ run torch-compile-1b 130 python3 "$TORCH_REF" --config bench-1b --compile --step
 grep -E '^\{' "$L/torch-compile-1b.log" | tail -1 | cut -c1-400
 run torch-compile 110 python3 "$TORCH_REF" --config bench --compile --steps 10
 grep -E '^\{' "$L/torch-compile.log" | tail -1 | cut -c1-400
-# The tiny job on the CPU of this machine and on cuda, from the carried dataset.
+# The tiny job on the CPU of this machine and on cuda (the first run synthesizes its data).
 W=$(mktemp -d)
 TINY=(train --config "$ROOT/configs/tiny-cpu.toml" --set train.steps=50 --set checkpoint.every_steps=1000
       --set job.run_dir="$W/runs" --set checkpoint.url="$W/ckpt" --set train.log_every=10)
 run tiny-cpu 60 "$BIN" "${TINY[@]}" --set job.name=cpu
 HYWORLD_ATTENTION=flash run tiny-cuda 60 "$BIN" "${TINY[@]}" --set job.name=gpu --set cluster.backend=cuda
-python3 - "$W/runs/cpu/metrics.jsonl" "$W/runs/gpu/metrics.jsonl" <<'PY' 2>&1
+HYWORLD_ATTENTION=flash run tiny-nccl-zero2 60 "$BIN" "${TINY[@]}" --set job.name=zero2 --set cluster.backend=cuda \
+  --set cluster.collective=nccl --set cluster.zero_stage=2 --set cluster.bucket_mib=0.25
+python3 - "$W/runs/cpu/metrics.jsonl" "$W/runs/gpu/metrics.jsonl" "$W/runs/zero2/metrics.jsonl" <<'PY' 2>&1
 import json, sys
 def curve(p):
     try:
         return {r["step"]: r["loss"] for r in map(json.loads, open(p)) if "loss" in r and "step" in r}
     except OSError:
         return {}
-cpu, gpu = curve(sys.argv[1]), curve(sys.argv[2])
+cpu, gpu, zero2 = (curve(p) for p in sys.argv[1:4])
 for s in (1, 10, 20, 30, 40, 50):
-    print("   tiny step %2d: cpu %s cuda %s" % (s, cpu.get(s, "-"), gpu.get(s, "-")))
+    print("   tiny step %2d: cpu %s cuda %s cuda+nccl+zero2 %s" % (s, cpu.get(s, "-"), gpu.get(s, "-"), zero2.get(s, "-")))
 PY
-cp "$W/runs/cpu/metrics.jsonl" "$L/tiny-cpu.jsonl" 2>/dev/null; cp "$W/runs/gpu/metrics.jsonl" "$L/tiny-cuda.jsonl" 2>/dev/null
+for n in cpu gpu zero2; do cp "$W/runs/$n/metrics.jsonl" "$L/tiny-$n.jsonl" 2>/dev/null; done
 # Co-fine-tuning on cuda from random weights: burn's attention, then flash (same weights, batch).
 FT=(train --config "$ROOT/configs/tiny-cpu-cofinetune.toml" --set train.steps=4 --set checkpoint.every_steps=1000
     --set job.run_dir="$W/runs" --set checkpoint.url="$W/ckpt" --set train.log_every=1 --set cluster.backend=cuda)

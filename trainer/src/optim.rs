@@ -13,7 +13,7 @@
 use burn::tensor::backend::Backend;
 use burn::tensor::{DType, FloatDType, Tensor, TensorData};
 
-use crate::collective::ddp::{FlatLayout, Piece};
+use crate::collective::ddp::{FlatLayout, Piece, Slice};
 use crate::config::OptimConfig;
 use crate::model::params::{
     HostTensor, ParamTable, float_dtype, from_disk_layout, shared_tensor_to_vec, tensor_to_vec, to_disk_layout,
@@ -341,15 +341,16 @@ impl<B: Backend> ShardedAdamW<B> {
     /// One update of the owned slice: `grads` are its summed gradient values (owned parts in flat
     /// order, as the exchange hands them), scaled by `clip` when it is below 1; `params` the
     /// model's current values in walk order (read for the masters at the first update). Returns
-    /// the slice's new values, in the same order, for the all-gather.
+    /// the slice's new values, in the same order and where the gradient was (host or device),
+    /// for the all-gather.
     pub fn update(
         &mut self,
         params: &[Tensor<B, 1>],
-        grads: &[f32],
+        grads: &Slice<B>,
         clip: f64,
         lr: f64,
         device: &B::Device,
-    ) -> Vec<f32> {
+    ) -> Slice<B> {
         self.step += 1;
         if self.master.len() != self.pieces.len() {
             self.master = self
@@ -361,15 +362,18 @@ impl<B: Backend> ShardedAdamW<B> {
         let hyper = Hyper::of(&self.cfg, self.step, lr);
         let masters = std::mem::take(&mut self.master);
         let mut at = 0;
-        let mut out = Vec::with_capacity(grads.len());
+        let (mut host, mut tensors) = (Vec::new(), Vec::new());
         for ((piece, p), (mom, &decay)) in self.pieces.iter().zip(masters).zip(self.moments.iter_mut().zip(&self.decay))
         {
             let n = piece.within.len();
-            let g = state_tensor::<B>(grads[at..at + n].to_vec(), device);
+            let g = grads.range(at, n, device).cast(state_dtype::<B>());
             let g = if clip < 1.0 { g * clip } else { g };
             at += n;
             let updated = adamw_step(p, g, mom, decay, &hyper);
-            out.extend(shared_tensor_to_vec(updated.clone()));
+            match grads {
+                Slice::Host(_) => host.extend(shared_tensor_to_vec(updated.clone())),
+                Slice::Tensor(_) => tensors.push(updated.clone().cast(DType::F32)),
+            }
             self.master.push(updated);
         }
         // A model in the state's own float type holds the masters exactly once the slice is
@@ -378,7 +382,11 @@ impl<B: Backend> ShardedAdamW<B> {
         if params.first().is_some_and(|p| p.dtype() == state_dtype::<B>()) {
             self.master.clear();
         }
-        out
+        match grads {
+            Slice::Host(_) => Slice::Host(host),
+            Slice::Tensor(_) if tensors.is_empty() => Slice::Tensor(Tensor::empty([0], (device, DType::F32))),
+            Slice::Tensor(_) => Slice::Tensor(Tensor::cat(tensors, 0)),
+        }
     }
 
     /// The state of every owned piece, copied to the host; masters only for a half-precision

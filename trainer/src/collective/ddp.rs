@@ -17,15 +17,23 @@
 //! The gradient norm of clipping is one function of the summed gradient for every stage (the
 //! host path's): each rank's squared norm of its parts in f64, in flat order, rounded to f32,
 //! the ranks' values added in rank order in f64 ([`ReducedGradients::squared_norm`]).
+//!
+//! **On the device** (a cuda rank whose collective reduces device buffers, `nccl`), both sharded
+//! stages keep everything in tensors ([`Slice::Tensor`]): each bucket is cut out of the gradients
+//! on the device and reduce-scattered there, the owned parts are the optimizer's f32 gradient,
+//! and the updated slice is all-gathered bucket by bucket into the parameters — nothing crosses
+//! to the host but one f32 per rank for the norm (each rank's Σ g² of its slice, summed on the
+//! device in f32). The same code runs on any backend with the buckets staged through host
+//! memory ([`exchange_in_tensors`]), which is how the CPU tests check it against the host path.
 
 use std::ops::Range;
 
-use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
+use burn::tensor::{DType, ElementConversion, Tensor, TensorData};
 
 use super::{Collective, Parts};
 use crate::Result;
-use crate::model::params::{float_tensor, tensor_to_vec};
+use crate::model::params::{float_dtype, float_tensor, tensor_to_vec};
 
 /// Where every parameter lies in the flat space, and its buckets and their owners.
 #[derive(Clone, Debug, PartialEq)]
@@ -146,7 +154,51 @@ pub struct ReducedGradients<B: Backend> {
 /// See [`ReducedGradients::values`].
 pub enum Reduced<B: Backend> {
     Full(Vec<Tensor<B, 1>>),
-    Shard(Vec<f32>),
+    Shard(Slice<B>),
+}
+
+/// This rank's owned parts of the flat space, concatenated in flat order: a sharded gradient or
+/// an updated parameter slice. On the host, or as one f32 tensor on the backend's device (the
+/// device path of the module doc).
+pub enum Slice<B: Backend> {
+    Host(Vec<f32>),
+    Tensor(Tensor<B, 1>),
+}
+
+impl<B: Backend> Slice<B> {
+    /// Elements of the slice.
+    pub fn len(&self) -> usize {
+        match self {
+            Slice::Host(v) => v.len(),
+            Slice::Tensor(t) => t.dims()[0],
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Elements `at..at + n` as an f32 tensor on `device` (`n` > 0).
+    pub fn range(&self, at: usize, n: usize, device: &B::Device) -> Tensor<B, 1> {
+        match self {
+            Slice::Host(v) => f32_tensor(v[at..at + n].to_vec(), device),
+            Slice::Tensor(t) => t.clone().narrow(0, at, n),
+        }
+    }
+
+    /// The values on the host (a copy off the device for [`Slice::Tensor`]).
+    pub fn into_vec(self) -> Vec<f32> {
+        match self {
+            Slice::Host(v) => v,
+            Slice::Tensor(t) => tensor_to_vec(t),
+        }
+    }
+}
+
+/// `values` as an f32 tensor (whatever the backend's default float type).
+fn f32_tensor<B: Backend>(values: Vec<f32>, device: &B::Device) -> Tensor<B, 1> {
+    let n = values.len();
+    Tensor::from_data(TensorData::new(values, [n]), (device, DType::F32))
 }
 
 impl<B: Backend> ReducedGradients<B> {
@@ -251,6 +303,7 @@ pub fn exchange_gradients<B: Backend>(
 ) -> Result<ReducedGradients<B>> {
     match zero_stage {
         0 => all_reduce_gradients(collective, layout, grads, device),
+        _ if collective.device_reduce().is_some() => exchange_in_tensors(collective, layout, grads),
         1 => reduce_scatter_flat(collective, layout, grads),
         _ => reduce_scatter_streamed(collective, layout, grads),
     }
@@ -338,16 +391,163 @@ fn reduce_scatter_streamed<B: Backend>(
 
 /// The shard, and every rank's squared norm of its shard (an all-gather of one f32 each).
 fn shard_result<B: Backend>(collective: &mut dyn Collective, shard: Vec<f32>) -> Result<ReducedGradients<B>> {
+    let squares = squares(&shard) as f32;
+    Ok(ReducedGradients {
+        values: Reduced::Shard(Slice::Host(shard)),
+        rank_squares: Some(gather_rank_squares(collective, squares)?),
+    })
+}
+
+/// Every rank's `squares`, in rank order (an all-gather of one f32 each).
+fn gather_rank_squares(collective: &mut dyn Collective, squares: f32) -> Result<Vec<f32>> {
     let (rank, world) = (collective.rank(), collective.world_size());
     let mut rank_squares = vec![0.0f32; world];
-    rank_squares[rank] = squares(&shard) as f32;
+    rank_squares[rank] = squares;
     collective.all_gather_parts(&mut rank_squares, &Parts::from_lens(&vec![1; world]))?;
-    Ok(ReducedGradients { values: Reduced::Shard(shard), rank_squares: Some(rank_squares) })
+    Ok(rank_squares)
+}
+
+/// Both sharded stages with the gradient kept in tensors (the module doc's device path): bucket
+/// by bucket, the bucket's pieces are cut out of the gradients, reduce-scattered (on the device
+/// where the collective can, else staged through host memory), and only the owned part is kept;
+/// each gradient is dropped once its last piece is cut. The owned parts, concatenated, are the
+/// shard; each rank's Σ g² of it is summed in f32 on its device.
+pub fn exchange_in_tensors<B: Backend>(
+    collective: &mut dyn Collective,
+    layout: &FlatLayout,
+    grads: Vec<Tensor<B, 1>>,
+) -> Result<ReducedGradients<B>> {
+    let device = match grads.first() {
+        Some(g) => g.device(),
+        None => return shard_result(collective, Vec::new()),
+    };
+    let mut grads: Vec<Option<Tensor<B, 1>>> = grads.into_iter().map(Some).collect();
+    let mut owned = Vec::new();
+    for range in layout.buckets() {
+        let pieces = layout.pieces(range.clone());
+        let mut cut = Vec::with_capacity(pieces.len());
+        for piece in &pieces {
+            let whole = grads[piece.param].as_ref().expect("a gradient is dropped after its last piece").clone();
+            cut.push(if piece.within.len() == layout.size(piece.param) {
+                whole
+            } else {
+                whole.narrow(0, piece.within.start, piece.within.len())
+            });
+            if piece.within.end == layout.size(piece.param) {
+                grads[piece.param] = None;
+            }
+        }
+        let parts = layout.parts(&range);
+        if let Some(part) = reduce_scatter_tensors(collective, cut, &parts, &device)? {
+            owned.push(part);
+        }
+    }
+    drop(grads);
+    let shard = if owned.is_empty() { f32_tensor(Vec::new(), &device) } else { Tensor::cat(owned, 0) };
+    let squares = if shard.dims()[0] == 0 {
+        0.0
+    } else {
+        (shard.clone() * shard.clone()).sum().into_scalar().elem::<f64>() as f32
+    };
+    Ok(ReducedGradients {
+        values: Reduced::Shard(Slice::Tensor(shard)),
+        rank_squares: Some(gather_rank_squares(collective, squares)?),
+    })
+}
+
+/// This rank's part of the bucket `cut` (its pieces in order) summed over the group, f32;
+/// `None` when the part is empty.
+fn reduce_scatter_tensors<B: Backend>(
+    collective: &mut dyn Collective,
+    cut: Vec<Tensor<B, 1>>,
+    parts: &Parts,
+    device: &B::Device,
+) -> Result<Option<Tensor<B, 1>>> {
+    let own = parts.part(collective.rank()).len();
+    #[cfg(feature = "cuda")]
+    let cut = match super::device::reduce_scatter_on_device(collective, cut, parts)? {
+        Ok(part) => return Ok((own > 0).then_some(part)),
+        Err(cut) => cut,
+    };
+    let mut bucket: Vec<f32> = Vec::with_capacity(parts.len());
+    for t in cut {
+        bucket.extend(tensor_to_vec(t));
+    }
+    let mut out = vec![0.0f32; own];
+    collective.reduce_scatter_sum_into(&mut bucket, parts, &mut out)?;
+    Ok((own > 0).then(|| f32_tensor(out, device)))
+}
+
+/// The whole bucket from every rank's part (this rank's `mine`, `None` when empty), f32.
+fn all_gather_tensors<B: Backend>(
+    collective: &mut dyn Collective,
+    mine: Option<Tensor<B, 1>>,
+    parts: &Parts,
+    device: &B::Device,
+) -> Result<Tensor<B, 1>> {
+    #[cfg(feature = "cuda")]
+    let mine = {
+        let t = mine.unwrap_or_else(|| f32_tensor(Vec::new(), device));
+        match super::device::all_gather_on_device(collective, t, parts)? {
+            Ok(bucket) => return Ok(bucket),
+            Err(t) => Some(t),
+        }
+    };
+    let mine = mine.map(tensor_to_vec).unwrap_or_default();
+    let mut bucket = vec![0.0f32; parts.len()];
+    collective.all_gather_from(&mine, parts, &mut bucket)?;
+    Ok(f32_tensor(bucket, device))
 }
 
 /// Every parameter's new values, from every rank's updated slice (`mine`: this rank's owned
-/// parts, concatenated in flat order), bucket by bucket: walk-order tensors for every replica.
+/// parts, concatenated in flat order), bucket by bucket: walk-order tensors for every replica,
+/// in the backend's float type. A [`Slice::Tensor`] is gathered in tensors (on the device where
+/// the collective can), a host slice through host buffers.
 pub fn all_gather_parameters<B: Backend>(
+    collective: &mut dyn Collective,
+    layout: &FlatLayout,
+    mine: Slice<B>,
+    device: &B::Device,
+) -> Result<Vec<Tensor<B, 1>>> {
+    let mine = match mine {
+        Slice::Host(mine) => return all_gather_on_host(collective, layout, &mine, device),
+        Slice::Tensor(mine) => mine,
+    };
+    let rank = collective.rank();
+    let mut pending: Vec<Vec<Tensor<B, 1>>> = (0..layout.sizes.len()).map(|_| Vec::new()).collect();
+    let mut done: Vec<Option<Tensor<B, 1>>> = (0..layout.sizes.len()).map(|_| None).collect();
+    let mut at = 0;
+    for range in layout.buckets() {
+        let parts = layout.parts(&range);
+        let own = parts.part(rank).len();
+        let part = (own > 0).then(|| mine.clone().narrow(0, at, own));
+        at += own;
+        let bucket = all_gather_tensors(collective, part, &parts, device)?;
+        for piece in layout.pieces(range.clone()) {
+            let size = layout.size(piece.param);
+            let values = if piece.within.len() == range.len() {
+                bucket.clone()
+            } else {
+                bucket.clone().narrow(0, piece.flat.start - range.start, piece.within.len())
+            };
+            pending[piece.param].push(values);
+            if piece.within.end == size {
+                let pieces = std::mem::take(&mut pending[piece.param]);
+                let whole =
+                    if pieces.len() == 1 { pieces.into_iter().next().expect("one") } else { Tensor::cat(pieces, 0) };
+                done[piece.param] = Some(whole.cast(float_dtype::<B>()));
+            }
+        }
+    }
+    Ok(done
+        .into_iter()
+        .zip(&layout.sizes)
+        .map(|(t, &n)| t.unwrap_or_else(|| float_tensor(vec![0.0; n], [n], device)))
+        .collect())
+}
+
+/// [`all_gather_parameters`] of a host slice, through host buffers.
+fn all_gather_on_host<B: Backend>(
     collective: &mut dyn Collective,
     layout: &FlatLayout,
     mine: &[f32],

@@ -853,3 +853,77 @@ fn a_successor_that_never_answers_is_a_timeout_naming_it() {
     assert!(!err.contains("os error"), "{err}");
     assert!(started.elapsed() < Duration::from_secs(5), "took {:?}", started.elapsed());
 }
+
+/// The sharded exchange kept in tensors (what a cuda rank on NCCL runs; here its buckets are
+/// staged through host memory) gives the host path's shard, update and gathered parameters bit
+/// for bit, and its norm (summed in f32 on the device) to f32 rounding; every rank ends with the
+/// same parameters. Buckets of 4 and 6 cut parameters across buckets and leave some ranks an
+/// empty part of the last bucket.
+#[test]
+fn the_exchange_in_tensors_equals_the_host_path_bit_for_bit() {
+    use crate::collective::ddp::{
+        FlatLayout, Reduced, Slice, all_gather_parameters, exchange_gradients, exchange_in_tensors,
+    };
+    use crate::model::params::{DiskLayout, ParamSpec, ParamTable, float_tensor, tensor_to_vec};
+    use crate::optim::ShardedAdamW;
+    type B = burn::backend::NdArray<f32>;
+    let sizes = [5usize, 1, 13, 7, 2, 9];
+    for world in [2, 3, 4] {
+        for bucket in [4usize, 6, 64] {
+            let results = on_ranks(LocalCollective::group(world, Duration::from_secs(20)), move |c| {
+                let device = Default::default();
+                let rank = c.rank();
+                let layout = FlatLayout::new(&sizes, bucket, world);
+                let specs = sizes.iter().enumerate().map(|(i, &n)| ParamSpec {
+                    name: format!("p{i}"),
+                    shape: vec![n],
+                    id: burn::module::ParamId::new(),
+                    layout: DiskLayout::Same,
+                    decay: i % 2 == 0,
+                });
+                let table = ParamTable { specs: specs.collect() };
+                let tensors_of = |seed: u64, who: usize| -> Vec<burn::tensor::Tensor<B, 1>> {
+                    let each = sizes.iter().enumerate();
+                    each.map(|(i, &n)| float_tensor(inputs(world, n, seed + i as u64).swap_remove(who), [n], &device))
+                        .collect()
+                };
+                let params = tensors_of(7, 0);
+                let mut out = Vec::new();
+                for in_tensors in [false, true] {
+                    let grads = tensors_of(100, rank);
+                    let reduced = if in_tensors {
+                        exchange_in_tensors(c, &layout, grads)
+                    } else {
+                        exchange_gradients(c, &layout, 2, grads, &device)
+                    };
+                    let reduced = reduced.unwrap();
+                    let norm = reduced.squared_norm().unwrap();
+                    let Reduced::Shard(shard) = reduced.values else {
+                        panic!("a sharded exchange gave the full gradient")
+                    };
+                    assert_eq!(matches!(shard, Slice::Tensor(_)), in_tensors);
+                    let mut optim = ShardedAdamW::<B>::new(&Default::default(), &table, &layout, rank, &device);
+                    let mine = optim.update(&params, &shard, 0.5, 1e-2, &device);
+                    assert_eq!(matches!(mine, Slice::Tensor(_)), in_tensors);
+                    let shard = shard.into_vec();
+                    let updated = all_gather_parameters(c, &layout, mine, &device).unwrap();
+                    out.push((
+                        norm,
+                        shard,
+                        updated.into_iter().map(tensor_to_vec).map(|v| bits(&v)).collect::<Vec<_>>(),
+                    ));
+                }
+                out
+            });
+            for (rank, r) in results.iter().enumerate() {
+                let ((host_norm, host_shard, host_params), (norm, shard, params)) = (&r[0], &r[1]);
+                let at = format!("world {world}, bucket {bucket}, rank {rank}");
+                assert_eq!(bits(host_shard), bits(shard), "{at}: shard");
+                assert_eq!(host_params, params, "{at}: gathered parameters");
+                assert_eq!(params, &results[0][1].2, "{at}: parameters differ from rank 0's");
+                assert!((host_norm - norm).abs() <= 1e-6 * host_norm, "{at}: norm² {host_norm} vs {norm}");
+                assert!(params.iter().zip(&sizes).all(|(p, &n)| p.len() == n), "{at}");
+            }
+        }
+    }
+}

@@ -154,7 +154,7 @@ pub fn train_step<B: AutodiffBackend, O: Objective<B>>(
         (Reduced::Shard(grads), Optimizer::Sharded(optim)) => {
             let mine = optim.update(&values_in_order::<B, _>(&state.model), &grads, coef, lr, device);
             drop(grads);
-            all_gather_parameters(collective, &state.layout, &mine, device)?
+            all_gather_parameters(collective, &state.layout, mine, device)?
         }
         _ => return Err(Error::Invalid("the gradient exchange and the optimizer disagree about sharding".into())),
     };
