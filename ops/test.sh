@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The project's test command: installs what the tests need (a Python venv with numpy and
 # safetensors for the independent reference and the manifest validator, SeaweedFS as a real S3
-# server, a two-node Slurm cluster on this machine), then runs every test of the workspace on the
-# CPU backend in release mode (debug-mode burn is too slow for the training tests).
+# server, a two-node Slurm cluster on this machine, Mesa's software Vulkan), then runs every test
+# of the workspace in release mode (debug-mode burn is too slow for the training tests): on the
+# CPU backend, and the flash kernels on burn's wgpu backend over lavapipe (tests/wgpu.rs).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -19,6 +20,15 @@ if ! command -v openssl >/dev/null; then
   echo "ops/test.sh: installing openssl" >&2
   DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends openssl >/dev/null
 fi
+# tests/wgpu.rs runs the flash attention kernels on Mesa's software Vulkan (lavapipe), through
+# burn's wgpu backend (the `wgpu` feature below).
+if [ ! -e /usr/share/vulkan/icd.d/lvp_icd.x86_64.json ] && [ ! -e /usr/share/vulkan/icd.d/lvp_icd.json ]; then
+  echo "ops/test.sh: installing Mesa's Vulkan drivers" >&2
+  vulkan=(env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends mesa-vulkan-drivers libvulkan1)
+  "${vulkan[@]}" >/dev/null 2>&1 || { apt-get update -qq >/dev/null && "${vulkan[@]}" >/dev/null; }
+fi
+# wgpu looks for a display's runtime dir; a headless CI run has none.
+export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d "${TMPDIR:-/tmp}/hyworld-xdg.XXXXXX")}"
 # Ordinary user errors must not print backtraces in the tests' captured output.
 export RUST_BACKTRACE=0
 
@@ -33,4 +43,4 @@ eval "$S3_ENV"
 # Slurm for tests/launchers.rs (Debian's slurm 22.05, two slurmd on 127.0.0.1).
 ops/slurm/local-cluster.sh start
 
-cargo test --release --workspace "$@"
+cargo test --release --workspace --features hyworld/wgpu "$@"

@@ -604,8 +604,26 @@ pub fn step(args: &StepArgs) -> Result<()> {
                 ),
             }
         }
+        // Mesa's lavapipe (or any Vulkan device wgpu finds): the flash kernels inside a whole step.
+        #[cfg(feature = "wgpu")]
+        ("wgpu", StepDtype::F32) => step_on::<burn::backend::Autodiff<trainer::cuda::WgpuF32>>(
+            &cfg,
+            args,
+            &burn::backend::wgpu::WgpuDevice::default(),
+            "f32 on wgpu",
+            None,
+        ),
         (other, _) => {
-            bail!("--device {other}: this build knows `cpu`{}", if cfg!(feature = "cuda") { " and `cuda`" } else { "" })
+            let gpu = match (cfg!(feature = "cuda"), cfg!(feature = "wgpu")) {
+                (true, true) => ", `cuda` and `wgpu` (f32)",
+                (true, false) => " and `cuda`",
+                (false, true) => " and `wgpu` (f32)",
+                (false, false) => "",
+            };
+            bail!(
+                "--device {other} --dtype {}: this build knows `cpu`{gpu}",
+                format!("{:?}", args.dtype).to_lowercase()
+            )
         }
     }
 }
@@ -786,6 +804,8 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
             "matmul_kernel": trainer::model::kernels::matmul_kernel_name(),
             "softmax_kernel": trainer::model::kernels::softmax_kernel_name(),
             "cross_entropy_kernel": trainer::model::kernels::cross_entropy_kernel_name(),
+            "attention_kernel": trainer::model::kernels::attention_kernel_name(),
+            "flash_plan": trainer::model::kernels::flash_last_plan(),
             "peak_memory_gib": peak_memory_gib,
             "peak_memory_source": gpu_index.map(|_| "nvidia-smi memory.used after the timed steps (cubecl pools keep their blocks)"),
             "phase_ms_median": phase_ms,

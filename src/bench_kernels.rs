@@ -70,7 +70,16 @@ pub fn kernels(args: &KernelsArgs) -> Result<()> {
                 StepDtype::Bf16 => check::<burn::backend::Autodiff<trainer::cuda::CudaBf16>>(args, &device)?,
             }
         }
-        (other, _) => bail!("--device {other}: expected cpu or cuda (cuda needs a --features cuda build)"),
+        // Mesa's lavapipe (or any Vulkan device wgpu finds; CUBECL_WGPU_DEFAULT_DEVICE picks one).
+        #[cfg(feature = "wgpu")]
+        ("wgpu", StepDtype::F32) => {
+            check::<burn::backend::Autodiff<trainer::cuda::WgpuF32>>(args, &burn::backend::wgpu::WgpuDevice::default())?
+        }
+        #[cfg(feature = "wgpu")]
+        ("wgpu", StepDtype::Bf16) => bail!("--dtype bf16 --device wgpu: the flash kernels' wgpu checks run in f32"),
+        (other, _) => {
+            bail!("--device {other}: expected cpu, cuda (a --features cuda build) or wgpu (a --features wgpu build)")
+        }
     };
     println!("{result}");
     Ok(())

@@ -762,17 +762,15 @@ fn bench_kernels_checks_outputs_and_gradients_against_an_f64_reference() {
         assert!(v[op]["fwd_bwd_ms"].as_f64().is_some_and(|t| t > 0.0), "{v}");
     }
     assert_eq!(v["matmul"]["mkn"], serde_json::json!([40, 24, 56]), "{v}");
-    // The timed-only shapes, each with both figures.
+    // The timed-only shapes, each with both figures (TFLOP/s round to 0 at these sizes).
     let timed = v["matmul"]["timed"].as_array().expect("matmul.timed");
     assert_eq!(
         timed.iter().map(|t| t["mkn"].clone()).collect::<Vec<_>>(),
         [[32, 16, 8], [8, 16, 32]].map(|s| serde_json::json!(s))
     );
     assert!(
-        timed
-            .iter()
-            .all(|t| t["tflops"].as_f64().is_some_and(|x| x > 0.0)
-                && t["burn_fwd_bwd_ms"].as_f64().is_some_and(|x| x > 0.0)),
+        timed.iter().all(|t| ["fwd_bwd_ms", "burn_fwd_bwd_ms"].iter().all(|k| t[*k].as_f64().is_some_and(|x| x > 0.0))
+            && ["tflops", "burn_tflops"].iter().all(|k| t[*k].as_f64().is_some_and(|x| x >= 0.0))),
         "{v}"
     );
 }

@@ -11,7 +11,7 @@ pub mod checkpoint;
 pub mod collective;
 pub mod config;
 pub mod control;
-#[cfg(feature = "cuda")]
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
 pub mod cuda;
 pub mod data;
 pub mod error;

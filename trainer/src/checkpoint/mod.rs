@@ -307,6 +307,13 @@ pub fn expected_files(world: usize) -> Vec<String> {
     names
 }
 
+/// What a safetensors header says, without the data (`Verified::header`).
+#[derive(Default)]
+struct FileHeader {
+    tensors: Vec<(String, usize)>,
+    step: Option<u64>,
+}
+
 /// A checkpoint directory whose manifest has been read and found to list every expected file;
 /// each file is then read once, checked against the manifest, and parsed from those same bytes.
 struct Verified {
@@ -366,6 +373,42 @@ impl Verified {
             return Err(Error::format(self.dir.url_of(name), "size or checksum differs from MANIFEST.json"));
         }
         Ok(bytes)
+    }
+
+    /// The tensors (name, element count) and the `step` metadata of the safetensors file
+    /// `name`, from its header alone: two ranged reads (the 8-byte length, then the JSON),
+    /// bounded by the size the manifest records. Not checksummed (the whole file is, when it is
+    /// read): a header that lies only makes a file read or passed over, and what the reader then
+    /// lacks is an error naming it.
+    fn header(&self, name: &str) -> Result<FileHeader> {
+        let location = self.dir.url_of(name);
+        let size = self
+            .manifest
+            .files
+            .iter()
+            .find(|f| f.name == name)
+            .ok_or_else(|| Error::format(self.dir.url_of(MANIFEST), format!("lists no {name}")))?
+            .size;
+        let bad = |why: &str| Error::format(&location, format!("safetensors header: {why}"));
+        let len_bytes = self.dir.get_range(name, 0..8.min(size))?;
+        let len = u64::from_le_bytes(len_bytes.try_into().map_err(|_| bad("shorter than 8 bytes"))?);
+        if len > size - 8 {
+            return Err(bad(&format!("{len} bytes of header in a file of {size}")));
+        }
+        let json: serde_json::Map<String, serde_json::Value> =
+            serde_json::from_slice(&self.dir.get_range(name, 8..8 + len)?).map_err(|e| bad(&e.to_string()))?;
+        let mut header = FileHeader::default();
+        for (key, value) in &json {
+            if key == "__metadata__" {
+                header.step = value.get("step").and_then(|s| s.as_str()).and_then(|s| s.parse().ok());
+                continue;
+            }
+            let shape =
+                value.get("shape").and_then(|s| s.as_array()).ok_or_else(|| bad(&format!("{key} has no shape")))?;
+            let numel = shape.iter().map(|d| d.as_u64().map(|d| d as usize)).product::<Option<usize>>();
+            header.tensors.push((key.clone(), numel.ok_or_else(|| bad(&format!("{key} has a bad shape")))?));
+        }
+        Ok(header)
     }
 
     /// Rank `rank`'s state, which must be that rank's at the manifest's step.
@@ -454,12 +497,28 @@ pub fn latest_verified(base: &Storage, job: &str) -> Result<Option<(String, Chec
 /// verified on the bytes that are parsed (where [`latest`] then [`load`] reads every file
 /// twice); a newer checkpoint that fails is named in a warning and the next older one tried.
 pub fn load_latest(base: &Storage, job: &str) -> Result<Option<(String, CheckpointData)>> {
+    load_latest_with(base, job, None)
+}
+
+/// Which optimizer tensors a loading rank needs, by name and element count
+/// (`exp_avg.<param>`, `exp_avg_sq.<param>@<first element>`, `master.…`): an optimizer file
+/// that holds none of them is not read, only its header (a ranged read). A sharded optimizer
+/// reads only the files that overlap its slice — one of N when it resumes at the world size and
+/// stage that saved — instead of every rank's moments.
+pub type OptimizerWanted<'a> = &'a dyn Fn(&str, usize) -> bool;
+
+/// [`load_latest`] reading only the optimizer files `wanted` needs (all of them when `None`).
+pub fn load_latest_with(
+    base: &Storage,
+    job: &str,
+    wanted: Option<OptimizerWanted<'_>>,
+) -> Result<Option<(String, CheckpointData)>> {
     let job_dir = base.child(job);
     let mut steps = job_dir.list_dirs("")?;
     steps.retain(|d| d.starts_with("step-"));
     for name in steps.iter().rev() {
         let url = job_dir.child(name).url().to_string();
-        match load(&url) {
+        match load_with(&url, wanted) {
             Ok(data) => return Ok(Some((url, data))),
             Err(e) => tracing::warn!(checkpoint = %url, error = %e, "skipping a checkpoint that does not load"),
         }
@@ -473,22 +532,48 @@ pub fn load(url: &str) -> Result<CheckpointData> {
     load_from(&Storage::open(url)?)
 }
 
+/// [`load`] reading only the optimizer files `wanted` needs (all of them when `None`); the
+/// optimizer tensors of the others are absent from the result.
+pub fn load_with(url: &str, wanted: Option<OptimizerWanted<'_>>) -> Result<CheckpointData> {
+    load_from_with(&Storage::open(url)?, wanted)
+}
+
 /// [`load`] from an opened checkpoint directory.
 pub fn load_from(dir: &Storage) -> Result<CheckpointData> {
+    load_from_with(dir, None)
+}
+
+/// [`load_with`] from an opened checkpoint directory.
+pub fn load_from_with(dir: &Storage, wanted: Option<OptimizerWanted<'_>>) -> Result<CheckpointData> {
     let v = Verified::open(dir)?;
     let world = v.manifest.world_size;
     let (model, model_config_json) = v.model()?;
-    let (mut optimizer, mut optimizer_step) = (Vec::new(), 0);
+    let (mut optimizer, mut optimizer_step) = (Vec::new(), None);
+    let mut skipped = Vec::new();
     for rank in 0..world {
         let name = optimizer_file(rank, world);
+        if let Some(wanted) = wanted {
+            let header = v.header(&name)?;
+            if !header.tensors.iter().any(|(tensor, numel)| wanted(tensor, *numel)) {
+                optimizer_step = optimizer_step.or(header.step);
+                skipped.push(name);
+                continue;
+            }
+        }
         let bytes = v.read(&name)?;
         let file = TensorFile::parse(&bytes, &dir.url_of(&name))?;
-        optimizer_step = file
-            .meta("step")?
-            .parse()
-            .map_err(|_| Error::format(dir.url_of(&name), "metadata `step` is not an integer"))?;
+        optimizer_step = Some(
+            file.meta("step")?
+                .parse()
+                .map_err(|_| Error::format(dir.url_of(&name), "metadata `step` is not an integer"))?,
+        );
         optimizer.extend(read_host_tensors(&file)?);
     }
+    if !skipped.is_empty() {
+        tracing::debug!(checkpoint = %dir.url(), read = world - skipped.len(), of = world, "optimizer files this rank needs");
+    }
+    let optimizer_step = optimizer_step
+        .ok_or_else(|| Error::format(dir.url_of(&optimizer_file(0, world)), "metadata has no integer `step` entry"))?;
     let states = (0..world).map(|rank| v.state(rank)).collect::<Result<Vec<_>>>()?;
     let config_toml = v.config()?;
     let Verified { manifest, .. } = v;
@@ -678,6 +763,93 @@ mod tests {
             config_hash: sha256_hex(b"x = 1\n"),
             stage: Some(Stage::Vq),
         }
+    }
+
+    /// A 4-rank checkpoint whose optimizer files each hold one rank's pieces of `w` (4 elements
+    /// apiece, as a ZeRO run writes them), committed under `base`; its URL.
+    fn four_rank_sharded(base: &Storage) -> String {
+        let mut files = Vec::new();
+        for rank in 0..4 {
+            let piece = |kind: &str| HostTensor {
+                name: format!("{kind}.w@{}", 4 * rank),
+                shape: vec![4],
+                data: (0..4).map(|i| (10 * rank + i) as f32).collect(),
+            };
+            let model = if rank == 0 {
+                vec![HostTensor { name: "w".into(), shape: vec![16], data: (0..16).map(|i| i as f32).collect() }]
+            } else {
+                Vec::new()
+            };
+            let shard = ShardData {
+                job: "z".into(),
+                rank,
+                world: 4,
+                model,
+                model_config_json: "{}".into(),
+                optimizer: vec![piece("exp_avg"), piece("exp_avg_sq")],
+                optimizer_step: 7,
+                state: TrainerState { step: 7, sampler_position: 0, rng: [0; 4], rank, world_size: 4, last_loss: None },
+                config_toml: (rank == 0).then(|| "x = 1\n".to_string()),
+            };
+            files.extend(save_shard(base, 7, &shard).unwrap());
+        }
+        let info = CommitInfo {
+            job: "z".into(),
+            step: 7,
+            world_size: 4,
+            config_hash: sha256_hex(b"x = 1\n"),
+            stage: Stage::Pretrain,
+        };
+        commit(base, &info, files).unwrap()
+    }
+
+    /// A rank that needs only elements 4..8 reads only rank 1's optimizer file: the other three
+    /// files' bodies are corrupted (same size, so only their checksum could tell) and it still
+    /// loads, with rank 1's tensors and the step from the headers; a load of everything refuses.
+    #[test]
+    fn a_rank_reads_only_the_optimizer_files_that_hold_its_slice() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = Storage::open(dir.path().to_str().unwrap()).unwrap();
+        let url = four_rank_sharded(&base);
+        let ckpt = Storage::open(&url).unwrap();
+        let whole = load(&url).unwrap();
+        assert_eq!(whole.optimizer.len(), 8);
+        for rank in [0, 2, 3] {
+            let name = optimizer_file(rank, 4);
+            let mut bytes = ckpt.get(&name).unwrap();
+            *bytes.last_mut().unwrap() ^= 0x40;
+            ckpt.put(&name, bytes).unwrap();
+        }
+        let wanted = |tensor: &str, numel: usize| {
+            let first: usize = tensor.rsplit_once('@').map_or(0, |(_, s)| s.parse().unwrap());
+            first < 8 && 4 < first + numel
+        };
+        let mine = load_with(&url, Some(&wanted)).unwrap();
+        let names: Vec<&str> = mine.optimizer.iter().map(|t| t.name.as_str()).collect();
+        assert_eq!(names, ["exp_avg.w@4", "exp_avg_sq.w@4"]);
+        assert_eq!(mine.optimizer[0].data, [10.0, 11.0, 12.0, 13.0]);
+        assert_eq!((mine.optimizer_step, &mine.model, &mine.states), (7, &whole.model, &whole.states));
+        let err = load(&url).unwrap_err().to_string();
+        assert!(err.contains("optimizer-00001-of-00004") && err.contains("checksum"), "{err}");
+        // A rank whose slice lies in a corrupted file is refused, naming that file.
+        let err = load_with(&url, Some(&|t: &str, _: usize| t.ends_with("@0"))).unwrap_err().to_string();
+        assert!(err.contains("optimizer-00001-of-00004"), "{err}");
+    }
+
+    /// A header claiming more bytes than the file has is an error naming the file, not a read
+    /// past its end.
+    #[test]
+    fn an_optimizer_header_longer_than_its_file_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = Storage::open(dir.path().to_str().unwrap()).unwrap();
+        let url = four_rank_sharded(&base);
+        let ckpt = Storage::open(&url).unwrap();
+        let name = optimizer_file(2, 4);
+        let mut bytes = ckpt.get(&name).unwrap();
+        bytes[..8].copy_from_slice(&(1u64 << 40).to_le_bytes());
+        ckpt.put(&name, bytes).unwrap();
+        let err = load_with(&url, Some(&|_: &str, _: usize| false)).unwrap_err().to_string();
+        assert!(err.contains("optimizer-00003-of-00004") && err.contains("header"), "{err}");
     }
 
     #[test]

@@ -92,15 +92,25 @@ impl Checkpointer {
         device: &B::Device,
     ) -> Result<TrainState<B, O::Model>> {
         let cfg = &self.cfg;
-        let (url, data) = match resume {
-            Resume::At(url) => (url.clone(), checkpoint::load(url)?),
-            Resume::Latest => checkpoint::load_latest(&self.base, &cfg.job.name)?.ok_or_else(|| {
-                Error::Invalid(format!(
-                    "--resume latest: no checkpoint of job {} under {}",
-                    cfg.job.name,
-                    self.base.url()
-                ))
-            })?,
+        let (url, data) = {
+            // A sharded optimizer reads only the optimizer files that hold some of its slice.
+            let wanted = match &state.optim {
+                Optimizer::Sharded(optim) => Some(optimizer_wanted(&state.table, optim.pieces())),
+                Optimizer::Replicated(_) => None,
+            };
+            let wanted = wanted.as_ref().map(|f| f as checkpoint::OptimizerWanted<'_>);
+            match resume {
+                Resume::At(url) => (url.clone(), checkpoint::load_with(url, wanted)?),
+                Resume::Latest => {
+                    checkpoint::load_latest_with(&self.base, &cfg.job.name, wanted)?.ok_or_else(|| {
+                        Error::Invalid(format!(
+                            "--resume latest: no checkpoint of job {} under {}",
+                            cfg.job.name,
+                            self.base.url()
+                        ))
+                    })?
+                }
+            }
         };
         // A checkpoint of another stage or model is named as such first (the stage says why),
         // then any config change the run was not told to accept.
@@ -356,6 +366,26 @@ fn pieces_to_tensors(names: &[String], pieces: Vec<PieceState>) -> Vec<HostTenso
         }
     }
     out
+}
+
+/// Whether an optimizer tensor of a checkpoint (`kind.<param>` whole, or `kind.<param>@<first
+/// element>` a piece; `numel` elements) overlaps one of `pieces` (a sharded optimizer's slice).
+/// A name that is not a parameter's is read, so that the loader never passes over what it
+/// cannot place.
+pub fn optimizer_wanted<'a>(table: &'a ParamTable, pieces: &'a [Piece]) -> impl Fn(&str, usize) -> bool + 'a {
+    move |tensor: &str, numel: usize| {
+        let Some((_, rest)) = tensor.split_once('.') else { return true };
+        let (name, first) = match rest.rsplit_once('@') {
+            Some((name, first)) => match first.parse::<usize>() {
+                Ok(first) => (name, first),
+                Err(_) => return true,
+            },
+            None => (rest, 0),
+        };
+        let Some(p) = table.index_of(name) else { return true };
+        let held = first..first + numel;
+        pieces.iter().any(|piece| piece.param == p && piece.within.start < held.end && held.start < piece.within.end)
+    }
 }
 
 /// A checkpoint's optimizer state (and masters) by parameter, in burn layout, whatever layout

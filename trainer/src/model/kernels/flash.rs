@@ -23,6 +23,10 @@
 //!   units (bf16/f16 in, f32 accumulation), staging through shared memory for the row-wise
 //!   softmax; otherwise the units multiply out of shared memory themselves (any float dtype,
 //!   f32 accumulation), each unit a strip of 4 rows.
+//! - **Row reductions.** The softmax's row max and row sum over a row's 4 units are plane
+//!   shuffles; where the device has no plane operations (cubecl-wgpu gives none to a CPU adapter,
+//!   such as Mesa's lavapipe, which the `wgpu` feature's tests run on) they go through shared
+//!   memory in the same order, so the two forms give the same bits.
 //!
 //! `FlashAttention` is the one autodiff node: inputs q, k, v; output o; saved q, k, v, o, lse,
 //! the mask and its tile classes.
@@ -426,18 +430,45 @@ fn visible<M: Numeric>(
     open
 }
 
-/// The sum over the `UNITS_PER_ROW` neighbouring units of a row (a plane's lanes 4r..4r+4).
+/// The sum over the `UNITS_PER_ROW` neighbouring units of a row (a plane's lanes 4r..4r+4):
+/// by plane shuffles, or through `rows` (one f32 per unit) where the device has none. Every unit
+/// of the cube must call it (the shared-memory form synchronises the cube); both forms add
+/// (x0 + x1) + (x2 + x3), so they agree bit for bit.
 #[cube]
-fn row_sum(x: f32) -> f32 {
-    let y = x + plane_shuffle_xor(x, 1);
-    y + plane_shuffle_xor(y, 2)
+fn row_sum(x: f32, rows: &mut SharedMemory<f32>, #[comptime] shuffles: bool) -> f32 {
+    if comptime!(shuffles) {
+        let y = x + plane_shuffle_xor(x, 1);
+        y + plane_shuffle_xor(y, 2)
+    } else {
+        let base = row_base(rows, x);
+        let out = (rows[base] + rows[base + 1]) + (rows[base + 2] + rows[base + 3]);
+        sync_cube();
+        out
+    }
 }
 
-/// The max over the `UNITS_PER_ROW` neighbouring units of a row.
+/// The max over the `UNITS_PER_ROW` neighbouring units of a row (as [`row_sum`]).
 #[cube]
-fn row_max(x: f32) -> f32 {
-    let y = f32::max(x, plane_shuffle_xor(x, 1));
-    f32::max(y, plane_shuffle_xor(y, 2))
+fn row_max(x: f32, rows: &mut SharedMemory<f32>, #[comptime] shuffles: bool) -> f32 {
+    if comptime!(shuffles) {
+        let y = f32::max(x, plane_shuffle_xor(x, 1));
+        f32::max(y, plane_shuffle_xor(y, 2))
+    } else {
+        let base = row_base(rows, x);
+        let out = f32::max(f32::max(rows[base], rows[base + 1]), f32::max(rows[base + 2], rows[base + 3]));
+        sync_cube();
+        out
+    }
+}
+
+/// Writes this unit's `x` to `rows` and returns the index of its row's first unit, once every
+/// unit's value is there.
+#[cube]
+fn row_base(rows: &mut SharedMemory<f32>, x: f32) -> usize {
+    let unit = UNIT_POS as usize;
+    rows[unit] = x;
+    sync_cube();
+    unit - unit % comptime!(UNITS_PER_ROW)
 }
 
 /// Offset of the mask of batch row `b` (the mask may hold one for the whole batch).
@@ -564,6 +595,8 @@ fn flash_forward_kernel<E: Float, M: Numeric>(
     let mut ss = SharedMemory::<f32>::new_aligned(br * lss, 128usize);
     let mut ps = SharedMemory::<E>::new_aligned(br * lps, 128usize);
     let mut acc = SharedMemory::<f32>::new_aligned(br * la, 128usize);
+    let shuffles = comptime!(plan.shuffles);
+    let mut rows = SharedMemory::<f32>::new(comptime!(if shuffles { 1 } else { threads }));
 
     load_tile::<E>(q, &mut qs, q_base, q.stride(2), q.stride(3), q0, sq, br, d, ld, threads);
     zero_acc(&mut acc, br, la, threads);
@@ -596,7 +629,7 @@ fn flash_forward_kernel<E: Float, M: Numeric>(
                 ss[row * lss + c] = s;
                 tile_max = f32::max(tile_max, s);
             }
-            let m_new = f32::max(m_run, row_max(tile_max));
+            let m_new = f32::max(m_run, row_max(tile_max, &mut rows, shuffles));
             let alpha = f32::exp(m_run - m_new);
             let mut tile_sum = f32::new(0.0);
             for jj in 0..comptime!(bc / UNITS_PER_ROW) {
@@ -609,7 +642,7 @@ fn flash_forward_kernel<E: Float, M: Numeric>(
                 tile_sum += p;
                 ps[row * lps + c] = E::cast_from(p);
             }
-            l_run = l_run * alpha + row_sum(tile_sum);
+            l_run = l_run * alpha + row_sum(tile_sum, &mut rows, shuffles);
             m_run = m_new;
             let mut c = sub;
             while c < d {
@@ -911,11 +944,9 @@ pub fn plan_for<R: CubeRuntime>(q: &CubeTensor<R>, variant: Variant) -> Result<F
     let elem_bytes = q.dtype.size();
     let props = q.client.properties();
     let max_shared = props.hardware.max_shared_memory_size;
-    if !props.features.plane.contains(cubecl::features::Plane::Ops)
-        || props.hardware.plane_size_min < UNITS_PER_ROW as u32
-    {
-        return Err("the device lacks plane shuffles over 4 lanes".into());
-    }
+    // Without plane shuffles over 4 lanes the row reductions go through shared memory.
+    let shuffles = props.features.plane.contains(cubecl::features::Plane::Ops)
+        && props.hardware.plane_size_min >= UNITS_PER_ROW as u32;
     let cmma_ok = cmma_supported(q);
     let want_cmma = match variant {
         Variant::Plain => false,
@@ -923,10 +954,14 @@ pub fn plan_for<R: CubeRuntime>(q: &CubeTensor<R>, variant: Variant) -> Result<F
         Variant::Cmma if cmma_ok => true,
         Variant::Cmma => return Err(format!("no 16×16×16 {:?} matrix units on this device", q.dtype)),
     };
-    FlashPlan::new(head_dim, elem_bytes, want_cmma, max_shared)
-        .or_else(
-            || if variant == Variant::Auto { FlashPlan::new(head_dim, elem_bytes, false, max_shared) } else { None },
-        )
+    FlashPlan::new_for(head_dim, elem_bytes, want_cmma, shuffles, max_shared)
+        .or_else(|| {
+            if variant == Variant::Auto {
+                FlashPlan::new_for(head_dim, elem_bytes, false, shuffles, max_shared)
+            } else {
+                None
+            }
+        })
         .ok_or_else(|| format!("head dim {head_dim} ({:?}) does not fit {max_shared} bytes of shared memory", q.dtype))
 }
 

@@ -38,6 +38,11 @@ pub struct FlashPlan {
     pub threads: usize,
     /// Matrix-unit (cmma, 16×16×16) products instead of the units' own loops.
     pub cmma: bool,
+    /// The softmax's row max and row sum over a row's 4 units by plane shuffles; `false` (a
+    /// device without plane operations, as cubecl-wgpu declares every CPU adapter such as Mesa's
+    /// lavapipe) exchanges them through `threads` f32 of shared memory instead, adding in the same
+    /// order, so both forms give the same bits.
+    pub shuffles: bool,
 }
 
 /// Units sharing one score row in the softmax phase (a power of two within a plane).
@@ -48,12 +53,23 @@ impl FlashPlan {
     /// inputs of `elem_bytes` (2: bf16/f16, 4: f32). None when the head dim cannot be taken:
     /// 0, above 256, or (cmma) not a multiple of 16 or an f32 input.
     pub fn new(head_dim: usize, elem_bytes: usize, cmma: bool, max_shared_bytes: usize) -> Option<Self> {
+        Self::new_for(head_dim, elem_bytes, cmma, true, max_shared_bytes)
+    }
+
+    /// [`FlashPlan::new`] with the row reductions by plane shuffles or not ([`FlashPlan::shuffles`]).
+    pub fn new_for(
+        head_dim: usize,
+        elem_bytes: usize,
+        cmma: bool,
+        shuffles: bool,
+        max_shared_bytes: usize,
+    ) -> Option<Self> {
         if head_dim == 0 || head_dim > 256 || (cmma && (head_dim % 16 != 0 || elem_bytes != 2)) {
             return None;
         }
         [64, 32, 16]
             .into_iter()
-            .map(|tile| Self::with_tile(head_dim, elem_bytes, cmma, tile))
+            .map(|tile| FlashPlan { shuffles, ..Self::with_tile(head_dim, elem_bytes, cmma, tile) })
             .find(|plan| plan.max_shared_bytes(elem_bytes) <= max_shared_bytes)
     }
 
@@ -68,13 +84,15 @@ impl FlashPlan {
             let odd = if elem_bytes == 2 { 2 } else { 1 };
             (d + odd, d, tile + 1, tile + odd)
         };
-        FlashPlan { br: tile, bc: tile, d, ld, la, lss, lps, threads: tile * UNITS_PER_ROW, cmma }
+        FlashPlan { br: tile, bc: tile, d, ld, la, lss, lps, threads: tile * UNITS_PER_ROW, cmma, shuffles: true }
     }
 
-    /// Shared memory of the forward kernel: q, k, v tiles, S (f32), P, O (f32).
+    /// Shared memory of the forward kernel: q, k, v tiles, S (f32), P, O (f32), and without
+    /// shuffles one f32 per unit for the row reductions.
     pub fn forward_shared_bytes(&self, elem_bytes: usize) -> usize {
         let operands = (self.br + 2 * self.bc) * self.ld * elem_bytes;
-        operands + self.br * self.lss * 4 + self.br * self.lps * elem_bytes + self.br * self.la * 4
+        let rows = if self.shuffles { 0 } else { self.threads * 4 };
+        operands + self.br * self.lss * 4 + self.br * self.lps * elem_bytes + self.br * self.la * 4 + rows
     }
 
     /// Shared memory of the dQ kernel: q, dO, k, v tiles, S and dP (f32), dS, dQ (f32).

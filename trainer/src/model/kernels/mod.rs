@@ -38,9 +38,11 @@ mod ce_rows;
 mod cublas;
 #[cfg(feature = "cuda")]
 mod cuda;
-#[cfg(feature = "cuda")]
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
 mod flash;
-#[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+mod flash_dispatch;
+#[cfg_attr(not(any(feature = "cuda", feature = "wgpu")), allow(dead_code))]
 pub mod flash_plan;
 #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
 mod gemm_layout;
@@ -99,7 +101,8 @@ pub fn burn_token_cross_entropy<B: Backend>(logits: Tensor<B, 3>, targets: Tenso
 }
 
 /// The grouped-query attention softmax(q·kᵀ/√d, masked)·v on the flash kernels, when
-/// `HYWORLD_ATTENTION` chose them, B is a cuda backend and the kernels take the shapes; else the
+/// `HYWORLD_ATTENTION` chose them, B is a cube backend the build knows (cuda; wgpu f32 with the
+/// `wgpu` feature) and the kernels take the shapes; else the
 /// inputs back (for `layers::attend`). q: [b, h, sq, d]; k, v: [b, kv, sk, d] with kv dividing h
 /// (query head i reads key/value head i / (h / kv), as `layers::repeat_kv` lays them out);
 /// mask: [b or 1, sq, sk], true = blocked.
@@ -110,9 +113,9 @@ pub fn flash_attention<B: Backend>(
     v: Tensor<B, 4>,
     mask: &Tensor<B, 3, Bool>,
 ) -> Result<Tensor<B, 4>, (Tensor<B, 4>, Tensor<B, 4>, Tensor<B, 4>)> {
-    #[cfg(feature = "cuda")]
-    return cuda::flash_attention(q, k, v, mask);
-    #[cfg(not(feature = "cuda"))]
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    return flash_dispatch::flash_attention(q, k, v, mask);
+    #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
     {
         let _ = mask;
         Err((q, k, v))
@@ -127,9 +130,9 @@ pub fn attention_kernel_name() -> String {
 /// The tile plan the flash kernels last ran with (`"cmma 64x64 d64"`, …), or None when they have
 /// not run in this process (CPU builds: never).
 pub fn flash_last_plan() -> Option<String> {
-    #[cfg(feature = "cuda")]
-    return cuda::flash_last_plan();
-    #[cfg(not(feature = "cuda"))]
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    return flash_dispatch::flash_last_plan();
+    #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
     None
 }
 

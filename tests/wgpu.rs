@@ -1,0 +1,98 @@
+//! The flash attention kernels (trainer/src/model/kernels/flash.rs, the cube kernels the cuda
+//! build runs) on burn's wgpu backend over Mesa's software Vulkan (lavapipe, which ops/test.sh
+//! installs): `hyworld bench kernels --device wgpu` checks the output and every input gradient
+//! against the f64 host reference at the odd shapes (lengths no multiple of the tile, 1/2/4
+//! query heads per key/value head, key padding, the action expert's block mask, head dim 40),
+//! on fresh random inputs each run (the seed is printed). The plain kernels only: lavapipe has
+//! no matrix units, so the cmma forms wait for a GPU.
+#![cfg(feature = "wgpu")]
+
+use std::process::Command;
+
+use serde_json::Value;
+
+fn bench_kernels(attention: &str, extra: &[&str]) -> Value {
+    let mut args = vec![
+        "bench", "kernels", "--device", "wgpu", "--heads", "2", "--seq", "48", "--matmul", "40", "24", "56", "--ce",
+        "24", "300", "--iters", "1",
+    ];
+    args.extend_from_slice(extra);
+    let out = Command::new(env!("CARGO_BIN_EXE_hyworld"))
+        .args(&args)
+        .env("HYWORLD_ATTENTION", attention)
+        .output()
+        .expect("start hyworld");
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "`hyworld {}` with HYWORLD_ATTENTION={attention} failed ({}): is Mesa's Vulkan driver installed \
+         (Debian mesa-vulkan-drivers; ops/test.sh installs it)?\n{stderr}",
+        args.join(" "),
+        out.status
+    );
+    let line = stdout.lines().rev().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("no JSON line:\n{stdout}"));
+    serde_json::from_str(line).unwrap()
+}
+
+/// Every check ran on the flash kernels (none handed back to burn's), and each of o, dq, dk, dv
+/// is within f32 level of the f64 reference, with nothing non-finite.
+#[test]
+fn the_plain_flash_kernels_match_the_f64_reference_on_mesa_vulkan() {
+    let v = bench_kernels("flash_plain", &["--attn", "1", "4", "2", "130", "64"]);
+    let a = &v["attention"];
+    let checks = a["checks"].as_array().expect("attention.checks");
+    assert_eq!(checks.len(), 6, "{a}");
+    for c in checks {
+        assert_eq!(c["kernel"], "flash", "a check fell back to burn's attention: {c}");
+        assert!(c["plan"].as_str().is_some_and(|p| p.starts_with("plain ")), "{c}");
+        assert_eq!(c["non_finite_or_missing"], false, "{c}");
+        for key in ["o_rel_err", "dq_rel_err", "dk_rel_err", "dv_rel_err"] {
+            let e = c[key].as_f64().unwrap_or(f64::NAN);
+            assert!(e <= 1e-5, "{key} = {e} in {c} (seed {})", a["seed"]);
+        }
+    }
+    assert!(a["timed"]["fwd_bwd_ms"].as_f64().is_some_and(|t| t > 0.0), "{a}");
+}
+
+/// Without `HYWORLD_ATTENTION` the same checks run burn's attention (the variable is what
+/// switches the kernels), and they hold too: the reference is not the flash kernels' echo.
+#[test]
+fn without_the_variable_the_checks_run_burns_attention() {
+    let v = bench_kernels("burn", &["--attn", "1", "2", "1", "32", "16"]);
+    let checks = v["attention"]["checks"].as_array().expect("attention.checks");
+    for c in checks {
+        assert_eq!(c["kernel"], "burn", "{c}");
+        assert!(c["o_rel_err"].as_f64().is_some_and(|e| e <= 1e-5), "{c}");
+    }
+}
+
+fn bench_step(device: &str, attention: &str) -> Value {
+    let args = ["bench", "step", "--device", device, "--steps", "2", "--warmup", "1", "--set", "train.micro_batch=2"];
+    let out = Command::new(env!("CARGO_BIN_EXE_hyworld"))
+        .args(args)
+        .env("HYWORLD_ATTENTION", attention)
+        .output()
+        .expect("start hyworld");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "`hyworld {}` failed:\n{}", args.join(" "), String::from_utf8_lossy(&out.stderr));
+    serde_json::from_str(stdout.lines().rev().find(|l| l.starts_with('{')).expect("a JSON line")).unwrap()
+}
+
+/// The tiny pre-training step (embedded config, same weights and batch on every device) on
+/// wgpu with the flash kernels inside the model's autodiff graph: its first loss is burn's
+/// attention's on wgpu and the CPU's (to the 1e-4 the bench rounds to), and the plan it names
+/// is the flash kernels'.
+#[test]
+fn a_training_step_on_the_flash_kernels_has_the_first_loss_of_burns_attention() {
+    let cpu = bench_step("cpu", "burn");
+    let burn = bench_step("wgpu", "burn");
+    let flash = bench_step("wgpu", "flash_plain");
+    assert!(flash["flash_plan"].as_str().is_some_and(|p| p.starts_with("plain ")), "{flash}");
+    assert!(burn["flash_plan"].is_null(), "{burn}");
+    let loss = |v: &Value, key: &str| v[key].as_f64().unwrap_or_else(|| panic!("no {key} in {v}"));
+    for (name, v) in [("wgpu burn", &burn), ("wgpu flash", &flash)] {
+        let (got, want) = (loss(v, "first_loss"), loss(&cpu, "first_loss"));
+        assert!((got - want).abs() <= 2e-4, "{name}: first loss {got}, cpu {want}");
+        assert!(loss(v, "final_loss").is_finite(), "{v}");
+    }
+}
