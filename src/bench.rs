@@ -614,16 +614,13 @@ pub fn step(args: &StepArgs) -> Result<()> {
             None,
         ),
         (other, _) => {
-            let gpu = match (cfg!(feature = "cuda"), cfg!(feature = "wgpu")) {
-                (true, true) => ", `cuda` and `wgpu` (f32)",
-                (true, false) => " and `cuda`",
-                (false, true) => " and `wgpu` (f32)",
-                (false, false) => "",
-            };
-            bail!(
-                "--device {other} --dtype {}: this build knows `cpu`{gpu}",
-                format!("{:?}", args.dtype).to_lowercase()
-            )
+            let known: Vec<&str> = ["`cpu`"]
+                .into_iter()
+                .chain(cfg!(feature = "cuda").then_some("`cuda`"))
+                .chain(cfg!(feature = "wgpu").then_some("`wgpu` (f32)"))
+                .collect();
+            let dtype = format!("{:?}", args.dtype).to_lowercase();
+            bail!("--device {other} --dtype {dtype}: this build knows {}", known.join(", "))
         }
     }
 }

@@ -181,12 +181,7 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
     }
     let matmul_err = relative_error(&host(c), &c_ref);
     let matmul_grad_err = relative_error(&ga, &ga_ref).max(relative_error(&gb, &gb_ref));
-    let run_matmul = |ours: bool| {
-        let c = if ours { kernels::matmul(a.clone(), b.clone()) } else { a.clone().matmul(b.clone()) };
-        let _ = (c * g.clone()).sum().backward();
-    };
-    let matmul_ms = median_s::<B>(device, args.iters, || run_matmul(true))?;
-    let matmul_burn_ms = median_s::<B>(device, args.iters, || run_matmul(false))?;
+    let (matmul_ms, matmul_burn_ms) = matmul_times::<B>(device, args.iters, &a, &b, &g)?;
     let flops = 3.0 * 2.0 * (m * k * n) as f64; // forward and the two backward products
     let timed_matmuls = time_matmuls::<B>(args, device)?;
 
@@ -263,6 +258,22 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
     }))
 }
 
+/// Median seconds of a·b forward and backward (loss Σ g ⊙ a·b) on the chosen kernel, then on
+/// burn's.
+fn matmul_times<B: AutodiffBackend>(
+    device: &B::Device,
+    iters: usize,
+    a: &Tensor<B, 3>,
+    b: &Tensor<B, 3>,
+    g: &Tensor<B, 3>,
+) -> Result<(f64, f64)> {
+    let run = |ours: bool| {
+        let c = if ours { kernels::matmul(a.clone(), b.clone()) } else { a.clone().matmul(b.clone()) };
+        let _ = (c * g.clone()).sum().backward();
+    };
+    Ok((median_s::<B>(device, iters, || run(true))?, median_s::<B>(device, iters, || run(false))?))
+}
+
 /// Every `--time-matmul` shape, forward + both backward products (loss Σ g ⊙ a·b), ours and
 /// burn's: milliseconds and TFLOP/s.
 fn time_matmuls<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<Vec<Value>> {
@@ -274,12 +285,7 @@ fn time_matmuls<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> R
         let a = tensor(values(m * k, seed, 1.0), [1, m, k]).require_grad();
         let b = tensor(values(k * n, seed + 1, 1.0), [1, k, n]).require_grad();
         let g = tensor(values(m * n, seed + 2, 1.0), [1, m, n]);
-        let run = |ours: bool| {
-            let c = if ours { kernels::matmul(a.clone(), b.clone()) } else { a.clone().matmul(b.clone()) };
-            let _ = (c * g.clone()).sum().backward();
-        };
-        let (ours, burn) =
-            (median_s::<B>(device, args.iters, || run(true))?, median_s::<B>(device, args.iters, || run(false))?);
+        let (ours, burn) = matmul_times::<B>(device, args.iters, &a, &b, &g)?;
         let flops = 3.0 * 2.0 * (m * k * n) as f64;
         let tflops = |s: f64| (flops / s / 1e12 * 100.0).round() / 100.0;
         out.push(json!({"mkn": [m, k, n], "fwd_bwd_ms": ms(ours), "burn_fwd_bwd_ms": ms(burn),

@@ -11,14 +11,10 @@ use std::process::Command;
 
 use serde_json::Value;
 
-fn bench_kernels(attention: &str, extra: &[&str]) -> Value {
-    let mut args = vec![
-        "bench", "kernels", "--device", "wgpu", "--heads", "2", "--seq", "48", "--matmul", "40", "24", "56", "--ce",
-        "24", "300", "--iters", "1",
-    ];
-    args.extend_from_slice(extra);
+/// `hyworld ARGS` with `HYWORLD_ATTENTION=attention`: the last JSON line it prints.
+fn hyworld_json(args: &[&str], attention: &str) -> Value {
     let out = Command::new(env!("CARGO_BIN_EXE_hyworld"))
-        .args(&args)
+        .args(args)
         .env("HYWORLD_ATTENTION", attention)
         .output()
         .expect("start hyworld");
@@ -32,6 +28,15 @@ fn bench_kernels(attention: &str, extra: &[&str]) -> Value {
     );
     let line = stdout.lines().rev().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("no JSON line:\n{stdout}"));
     serde_json::from_str(line).unwrap()
+}
+
+fn bench_kernels(attention: &str, extra: &[&str]) -> Value {
+    let mut args = vec![
+        "bench", "kernels", "--device", "wgpu", "--heads", "2", "--seq", "48", "--matmul", "40", "24", "56", "--ce",
+        "24", "300", "--iters", "1",
+    ];
+    args.extend_from_slice(extra);
+    hyworld_json(&args, attention)
 }
 
 /// Every check ran on the flash kernels (none handed back to burn's), and each of o, dq, dk, dv
@@ -68,14 +73,7 @@ fn without_the_variable_the_checks_run_burns_attention() {
 
 fn bench_step(device: &str, attention: &str) -> Value {
     let args = ["bench", "step", "--device", device, "--steps", "2", "--warmup", "1", "--set", "train.micro_batch=2"];
-    let out = Command::new(env!("CARGO_BIN_EXE_hyworld"))
-        .args(args)
-        .env("HYWORLD_ATTENTION", attention)
-        .output()
-        .expect("start hyworld");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "`hyworld {}` failed:\n{}", args.join(" "), String::from_utf8_lossy(&out.stderr));
-    serde_json::from_str(stdout.lines().rev().find(|l| l.starts_with('{')).expect("a JSON line")).unwrap()
+    hyworld_json(&args, attention)
 }
 
 /// The tiny pre-training step (embedded config, same weights and batch on every device) on

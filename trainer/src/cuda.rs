@@ -1,6 +1,6 @@
-//! What the cuda (and wgpu) builds know about their concrete backends, and the one way backend-generic code
-//! asks whether its backend is one of them: for the kernels and device buffers that burn's
-//! generic API does not reach (model/kernels, collective/device).
+//! What the cuda (and wgpu) builds know about their concrete backends, and the one way
+//! backend-generic code asks whether its backend is one of them: for the kernels and device
+//! buffers that burn's generic API does not reach (model/kernels, collective/device).
 
 use std::any::Any;
 

@@ -362,31 +362,29 @@ impl<B: Backend> ShardedAdamW<B> {
         let hyper = Hyper::of(&self.cfg, self.step, lr);
         let masters = std::mem::take(&mut self.master);
         let mut at = 0;
-        let (mut host, mut tensors) = (Vec::new(), Vec::new());
         for ((piece, p), (mom, &decay)) in self.pieces.iter().zip(masters).zip(self.moments.iter_mut().zip(&self.decay))
         {
             let n = piece.within.len();
             let g = grads.range(at, n, device).cast(state_dtype::<B>());
             let g = if clip < 1.0 { g * clip } else { g };
             at += n;
-            let updated = adamw_step(p, g, mom, decay, &hyper);
-            match grads {
-                Slice::Host(_) => host.extend(shared_tensor_to_vec(updated.clone())),
-                Slice::Tensor(_) => tensors.push(updated.clone().cast(DType::F32)),
-            }
-            self.master.push(updated);
+            self.master.push(adamw_step(p, g, mom, decay, &hyper));
         }
+        // The new slice, where the gradient was (before the masters may be dropped below).
+        let mine = match grads {
+            Slice::Host(_) => Slice::Host(self.master.iter().flat_map(|m| shared_tensor_to_vec(m.clone())).collect()),
+            Slice::Tensor(_) if self.master.is_empty() => Slice::Tensor(Tensor::empty([0], (device, DType::F32))),
+            Slice::Tensor(_) => {
+                Slice::Tensor(Tensor::cat(self.master.iter().map(|m| m.clone().cast(DType::F32)).collect(), 0))
+            }
+        };
         // A model in the state's own float type holds the masters exactly once the slice is
         // all-gathered into it: keeping a copy would cost 4 bytes per owned element for nothing,
         // so the next update reads them from the model again (bit for bit the same values).
         if params.first().is_some_and(|p| p.dtype() == state_dtype::<B>()) {
             self.master.clear();
         }
-        match grads {
-            Slice::Host(_) => Slice::Host(host),
-            Slice::Tensor(_) if tensors.is_empty() => Slice::Tensor(Tensor::empty([0], (device, DType::F32))),
-            Slice::Tensor(_) => Slice::Tensor(Tensor::cat(tensors, 0)),
-        }
+        mine
     }
 
     /// The state of every owned piece, copied to the host; masters only for a half-precision

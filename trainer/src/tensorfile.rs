@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, Metadata, SafeTensors, TensorView};
 
 use crate::{Error, Result};
 
@@ -137,6 +137,33 @@ pub fn write_tensors(tensors: &[NamedTensor], metadata: &BTreeMap<String, String
     out.extend_from_slice(text.as_bytes());
     out.extend_from_slice(&data);
     Ok(out)
+}
+
+/// A safetensors file's header without its data, for a reader that fetches only the first bytes
+/// of a large file: the length in the first 8 bytes ([`TensorHeader::json_len`]), then that
+/// much JSON ([`TensorHeader::parse`]).
+pub struct TensorHeader {
+    /// Every tensor's name and element count.
+    pub tensors: Vec<(String, usize)>,
+    pub metadata: BTreeMap<String, String>,
+}
+
+impl TensorHeader {
+    /// Bytes of JSON after the 8-byte length, from a file's first 8 bytes.
+    pub fn json_len(first: &[u8], location: &str) -> Result<u64> {
+        let len: [u8; 8] =
+            first.try_into().map_err(|_| Error::format(location, "safetensors header: shorter than 8 bytes"))?;
+        Ok(u64::from_le_bytes(len))
+    }
+
+    /// The header from its JSON (the bytes after the length).
+    pub fn parse(json: &[u8], location: &str) -> Result<Self> {
+        let meta: Metadata = serde_json::from_slice(json)
+            .map_err(|e| Error::format(location, format!("bad safetensors header: {e}")))?;
+        let tensors = meta.tensors().into_iter().map(|(name, info)| (name, info.shape.iter().product())).collect();
+        let metadata = meta.metadata().clone().unwrap_or_default().into_iter().collect();
+        Ok(TensorHeader { tensors, metadata })
+    }
 }
 
 /// A parsed safetensors file; `location` names it in every error.

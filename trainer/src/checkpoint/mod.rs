@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{JobConfig, Stage};
 use crate::model::params::HostTensor;
 use crate::storage::{Storage, sha256_hex};
-use crate::tensorfile::{NamedTensor, TensorFile, write_tensors};
+use crate::tensorfile::{NamedTensor, TensorFile, TensorHeader, write_tensors};
 use crate::{Error, Result};
 
 /// Version of the checkpoint layout.
@@ -307,13 +307,6 @@ pub fn expected_files(world: usize) -> Vec<String> {
     names
 }
 
-/// What a safetensors header says, without the data (`Verified::header`).
-#[derive(Default)]
-struct FileHeader {
-    tensors: Vec<(String, usize)>,
-    step: Option<u64>,
-}
-
 /// A checkpoint directory whose manifest has been read and found to list every expected file;
 /// each file is then read once, checked against the manifest, and parsed from those same bytes.
 struct Verified {
@@ -360,14 +353,18 @@ impl Verified {
         Ok(Verified { dir: dir.clone(), manifest })
     }
 
-    /// The bytes of `name`, which must match the manifest's size and checksum.
-    fn read(&self, name: &str) -> Result<Vec<u8>> {
-        let entry = self
-            .manifest
+    /// The manifest's entry of file `name`.
+    fn entry(&self, name: &str) -> Result<&FileEntry> {
+        self.manifest
             .files
             .iter()
             .find(|f| f.name == name)
-            .ok_or_else(|| Error::format(self.dir.url_of(MANIFEST), format!("lists no {name}")))?;
+            .ok_or_else(|| Error::format(self.dir.url_of(MANIFEST), format!("lists no {name}")))
+    }
+
+    /// The bytes of `name`, which must match the manifest's size and checksum.
+    fn read(&self, name: &str) -> Result<Vec<u8>> {
+        let entry = self.entry(name)?;
         let bytes = self.dir.get(name)?;
         if bytes.len() as u64 != entry.size || sha256_hex(&bytes) != entry.sha256 {
             return Err(Error::format(self.dir.url_of(name), "size or checksum differs from MANIFEST.json"));
@@ -375,40 +372,18 @@ impl Verified {
         Ok(bytes)
     }
 
-    /// The tensors (name, element count) and the `step` metadata of the safetensors file
-    /// `name`, from its header alone: two ranged reads (the 8-byte length, then the JSON),
-    /// bounded by the size the manifest records. Not checksummed (the whole file is, when it is
-    /// read): a header that lies only makes a file read or passed over, and what the reader then
-    /// lacks is an error naming it.
-    fn header(&self, name: &str) -> Result<FileHeader> {
+    /// The header of the safetensors file `name` alone: two ranged reads (the 8-byte length,
+    /// then the JSON), bounded by the size the manifest records. Not checksummed (the whole file
+    /// is, when it is read): a header that lies only makes a file read or passed over, and what
+    /// the reader then lacks is an error naming it.
+    fn header(&self, name: &str) -> Result<TensorHeader> {
         let location = self.dir.url_of(name);
-        let size = self
-            .manifest
-            .files
-            .iter()
-            .find(|f| f.name == name)
-            .ok_or_else(|| Error::format(self.dir.url_of(MANIFEST), format!("lists no {name}")))?
-            .size;
-        let bad = |why: &str| Error::format(&location, format!("safetensors header: {why}"));
-        let len_bytes = self.dir.get_range(name, 0..8.min(size))?;
-        let len = u64::from_le_bytes(len_bytes.try_into().map_err(|_| bad("shorter than 8 bytes"))?);
+        let size = self.entry(name)?.size;
+        let len = TensorHeader::json_len(&self.dir.get_range(name, 0..8.min(size))?, &location)?;
         if len > size - 8 {
-            return Err(bad(&format!("{len} bytes of header in a file of {size}")));
+            return Err(Error::format(&location, format!("safetensors header: {len} bytes in a file of {size}")));
         }
-        let json: serde_json::Map<String, serde_json::Value> =
-            serde_json::from_slice(&self.dir.get_range(name, 8..8 + len)?).map_err(|e| bad(&e.to_string()))?;
-        let mut header = FileHeader::default();
-        for (key, value) in &json {
-            if key == "__metadata__" {
-                header.step = value.get("step").and_then(|s| s.as_str()).and_then(|s| s.parse().ok());
-                continue;
-            }
-            let shape =
-                value.get("shape").and_then(|s| s.as_array()).ok_or_else(|| bad(&format!("{key} has no shape")))?;
-            let numel = shape.iter().map(|d| d.as_u64().map(|d| d as usize)).product::<Option<usize>>();
-            header.tensors.push((key.clone(), numel.ok_or_else(|| bad(&format!("{key} has a bad shape")))?));
-        }
-        Ok(header)
+        TensorHeader::parse(&self.dir.get_range(name, 8..8 + len)?, &location)
     }
 
     /// Rank `rank`'s state, which must be that rank's at the manifest's step.
@@ -549,17 +524,17 @@ pub fn load_from_with(dir: &Storage, wanted: Option<OptimizerWanted<'_>>) -> Res
     let world = v.manifest.world_size;
     let (model, model_config_json) = v.model()?;
     let (mut optimizer, mut optimizer_step) = (Vec::new(), None);
-    let mut skipped = Vec::new();
+    let mut read = 0;
     for rank in 0..world {
         let name = optimizer_file(rank, world);
         if let Some(wanted) = wanted {
             let header = v.header(&name)?;
             if !header.tensors.iter().any(|(tensor, numel)| wanted(tensor, *numel)) {
-                optimizer_step = optimizer_step.or(header.step);
-                skipped.push(name);
+                optimizer_step = optimizer_step.or(header.metadata.get("step").and_then(|s| s.parse().ok()));
                 continue;
             }
         }
+        read += 1;
         let bytes = v.read(&name)?;
         let file = TensorFile::parse(&bytes, &dir.url_of(&name))?;
         optimizer_step = Some(
@@ -569,8 +544,8 @@ pub fn load_from_with(dir: &Storage, wanted: Option<OptimizerWanted<'_>>) -> Res
         );
         optimizer.extend(read_host_tensors(&file)?);
     }
-    if !skipped.is_empty() {
-        tracing::debug!(checkpoint = %dir.url(), read = world - skipped.len(), of = world, "optimizer files this rank needs");
+    if read < world {
+        tracing::debug!(checkpoint = %dir.url(), read, of = world, "optimizer files this rank needs");
     }
     let optimizer_step = optimizer_step
         .ok_or_else(|| Error::format(dir.url_of(&optimizer_file(0, world)), "metadata has no integer `step` entry"))?;

@@ -166,18 +166,6 @@ pub enum Slice<B: Backend> {
 }
 
 impl<B: Backend> Slice<B> {
-    /// Elements of the slice.
-    pub fn len(&self) -> usize {
-        match self {
-            Slice::Host(v) => v.len(),
-            Slice::Tensor(t) => t.dims()[0],
-        }
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
     /// Elements `at..at + n` as an f32 tensor on `device` (`n` > 0).
     pub fn range(&self, at: usize, n: usize, device: &B::Device) -> Tensor<B, 1> {
         match self {

@@ -374,18 +374,23 @@ fn pieces_to_tensors(names: &[String], pieces: Vec<PieceState>) -> Vec<HostTenso
 /// cannot place.
 pub fn optimizer_wanted<'a>(table: &'a ParamTable, pieces: &'a [Piece]) -> impl Fn(&str, usize) -> bool + 'a {
     move |tensor: &str, numel: usize| {
-        let Some((_, rest)) = tensor.split_once('.') else { return true };
-        let (name, first) = match rest.rsplit_once('@') {
-            Some((name, first)) => match first.parse::<usize>() {
-                Ok(first) => (name, first),
-                Err(_) => return true,
-            },
-            None => (rest, 0),
+        let Some((_, name, first)) = split_optimizer_name(tensor) else { return true };
+        let (Some(p), Ok(first)) = (table.index_of(name), first.map_or(Ok(0), str::parse::<usize>)) else {
+            return true;
         };
-        let Some(p) = table.index_of(name) else { return true };
         let held = first..first + numel;
         pieces.iter().any(|piece| piece.param == p && piece.within.start < held.end && held.start < piece.within.end)
     }
+}
+
+/// An optimizer tensor's name as (kind, parameter, first element when it is a piece):
+/// `exp_avg.<param>` or `exp_avg.<param>@<first>`; `None` without a kind.
+fn split_optimizer_name(tensor: &str) -> Option<(&str, &str, Option<&str>)> {
+    let (kind, rest) = tensor.split_once('.')?;
+    Some(match rest.rsplit_once('@') {
+        Some((name, first)) => (kind, name, Some(first)),
+        None => (kind, rest, None),
+    })
 }
 
 /// A checkpoint's optimizer state (and masters) by parameter, in burn layout, whatever layout
@@ -404,16 +409,11 @@ impl<'a> OptimizerSource<'a> {
     fn new(table: &'a ParamTable, tensors: &[HostTensor], model: Vec<Vec<f32>>, location: &'a str) -> Result<Self> {
         let mut segments: std::collections::HashMap<(String, usize), Vec<(usize, Vec<f32>)>> = Default::default();
         for t in tensors {
-            let Some((kind, rest)) = t.name.split_once('.') else { continue };
-            let (name, start) = match rest.rsplit_once('@') {
-                Some((name, start)) => {
-                    let start = start
-                        .parse()
-                        .map_err(|_| Error::format(location, format!("tensor {}: bad piece offset", t.name)))?;
-                    (name, Some(start))
-                }
-                None => (rest, None),
-            };
+            let Some((kind, name, start)) = split_optimizer_name(&t.name) else { continue };
+            let start = start
+                .map(|s| s.parse::<usize>())
+                .transpose()
+                .map_err(|_| Error::format(location, format!("tensor {}: bad piece offset", t.name)))?;
             let Some(p) = table.index_of(name) else { continue };
             let (first, values) = match start {
                 Some(s) => (s, t.data.clone()),

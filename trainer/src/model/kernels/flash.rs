@@ -954,10 +954,10 @@ pub fn plan_for<R: CubeRuntime>(q: &CubeTensor<R>, variant: Variant) -> Result<F
         Variant::Cmma if cmma_ok => true,
         Variant::Cmma => return Err(format!("no 16×16×16 {:?} matrix units on this device", q.dtype)),
     };
-    FlashPlan::new_for(head_dim, elem_bytes, want_cmma, shuffles, max_shared)
+    FlashPlan::new(head_dim, elem_bytes, want_cmma, shuffles, max_shared)
         .or_else(|| {
             if variant == Variant::Auto {
-                FlashPlan::new_for(head_dim, elem_bytes, false, shuffles, max_shared)
+                FlashPlan::new(head_dim, elem_bytes, false, shuffles, max_shared)
             } else {
                 None
             }

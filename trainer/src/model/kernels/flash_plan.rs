@@ -51,13 +51,9 @@ pub const UNITS_PER_ROW: usize = 4;
 impl FlashPlan {
     /// The largest tiles (64, then 32, then 16) whose kernels all fit `max_shared_bytes`, for
     /// inputs of `elem_bytes` (2: bf16/f16, 4: f32). None when the head dim cannot be taken:
-    /// 0, above 256, or (cmma) not a multiple of 16 or an f32 input.
-    pub fn new(head_dim: usize, elem_bytes: usize, cmma: bool, max_shared_bytes: usize) -> Option<Self> {
-        Self::new_for(head_dim, elem_bytes, cmma, true, max_shared_bytes)
-    }
-
-    /// [`FlashPlan::new`] with the row reductions by plane shuffles or not ([`FlashPlan::shuffles`]).
-    pub fn new_for(
+    /// 0, above 256, or (cmma) not a multiple of 16 or an f32 input. `shuffles`: the row
+    /// reductions by plane shuffles or through shared memory ([`FlashPlan::shuffles`]).
+    pub fn new(
         head_dim: usize,
         elem_bytes: usize,
         cmma: bool,
@@ -69,11 +65,11 @@ impl FlashPlan {
         }
         [64, 32, 16]
             .into_iter()
-            .map(|tile| FlashPlan { shuffles, ..Self::with_tile(head_dim, elem_bytes, cmma, tile) })
+            .map(|tile| Self::with_tile(head_dim, elem_bytes, cmma, shuffles, tile))
             .find(|plan| plan.max_shared_bytes(elem_bytes) <= max_shared_bytes)
     }
 
-    fn with_tile(d: usize, elem_bytes: usize, cmma: bool, tile: usize) -> Self {
+    fn with_tile(d: usize, elem_bytes: usize, cmma: bool, shuffles: bool, tile: usize) -> Self {
         let (ld, la, lss, lps) = if cmma {
             // wmma: 16-bit operand strides a multiple of 8 elements, f32 ones of 4; the padding
             // staggers the rows over the shared-memory banks.
@@ -84,7 +80,7 @@ impl FlashPlan {
             let odd = if elem_bytes == 2 { 2 } else { 1 };
             (d + odd, d, tile + 1, tile + odd)
         };
-        FlashPlan { br: tile, bc: tile, d, ld, la, lss, lps, threads: tile * UNITS_PER_ROW, cmma, shuffles: true }
+        FlashPlan { br: tile, bc: tile, d, ld, la, lss, lps, threads: tile * UNITS_PER_ROW, cmma, shuffles }
     }
 
     /// Shared memory of the forward kernel: q, k, v tiles, S (f32), P, O (f32), and without
@@ -278,22 +274,24 @@ mod tests {
     fn plans_fit_the_shared_memory_and_the_matrix_units() {
         // H100: 227 KiB a cube. Bench head dim 64 in bf16 takes 64-row tiles either way.
         let h100 = 227 * 1024;
-        let cmma = FlashPlan::new(64, 2, true, h100).unwrap();
+        let cmma = FlashPlan::new(64, 2, true, true, h100).unwrap();
         assert_eq!((cmma.br, cmma.bc, cmma.threads), (64, 64, 256));
         assert_eq!((cmma.ld % 8, cmma.lps % 8, cmma.la % 4, cmma.lss % 4), (0, 0, 0, 0));
         assert!(cmma.dkv_shared_bytes(2) <= h100 && cmma.dkv_shared_bytes(2) > cmma.forward_shared_bytes(2));
-        let plain = FlashPlan::new(64, 2, false, h100).unwrap();
+        let plain = FlashPlan::new(64, 2, false, true, h100).unwrap();
         assert_eq!((plain.br, plain.ld % 4), (64, 2), "odd word stride for bf16 rows");
-        assert_eq!(FlashPlan::new(64, 4, false, h100).unwrap().ld % 2, 1, "odd word stride for f32 rows");
+        assert_eq!(FlashPlan::new(64, 4, false, true, h100).unwrap().ld % 2, 1, "odd word stride for f32 rows");
         // Matrix units take 16-multiples of 16-bit inputs only.
-        assert!(FlashPlan::new(40, 2, true, h100).is_none());
-        assert!(FlashPlan::new(64, 4, true, h100).is_none());
-        assert_eq!(FlashPlan::new(40, 2, false, h100).unwrap().d, 40);
+        assert!(FlashPlan::new(40, 2, true, true, h100).is_none());
+        assert!(FlashPlan::new(64, 4, true, true, h100).is_none());
+        assert_eq!(FlashPlan::new(40, 2, false, true, h100).unwrap().d, 40);
         // Smaller devices get smaller tiles; nothing fits 1 KiB.
-        let small = FlashPlan::new(128, 4, false, 64 * 1024).unwrap();
+        let small = FlashPlan::new(128, 4, false, true, 64 * 1024).unwrap();
         assert!(small.br < 64 && small.max_shared_bytes(4) <= 64 * 1024);
-        assert!(FlashPlan::new(64, 2, false, 1024).is_none());
-        assert!(FlashPlan::new(0, 2, false, h100).is_none() && FlashPlan::new(264, 2, false, h100).is_none());
+        assert!(FlashPlan::new(64, 2, false, true, 1024).is_none());
+        assert!(
+            FlashPlan::new(0, 2, false, true, h100).is_none() && FlashPlan::new(264, 2, false, true, h100).is_none()
+        );
         // The softmax phase puts UNITS_PER_ROW units on each of the br rows.
         assert_eq!(plain.threads, plain.br * UNITS_PER_ROW);
         assert_eq!(plain.tiles(2048, 2048), (32, 32));
