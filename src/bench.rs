@@ -554,7 +554,9 @@ pub struct StepArgs {
     #[arg(long, value_enum, default_value = "f32")]
     pub dtype: StepDtype,
     /// Also time the step's phases (forward, backward, gradient norm, optimizer), with a device
-    /// sync after each; the sum is a little above the plain step time.
+    /// sync after each; the sum is a little above the plain step time. On cuda also what
+    /// cubecl's pools hold in use after each phase (pool_in_use_gib_after), their in-use peak
+    /// sampled every millisecond all through (pool_in_use_gib_peak) and the most they reserved.
     #[arg(long)]
     pub phases: bool,
 }
@@ -623,6 +625,22 @@ pub fn step(args: &StepArgs) -> Result<()> {
             bail!("--device {other} --dtype {dtype}: this build knows {}", known.join(", "))
         }
     }
+}
+
+/// cubecl's pools on `device`, bytes in use and reserved (None off cuda).
+fn pool_memory<D: Clone + 'static>(device: &D) -> Option<(u64, u64)> {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    return trainer::cuda::pool_memory(device).map(|p| (p.in_use, p.reserved));
+    #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
+    {
+        let _ = device;
+        None
+    }
+}
+
+/// Bytes as GiB to two decimals.
+fn gib(bytes: u64) -> f64 {
+    (bytes as f64 / f64::from(1u32 << 30) * 100.0).round() / 100.0
 }
 
 /// GiB in use on GPU `index` by nvidia-smi's count. Read after the timed steps: cubecl keeps the
@@ -707,10 +725,21 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
     let mut first_loss = 0.0; // step 1, before any update: the same weights on every device/dtype
     // Phase boundaries are device syncs only under --phases, so the plain timing is untouched.
     let mut phase_times: [Vec<f64>; 4] = Default::default();
+    // cubecl's pools (cuda): bytes in use at each phase boundary of the last step (after the
+    // forward every activation is live), the most reserved, and the in-use peak sampled all
+    // through: what a memory plan is checked against, without the pools' slack.
+    let mut pool_at: [Option<u64>; 4] = [None; 4];
+    let mut reserved_max: Option<u64> = None;
+    #[cfg(feature = "cuda")]
+    let sampler = args.phases.then(|| trainer::cuda::PoolPeak::start(device, Duration::from_millis(1))).flatten();
     let mut mark = |phase: Option<usize>, since: &mut Instant| -> Result<()> {
         if let (true, Some(k)) = (args.phases, phase) {
             B::sync(device).map_err(|e| anyhow::anyhow!("device sync: {e:?}"))?;
             phase_times[k].push(since.elapsed().as_secs_f64());
+            if let Some((in_use, reserved)) = pool_memory(device) {
+                pool_at[k] = Some(in_use);
+                reserved_max = Some(reserved_max.unwrap_or(0).max(reserved));
+            }
             *since = Instant::now();
         }
         Ok(())
@@ -763,6 +792,16 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
         }
     }
     let peak_memory_gib = gpu_index.and_then(gpu_memory_used_gib);
+    #[cfg(feature = "cuda")]
+    let pool_peak = sampler.map(|s| gib(s.stop()));
+    #[cfg(not(feature = "cuda"))]
+    let pool_peak: Option<f64> = None;
+    let pool_in_use = pool_at.iter().any(Option::is_some).then(|| {
+        let names = ["forward", "backward", "grad_norm", "optimizer"];
+        let at: serde_json::Map<String, Value> =
+            names.iter().zip(pool_at).map(|(name, b)| (name.to_string(), json!(b.map(gib)))).collect();
+        Value::Object(at)
+    });
     let phase_ms = args.phases.then(|| {
         let names = ["forward", "backward", "grad_norm", "optimizer"];
         let ms: serde_json::Map<String, Value> = names
@@ -806,6 +845,9 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
             "peak_memory_gib": peak_memory_gib,
             "peak_memory_source": gpu_index.map(|_| "nvidia-smi memory.used after the timed steps (cubecl pools keep their blocks)"),
             "phase_ms_median": phase_ms,
+            "pool_in_use_gib_after": pool_in_use,
+            "pool_in_use_gib_peak": pool_peak,
+            "pool_reserved_gib_max": reserved_max.map(gib),
             "first_loss": (first_loss * 1e4).round() / 1e4,
             "final_loss": (loss * 1e4).round() / 1e4,
         })

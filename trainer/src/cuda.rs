@@ -22,3 +22,70 @@ pub fn same<T: 'static, U: 'static>(x: T) -> Result<U, T> {
     let boxed: Box<dyn Any> = Box::new(x);
     boxed.downcast::<U>().map(|u| *u).map_err(|b| *b.downcast::<T>().expect("a box of T"))
 }
+
+/// Device memory held by cubecl's pools for the work the calling thread queues (cubecl gives
+/// each thread its own stream, and each stream its own pools), in bytes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PoolMemory {
+    /// What live tensors occupy: the least any allocator could hold.
+    pub in_use: u64,
+    /// What the pools have taken from the driver, in use or not.
+    pub reserved: u64,
+}
+
+/// The pools' memory on `device` when it is a cuda device, else None (and None if cubecl cannot
+/// say). The figure a memory plan predicts is `in_use`; nvidia-smi sees `reserved` plus the
+/// CUDA context.
+pub fn pool_memory<D: Clone + 'static>(device: &D) -> Option<PoolMemory> {
+    #[cfg(feature = "cuda")]
+    if let Ok(device) = same::<D, burn::backend::cuda::CudaDevice>(device.clone()) {
+        use cubecl::Runtime;
+        let usage = cubecl::cuda::CudaRuntime::client(&device).memory_usage().ok()?;
+        return Some(PoolMemory { in_use: usage.bytes_in_use, reserved: usage.bytes_reserved });
+    }
+    let _ = device;
+    None
+}
+
+/// The most memory cubecl's pools held in use for the calling thread's stream while it ran:
+/// a second thread reads the pools' count every `every` until [`PoolPeak::stop`]. The pools
+/// count at allocation, which is when the host queues an op, so this is the high-water mark a
+/// memory plan predicts, to within what lives shorter than one sampling period.
+#[cfg(feature = "cuda")]
+pub struct PoolPeak {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    sampler: std::thread::JoinHandle<u64>,
+}
+
+#[cfg(feature = "cuda")]
+impl PoolPeak {
+    /// Starts sampling `device`'s pools of this thread's stream; None off cuda.
+    pub fn start<D: Clone + 'static>(device: &D, every: std::time::Duration) -> Option<Self> {
+        use cubecl::Runtime;
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let device = same::<D, burn::backend::cuda::CudaDevice>(device.clone()).ok()?;
+        let mut client = cubecl::cuda::CudaRuntime::client(&device);
+        // SAFETY: the sampler's client only reads the pools' counters of this thread's stream;
+        // it queues no work on it, so the stream's order is untouched.
+        unsafe { client.set_stream(cubecl::stream_id::StreamId::current()) };
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let stopped = stop.clone();
+        let sampler = std::thread::spawn(move || {
+            let mut most = 0;
+            while !stopped.load(Ordering::Relaxed) {
+                if let Ok(usage) = client.memory_usage() {
+                    most = most.max(usage.bytes_in_use);
+                }
+                std::thread::sleep(every);
+            }
+            most
+        });
+        Some(Self { stop, sampler })
+    }
+
+    /// The most bytes in use seen.
+    pub fn stop(self) -> u64 {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.sampler.join().unwrap_or(0)
+    }
+}
