@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The project's test command: installs what the tests need (a Python venv with numpy and
 # safetensors for the independent reference and the manifest validator, SeaweedFS as a real S3
-# server, a two-node Slurm cluster on this machine, Mesa's software Vulkan), then runs every test
+# server, a two-node Slurm cluster on this machine, Mesa's software Vulkan, g++), then runs every test
 # of the workspace in release mode (debug-mode burn is too slow for the training tests): on the
 # CPU backend, and the flash kernels on burn's wgpu backend over lavapipe (tests/wgpu.rs).
 set -euo pipefail
@@ -19,6 +19,12 @@ export HYWORLD_PYTHON="$VENV/bin/python"
 if ! command -v openssl >/dev/null; then
   echo "ops/test.sh: installing openssl" >&2
   DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends openssl >/dev/null
+fi
+# tests/flash_emulated.rs builds the NVRTC flash kernel's host emulation with g++.
+if ! command -v g++ >/dev/null; then
+  echo "ops/test.sh: installing g++" >&2
+  gxx=(env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends g++)
+  "${gxx[@]}" >/dev/null 2>&1 || { apt-get update -qq >/dev/null && "${gxx[@]}" >/dev/null; }
 fi
 # tests/wgpu.rs runs the flash attention kernels on Mesa's software Vulkan (lavapipe), through
 # burn's wgpu backend (the `wgpu` feature below).

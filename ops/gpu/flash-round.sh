@@ -50,33 +50,7 @@ HYWORLD_ATTENTION=flash_plain run kernels-flash-plain 110 "$BIN" "${KERNELS[@]}"
 HYWORLD_ATTENTION=flash run kernels-flash-f32 80 "$BIN" bench kernels --device cuda --dtype f32 --attn 2 16 8 1024 64 --iters 3
 summary "$L/kernels-flash-f32.log"
 # torch SDPA, flash backend, at the bench shape (bf16, causal; GQA as torch does it: k/v repeated).
-cat > "$L/sdpa.py" <<'EOF'
-import json, torch, torch.nn.functional as F
-from torch.nn.attention import sdpa_kernel, SDPBackend
-b, h, kv, s, d = 8, 16, 8, 2048, 64
-q = torch.randn(b, h, s, d, device="cuda", dtype=torch.bfloat16, requires_grad=True)
-k = torch.randn(b, kv, s, d, device="cuda", dtype=torch.bfloat16, requires_grad=True)
-v = torch.randn(b, kv, s, d, device="cuda", dtype=torch.bfloat16, requires_grad=True)
-g = torch.randn(b, h, s, d, device="cuda", dtype=torch.bfloat16)
-def fwd():
-    return F.scaled_dot_product_attention(q, k.repeat_interleave(h // kv, 1), v.repeat_interleave(h // kv, 1), is_causal=True)
-def step():
-    fwd().backward(g)
-def ms(f, n=20):
-    for _ in range(3): f()
-    torch.cuda.synchronize(); t = [torch.cuda.Event(enable_timing=True) for _ in range(2)]
-    t[0].record()
-    for _ in range(n): f()
-    t[1].record(); torch.cuda.synchronize(); return t[0].elapsed_time(t[1]) / n
-with sdpa_kernel(SDPBackend.FLASH_ATTENTION):
-    with torch.no_grad():
-        f = ms(fwd)
-    fb = ms(step)
-flops = 2.0 * b * h * s * s * d
-print(json.dumps({"torch": torch.__version__, "sdpa_flash_fwd_ms": round(f, 3), "sdpa_flash_fwd_bwd_ms": round(fb, 3),
-                  "fwd_tflops": round(flops / f / 1e9, 1), "fwd_bwd_tflops": round(3.5 * flops / fb / 1e9, 1)}))
-EOF
-run torch-sdpa 60 python3 "$L/sdpa.py"; grep -E '^\{' "$L/torch-sdpa.log" | tail -1
+run torch-sdpa 60 python3 "$ROOT/ops/gpu/sdpa.py"; grep -E '^\{' "$L/torch-sdpa.log" | tail -1
 # The flash variant for the steps: matrix units if their check held, else the plain kernels.
 if held "$L/kernels-flash.log"; then FLASH=flash; elif held "$L/kernels-flash-plain.log"; then FLASH=flash_plain; else FLASH=; fi
 echo "flash variant for the steps: ${FLASH:-none (no check held; steps run the burn attention only)}"

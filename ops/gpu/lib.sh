@@ -20,7 +20,18 @@ run() {
   kill "$sp" 2>/dev/null; wait "$sp" 2>/dev/null
   local peak; peak=$(sort -n "$L/$name.mem" 2>/dev/null | tail -1)
   echo "== $name rc=$rc wall=$(( $(date +%s) - t ))s sampled_peak_mib=${peak:-?} $(grep -E '^\{' "$L/$name.log" | tail -1 \
-    | grep -o '"\(step_ms_median\|tokens_per_s\|mfu_vs_peak\|mfu\|peak_memory_gib\|first_loss\|final_loss\)":[^,]*' | tr '\n' ' ')"
+    | grep -o '"\(step_ms_median\|tokens_per_s\|mfu_vs_peak\|mfu\|peak_memory_gib\|first_loss\|final_loss\|pool_in_use_gib_peak\|pool_reserved_gib_max\)":[^,]*' | tr '\n' ' ')"
   [ $rc = 0 ] || grep -v '^\s*[0-9]*: \|^\s*at \|^note\|^stack\|^No backtrace\|^$' "$L/$name.log" | tail -3 | cut -c1-300
   return $rc
+}
+# The attention part of a `bench kernels` log $1: the worst check and the kernels the checks ran
+# on, each check's errors, the timings.
+attention_summary() {
+  grep -E '^\{' "$1" 2>/dev/null | tail -1 | python3 -c '
+import json, sys
+a = json.load(sys.stdin)["attention"]
+print("   plan %s max_rel_err %.3g non_finite %s kernels %s" % (a["plan"], a["max_rel_err"], a["non_finite"], sorted({c["kernel"] for c in a["checks"]})))
+for c in a["checks"]:
+    print("   %-40s %-22s o %.2e dq %.2e dk %.2e dv %.2e" % (c["case"], c["b_h_kv_sq_sk_d"], c["o_rel_err"], c["dq_rel_err"], c["dk_rel_err"], c["dv_rel_err"]))
+print("   timed", json.dumps(a["timed"]))' 2>&1 | cut -c1-300
 }

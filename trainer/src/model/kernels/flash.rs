@@ -28,6 +28,10 @@
 //!   such as Mesa's lavapipe, which the `wgpu` feature's tests run on) they go through shared
 //!   memory in the same order, so the two forms give the same bits.
 //!
+//! - **CUDA C.** On cuda, `HYWORLD_FLASH_NVRTC` hands the matrix-unit plan's forward and/or
+//!   backward to `flash.cu` (through `flash_nvrtc.rs`), which writes the same o, lse, dq, dk, dv
+//!   with a warp's rows kept in registers; whatever it cannot take runs here.
+//!
 //! `FlashAttention` is the one autodiff node: inputs q, k, v; output o; saved q, k, v, o, lse,
 //! the mask and its tile classes.
 
@@ -1069,6 +1073,13 @@ fn forward_with<R: CubeRuntime>(
     let lse = empty_device_dtype(q.client.clone(), q.device.clone(), Shape::new([b, h, sq]), DType::F32);
     let scale = 1.0 / (d as f32).sqrt();
     let (nqt, _) = plan.tiles(sq, k.meta.shape()[2]);
+    #[cfg(feature = "cuda")]
+    if plan.cmma && super::flash_nvrtc::forward_selected() {
+        match super::flash_nvrtc::forward(&q, &k, &v, mask, classes, &out, &lse, plan) {
+            Ok(()) => return (out, lse),
+            Err(why) => super::flash_nvrtc::note_fallback(&why),
+        }
+    }
     let dtypes = [q.dtype.into(), mask.dtype.into()];
     let client = q.client.clone();
     flash_forward_kernel::launch(
@@ -1148,6 +1159,14 @@ pub fn backward<R: CubeRuntime>(saved: Saved<R>, grad: CubeTensor<R>) -> [CubeTe
     let dq = empty_heads_inner(&q, [b, h, sq, d]);
     let dk = empty_heads_inner(&k, [b, kv, sk, d]);
     let dv = empty_heads_inner(&v, [b, kv, sk, d]);
+    #[cfg(feature = "cuda")]
+    if plan.cmma && super::flash_nvrtc::backward_selected() {
+        let outputs = [&dq, &dk, &dv];
+        match super::flash_nvrtc::backward(&q, &k, &v, &grad, &lse, &delta, &mask, &classes, outputs, &plan) {
+            Ok(()) => return [dq, dk, dv],
+            Err(why) => super::flash_nvrtc::note_fallback(&why),
+        }
+    }
     let dtypes = [q.dtype.into(), mask.dtype.into()];
     let at = address_type(&[&q, &k, &v, &grad, &lse, &delta, &mask, &classes, &dq, &dk, &dv]);
     flash_dq_kernel::launch(

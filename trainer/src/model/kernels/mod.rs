@@ -23,6 +23,9 @@
 //!   autodiff node over q, k, v that keeps only o and the per-row log-sum-exp, grouped key/value
 //!   heads read in place, any bool mask. `flash_plain` / `flash_cmma` force the kernels without
 //!   / with matrix units (`flash` takes the matrix units where the dtype and device have them).
+//!   `HYWORLD_FLASH_NVRTC=forward | backward | all` runs those passes of the matrix-unit plan
+//!   as CUDA C compiled by NVRTC (`flash.cu` through `flash_nvrtc.rs`: bf16, head dim 64 or
+//!   128; the FlashAttention-2 register layout the cube kernels cannot express).
 //!
 //! On the CPU backend, and on cuda without the variables, every op is burn's, bit for bit.
 
@@ -42,6 +45,8 @@ mod cuda;
 mod flash;
 #[cfg(any(feature = "cuda", feature = "wgpu"))]
 mod flash_dispatch;
+#[cfg(feature = "cuda")]
+mod flash_nvrtc;
 #[cfg_attr(not(any(feature = "cuda", feature = "wgpu")), allow(dead_code))]
 pub mod flash_plan;
 #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
