@@ -193,8 +193,10 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
         .map(|u| (((u + 1.0) / 2.0 * vocab as f32) as i64).min(vocab as i64 - 1))
         .collect();
     let targets = int_tensor::<B, 2>(picks.clone(), [1, tokens], device);
-    let wt = Tensor::<B, 2>::from_data(TensorData::new(values(tokens, 8, 1.0), [1, tokens]), device);
     let ce = kernels::token_cross_entropy(logits.clone(), targets.clone());
+    // The weights in the CE's own dtype (burn's CE is f32 over bf16 logits): the device's
+    // default dtype would make Σ w ⊙ ce a mixed-dtype product.
+    let wt = Tensor::<B, 2>::from_data(TensorData::new(values(tokens, 8, 1.0), [1, tokens]), (device, ce.dtype()));
     let grads = (ce.clone() * wt.clone()).sum().backward();
     let gl = logits.grad(&grads).map(host).unwrap_or_default();
     let (lv, wv) = (host(logits.clone()), host(wt.clone()));
