@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # The project's test command: installs what the tests need (a Python venv with numpy and
 # safetensors for the independent reference and the manifest validator, SeaweedFS as a real S3
-# server, a two-node Slurm cluster on this machine, Mesa's software Vulkan, g++), then runs every test
-# of the workspace in release mode (debug-mode burn is too slow for the training tests): on the
-# CPU backend, and the flash kernels on burn's wgpu backend over lavapipe (tests/wgpu.rs).
+# server, a two-node Slurm cluster on this machine, Mesa's software Vulkan, g++), then runs
+# every test of the workspace in release mode (debug-mode burn is too slow for the training
+# tests): on the CPU backend, the flash kernels on burn's wgpu backend over lavapipe
+# (tests/wgpu.rs), and the CUDA C flash kernels emulated on the host (tests/flash_emulated.rs).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
