@@ -125,6 +125,67 @@ __device__ __forceinline__ void store_rows(bf16_t* m, const float (*acc)[4], int
   }
 }
 
+// Where a query-tile cube (the forward's and dQ's grid) works: query tile blockIdx.x (the last
+// first: causal rows there see the most keys), head blockIdx.y, batch row blockIdx.z; lane
+// (g = lane / 4, t = lane % 4) of warp w holds query rows r0 = 16w + g and r1 = r0 + 8 of it.
+struct QueryCube {
+  int qt, h, b, kvh, lane, g, t, r0, r1;
+};
+
+__device__ __forceinline__ QueryCube query_cube(int nqt, int heads, int kv_heads) {
+  QueryCube c;
+  c.qt = nqt - 1 - (int)blockIdx.x;
+  c.h = blockIdx.y;
+  c.b = blockIdx.z;
+  c.kvh = c.h / (heads / kv_heads);
+  c.lane = threadIdx.x & 31;
+  c.g = c.lane >> 2;
+  c.t = c.lane & 3;
+  c.r0 = c.qt * BR + (threadIdx.x >> 5) * 16 + c.g;
+  c.r1 = c.r0 + 8;
+  return c;
+}
+
+// acc[j] += a · tile[j·8 .. j·8 + 8]ᵀ for the 8 column tiles of a 64-row [64][D + 8] tile: the
+// warp's 16 rows (A fragments `a`, d in chunks of 16) against every row of `tile`, whose B
+// registers are neighbouring dims of one of its rows; and the same for acc2, a2, tile2 unless
+// acc2 is null (interleaved: two separate passes make ptxas spill at d 64).
+template <int D>
+__device__ __forceinline__ void rows_times_tiles(float (*acc)[4], const u32 (*a)[4], const bf16_t* tile,
+                                                 float (*acc2)[4], const u32 (*a2)[4], const bf16_t* tile2, int g,
+                                                 int t) {
+#pragma unroll
+  for (int j = 0; j < 8; ++j) {
+    const bf16_t* r = tile + (j * 8 + g) * (D + 8) + 2 * t;
+    const bf16_t* r2 = acc2 ? tile2 + (j * 8 + g) * (D + 8) + 2 * t : nullptr;
+#pragma unroll
+    for (int kk = 0; kk < D / 16; ++kk) {
+      mma_bf16(acc[j], a[kk], *(const u32*)(r + kk * 16), *(const u32*)(r + kk * 16 + 8));
+      if (acc2) mma_bf16(acc2[j], a2[kk], *(const u32*)(r2 + kk * 16), *(const u32*)(r2 + kk * 16 + 8));
+    }
+  }
+}
+
+// acc += h · tile for the warp's 16 × 64 matrix h held as 8 accumulator tiles (rounded to bf16
+// and repacked in place as A fragments, 16 columns at a time) and a [64][D + 8] tile, whose B
+// fragments (two neighbouring rows at one column) come transposed by ldmatrix.
+template <int D>
+__device__ __forceinline__ void held_times_tile(float (*acc)[4], const float (*h)[4], const bf16_t* tile, int lane) {
+#pragma unroll
+  for (int kc = 0; kc < 4; ++kc) {
+    u32 a[4];
+    a_from_accumulators(a, h[2 * kc], h[2 * kc + 1]);
+    const bf16_t* r = tile + (kc * 16 + ((lane >> 3) & 1) * 8 + (lane & 7)) * (D + 8) + (lane >> 4) * 8;
+#pragma unroll
+    for (int n = 0; n < D / 8; n += 2) {
+      u32 b4[4];
+      ldmatrix_x4_trans(b4, r + n * 8);
+      mma_bf16(acc[n], a, b4[0], b4[1]);
+      mma_bf16(acc[n + 1], a, b4[2], b4[3]);
+    }
+  }
+}
+
 // Whether query i sees key j: inside both lengths and, on a mixed tile, not blocked by the
 // mask (as flash.rs's `visible`). `mb` is the batch row's mask, ms1 / ms2 its element strides.
 __device__ __forceinline__ bool visible(const unsigned char* mb, int mask_bytes, long long ms1, long long ms2, int i,
@@ -151,12 +212,9 @@ __device__ __forceinline__ void flash_forward(
   __shared__ __align__(16) bf16_t ks_[BC * LDS];
   __shared__ __align__(16) bf16_t vs_[BC * LDS];
 
-  const int qt = nqt - 1 - (int)blockIdx.x;
-  const int h = blockIdx.y, b = blockIdx.z;
-  const int kvh = h / (heads / kv_heads);
-  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
-  const int g = lane >> 2, t = lane & 3;
-  const int r0 = qt * BR + warp * 16 + g, r1 = r0 + 8;
+  const QueryCube cube = query_cube(nqt, heads, kv_heads);
+  const int qt = cube.qt, h = cube.h, b = cube.b, kvh = cube.kvh, lane = cube.lane, g = cube.g, t = cube.t;
+  const int r0 = cube.r0, r1 = cube.r1;
   const bf16_t* qb = q + b * qs0 + h * qs1;
   const bf16_t* kb = k + b * ks0 + kvh * ks1;
   const bf16_t* vb = v + b * vs0 + kvh * vs1;
@@ -182,15 +240,8 @@ __device__ __forceinline__ void flash_forward(
     __syncthreads();
 
     // S = Q Kᵀ: B[k][n] = K[key n][dim k], so a B register is two neighbouring dims of a key row.
-    float s[BC / 8][4];
-#pragma unroll
-    for (int j = 0; j < BC / 8; ++j) {
-      s[j][0] = s[j][1] = s[j][2] = s[j][3] = 0.0f;
-      const bf16_t* kr = ks_ + (j * 8 + g) * LDS + 2 * t;
-#pragma unroll
-      for (int kk = 0; kk < D / 16; ++kk)
-        mma_bf16(s[j], qa[kk], *(const u32*)(kr + kk * 16), *(const u32*)(kr + kk * 16 + 8));
-    }
+    float s[BC / 8][4] = {};
+    rows_times_tiles<D>(s, qa, ks_, nullptr, nullptr, nullptr, g, t);
 
     // Scale and mask (as flash.rs's `visible`), then the online softmax per row.
     float mx0 = MASKED, mx1 = MASKED;
@@ -232,19 +283,7 @@ __device__ __forceinline__ void flash_forward(
 
     // O += P V, 16 keys at a time: S's accumulators of key tiles 2c and 2c + 1 are P's A
     // fragment; V's B fragments (two neighbouring keys of a dim) come transposed by ldmatrix.
-#pragma unroll
-    for (int kc = 0; kc < BC / 16; ++kc) {
-      u32 pa[4];
-      a_from_accumulators(pa, s[2 * kc], s[2 * kc + 1]);
-      const bf16_t* vr = vs_ + (kc * 16 + ((lane >> 3) & 1) * 8 + (lane & 7)) * LDS + (lane >> 4) * 8;
-#pragma unroll
-      for (int n = 0; n < D / 8; n += 2) {
-        u32 vb4[4];
-        ldmatrix_x4_trans(vb4, vr + n * 8);
-        mma_bf16(o[n], pa, vb4[0], vb4[1]);
-        mma_bf16(o[n + 1], pa, vb4[2], vb4[3]);
-      }
-    }
+    held_times_tile<D>(o, s, vs_, lane);
   }
 
   l0 = quad_sum(l0);
@@ -271,12 +310,9 @@ __device__ __forceinline__ void flash_dq(
   __shared__ __align__(16) bf16_t ks_[BC * LDS];
   __shared__ __align__(16) bf16_t vs_[BC * LDS];
 
-  const int qt = nqt - 1 - (int)blockIdx.x;
-  const int h = blockIdx.y, b = blockIdx.z;
-  const int kvh = h / (heads / kv_heads);
-  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
-  const int g = lane >> 2, t = lane & 3;
-  const int r0 = qt * BR + warp * 16 + g, r1 = r0 + 8;
+  const QueryCube cube = query_cube(nqt, heads, kv_heads);
+  const int qt = cube.qt, h = cube.h, b = cube.b, kvh = cube.kvh, lane = cube.lane, g = cube.g, t = cube.t;
+  const int r0 = cube.r0, r1 = cube.r1;
   const bf16_t* qb = q + b * qs0 + h * qs1;
   const bf16_t* gb = grad + b * gs0 + h * gs1;
   const bf16_t* kb = k + b * ks0 + kvh * ks1;
@@ -307,19 +343,8 @@ __device__ __forceinline__ void flash_dq(
     __syncthreads();
 
     // S = Q Kᵀ and dP = dO Vᵀ: B registers are neighbouring dims of a key's K or V row.
-    float s[BC / 8][4], dp[BC / 8][4];
-#pragma unroll
-    for (int j = 0; j < BC / 8; ++j) {
-      s[j][0] = s[j][1] = s[j][2] = s[j][3] = 0.0f;
-      dp[j][0] = dp[j][1] = dp[j][2] = dp[j][3] = 0.0f;
-      const bf16_t* kr = ks_ + (j * 8 + g) * LDS + 2 * t;
-      const bf16_t* vr = vs_ + (j * 8 + g) * LDS + 2 * t;
-#pragma unroll
-      for (int kk = 0; kk < D / 16; ++kk) {
-        mma_bf16(s[j], qa[kk], *(const u32*)(kr + kk * 16), *(const u32*)(kr + kk * 16 + 8));
-        mma_bf16(dp[j], ga[kk], *(const u32*)(vr + kk * 16), *(const u32*)(vr + kk * 16 + 8));
-      }
-    }
+    float s[BC / 8][4] = {}, dp[BC / 8][4] = {};
+    rows_times_tiles<D>(s, qa, ks_, dp, ga, vs_, g, t);
     // dS in place of S.
 #pragma unroll
     for (int j = 0; j < BC / 8; ++j) {
@@ -334,19 +359,7 @@ __device__ __forceinline__ void flash_dq(
       }
     }
     // dQ += dS K: K's B fragments (neighbouring keys of a dim) come transposed by ldmatrix.
-#pragma unroll
-    for (int kc = 0; kc < BC / 16; ++kc) {
-      u32 da[4];
-      a_from_accumulators(da, s[2 * kc], s[2 * kc + 1]);
-      const bf16_t* kr = ks_ + (kc * 16 + ((lane >> 3) & 1) * 8 + (lane & 7)) * LDS + (lane >> 4) * 8;
-#pragma unroll
-      for (int n = 0; n < D / 8; n += 2) {
-        u32 kb4[4];
-        ldmatrix_x4_trans(kb4, kr + n * 8);
-        mma_bf16(acc[n], da, kb4[0], kb4[1]);
-        mma_bf16(acc[n + 1], da, kb4[2], kb4[3]);
-      }
-    }
+    held_times_tile<D>(acc, s, ks_, lane);
   }
 
   store_rows<D>(dq + b * os0 + h * os1, acc, r0, r1, sq, os2, scale, scale, t);
