@@ -1,8 +1,9 @@
 //! `hyworld bench kernels`: the model's kernels (`trainer::model::kernels`) one at a time,
 //! checked against an f64 host reference (the output and the input gradients of a weighted
 //! sum) and timed, forward + backward, against burn's own op on the same device in the same
-//! process. On cuda it checks the kernels `HYWORLD_MATMUL`, `HYWORLD_SOFTMAX` and `HYWORLD_CE`
-//! chose; on the CPU, the burn ops every CPU run takes.
+//! process. On cuda it checks the kernels `HYWORLD_MATMUL`, `HYWORLD_SOFTMAX`, `HYWORLD_CE`,
+//! `HYWORLD_ATTENTION` and `HYWORLD_FUSED` chose (the last two on wgpu too); on the CPU, the
+//! burn ops every CPU run takes.
 
 use std::time::Instant;
 
@@ -47,6 +48,16 @@ pub struct KernelsArgs {
     /// key/value head) besides the fixed odd shapes.
     #[arg(long, num_args = 5, value_names = ["B", "H", "KV", "S", "D"], default_values_t = [2, 4, 2, 64, 32])]
     pub attn: Vec<usize>,
+    /// RMSNorm over [tokens, dim] (`HYWORLD_FUSED=norm`): checked and timed.
+    #[arg(long, num_args = 2, value_names = ["TOKENS", "DIM"], default_values_t = [37, 300])]
+    pub norm: Vec<usize>,
+    /// SwiGLU's silu(gate) ⊙ up over [tokens, inner] (`HYWORLD_FUSED=swiglu`).
+    #[arg(long, num_args = 2, value_names = ["TOKENS", "INNER"], default_values_t = [37, 176])]
+    pub swiglu: Vec<usize>,
+    /// Rotate-half RoPE of [batch, heads, seq, head dim] queries laid out as the model's
+    /// (a [b, s, h, d] projection with its middle dimensions swapped; `HYWORLD_FUSED=rope`).
+    #[arg(long, num_args = 4, value_names = ["B", "H", "S", "D"], default_values_t = [2, 3, 37, 16])]
+    pub rope: Vec<usize>,
     /// Seed of the attention checks' inputs (default: drawn from the clock, printed).
     #[arg(long)]
     pub seed: Option<u64>,
@@ -225,6 +236,7 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
     let ce_burn_ms = median_s::<B>(device, args.iters, || run_ce(false))?;
 
     let attention = attention_checks::<B>(args, device)?;
+    let fused = fused_checks::<B>(args, device)?;
 
     Ok(json!({
         "device": args.device,
@@ -257,7 +269,153 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
             "burn_fwd_bwd_ms": ms(ce_burn_ms),
         },
         "attention": attention,
+        "fused": fused,
     }))
+}
+
+/// A fused check's figures: errors against the f64 reference and times against burn's form.
+fn fused_entry(shape: &[usize], errors: &[(&str, f64)], non_finite: bool, ours_s: f64, burn_s: f64) -> Value {
+    let mut entry =
+        json!({"shape": shape, "non_finite": non_finite, "fwd_bwd_ms": ms(ours_s), "burn_fwd_bwd_ms": ms(burn_s)});
+    for (key, e) in errors {
+        entry[*key] = json!(e);
+    }
+    entry
+}
+
+fn any_non_finite(vs: &[&[f64]]) -> bool {
+    vs.iter().any(|v| v.is_empty() || v.iter().any(|x| !x.is_finite()))
+}
+
+/// RMSNorm, SwiGLU and RoPE through `kernels` (the fused kernels `HYWORLD_FUSED` chose, or
+/// burn's compositions) against f64 host references: each output and the input gradients of
+/// Σ w ⊙ y, then forward + backward timed against burn's composition.
+fn fused_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<Value> {
+    let t2 = |v: Vec<f32>, dims: [usize; 2]| Tensor::<B, 2>::from_data(TensorData::new(v, dims), device);
+    let eps = 1e-5;
+
+    // RMSNorm y = x r w, r = 1/√(mean x² + eps): ∂x = r (g w) − x r³ Σ(g w x)/d, ∂w = Σ_rows g x r.
+    let [rows, cols] = <[usize; 2]>::try_from(args.norm.as_slice())?;
+    let x = t2(values(rows * cols, 20, 2.0), [rows, cols]).require_grad();
+    let weight = Tensor::<B, 1>::from_data(TensorData::new(values(cols, 21, 1.5), [cols]), device).require_grad();
+    let g = t2(values(rows * cols, 22, 1.0), [rows, cols]);
+    let y = kernels::rms_norm(x.clone(), weight.clone(), eps);
+    let grads = (y.clone() * g.clone()).sum().backward();
+    let (dx, dw) = (x.grad(&grads).map(host).unwrap_or_default(), weight.grad(&grads).map(host).unwrap_or_default());
+    let (xv, wv, gv) = (host(x.clone()), host(weight.clone()), host(g.clone()));
+    let (mut y_ref, mut dx_ref, mut dw_ref) = (vec![0.0; rows * cols], vec![0.0; rows * cols], vec![0.0; cols]);
+    for row in 0..rows {
+        let xs = &xv[row * cols..(row + 1) * cols];
+        let r = 1.0 / (xs.iter().map(|v| v * v).sum::<f64>() / cols as f64 + eps).sqrt();
+        let dot: f64 = (0..cols).map(|i| gv[row * cols + i] * wv[i] * xs[i]).sum();
+        for i in 0..cols {
+            let at = row * cols + i;
+            y_ref[at] = xs[i] * r * wv[i];
+            dx_ref[at] = r * gv[at] * wv[i] - xs[i] * r * r * r * dot / cols as f64;
+            dw_ref[i] += gv[at] * xs[i] * r;
+        }
+    }
+    let yv = host(y);
+    let run_norm = |ours: bool| {
+        let y = if ours {
+            kernels::rms_norm(x.clone(), weight.clone(), eps)
+        } else {
+            kernels::burn_rms_norm(x.clone(), weight.clone(), eps)
+        };
+        let _ = (y * g.clone()).sum().backward();
+    };
+    let norm = fused_entry(
+        &[rows, cols],
+        &[
+            ("output_rel_err", relative_error(&yv, &y_ref)),
+            ("dx_rel_err", relative_error(&dx, &dx_ref)),
+            ("dw_rel_err", relative_error(&dw, &dw_ref)),
+        ],
+        any_non_finite(&[&yv, &dx, &dw]),
+        median_s::<B>(device, args.iters, || run_norm(true))?,
+        median_s::<B>(device, args.iters, || run_norm(false))?,
+    );
+
+    // SwiGLU y = a σ(a) b: ∂a = g b σ (1 + a (1 − σ)), ∂b = g a σ.
+    let [tokens, inner] = <[usize; 2]>::try_from(args.swiglu.as_slice())?;
+    let a = t2(values(tokens * inner, 23, 6.0), [tokens, inner]).require_grad();
+    let b = t2(values(tokens * inner, 24, 2.0), [tokens, inner]).require_grad();
+    let g = t2(values(tokens * inner, 25, 1.0), [tokens, inner]);
+    let y = kernels::swiglu(a.clone(), b.clone());
+    let grads = (y.clone() * g.clone()).sum().backward();
+    let (da, db) = (a.grad(&grads).map(host).unwrap_or_default(), b.grad(&grads).map(host).unwrap_or_default());
+    let (av, bv, gv) = (host(a.clone()), host(b.clone()), host(g.clone()));
+    let sigma: Vec<f64> = av.iter().map(|a| 1.0 / (1.0 + (-a).exp())).collect();
+    let y_ref: Vec<f64> = (0..av.len()).map(|i| av[i] * sigma[i] * bv[i]).collect();
+    let da_ref: Vec<f64> = (0..av.len()).map(|i| gv[i] * bv[i] * sigma[i] * (1.0 + av[i] * (1.0 - sigma[i]))).collect();
+    let db_ref: Vec<f64> = (0..av.len()).map(|i| gv[i] * av[i] * sigma[i]).collect();
+    let yv = host(y);
+    let run_swiglu = |ours: bool| {
+        let y = if ours { kernels::swiglu(a.clone(), b.clone()) } else { kernels::burn_swiglu(a.clone(), b.clone()) };
+        let _ = (y * g.clone()).sum().backward();
+    };
+    let swiglu = fused_entry(
+        &[tokens, inner],
+        &[
+            ("output_rel_err", relative_error(&yv, &y_ref)),
+            ("dgate_rel_err", relative_error(&da, &da_ref)),
+            ("dup_rel_err", relative_error(&db, &db_ref)),
+        ],
+        any_non_finite(&[&yv, &da, &db]),
+        median_s::<B>(device, args.iters, || run_swiglu(true))?,
+        median_s::<B>(device, args.iters, || run_swiglu(false))?,
+    );
+
+    // RoPE y_i = x_i c_i + rot_i s_i, rot = [−x₂, x₁]; tables repeating over the halves (as
+    // RotaryHalf's do), so ∂x = the inverse rotation of g.
+    let [rb, rh, rs, rd] = <[usize; 4]>::try_from(args.rope.as_slice())?;
+    if rd % 2 != 0 {
+        bail!("--rope: head dim {rd} is odd");
+    }
+    let half = rd / 2;
+    let angles: Vec<f32> = values(rs * half, 26, 3.2);
+    let table = |f: fn(f32) -> f32| -> Vec<f32> {
+        (0..rs).flat_map(|p| (0..rd).map(move |i| (p, i % half))).map(|(p, i)| f(angles[p * half + i])).collect()
+    };
+    let t4 = |v: Vec<f32>, dims: [usize; 4]| Tensor::<B, 4>::from_data(TensorData::new(v, dims), device);
+    let (cos, sin) = (t4(table(f32::cos), [1, 1, rs, rd]), t4(table(f32::sin), [1, 1, rs, rd]));
+    let xl = t4(values(rb * rs * rh * rd, 27, 1.0), [rb, rs, rh, rd]).require_grad();
+    let g = t4(values(rb * rh * rs * rd, 28, 1.0), [rb, rh, rs, rd]);
+    let y = kernels::rotate_half(xl.clone().swap_dims(1, 2), &cos, &sin);
+    let grads = (y.clone() * g.clone()).sum().backward();
+    let dxl = xl.grad(&grads).map(host).unwrap_or_default();
+    let (xv, gv, cv, sv) = (host(xl.clone()), host(g.clone()), host(cos.clone()), host(sin.clone()));
+    let (mut y_ref, mut dx_ref) = (vec![0.0; xv.len()], vec![0.0; xv.len()]);
+    for bi in 0..rb {
+        for hi in 0..rh {
+            for si in 0..rs {
+                // x is [b, s, h, d] (its gradient too); y and g are [b, h, s, d].
+                let xo = ((bi * rs + si) * rh + hi) * rd;
+                let yo = ((bi * rh + hi) * rs + si) * rd;
+                for i in 0..rd {
+                    let (c, sn) = (cv[si * rd + i], sv[si * rd + i]);
+                    let (partner, turn) = if i < half { (i + half, -1.0) } else { (i - half, 1.0) };
+                    y_ref[yo + i] = xv[xo + i] * c + turn * xv[xo + partner] * sn;
+                    dx_ref[xo + i] = gv[yo + i] * c - turn * gv[yo + partner] * sn;
+                }
+            }
+        }
+    }
+    let yv = host(y);
+    let run_rope = |ours: bool| {
+        let x = xl.clone().swap_dims(1, 2);
+        let y = if ours { kernels::rotate_half(x, &cos, &sin) } else { kernels::burn_rotate_half(x, &cos, &sin) };
+        let _ = (y * g.clone()).sum().backward();
+    };
+    let rope = fused_entry(
+        &[rb, rh, rs, rd],
+        &[("output_rel_err", relative_error(&yv, &y_ref)), ("dx_rel_err", relative_error(&dxl, &dx_ref))],
+        any_non_finite(&[&yv, &dxl]),
+        median_s::<B>(device, args.iters, || run_rope(true))?,
+        median_s::<B>(device, args.iters, || run_rope(false))?,
+    );
+
+    Ok(json!({"kernels": kernels::fused_kernel_names(), "rms_norm": norm, "swiglu": swiglu, "rope": rope}))
 }
 
 /// Median seconds of a·b forward and backward (loss Σ g ⊙ a·b) on the chosen kernel, then on
@@ -400,6 +558,7 @@ fn attention_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) 
         let w = t4(values(b * h * sq * d, seed + 3, 1.0), [b, h, sq, d]);
         let mask_host = build_mask(mb, sq, sk, case.causal, case.lengths.as_deref(), case.hole_end);
         let mask = Tensor::<B, 3, Bool>::from_data(TensorData::new(mask_host.clone(), [mb, sq, sk]), device);
+        let nvrtc_before = kernels::flash_nvrtc_calls();
         let (o, flash) = attention_ours(q.clone(), k.clone(), v.clone(), &mask);
         let plan = if flash { kernels::flash_last_plan() } else { None };
         let grads = (o.clone() * w.clone()).sum().backward();
@@ -416,11 +575,15 @@ fn attention_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) 
             || [dq.len(), dk.len(), dv.len()] != [r.dq.len(), r.dk.len(), r.dv.len()];
         worst = errs.iter().cloned().fold(worst, f64::max);
         any_nan |= nan;
+        // Which of this case's passes the NVRTC kernels took (cuda, HYWORLD_FLASH_NVRTC).
+        let nvrtc = kernels::flash_nvrtc_calls();
+        let nvrtc_calls = [nvrtc.0 - nvrtc_before.0, nvrtc.1 - nvrtc_before.1];
         checks.push(json!({
             "case": case.name,
             "b_h_kv_sq_sk_d": [b, h, kv, sq, sk, d],
             "kernel": if flash { "flash" } else { "burn" },
             "plan": plan,
+            "nvrtc_calls": nvrtc_calls,
             "o_rel_err": errs[0], "dq_rel_err": errs[1], "dk_rel_err": errs[2], "dv_rel_err": errs[3],
             "non_finite_or_missing": nan,
         }));

@@ -5,6 +5,9 @@
 //! query heads per key/value head, key padding, the action expert's block mask, head dim 40),
 //! on fresh random inputs each run (the seed is printed). The plain kernels only: lavapipe has
 //! no matrix units, so the cmma forms wait for a GPU.
+//!
+//! The fused RMSNorm / SwiGLU / RoPE kernels (trainer/src/model/kernels/fused.rs) run there
+//! too, against their f64 references and inside a training step.
 #![cfg(feature = "wgpu")]
 
 use std::process::Command;
@@ -13,15 +16,20 @@ use serde_json::Value;
 
 /// `hyworld ARGS` with `HYWORLD_ATTENTION=attention`: the last JSON line it prints.
 fn hyworld_json(args: &[&str], attention: &str) -> Value {
+    hyworld_json_with(args, &[("HYWORLD_ATTENTION", attention)])
+}
+
+/// `hyworld ARGS` with the variables `env` set: the last JSON line it prints.
+fn hyworld_json_with(args: &[&str], env: &[(&str, &str)]) -> Value {
     let out = Command::new(env!("CARGO_BIN_EXE_hyworld"))
         .args(args)
-        .env("HYWORLD_ATTENTION", attention)
+        .envs(env.iter().copied())
         .output()
         .expect("start hyworld");
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(
         out.status.success(),
-        "`hyworld {}` with HYWORLD_ATTENTION={attention} failed ({}): is Mesa's Vulkan driver installed \
+        "`hyworld {}` with {env:?} failed ({}): is Mesa's Vulkan driver installed \
          (Debian mesa-vulkan-drivers; ops/test.sh installs it)?\n{stderr}",
         args.join(" "),
         out.status
@@ -93,4 +101,52 @@ fn a_training_step_on_the_flash_kernels_has_the_first_loss_of_burns_attention() 
         assert!((got - want).abs() <= 2e-4, "{name}: first loss {got}, cpu {want}");
         assert!(loss(v, "final_loss").is_finite(), "{v}");
     }
+}
+
+/// The fused kernels' checks (`HYWORLD_FUSED=all`): RMSNorm over 300 columns (no multiple of
+/// the 128 units that share a row) and 37 rows, SwiGLU, RoPE of strided queries; each output
+/// and input gradient at f32 level against the f64 reference, and the same checks through
+/// burn's compositions without the variable.
+#[test]
+fn the_fused_elementwise_kernels_match_the_f64_reference_on_mesa_vulkan() {
+    let args = [
+        "bench", "kernels", "--device", "wgpu", "--heads", "1", "--seq", "8", "--matmul", "8", "8", "8", "--ce", "4",
+        "16", "--attn", "1", "1", "1", "8", "8", "--iters", "1", "--norm", "37", "300", "--swiglu", "37", "176",
+        "--rope", "2", "3", "37", "16",
+    ];
+    for fused in ["all", "burn"] {
+        let v = hyworld_json_with(&args, &[("HYWORLD_FUSED", fused)]);
+        let f = &v["fused"];
+        assert_eq!(f["kernels"], fused, "{f}");
+        for (op, keys) in [
+            ("rms_norm", &["output_rel_err", "dx_rel_err", "dw_rel_err"][..]),
+            ("swiglu", &["output_rel_err", "dgate_rel_err", "dup_rel_err"][..]),
+            ("rope", &["output_rel_err", "dx_rel_err"][..]),
+        ] {
+            let c = &f[op];
+            assert_eq!(c["non_finite"], false, "{fused} {op}: {c}");
+            for key in keys {
+                let e = c[*key].as_f64().unwrap_or(f64::NAN);
+                assert!(e <= 1e-5, "HYWORLD_FUSED={fused} {op} {key} = {e}: {c}");
+            }
+        }
+    }
+}
+
+/// The tiny pre-training step with every fused kernel inside the model's graph (and the flash
+/// attention): the first loss is the CPU's, and two updates later the loss is finite and has
+/// moved as the CPU's did (to the 1e-3 that f32 reassociation over two updates allows).
+#[test]
+fn a_training_step_on_the_fused_kernels_has_the_cpu_losses() {
+    let args = ["bench", "step", "--device", "wgpu", "--steps", "2", "--warmup", "1", "--set", "train.micro_batch=2"];
+    let cpu_args =
+        ["bench", "step", "--device", "cpu", "--steps", "2", "--warmup", "1", "--set", "train.micro_batch=2"];
+    let cpu = hyworld_json_with(&cpu_args, &[]);
+    let fused = hyworld_json_with(&args, &[("HYWORLD_FUSED", "all"), ("HYWORLD_ATTENTION", "flash_plain")]);
+    assert_eq!(fused["fused_kernels"], "all", "{fused}");
+    let loss = |v: &Value, key: &str| v[key].as_f64().unwrap_or_else(|| panic!("no {key} in {v}"));
+    let (got, want) = (loss(&fused, "first_loss"), loss(&cpu, "first_loss"));
+    assert!((got - want).abs() <= 2e-4, "first loss {got}, cpu {want}");
+    let (got, want) = (loss(&fused, "final_loss"), loss(&cpu, "final_loss"));
+    assert!((got - want).abs() <= 1e-3, "loss after two updates {got}, cpu {want}");
 }

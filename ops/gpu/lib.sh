@@ -20,7 +20,8 @@ run() {
   kill "$sp" 2>/dev/null; wait "$sp" 2>/dev/null
   local peak; peak=$(sort -n "$L/$name.mem" 2>/dev/null | tail -1)
   echo "== $name rc=$rc wall=$(( $(date +%s) - t ))s sampled_peak_mib=${peak:-?} $(grep -E '^\{' "$L/$name.log" | tail -1 \
-    | grep -o '"\(step_ms_median\|tokens_per_s\|mfu_vs_peak\|mfu\|peak_memory_gib\|first_loss\|final_loss\|pool_in_use_gib_peak\|pool_reserved_gib_max\)":[^,]*' | tr '\n' ' ')"
+    | grep -o '"\(step_ms_median\|tokens_per_s\|mfu_vs_peak\|mfu\|peak_memory_gib\|first_loss\|final_loss\|pool_in_use_gib_peak\|pool_reserved_gib_max\)":[^,]*' | tr '\n' ' ')$(grep -E '^\{' "$L/$name.log" | tail -1 \
+    | grep -o '"flash_nvrtc_calls":\[[0-9,]*\]')"
   [ $rc = 0 ] || grep -v '^\s*[0-9]*: \|^\s*at \|^note\|^stack\|^No backtrace\|^$' "$L/$name.log" | tail -3 | cut -c1-300
   return $rc
 }
@@ -32,6 +33,18 @@ import json, sys
 a = json.load(sys.stdin)["attention"]
 print("   plan %s max_rel_err %.3g non_finite %s kernels %s" % (a["plan"], a["max_rel_err"], a["non_finite"], sorted({c["kernel"] for c in a["checks"]})))
 for c in a["checks"]:
-    print("   %-40s %-22s o %.2e dq %.2e dk %.2e dv %.2e" % (c["case"], c["b_h_kv_sq_sk_d"], c["o_rel_err"], c["dq_rel_err"], c["dk_rel_err"], c["dv_rel_err"]))
+    print("   %-40s %-22s o %.2e dq %.2e dk %.2e dv %.2e nvrtc %s" % (c["case"], c["b_h_kv_sq_sk_d"], c["o_rel_err"], c["dq_rel_err"], c["dk_rel_err"], c["dv_rel_err"], c.get("nvrtc_calls")))
 print("   timed", json.dumps(a["timed"]))' 2>&1 | cut -c1-300
+}
+# The fused elementwise part (`HYWORLD_FUSED`) of a `bench kernels` log $1: per op, its errors
+# against the f64 reference and fwd+bwd ms against burn's composition.
+fused_summary() {
+  grep -E '^\{' "$1" 2>/dev/null | tail -1 | python3 -c '
+import json, sys
+f = json.load(sys.stdin)["fused"]
+print("   fused kernels: %s" % f["kernels"])
+for op in ("rms_norm", "swiglu", "rope"):
+    c = f[op]
+    errs = " ".join("%s %.2e" % (k[:-8], v) for k, v in c.items() if k.endswith("_rel_err"))
+    print("   %-9s %-20s %s non_finite %s  %.3f ms (burn %.3f ms)" % (op, c["shape"], errs, c["non_finite"], c["fwd_bwd_ms"], c["burn_fwd_bwd_ms"]))' 2>&1 | cut -c1-300
 }

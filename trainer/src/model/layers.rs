@@ -30,8 +30,7 @@ impl<B: Backend> RmsNorm<B> {
 
     pub fn forward<const D: usize>(&self, x: Tensor<B, D>) -> Tensor<B, D> {
         // x: [..., dim]
-        let rms = (x.clone().powi_scalar(2).mean_dim(D - 1) + self.eps).sqrt();
-        x / rms * self.weight.val().unsqueeze()
+        kernels::rms_norm(x, self.weight.val(), self.eps)
     }
 }
 
@@ -42,7 +41,6 @@ impl<B: Backend> RmsNorm<B> {
 pub struct RotaryHalf<B: Backend> {
     cos: Tensor<B, 4>,
     sin: Tensor<B, 4>,
-    half: usize,
 }
 
 impl<B: Backend> RotaryHalf<B> {
@@ -63,7 +61,7 @@ impl<B: Backend> RotaryHalf<B> {
             }
         }
         let shape = [1, 1, positions.len(), head_dim];
-        RotaryHalf { cos: float_tensor(cos, shape, device), sin: float_tensor(sin, shape, device), half }
+        RotaryHalf { cos: float_tensor(cos, shape, device), sin: float_tensor(sin, shape, device) }
     }
 
     /// Tables for positions `0..len`.
@@ -74,11 +72,7 @@ impl<B: Backend> RotaryHalf<B> {
 
     /// x: [batch, heads, seq, head_dim]
     pub fn apply(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
-        let [b, h, s, d] = x.dims();
-        let first = x.clone().slice([0..b, 0..h, 0..s, 0..self.half]);
-        let second = x.clone().slice([0..b, 0..h, 0..s, self.half..d]);
-        let rotated = Tensor::cat(vec![second.neg(), first], 3);
-        x * self.cos.clone() + rotated * self.sin.clone()
+        kernels::rotate_half(x, &self.cos, &self.sin)
     }
 }
 
@@ -233,12 +227,6 @@ pub fn repeat_kv<B: Backend>(x: Tensor<B, 4>, groups: usize) -> Tensor<B, 4> {
     x.unsqueeze_dim::<5>(2).expand([b, kv, groups, s, hd]).reshape([b, kv * groups, s, hd])
 }
 
-/// SiLU x·σ(x), written as x / (1 + e^−x): burn 0.21's `silu` on ndarray evaluates the
-/// sigmoid in f32 even on an f64 backend, which breaks f64 finite-difference checks.
-fn silu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
-    x.clone() / (x.neg().exp() + 1.0)
-}
-
 /// SwiGLU feed-forward: `down(silu(gate(x)) * up(x))`.
 #[derive(Module, Debug)]
 pub struct Mlp<B: Backend> {
@@ -257,8 +245,8 @@ impl<B: Backend> Mlp<B> {
     }
 
     pub fn forward(&self, x: Tensor<B, 3>) -> Tensor<B, 3> {
-        let gate = silu(token_linear(&self.gate_proj, x.clone()));
-        token_linear(&self.down_proj, gate * token_linear(&self.up_proj, x))
+        let gate = token_linear(&self.gate_proj, x.clone());
+        token_linear(&self.down_proj, kernels::swiglu(gate, token_linear(&self.up_proj, x)))
     }
 }
 

@@ -12,7 +12,8 @@ use burn_cubecl::ops::numeric::empty_device_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::prelude::*;
 
-use super::softmax_rows::{PlaneRow, address_type, check_support, plane_row, row_launch};
+use super::address_type;
+use super::softmax_rows::{PlaneRow, check_support, plane_row, row_launch};
 
 #[cube(launch, address_type = "dynamic")]
 fn ce_rows_kernel<E: Float, I: Int>(

@@ -50,6 +50,7 @@ use cubecl::features::MmaConfig;
 use cubecl::ir::{ElemType, FloatKind};
 use cubecl::prelude::*;
 
+use super::address_type;
 use super::flash_plan::{FlashPlan, TILE_BLOCKED, TILE_MIXED, UNITS_PER_ROW};
 
 /// Units of the tile-class kernel (one cube per tile; the kernel spells it out as 128).
@@ -984,10 +985,6 @@ fn cmma_supported<R: CubeRuntime>(q: &CubeTensor<R>) -> bool {
         k: 16,
         n: 16,
     })
-}
-
-fn address_type<R: CubeRuntime>(tensors: &[&CubeTensor<R>]) -> AddressType {
-    tensors.iter().map(|t| t.required_address_type()).max().unwrap_or_default()
 }
 
 /// A [shape[0], shape[2], shape[1], shape[3]]-contiguous tensor seen as `shape` (its dims 1 and

@@ -64,6 +64,19 @@ pub fn backward_selected() -> bool {
     passes().backward
 }
 
+/// Calls these kernels took (forward, backward), for `bench` to say what ran.
+static CALLS: [std::sync::atomic::AtomicU64; 2] = [const { std::sync::atomic::AtomicU64::new(0) }; 2];
+
+/// The forward and backward calls these kernels took in this process.
+pub fn calls() -> (u64, u64) {
+    use std::sync::atomic::Ordering::Relaxed;
+    (CALLS[0].load(Relaxed), CALLS[1].load(Relaxed))
+}
+
+fn count(pass: usize) {
+    CALLS[pass].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// Warns once per reason that the cube kernels run instead.
 pub fn note_fallback(why: &str) {
     static SEEN: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
@@ -161,7 +174,9 @@ pub fn forward<R: CubeRuntime>(
         // their shapes, and writes out and lse, fresh [b, heads, sq, d] and [b, heads, sq]
         // buffers nothing else holds.
         unsafe { launch.launch(cfg) }.map(|_| ()).map_err(|e| format!("launch flash_forward: {e:?}"))
-    })
+    })?;
+    count(0);
+    Ok(())
 }
 
 /// Fills `dq`, `dk`, `dv` (allocated as the cube backward does) from the forward's inputs, the
@@ -214,7 +229,9 @@ pub fn backward<R: CubeRuntime>(
         // SAFETY: the same, dk and dv fresh [b, kv_heads, sk, d] buffers; the dynamic shared
         // memory is what the kernel lays its tiles in (DKV_SHARED_BYTES in flash.cu).
         unsafe { launch.launch(cfg) }.map(|_| ()).map_err(|e| format!("launch flash_dkv: {e:?}"))
-    })
+    })?;
+    count(1);
+    Ok(())
 }
 
 /// flash.cu's DKV_SHARED_BYTES: K, V, Q and dO tiles and 64 rows' lse and D.

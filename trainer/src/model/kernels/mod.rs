@@ -27,6 +27,12 @@
 //!   as CUDA C compiled by NVRTC (`flash.cu` through `flash_nvrtc.rs`: bf16, head dim 64 or
 //!   128; the FlashAttention-2 register layout the cube kernels cannot express).
 //!
+//! - **Elementwise.** RMSNorm, SwiGLU's silu(gate) ⊙ up and the rotate-half RoPE are burn
+//!   compositions of five to eight ops each, most of them full passes over the activations
+//!   with their outputs kept for the backward. `HYWORLD_FUSED=norm,swiglu,rope` (or `all`)
+//!   runs each as one kernel forward and one backward (`fused.rs`, any cube backend: cuda, and
+//!   wgpu in the tests), keeping only the inputs (and the norm's per-row 1/rms).
+//!
 //! On the CPU backend, and on cuda without the variables, every op is burn's, bit for bit.
 
 use burn::nn::Linear;
@@ -49,10 +55,23 @@ mod flash_dispatch;
 mod flash_nvrtc;
 #[cfg_attr(not(any(feature = "cuda", feature = "wgpu")), allow(dead_code))]
 pub mod flash_plan;
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+mod fused;
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+mod fused_dispatch;
 #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
 mod gemm_layout;
 #[cfg(feature = "cuda")]
 mod softmax_rows;
+
+/// The widest address type any of the tensors needs (burn-cubecl's own rule, per tensor): what
+/// every cube kernel here launches with.
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+fn address_type<R: burn_cubecl::CubeRuntime>(
+    tensors: &[&burn_cubecl::tensor::CubeTensor<R>],
+) -> cubecl::prelude::AddressType {
+    tensors.iter().map(|t| t.required_address_type()).max().unwrap_or_default()
+}
 
 /// `lhs · rhs` over the last two dimensions, batched over the rest.
 pub fn matmul<B: Backend, const D: usize>(lhs: Tensor<B, D>, rhs: Tensor<B, D>) -> Tensor<B, D> {
@@ -75,6 +94,61 @@ pub fn linear<B: Backend>(linear: &Linear<B>, x: Tensor<B, 2>) -> Tensor<B, 2> {
         };
     }
     linear.forward(x)
+}
+
+/// RMSNorm `x / √(mean(x²) + eps) · weight` over the last dimension (weight: [dim]).
+pub fn rms_norm<B: Backend, const D: usize>(x: Tensor<B, D>, weight: Tensor<B, 1>, eps: f64) -> Tensor<B, D> {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    let (x, weight) = match fused_dispatch::rms_norm(x, weight, eps) {
+        Ok(y) => return y,
+        Err(inputs) => inputs,
+    };
+    burn_rms_norm(x, weight, eps)
+}
+
+/// [`rms_norm`] as burn's ops compose it: every CPU run, and the reference the fused kernel is
+/// timed against.
+pub fn burn_rms_norm<B: Backend, const D: usize>(x: Tensor<B, D>, weight: Tensor<B, 1>, eps: f64) -> Tensor<B, D> {
+    let rms = (x.clone().powi_scalar(2).mean_dim(D - 1) + eps).sqrt();
+    x / rms * weight.unsqueeze()
+}
+
+/// SwiGLU's `silu(gate) ⊙ up`.
+pub fn swiglu<B: Backend, const D: usize>(gate: Tensor<B, D>, up: Tensor<B, D>) -> Tensor<B, D> {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    let (gate, up) = match fused_dispatch::swiglu(gate, up) {
+        Ok(y) => return y,
+        Err(inputs) => inputs,
+    };
+    burn_swiglu(gate, up)
+}
+
+/// [`swiglu`] as burn's ops compose it. SiLU is written gate / (1 + e^−gate): burn 0.21's
+/// `silu` on ndarray evaluates the sigmoid in f32 even on an f64 backend, which breaks f64
+/// finite-difference checks.
+pub fn burn_swiglu<B: Backend, const D: usize>(gate: Tensor<B, D>, up: Tensor<B, D>) -> Tensor<B, D> {
+    gate.clone() / (gate.neg().exp() + 1.0) * up
+}
+
+/// Rotate-half RoPE: `x ⊙ cos + [−x₂, x₁] ⊙ sin` over x [b, h, s, d] split into halves x₁, x₂,
+/// with tables [1, 1, s, d] that repeat over the two halves.
+pub fn rotate_half<B: Backend>(x: Tensor<B, 4>, cos: &Tensor<B, 4>, sin: &Tensor<B, 4>) -> Tensor<B, 4> {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    let x = match fused_dispatch::rotate_half(x, cos, sin) {
+        Ok(y) => return y,
+        Err(x) => x,
+    };
+    burn_rotate_half(x, cos, sin)
+}
+
+/// [`rotate_half`] as burn's ops compose it.
+pub fn burn_rotate_half<B: Backend>(x: Tensor<B, 4>, cos: &Tensor<B, 4>, sin: &Tensor<B, 4>) -> Tensor<B, 4> {
+    let [b, h, s, d] = x.dims();
+    let half = d / 2;
+    let first = x.clone().slice([0..b, 0..h, 0..s, 0..half]);
+    let second = x.clone().slice([0..b, 0..h, 0..s, half..d]);
+    let rotated = Tensor::cat(vec![second.neg(), first], 3);
+    x * cos.clone() + rotated * sin.clone()
 }
 
 /// Softmax along the last dimension.
@@ -141,6 +215,16 @@ pub fn flash_last_plan() -> Option<String> {
     None
 }
 
+/// The forward and backward calls the NVRTC flash kernels (`HYWORLD_FLASH_NVRTC`) took in this
+/// process: what ran, since a shape they do not take falls back to the cube kernels. (0, 0)
+/// off cuda.
+pub fn flash_nvrtc_calls() -> (u64, u64) {
+    #[cfg(feature = "cuda")]
+    return flash_nvrtc::calls();
+    #[cfg(not(feature = "cuda"))]
+    (0, 0)
+}
+
 /// The name of the matmul kernel `HYWORLD_MATMUL` chose, `"burn"` when unset (burn's own).
 pub fn matmul_kernel_name() -> String {
     std::env::var("HYWORLD_MATMUL").unwrap_or_else(|_| "burn".into())
@@ -154,6 +238,11 @@ pub fn softmax_kernel_name() -> &'static str {
 /// `"fused"` when `HYWORLD_CE=fused` chose the fused cross-entropy kernels, else `"burn"`.
 pub fn cross_entropy_kernel_name() -> &'static str {
     fused_or_burn("HYWORLD_CE")
+}
+
+/// What `HYWORLD_FUSED` named (`"norm,swiglu"`, `"all"`, …), `"burn"` when unset.
+pub fn fused_kernel_names() -> String {
+    std::env::var("HYWORLD_FUSED").ok().filter(|v| !v.is_empty()).unwrap_or_else(|| "burn".into())
 }
 
 fn fused_or_burn(variable: &str) -> &'static str {

@@ -13,6 +13,8 @@ use burn_cubecl::tensor::CubeTensor;
 use cubecl::features::Plane;
 use cubecl::prelude::*;
 
+use super::address_type;
+
 /// Rows handled by one cube (one plane each).
 const ROWS_PER_CUBE: u32 = 8;
 
@@ -171,9 +173,4 @@ pub fn backward<R: CubeRuntime>(output: CubeTensor<R>, grad: CubeTensor<R>) -> C
         dtype.into(),
     );
     input_grad
-}
-
-/// The widest address type any of the tensors needs (burn-cubecl's own rule, per tensor).
-pub(super) fn address_type<R: CubeRuntime>(tensors: &[&CubeTensor<R>]) -> AddressType {
-    tensors.iter().map(|t| t.required_address_type()).max().unwrap_or_default()
 }

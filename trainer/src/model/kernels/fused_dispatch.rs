@@ -1,0 +1,322 @@
+//! The fused elementwise kernels' dispatch (`fused.rs`): which passes `HYWORLD_FUSED` chose,
+//! which cube backend a generic tensor is on (cuda bf16 / f32, wgpu f32 with the `wgpu`
+//! feature), and their burn-autodiff nodes, each keeping only what its backward reads: the
+//! norm its input, weight and per-row 1/rms; SwiGLU its two inputs; RoPE nothing but the
+//! tables.
+
+use burn::backend::autodiff::Autodiff;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::tensor::backend::Backend;
+use burn::tensor::ops::{FloatTensor, FloatTensorOps};
+use burn::tensor::{DType, FloatDType, Tensor, TensorPrimitive};
+use burn_cubecl::tensor::CubeTensor;
+use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
+
+use super::fused;
+#[cfg(feature = "wgpu")]
+use crate::cuda::WgpuF32;
+use crate::cuda::same;
+#[cfg(feature = "cuda")]
+use crate::cuda::{CudaBf16, CudaF32};
+
+/// The passes `HYWORLD_FUSED` names (comma-separated `norm`, `swiglu`, `rope`, or `all`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FusedPasses {
+    pub norm: bool,
+    pub swiglu: bool,
+    pub rope: bool,
+}
+
+impl FusedPasses {
+    /// Parses the variable's value; the error names what it does not know.
+    pub fn parse(value: &str) -> Result<Self, String> {
+        let mut passes = FusedPasses::default();
+        for name in value.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+            match name {
+                "norm" => passes.norm = true,
+                "swiglu" => passes.swiglu = true,
+                "rope" => passes.rope = true,
+                "all" => passes = FusedPasses { norm: true, swiglu: true, rope: true },
+                "burn" | "none" => {}
+                other => {
+                    return Err(format!("HYWORLD_FUSED: unknown pass {other:?} (expected norm, swiglu, rope or all)"));
+                }
+            }
+        }
+        Ok(passes)
+    }
+}
+
+/// What `HYWORLD_FUSED` chose, read once per process.
+pub fn passes() -> FusedPasses {
+    static SELECTED: std::sync::OnceLock<FusedPasses> = std::sync::OnceLock::new();
+    *SELECTED.get_or_init(|| {
+        FusedPasses::parse(&std::env::var("HYWORLD_FUSED").unwrap_or_default())
+            .unwrap_or_else(|e| panic!("{e} (trainer/src/model/kernels/fused_dispatch.rs)"))
+    })
+}
+
+/// Runs `$op::<X, …>` on the first backend X of the build that B is (autodiff first), returning
+/// its output from the enclosing function; falls through with the inputs when B is none.
+macro_rules! on_known_backend {
+    ($op:ident, $inputs:expr, $($generic:tt),*) => {{
+        let inputs = $inputs;
+        #[cfg(feature = "cuda")]
+        let inputs = match $op::<Autodiff<CudaBf16>, $($generic),*>(inputs)
+            .or_else($op::<Autodiff<CudaF32>, $($generic),*>)
+            .or_else($op::<CudaBf16, $($generic),*>)
+            .or_else($op::<CudaF32, $($generic),*>)
+        {
+            Ok(out) => return Ok(out),
+            Err(inputs) => inputs,
+        };
+        #[cfg(feature = "wgpu")]
+        let inputs = match $op::<Autodiff<WgpuF32>, $($generic),*>(inputs).or_else($op::<WgpuF32, $($generic),*>) {
+            Ok(out) => return Ok(out),
+            Err(inputs) => inputs,
+        };
+        Err(inputs)
+    }};
+}
+
+fn float<X: Backend, const D: usize>(t: Tensor<X, D>) -> FloatTensor<X> {
+    t.into_primitive().tensor()
+}
+
+fn back<X: Backend, B: Backend, const D: usize>(t: FloatTensor<X>) -> Tensor<B, D> {
+    same(Tensor::<X, D>::from_primitive(TensorPrimitive::Float(t))).ok().expect("B is X")
+}
+
+type NormInputs<B, const D: usize> = (Tensor<B, D>, Tensor<B, 1>, f64);
+
+/// The fused RMSNorm of x over its last dimension when chosen and B is a known cube backend.
+pub fn rms_norm<B: Backend, const D: usize>(
+    x: Tensor<B, D>,
+    weight: Tensor<B, 1>,
+    eps: f64,
+) -> Result<Tensor<B, D>, (Tensor<B, D>, Tensor<B, 1>)> {
+    if !passes().norm || weight.dims()[0] != x.dims()[D - 1] || x.shape().num_elements() == 0 {
+        return Err((x, weight));
+    }
+    let out: Result<_, NormInputs<B, D>> = (|| on_known_backend!(norm_on, (x, weight, eps), B, D))();
+    out.map_err(|(x, w, _)| (x, w))
+}
+
+fn norm_on<X: Fused, B: Backend, const D: usize>(inputs: NormInputs<B, D>) -> Result<Tensor<B, D>, NormInputs<B, D>> {
+    let (x, w, eps): NormInputs<X, D> = same(inputs)?;
+    Ok(back::<X, B, D>(X::rms_norm(float(x), float(w), eps as f32)))
+}
+
+type PairInputs<B, const D: usize> = (Tensor<B, D>, Tensor<B, D>);
+
+/// The fused silu(gate) ⊙ up when chosen and B is a known cube backend.
+pub fn swiglu<B: Backend, const D: usize>(
+    gate: Tensor<B, D>,
+    up: Tensor<B, D>,
+) -> Result<Tensor<B, D>, PairInputs<B, D>> {
+    if !passes().swiglu || gate.dims() != up.dims() || gate.dtype() != up.dtype() || gate.shape().num_elements() == 0 {
+        return Err((gate, up));
+    }
+    on_known_backend!(swiglu_on, (gate, up), B, D)
+}
+
+fn swiglu_on<X: Fused, B: Backend, const D: usize>(inputs: PairInputs<B, D>) -> Result<Tensor<B, D>, PairInputs<B, D>> {
+    let (gate, up): PairInputs<X, D> = same(inputs)?;
+    Ok(back::<X, B, D>(X::swiglu(float(gate), float(up))))
+}
+
+type RopeInputs<B> = (Tensor<B, 4>, Tensor<B, 4>, Tensor<B, 4>);
+
+/// The fused rotate-half RoPE of x [b, h, s, d] with tables [1, 1, s, d] when chosen and B is
+/// a known cube backend.
+pub fn rotate_half<B: Backend>(
+    x: Tensor<B, 4>,
+    cos: &Tensor<B, 4>,
+    sin: &Tensor<B, 4>,
+) -> Result<Tensor<B, 4>, Tensor<B, 4>> {
+    let [_, _, s, d] = x.dims();
+    if !passes().rope
+        || d % 2 != 0
+        || cos.dims() != [1, 1, s, d]
+        || sin.dims() != cos.dims()
+        || sin.dtype() != cos.dtype()
+    {
+        return Err(x);
+    }
+    let out: Result<_, RopeInputs<B>> = (|| on_known_backend!(rope_on, (x, cos.clone(), sin.clone()), B))();
+    out.map_err(|(x, _, _)| x)
+}
+
+fn rope_on<X: Fused, B: Backend>(inputs: RopeInputs<B>) -> Result<Tensor<B, 4>, RopeInputs<B>> {
+    let (x, cos, sin): RopeInputs<X> = same(inputs)?;
+    Ok(back::<X, B, 4>(X::rotate_half(float(x), float(cos), float(sin))))
+}
+
+/// A backend the fused kernels run on: a cube backend as it is, or under autodiff as one node.
+trait Fused: Backend {
+    fn rms_norm(x: FloatTensor<Self>, weight: FloatTensor<Self>, eps: f32) -> FloatTensor<Self>;
+    fn swiglu(gate: FloatTensor<Self>, up: FloatTensor<Self>) -> FloatTensor<Self>;
+    fn rotate_half(x: FloatTensor<Self>, cos: FloatTensor<Self>, sin: FloatTensor<Self>) -> FloatTensor<Self>;
+}
+
+type Cube<R, F, I, BT> = CubeBackend<R, F, I, BT>;
+
+/// `t` in `dtype` (a no-op when it is already).
+fn cast<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement>(
+    t: CubeTensor<R>,
+    dtype: DType,
+) -> CubeTensor<R> {
+    if t.dtype == dtype {
+        return t;
+    }
+    let target = match dtype {
+        DType::BF16 => FloatDType::BF16,
+        DType::F16 => FloatDType::F16,
+        DType::F64 => FloatDType::F64,
+        _ => FloatDType::F32,
+    };
+    Cube::<R, F, I, BT>::float_cast(t, target)
+}
+
+impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Fused for Cube<R, F, I, BT> {
+    fn rms_norm(x: CubeTensor<R>, weight: CubeTensor<R>, eps: f32) -> CubeTensor<R> {
+        fused::rms_norm(x, weight, eps).0
+    }
+
+    fn swiglu(gate: CubeTensor<R>, up: CubeTensor<R>) -> CubeTensor<R> {
+        fused::swiglu(gate, up)
+    }
+
+    fn rotate_half(x: CubeTensor<R>, cos: CubeTensor<R>, sin: CubeTensor<R>) -> CubeTensor<R> {
+        fused::rotate_half(x, cos, sin, 1.0)
+    }
+}
+
+/// RMSNorm as one node over (x, weight); it keeps x, weight and the per-row 1/rms.
+#[derive(Debug)]
+struct FusedRmsNorm;
+
+impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<Cube<R, F, I, BT>, 2> for FusedRmsNorm {
+    type State = (CubeTensor<R>, CubeTensor<R>, CubeTensor<R>);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_x, node_w] = ops.parents;
+        let (x, weight, rstd) = ops.state;
+        let grad = cast::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), x.dtype);
+        let weight_dtype = weight.dtype;
+        let (dx, partial) = fused::rms_norm_backward(x, weight, rstd, grad);
+        if let Some(node) = node_x {
+            grads.register::<Cube<R, F, I, BT>>(node.id, dx);
+        }
+        if let Some(node) = node_w {
+            // The chunks' f32 sums, added up in f32, then in the weight's dtype.
+            let cols = partial.meta.shape()[1];
+            let summed = Cube::<R, F, I, BT>::float_sum_dim(partial, 0);
+            let dw = Cube::<R, F, I, BT>::float_reshape(summed, burn::tensor::Shape::new([cols]));
+            grads.register::<Cube<R, F, I, BT>>(node.id, cast::<R, F, I, BT>(dw, weight_dtype));
+        }
+    }
+}
+
+/// silu(gate) ⊙ up as one node over (gate, up), keeping both.
+#[derive(Debug)]
+struct FusedSwiglu;
+
+impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<Cube<R, F, I, BT>, 2> for FusedSwiglu {
+    type State = (CubeTensor<R>, CubeTensor<R>);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_gate, node_up] = ops.parents;
+        let (gate, up) = ops.state;
+        let grad = cast::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), gate.dtype);
+        let (d_gate, d_up) = fused::swiglu_backward(gate, up, grad);
+        for (node, g) in [(node_gate, d_gate), (node_up, d_up)] {
+            if let Some(node) = node {
+                grads.register::<Cube<R, F, I, BT>>(node.id, g);
+            }
+        }
+    }
+}
+
+/// Rotate-half RoPE as one node over x, keeping the tables: its backward is the inverse
+/// rotation of the output gradient.
+#[derive(Debug)]
+struct FusedRotateHalf;
+
+impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<Cube<R, F, I, BT>, 1>
+    for FusedRotateHalf
+{
+    type State = (CubeTensor<R>, CubeTensor<R>, DType);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_x] = ops.parents;
+        let (cos, sin, dtype) = ops.state;
+        let grad = cast::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), dtype);
+        if let Some(node) = node_x {
+            grads.register::<Cube<R, F, I, BT>>(node.id, fused::rotate_half(grad, cos, sin, -1.0));
+        }
+    }
+}
+
+impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Fused for Autodiff<Cube<R, F, I, BT>> {
+    fn rms_norm(x: FloatTensor<Self>, weight: FloatTensor<Self>, eps: f32) -> FloatTensor<Self> {
+        let prep = <FusedRmsNorm as Backward<Cube<R, F, I, BT>, 2>>::prepare::<NoCheckpointing>(
+            FusedRmsNorm,
+            [x.node.clone(), weight.node.clone()],
+        );
+        match prep.compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (y, rstd) = fused::rms_norm(x.primitive.clone(), weight.primitive.clone(), eps);
+                prep.finish((x.primitive, weight.primitive, rstd), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(fused::rms_norm(x.primitive, weight.primitive, eps).0),
+        }
+    }
+
+    fn swiglu(gate: FloatTensor<Self>, up: FloatTensor<Self>) -> FloatTensor<Self> {
+        let prep = <FusedSwiglu as Backward<Cube<R, F, I, BT>, 2>>::prepare::<NoCheckpointing>(
+            FusedSwiglu,
+            [gate.node.clone(), up.node.clone()],
+        );
+        match prep.compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let out = fused::swiglu(gate.primitive.clone(), up.primitive.clone());
+                prep.finish((gate.primitive, up.primitive), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(fused::swiglu(gate.primitive, up.primitive)),
+        }
+    }
+
+    fn rotate_half(x: FloatTensor<Self>, cos: FloatTensor<Self>, sin: FloatTensor<Self>) -> FloatTensor<Self> {
+        let prep = <FusedRotateHalf as Backward<Cube<R, F, I, BT>, 1>>::prepare::<NoCheckpointing>(
+            FusedRotateHalf,
+            [x.node.clone()],
+        );
+        let (cos, sin) = (cos.primitive, sin.primitive);
+        match prep.compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let dtype = x.primitive.dtype;
+                let out = fused::rotate_half(x.primitive, cos.clone(), sin.clone(), 1.0);
+                prep.finish((cos, sin, dtype), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(fused::rotate_half(x.primitive, cos, sin, 1.0)),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::FusedPasses;
+
+    #[test]
+    fn the_variable_names_passes_and_refuses_unknown_ones() {
+        assert_eq!(FusedPasses::parse("").unwrap(), FusedPasses::default());
+        assert_eq!(FusedPasses::parse("norm, rope").unwrap(), FusedPasses { norm: true, swiglu: false, rope: true });
+        assert_eq!(FusedPasses::parse("all").unwrap(), FusedPasses { norm: true, swiglu: true, rope: true });
+        let err = FusedPasses::parse("norm,gelu").unwrap_err();
+        assert!(err.contains("\"gelu\""), "{err}");
+    }
+}
