@@ -638,9 +638,9 @@ fn pool_memory<D: Clone + 'static>(device: &D) -> Option<(u64, u64)> {
     }
 }
 
-/// Bytes as GiB to two decimals.
+/// Bytes as GiB to three decimals (a MiB: the CPU-sized runs on wgpu are that small).
 fn gib(bytes: u64) -> f64 {
-    (bytes as f64 / f64::from(1u32 << 30) * 100.0).round() / 100.0
+    (bytes as f64 / f64::from(1u32 << 30) * 1000.0).round() / 1000.0
 }
 
 /// GiB in use on GPU `index` by nvidia-smi's count. Read after the timed steps: cubecl keeps the

@@ -150,3 +150,32 @@ fn a_training_step_on_the_fused_kernels_has_the_cpu_losses() {
     let (got, want) = (loss(&fused, "final_loss"), loss(&cpu, "final_loss"));
     assert!((got - want).abs() <= 1e-3, "loss after two updates {got}, cpu {want}");
 }
+
+/// What the fused kernels are for besides speed: the tiny step's graph after the forward holds
+/// fewer bytes in cubecl's pools (read by `bench step --phases`, wgpu now as on cuda) than with
+/// burn's compositions, for the same loss, while the model state after the update is the same.
+#[test]
+fn the_fused_kernels_keep_fewer_bytes_for_the_backward() {
+    let args = [
+        "bench",
+        "step",
+        "--device",
+        "wgpu",
+        "--steps",
+        "1",
+        "--warmup",
+        "0",
+        "--phases",
+        "--set",
+        "train.micro_batch=2",
+    ];
+    let run = |fused: &str| hyworld_json_with(&args, &[("HYWORLD_FUSED", fused), ("HYWORLD_ATTENTION", "flash_plain")]);
+    let (burn, fused) = (run("burn"), run("all"));
+    let at = |v: &Value, phase: &str| {
+        v["pool_in_use_gib_after"][phase].as_f64().unwrap_or_else(|| panic!("no pool_in_use_gib_after.{phase} in {v}"))
+    };
+    assert!(at(&fused, "forward") > at(&fused, "optimizer"), "{fused}");
+    assert!(at(&fused, "forward") < at(&burn, "forward"), "fused {fused}\nburn {burn}");
+    assert_eq!(at(&fused, "optimizer"), at(&burn, "optimizer"), "fused {fused}\nburn {burn}");
+    assert_eq!(fused["first_loss"], burn["first_loss"]);
+}

@@ -21,7 +21,7 @@ run() {
   local peak; peak=$(sort -n "$L/$name.mem" 2>/dev/null | tail -1)
   echo "== $name rc=$rc wall=$(( $(date +%s) - t ))s sampled_peak_mib=${peak:-?} $(grep -E '^\{' "$L/$name.log" | tail -1 \
     | grep -o '"\(step_ms_median\|tokens_per_s\|mfu_vs_peak\|mfu\|peak_memory_gib\|first_loss\|final_loss\|pool_in_use_gib_peak\|pool_reserved_gib_max\)":[^,]*' | tr '\n' ' ')$(grep -E '^\{' "$L/$name.log" | tail -1 \
-    | grep -o '"flash_nvrtc_calls":\[[0-9,]*\]')"
+    | grep -o '"flash_nvrtc_calls":\[[0-9,]*\]\|"pool_in_use_gib_after":{[^}]*}' | tr '\n' ' ')"
   [ $rc = 0 ] || grep -v '^\s*[0-9]*: \|^\s*at \|^note\|^stack\|^No backtrace\|^$' "$L/$name.log" | tail -3 | cut -c1-300
   return $rc
 }

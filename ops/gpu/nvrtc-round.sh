@@ -28,7 +28,7 @@ HYWORLD_ATTENTION=flash HYWORLD_FLASH_NVRTC=all run kernels-all-d128 60 "$BIN" b
 HYWORLD_FUSED=all run kernels-fused 60 "$BIN" bench kernels --device cuda --dtype bf16 --attn 1 2 1 128 64 \
   --norm 16384 1024 --swiglu 16384 2816 --rope 8 16 2048 64 --iters 10; fused_summary "$L/kernels-fused.log"
 run torch-sdpa 40 python3 "$ROOT/ops/gpu/sdpa.py"; grep -E '^\{' "$L/torch-sdpa.log" | tail -1
-STEP=(bench step --device cuda --dtype bf16 --steps 4 --warmup 1)
+STEP=(bench step --device cuda --dtype bf16 --steps 4 --warmup 1 --phases)
 run step-cube 80 "${STACK[@]}" "$BIN" "${STEP[@]}" --config "$ROOT/configs/bench-h100.toml" --set train.micro_batch=8
 run step-all 80 "${STACK[@]}" HYWORLD_FLASH_NVRTC=all "$BIN" "${STEP[@]}" --config "$ROOT/configs/bench-h100.toml" --set train.micro_batch=8
 run step-fused 80 "${STACK[@]}" HYWORLD_FLASH_NVRTC=all HYWORLD_FUSED=all "$BIN" "${STEP[@]}" --config "$ROOT/configs/bench-h100.toml" --set train.micro_batch=8

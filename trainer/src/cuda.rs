@@ -33,7 +33,7 @@ pub struct PoolMemory {
     pub reserved: u64,
 }
 
-/// The pools' memory on `device` when it is a cuda device, else None (and None if cubecl cannot
+/// The pools' memory on `device` when it is a cuda or wgpu device, else None (and None if cubecl cannot
 /// say). The figure a memory plan predicts is `in_use`; nvidia-smi sees `reserved` plus the
 /// CUDA context.
 pub fn pool_memory<D: Clone + 'static>(device: &D) -> Option<PoolMemory> {
@@ -41,6 +41,13 @@ pub fn pool_memory<D: Clone + 'static>(device: &D) -> Option<PoolMemory> {
     if let Ok(device) = same::<D, burn::backend::cuda::CudaDevice>(device.clone()) {
         use cubecl::Runtime;
         let usage = cubecl::cuda::CudaRuntime::client(&device).memory_usage().ok()?;
+        return Some(PoolMemory { in_use: usage.bytes_in_use, reserved: usage.bytes_reserved });
+    }
+    // The same pools' count on wgpu (Mesa's lavapipe in the tests): what a step keeps, on the CPU.
+    #[cfg(feature = "wgpu")]
+    if let Ok(device) = same::<D, burn::backend::wgpu::WgpuDevice>(device.clone()) {
+        use cubecl::Runtime;
+        let usage = cubecl::wgpu::WgpuRuntime::client(&device).memory_usage().ok()?;
         return Some(PoolMemory { in_use: usage.bytes_in_use, reserved: usage.bytes_reserved });
     }
     let _ = device;
