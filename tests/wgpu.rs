@@ -179,3 +179,35 @@ fn the_fused_kernels_keep_fewer_bytes_for_the_backward() {
     assert_eq!(at(&fused, "optimizer"), at(&burn, "optimizer"), "fused {fused}\nburn {burn}");
     assert_eq!(fused["first_loss"], burn["first_loss"]);
 }
+
+/// The fused softmax and cross-entropy of the GPU stack (`HYWORLD_SOFTMAX=fused`,
+/// `HYWORLD_CE=fused`), whose rows reduce through shared memory where lavapipe has no plane
+/// operations: 135 softmax rows and 37 cross-entropy rows (the last cube of 8 rows part empty),
+/// output and gradient against the f64 reference; then the tiny step on them (burn's attention,
+/// so the softmax is in the graph) with the CPU's losses.
+#[test]
+fn the_fused_softmax_and_cross_entropy_match_the_f64_reference_on_mesa_vulkan() {
+    let args = [
+        "bench", "kernels", "--device", "wgpu", "--heads", "3", "--seq", "45", "--matmul", "8", "8", "8", "--ce", "37",
+        "1000", "--attn", "1", "1", "1", "8", "8", "--iters", "1",
+    ];
+    let fused = [("HYWORLD_SOFTMAX", "fused"), ("HYWORLD_CE", "fused")];
+    let v = hyworld_json_with(&args, &fused);
+    for op in ["softmax", "cross_entropy"] {
+        let c = &v[op];
+        assert_eq!(c["kernel"], "fused", "{c}");
+        for key in ["output_rel_err", "grad_rel_err"] {
+            let e = c[key].as_f64().unwrap_or(f64::NAN);
+            assert!(e <= 1e-5, "{op} {key} = {e}: {c}");
+        }
+    }
+    let step = ["bench", "step", "--steps", "2", "--warmup", "1", "--set", "train.micro_batch=2", "--device"];
+    let cpu = hyworld_json_with(&[&step[..], &["cpu"]].concat(), &[]);
+    let wgpu = hyworld_json_with(&[&step[..], &["wgpu"]].concat(), &fused);
+    assert_eq!(wgpu["cross_entropy_kernel"], "fused", "{wgpu}");
+    let loss = |v: &Value, key: &str| v[key].as_f64().unwrap_or_else(|| panic!("no {key} in {v}"));
+    let (got, want) = (loss(&wgpu, "first_loss"), loss(&cpu, "first_loss"));
+    assert!((got - want).abs() <= 2e-4, "first loss {got}, cpu {want}");
+    let (got, want) = (loss(&wgpu, "final_loss"), loss(&cpu, "final_loss"));
+    assert!((got - want).abs() <= 1e-3, "loss after two updates {got}, cpu {want}");
+}

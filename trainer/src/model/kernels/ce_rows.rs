@@ -4,7 +4,8 @@
 //! step (b8: 16384 × 43008), several of them kept for the backward. Here one plane (warp)
 //! owns a row: the forward reads it once (an online max and sum of exponentials in f32) and
 //! keeps only the row's log-sum-exp; the backward reads it once more and writes
-//! g · (softmax(x) − onehot(t)) in the logits' dtype.
+//! g · (softmax(x) − onehot(t)) in the logits' dtype. Without plane operations (lavapipe in
+//! the tests) a row's lanes reduce through shared memory (`softmax_rows.rs`).
 
 use burn_cubecl::CubeRuntime;
 use burn_cubecl::kernel::into_contiguous;
@@ -13,7 +14,7 @@ use burn_cubecl::tensor::CubeTensor;
 use cubecl::prelude::*;
 
 use super::address_type;
-use super::softmax_rows::{PlaneRow, check_support, plane_row, row_launch};
+use super::softmax_rows::{PlaneRow, end_past_rows, plane_row, planes, row_launch, row_max, row_sum, scratch_len};
 
 #[cube(launch, address_type = "dynamic")]
 fn ce_rows_kernel<E: Float, I: Int>(
@@ -21,30 +22,30 @@ fn ce_rows_kernel<E: Float, I: Int>(
     targets: &Tensor<I>,
     loss: &mut Tensor<f32>,
     lse: &mut Tensor<f32>,
+    #[comptime] planes: bool,
     #[define(E, I)] _dtypes: [StorageType; 2],
 ) {
-    let PlaneRow { row, rows, base, cols, lane, step, per_lane } = plane_row(logits);
-    if row >= rows {
-        terminate!();
-    }
+    let PlaneRow { row, rows, base, cols, live, lane, step, per_lane } = plane_row(logits);
+    end_past_rows(row, rows, planes);
+    let mut scratch = SharedMemory::<f32>::new(comptime!(scratch_len(planes)));
 
     // Each lane's running max and sum of exp(x − max), rescaled when the max grows.
     let mut max = f32::min_value();
     let mut sum = f32::new(0.0);
     for j in 0..per_lane {
         let i = lane + j * step;
-        if i < cols {
+        if i < live {
             let x = f32::cast_from(logits[base + i]);
             let grown = f32::max(max, x);
             sum = sum * f32::exp(max - grown) + f32::exp(x - grown);
             max = grown;
         }
     }
-    let row_max = plane_max(max);
-    let row_sum = plane_sum(sum * f32::exp(max - row_max));
-    let log_sum_exp = row_max + f32::ln(row_sum);
+    let most = row_max(max, &mut scratch, planes);
+    let total = row_sum(sum * f32::exp(max - most), &mut scratch, planes);
+    let log_sum_exp = most + f32::ln(total);
 
-    if lane == 0 {
+    if lane == 0 && row < rows {
         let t = usize::cast_from(targets[row]);
         let picked = if t < cols { f32::cast_from(logits[base + t]) } else { f32::new(0.0) };
         loss[row] = log_sum_exp - picked;
@@ -61,7 +62,7 @@ fn ce_rows_backward_kernel<E: Float, I: Int>(
     logits_grad: &mut Tensor<E>,
     #[define(E, I)] _dtypes: [StorageType; 2],
 ) {
-    let PlaneRow { row, rows, base, cols, lane, step, per_lane } = plane_row(logits);
+    let PlaneRow { row, rows, base, cols, lane, step, per_lane, .. } = plane_row(logits);
     if row >= rows {
         terminate!();
     }
@@ -83,8 +84,8 @@ fn ce_rows_backward_kernel<E: Float, I: Int>(
 /// same leading shape), and each row's log-sum-exp for the backward; both f32 of `targets`'
 /// shape. A target outside the vocabulary scores 0 for its logit.
 pub fn forward<R: CubeRuntime>(logits: CubeTensor<R>, targets: CubeTensor<R>) -> (CubeTensor<R>, CubeTensor<R>) {
-    check_support(&logits);
     let (logits, targets) = (into_contiguous(logits), into_contiguous(targets));
+    let planes = planes(&logits);
     let f32_rows = || {
         empty_device_dtype(
             logits.client.clone(),
@@ -105,6 +106,7 @@ pub fn forward<R: CubeRuntime>(logits: CubeTensor<R>, targets: CubeTensor<R>) ->
         targets.into_tensor_arg(),
         loss.clone().into_tensor_arg(),
         lse.clone().into_tensor_arg(),
+        planes,
         dtypes,
     );
     (loss, lse)

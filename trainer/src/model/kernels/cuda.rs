@@ -1,14 +1,14 @@
 //! The cuda side of the model's kernels: which concrete backend a generic tensor is on, the
-//! chosen cubek matmul, the fused softmax, and their burn-autodiff nodes.
+//! chosen cubek or cuBLAS matmul, and its burn-autodiff node.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, binary, unary};
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, binary};
 use burn::backend::autodiff::{Autodiff, NodeId};
 use burn::tensor::backend::Backend;
-use burn::tensor::ops::{FloatTensor, FloatTensorOps, IntTensor};
-use burn::tensor::{DType, FloatDType, Int, Tensor, TensorPrimitive};
+use burn::tensor::ops::{FloatTensor, FloatTensorOps};
+use burn::tensor::{Tensor, TensorPrimitive};
 use burn_cubecl::kernel::matmul::init_matmul_output;
 use burn_cubecl::tensor::CubeTensor;
 use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
@@ -17,7 +17,7 @@ use cubek::matmul::definition::{MatmulElems, MatmulGlobalElems};
 use cubek::matmul::launch::Strategy;
 use cubek::std::InputBinding;
 
-use super::{ce_rows, cublas, softmax_rows};
+use super::cublas;
 use crate::cuda::{CudaBf16, CudaF32, same};
 
 /// Where the model's products run when `HYWORLD_MATMUL` names a kernel.
@@ -66,16 +66,6 @@ pub fn matmul_kernel() -> Option<&'static MatmulKernel> {
         .as_ref()
 }
 
-fn fused_softmax() -> bool {
-    static ENABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ENABLED.get_or_init(|| super::softmax_kernel_name() == "fused")
-}
-
-fn fused_cross_entropy() -> bool {
-    static ENABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ENABLED.get_or_init(|| super::cross_entropy_kernel_name() == "fused")
-}
-
 /// The product on the chosen kernel when B is a cuda backend and the operands' batch
 /// dimensions agree (a broadcast product stays burn's); otherwise the operands back.
 pub fn matmul<B: Backend, const D: usize>(
@@ -86,39 +76,6 @@ pub fn matmul<B: Backend, const D: usize>(
         return Err((lhs, rhs));
     }
     on_cuda::<KernelMatmul, B, D, 2>([lhs, rhs]).map_err(|[lhs, rhs]| (lhs, rhs))
-}
-
-/// The fused softmax over the last dimension when B is a cuda backend and it is switched on.
-pub fn softmax<B: Backend, const D: usize>(x: Tensor<B, D>) -> Result<Tensor<B, D>, Tensor<B, D>> {
-    if !fused_softmax() {
-        return Err(x);
-    }
-    on_cuda::<FusedSoftmax, B, D, 1>([x]).map_err(|[x]| x)
-}
-
-/// The fused token cross-entropy (f32, [b, s]) when B is a cuda backend and it is switched on.
-pub fn cross_entropy<B: Backend>(
-    logits: Tensor<B, 3>,
-    targets: Tensor<B, 2, Int>,
-) -> Result<Tensor<B, 2>, (Tensor<B, 3>, Tensor<B, 2, Int>)> {
-    if !fused_cross_entropy() {
-        return Err((logits, targets));
-    }
-    ce_on::<Autodiff<CudaBf16>, B>((logits, targets), FusedCrossEntropy::tracked::<CudaBf16>)
-        .or_else(|x| ce_on::<Autodiff<CudaF32>, B>(x, FusedCrossEntropy::tracked::<CudaF32>))
-        .or_else(|x| ce_on::<CudaBf16, B>(x, |l, t| CudaBf16::fused_cross_entropy(l, t).0))
-        .or_else(|x| ce_on::<CudaF32, B>(x, |l, t| CudaF32::fused_cross_entropy(l, t).0))
-}
-
-type CeInputs<B> = (Tensor<B, 3>, Tensor<B, 2, Int>);
-
-fn ce_on<X: Backend, B: Backend>(
-    inputs: CeInputs<B>,
-    op: fn(FloatTensor<X>, IntTensor<X>) -> FloatTensor<X>,
-) -> Result<Tensor<B, 2>, CeInputs<B>> {
-    let (logits, targets): CeInputs<X> = same(inputs)?;
-    let out = op(logits.into_primitive().tensor(), targets.into_primitive());
-    Ok(same(Tensor::<X, 2>::from_primitive(TensorPrimitive::Float(out))).ok().expect("B is X"))
 }
 
 /// An op with a cube kernel, with and without autodiff.
@@ -151,19 +108,6 @@ fn on<X: Backend, B: Backend, const D: usize, const N: usize>(
 /// A cube backend's kernels.
 pub trait CubeOps: Backend {
     fn kernel_matmul(lhs: FloatTensor<Self>, rhs: FloatTensor<Self>) -> FloatTensor<Self>;
-    fn fused_softmax(x: FloatTensor<Self>) -> FloatTensor<Self>;
-    fn fused_softmax_backward(y: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self>;
-    /// Per-row cross-entropy and log-sum-exp (both f32) of logits [.., vocab] at int targets [..].
-    fn fused_cross_entropy(
-        logits: FloatTensor<Self>,
-        targets: IntTensor<Self>,
-    ) -> (FloatTensor<Self>, FloatTensor<Self>);
-    fn fused_cross_entropy_backward(
-        logits: FloatTensor<Self>,
-        targets: IntTensor<Self>,
-        lse: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-    ) -> FloatTensor<Self>;
 }
 
 impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> CubeOps for CubeBackend<R, F, I, BT> {
@@ -195,29 +139,6 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> CubeOps fo
                 Self::float_matmul(lhs, rhs)
             }
         }
-    }
-
-    fn fused_softmax(x: CubeTensor<R>) -> CubeTensor<R> {
-        softmax_rows::forward(x)
-    }
-
-    fn fused_softmax_backward(y: CubeTensor<R>, grad: CubeTensor<R>) -> CubeTensor<R> {
-        softmax_rows::backward(y, grad)
-    }
-
-    fn fused_cross_entropy(logits: CubeTensor<R>, targets: CubeTensor<R>) -> (CubeTensor<R>, CubeTensor<R>) {
-        ce_rows::forward(logits, targets)
-    }
-
-    fn fused_cross_entropy_backward(
-        logits: CubeTensor<R>,
-        targets: CubeTensor<R>,
-        lse: CubeTensor<R>,
-        grad: CubeTensor<R>,
-    ) -> CubeTensor<R> {
-        // The loss is f32, so its gradient is too, unless a later op narrowed it.
-        let grad = if grad.dtype == DType::F32 { grad } else { Self::float_cast(grad, FloatDType::F32) };
-        ce_rows::backward(logits, targets, lse, grad)
     }
 }
 
@@ -278,62 +199,6 @@ impl KernelOp<2> for KernelMatmul {
                 prep.finish((lhs_state, rhs_state), C::kernel_matmul(lhs.primitive, rhs.primitive))
             }
             OpsKind::UnTracked(prep) => prep.finish(C::kernel_matmul(lhs.primitive, rhs.primitive)),
-        }
-    }
-}
-
-/// Softmax as one autodiff node that keeps only its output y: the backward needs nothing else.
-#[derive(Debug)]
-struct FusedSoftmax;
-
-impl<C: CubeOps> Backward<C, 1> for FusedSoftmax {
-    type State = FloatTensor<C>;
-
-    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let y = ops.state;
-        unary::<C, _>(ops.parents, ops.node, grads, |grad| C::fused_softmax_backward(y, grad));
-    }
-}
-
-impl KernelOp<1> for FusedSoftmax {
-    fn plain<C: CubeOps>([x]: [FloatTensor<C>; 1]) -> FloatTensor<C> {
-        C::fused_softmax(x)
-    }
-
-    fn tracked<C: CubeOps>([x]: [FloatTensor<Autodiff<C>>; 1]) -> FloatTensor<Autodiff<C>> {
-        match FusedSoftmax.prepare::<NoCheckpointing>([x.node.clone()]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => {
-                let y = C::fused_softmax(x.primitive);
-                prep.finish(y.clone(), y)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(C::fused_softmax(x.primitive)),
-        }
-    }
-}
-
-/// The token cross-entropy as one autodiff node that keeps the logits, the targets and each
-/// row's log-sum-exp: the backward recomputes softmax from them in the same pass that writes
-/// the gradient.
-#[derive(Debug)]
-struct FusedCrossEntropy;
-
-impl<C: CubeOps> Backward<C, 1> for FusedCrossEntropy {
-    type State = (FloatTensor<C>, IntTensor<C>, FloatTensor<C>);
-
-    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let (logits, targets, lse) = ops.state;
-        unary::<C, _>(ops.parents, ops.node, grads, |grad| C::fused_cross_entropy_backward(logits, targets, lse, grad));
-    }
-}
-
-impl FusedCrossEntropy {
-    fn tracked<C: CubeOps>(logits: FloatTensor<Autodiff<C>>, targets: IntTensor<C>) -> FloatTensor<Autodiff<C>> {
-        match FusedCrossEntropy.prepare::<NoCheckpointing>([logits.node.clone()]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => {
-                let (loss, lse) = C::fused_cross_entropy(logits.primitive.clone(), targets.clone());
-                prep.finish((logits.primitive, targets, lse), loss)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(C::fused_cross_entropy(logits.primitive, targets).0),
         }
     }
 }

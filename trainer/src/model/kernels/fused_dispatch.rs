@@ -1,8 +1,10 @@
-//! The fused elementwise kernels' dispatch (`fused.rs`): which passes `HYWORLD_FUSED` chose,
-//! which cube backend a generic tensor is on (cuda bf16 / f32, wgpu f32 with the `wgpu`
-//! feature), and their burn-autodiff nodes, each keeping only what its backward reads: the
-//! norm its input, weight and per-row 1/rms; SwiGLU its two inputs; RoPE nothing but the
-//! tables.
+//! The fused kernels' dispatch — the elementwise ones (`fused.rs`, chosen by `HYWORLD_FUSED`),
+//! the softmax (`softmax_rows.rs`, `HYWORLD_SOFTMAX=fused`) and the cross-entropy (`ce_rows.rs`,
+//! `HYWORLD_CE=fused`): which cube backend a generic tensor is on (cuda bf16 / f32, wgpu f32
+//! with the `wgpu` feature), and their burn-autodiff nodes, each keeping only what its backward
+//! reads: the norm its input, weight and per-row 1/rms; SwiGLU its two inputs; RoPE nothing but
+//! the tables; the softmax its output; the cross-entropy the logits, targets and each row's
+//! log-sum-exp.
 
 use burn::backend::autodiff::Autodiff;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -10,12 +12,12 @@ use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::tensor::backend::Backend;
-use burn::tensor::ops::{FloatTensor, FloatTensorOps};
-use burn::tensor::{DType, FloatDType, Tensor, TensorPrimitive};
+use burn::tensor::ops::{FloatTensor, FloatTensorOps, IntTensor};
+use burn::tensor::{DType, FloatDType, Int, Tensor, TensorPrimitive};
 use burn_cubecl::tensor::CubeTensor;
 use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
 
-use super::fused;
+use super::{ce_rows, fused, softmax_rows};
 #[cfg(feature = "wgpu")]
 use crate::cuda::WgpuF32;
 use crate::cuda::same;
@@ -155,8 +157,46 @@ fn rope_on<X: Fused, B: Backend>(inputs: RopeInputs<B>) -> Result<Tensor<B, 4>, 
     Ok(back::<X, B, 4>(X::rotate_half(float(x), float(cos), float(sin))))
 }
 
+/// The fused softmax over the last dimension when `HYWORLD_SOFTMAX=fused` and B is a known cube
+/// backend.
+pub fn softmax<B: Backend, const D: usize>(x: Tensor<B, D>) -> Result<Tensor<B, D>, Tensor<B, D>> {
+    static FUSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    if !*FUSED.get_or_init(|| super::softmax_kernel_name() == "fused") || x.shape().num_elements() == 0 {
+        return Err(x);
+    }
+    on_known_backend!(softmax_on, x, B, D)
+}
+
+fn softmax_on<X: Fused, B: Backend, const D: usize>(x: Tensor<B, D>) -> Result<Tensor<B, D>, Tensor<B, D>> {
+    let x: Tensor<X, D> = same(x)?;
+    Ok(back::<X, B, D>(X::fused_softmax(float(x))))
+}
+
+type CeInputs<B> = (Tensor<B, 3>, Tensor<B, 2, Int>);
+
+/// The fused token cross-entropy (f32, [b, s]) when `HYWORLD_CE=fused` and B is a known cube
+/// backend.
+pub fn cross_entropy<B: Backend>(
+    logits: Tensor<B, 3>,
+    targets: Tensor<B, 2, Int>,
+) -> Result<Tensor<B, 2>, CeInputs<B>> {
+    static FUSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    if !*FUSED.get_or_init(|| super::cross_entropy_kernel_name() == "fused") || logits.shape().num_elements() == 0 {
+        return Err((logits, targets));
+    }
+    on_known_backend!(ce_on, (logits, targets), B)
+}
+
+fn ce_on<X: Fused, B: Backend>(inputs: CeInputs<B>) -> Result<Tensor<B, 2>, CeInputs<B>> {
+    let (logits, targets): CeInputs<X> = same(inputs)?;
+    Ok(back::<X, B, 2>(X::cross_entropy(float(logits), targets.into_primitive())))
+}
+
 /// A backend the fused kernels run on: a cube backend as it is, or under autodiff as one node.
 trait Fused: Backend {
+    fn fused_softmax(x: FloatTensor<Self>) -> FloatTensor<Self>;
+    /// Per-row cross-entropy (f32) of logits [.., vocab] at int targets [..].
+    fn cross_entropy(logits: FloatTensor<Self>, targets: IntTensor<Self>) -> FloatTensor<Self>;
     fn rms_norm(x: FloatTensor<Self>, weight: FloatTensor<Self>, eps: f32) -> FloatTensor<Self>;
     fn swiglu(gate: FloatTensor<Self>, up: FloatTensor<Self>) -> FloatTensor<Self>;
     fn rotate_half(x: FloatTensor<Self>, cos: FloatTensor<Self>, sin: FloatTensor<Self>) -> FloatTensor<Self>;
@@ -182,6 +222,14 @@ fn cast<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement>(
 }
 
 impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Fused for Cube<R, F, I, BT> {
+    fn fused_softmax(x: CubeTensor<R>) -> CubeTensor<R> {
+        softmax_rows::forward(x)
+    }
+
+    fn cross_entropy(logits: CubeTensor<R>, targets: CubeTensor<R>) -> CubeTensor<R> {
+        ce_rows::forward(logits, targets).0
+    }
+
     fn rms_norm(x: CubeTensor<R>, weight: CubeTensor<R>, eps: f32) -> CubeTensor<R> {
         fused::rms_norm(x, weight, eps).0
     }
@@ -192,6 +240,45 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Fused for 
 
     fn rotate_half(x: CubeTensor<R>, cos: CubeTensor<R>, sin: CubeTensor<R>) -> CubeTensor<R> {
         fused::rotate_half(x, cos, sin, 1.0)
+    }
+}
+
+/// Softmax as one node that keeps only its output y: the backward needs nothing else.
+#[derive(Debug)]
+struct FusedSoftmax;
+
+impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<Cube<R, F, I, BT>, 1> for FusedSoftmax {
+    type State = CubeTensor<R>;
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_x] = ops.parents;
+        let y = ops.state;
+        let grad = cast::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), y.dtype);
+        if let Some(node) = node_x {
+            grads.register::<Cube<R, F, I, BT>>(node.id, softmax_rows::backward(y, grad));
+        }
+    }
+}
+
+/// The token cross-entropy as one node that keeps the logits, the targets and each row's
+/// log-sum-exp: the backward recomputes softmax from them in the same pass that writes the
+/// gradient.
+#[derive(Debug)]
+struct FusedCrossEntropy;
+
+impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<Cube<R, F, I, BT>, 1>
+    for FusedCrossEntropy
+{
+    type State = (CubeTensor<R>, CubeTensor<R>, CubeTensor<R>);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_logits] = ops.parents;
+        let (logits, targets, lse) = ops.state;
+        // The loss is f32, so its gradient is too, unless a later op narrowed it.
+        let grad = cast::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), DType::F32);
+        if let Some(node) = node_logits {
+            grads.register::<Cube<R, F, I, BT>>(node.id, ce_rows::backward(logits, targets, lse, grad));
+        }
     }
 }
 
@@ -262,6 +349,34 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<C
 }
 
 impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Fused for Autodiff<Cube<R, F, I, BT>> {
+    fn fused_softmax(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        let prep = <FusedSoftmax as Backward<Cube<R, F, I, BT>, 1>>::prepare::<NoCheckpointing>(
+            FusedSoftmax,
+            [x.node.clone()],
+        );
+        match prep.compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let y = softmax_rows::forward(x.primitive);
+                prep.finish(y.clone(), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(softmax_rows::forward(x.primitive)),
+        }
+    }
+
+    fn cross_entropy(logits: FloatTensor<Self>, targets: CubeTensor<R>) -> FloatTensor<Self> {
+        let prep = <FusedCrossEntropy as Backward<Cube<R, F, I, BT>, 1>>::prepare::<NoCheckpointing>(
+            FusedCrossEntropy,
+            [logits.node.clone()],
+        );
+        match prep.compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (loss, lse) = ce_rows::forward(logits.primitive.clone(), targets.clone());
+                prep.finish((logits.primitive, targets, lse), loss)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(ce_rows::forward(logits.primitive, targets).0),
+        }
+    }
+
     fn rms_norm(x: FloatTensor<Self>, weight: FloatTensor<Self>, eps: f32) -> FloatTensor<Self> {
         let prep = <FusedRmsNorm as Backward<Cube<R, F, I, BT>, 2>>::prepare::<NoCheckpointing>(
             FusedRmsNorm,

@@ -41,7 +41,7 @@ use burn::tensor::{Bool, Int, Tensor, backend::Backend};
 
 use super::params::widen;
 
-#[cfg(feature = "cuda")]
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
 mod ce_rows;
 #[cfg(feature = "cuda")]
 mod cublas;
@@ -61,7 +61,7 @@ mod fused;
 mod fused_dispatch;
 #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
 mod gemm_layout;
-#[cfg(feature = "cuda")]
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
 mod softmax_rows;
 
 /// The widest address type any of the tensors needs (burn-cubecl's own rule, per tensor): what
@@ -153,8 +153,8 @@ pub fn burn_rotate_half<B: Backend>(x: Tensor<B, 4>, cos: &Tensor<B, 4>, sin: &T
 
 /// Softmax along the last dimension.
 pub fn softmax<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
-    #[cfg(feature = "cuda")]
-    let x = match cuda::softmax(x) {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    let x = match fused_dispatch::softmax(x) {
         Ok(y) => return y,
         Err(x) => x,
     };
@@ -164,8 +164,8 @@ pub fn softmax<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
 /// −log softmax(logits)[target] at every position, in f32 (bf16 logits are widened, as
 /// autocast does). logits: [b, s, vocab], targets: [b, s].
 pub fn token_cross_entropy<B: Backend>(logits: Tensor<B, 3>, targets: Tensor<B, 2, Int>) -> Tensor<B, 2> {
-    #[cfg(feature = "cuda")]
-    let (logits, targets) = match cuda::cross_entropy(logits, targets) {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    let (logits, targets) = match fused_dispatch::cross_entropy(logits, targets) {
         Ok(ce) => return ce,
         Err(inputs) => inputs,
     };
