@@ -47,6 +47,33 @@ fn cube_sum(x: f32, shared: &mut SharedMemory<f32>) -> f32 {
     shared[0]
 }
 
+/// The row of a [rows, cols] tensor (cols its last dimension) this unit's cube owns, one cube
+/// per row, and how its units stride it: unit u takes elements u, u + ROW_UNITS, …
+#[derive(CubeType, Clone, Copy)]
+struct NormRow {
+    row: usize,
+    rows: usize,
+    /// Index of the row's first element.
+    base: usize,
+    cols: usize,
+    unit: usize,
+    per_unit: usize,
+}
+
+#[cube]
+fn norm_row<E: CubePrimitive>(x: &Tensor<E>) -> NormRow {
+    let cols = x.shape(x.rank() - 1);
+    let row = CUBE_POS;
+    NormRow {
+        row,
+        rows: x.len() / cols,
+        base: row * cols,
+        cols,
+        unit: UNIT_POS as usize,
+        per_unit: cols.div_ceil(comptime!(ROW_UNITS)),
+    }
+}
+
 /// y = x · r · w with r = 1 / √(mean(x²) + eps), over the last dimension; `rstd` keeps each
 /// row's r (f32) for the backward. One cube per row.
 #[cube(launch, address_type = "dynamic")]
@@ -58,14 +85,10 @@ fn rms_norm_kernel<E: Float, W: Float>(
     eps: f32,
     #[define(E, W)] _dtypes: [StorageType; 2],
 ) {
-    let cols = x.shape(x.rank() - 1);
-    let row = CUBE_POS;
-    if row >= x.len() / cols {
+    let NormRow { row, rows, base, cols, unit, per_unit } = norm_row(x);
+    if row >= rows {
         terminate!();
     }
-    let unit = UNIT_POS as usize;
-    let base = row * cols;
-    let per_unit = cols.div_ceil(comptime!(ROW_UNITS));
     let mut shared = SharedMemory::<f32>::new(comptime!(ROW_UNITS));
 
     let mut squares = f32::new(0.0);
@@ -99,14 +122,10 @@ fn rms_norm_backward_kernel<E: Float, W: Float>(
     dx: &mut Tensor<E>,
     #[define(E, W)] _dtypes: [StorageType; 2],
 ) {
-    let cols = x.shape(x.rank() - 1);
-    let row = CUBE_POS;
-    if row >= x.len() / cols {
+    let NormRow { row, rows, base, cols, unit, per_unit } = norm_row(x);
+    if row >= rows {
         terminate!();
     }
-    let unit = UNIT_POS as usize;
-    let base = row * cols;
-    let per_unit = cols.div_ceil(comptime!(ROW_UNITS));
     let mut shared = SharedMemory::<f32>::new(comptime!(ROW_UNITS));
 
     let mut dot = f32::new(0.0);
