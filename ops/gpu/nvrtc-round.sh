@@ -9,7 +9,8 @@
 #      cube kernels and with HYWORLD_FLASH_NVRTC=all (first losses must agree to bf16);
 #   4. the fused RMSNorm / SwiGLU / RoPE kernels (HYWORLD_FUSED=all) at the bench model's shapes
 #      against the f64 reference and burn's compositions, and the steps above with them on too;
-#   5. with the time left, the paper-shape two-layer step with =all (head dim 128).
+#   5. with the time left, the bench step on cubek's TMA matmul instead of cuBLAS (no host
+#      waits), and the paper-shape two-layer step with =all (head dim 128).
 # Usage, on the GPU machine, with a `--features cuda` binary:
 #   ops/gpu/nvrtc-round.sh path/to/hyworld OUT_DIR
 # LIMIT (seconds, default 480) bounds the whole run; later steps are skipped when it runs out.
@@ -35,6 +36,10 @@ run step-fused 80 "${STACK[@]}" HYWORLD_FLASH_NVRTC=all HYWORLD_FUSED=all "$BIN"
 run 1b-cube 70 "${STACK[@]}" "$BIN" "${STEP[@]}" --config "$ROOT/configs/bench-1b-h100.toml"
 run 1b-all 70 "${STACK[@]}" HYWORLD_FLASH_NVRTC=all "$BIN" "${STEP[@]}" --config "$ROOT/configs/bench-1b-h100.toml"
 run 1b-fused 70 "${STACK[@]}" HYWORLD_FLASH_NVRTC=all HYWORLD_FUSED=all "$BIN" "${STEP[@]}" --config "$ROOT/configs/bench-1b-h100.toml"
+# cubek's TMA family queues its products on cubecl's stream (cuBLAS waits for the device twice
+# a product): the same stack with it instead, to see whether the waits cost more than cuBLAS gains.
+run step-tma 80 env HYWORLD_ATTENTION=flash HYWORLD_MATMUL=specialized_tma_mma HYWORLD_CE=fused HYWORLD_FLASH_NVRTC=all \
+  HYWORLD_FUSED=all "$BIN" "${STEP[@]}" --config "$ROOT/configs/bench-h100.toml" --set train.micro_batch=8
 run paper2-all 100 "${STACK[@]}" HYWORLD_FLASH_NVRTC=all "$BIN" bench step --config "$ROOT/configs/pretrain-2x16.toml" \
   --set model.num_hidden_layers=2 --set cluster.nodes=1 --set cluster.workers_per_node=1 --set cluster.zero_stage=0 \
   --set cluster.collective=local --set train.micro_batch=2 --device cuda --dtype bf16 --steps 2 --warmup 1
