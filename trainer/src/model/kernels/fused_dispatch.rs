@@ -133,7 +133,8 @@ fn swiglu_on<X: Fused, B: Backend, const D: usize>(inputs: PairInputs<B, D>) -> 
 type RopeInputs<B> = (Tensor<B, 4>, Tensor<B, 4>, Tensor<B, 4>);
 
 /// The fused rotate-half RoPE of x [b, h, s, d] with tables [1, 1, s, d] when chosen and B is
-/// a known cube backend.
+/// a known cube backend. The tables must repeat over the two halves of d (`RotaryHalf`'s do):
+/// the backward is then the inverse rotation, which is what it computes.
 pub fn rotate_half<B: Backend>(
     x: Tensor<B, 4>,
     cos: &Tensor<B, 4>,

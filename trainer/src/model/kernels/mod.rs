@@ -29,9 +29,11 @@
 //!
 //! - **Elementwise.** RMSNorm, SwiGLU's silu(gate) ⊙ up and the rotate-half RoPE are burn
 //!   compositions of five to eight ops each, most of them full passes over the activations
-//!   with their outputs kept for the backward. `HYWORLD_FUSED=norm,swiglu,rope` (or `all`)
+//!   with some kept for the backward. `HYWORLD_FUSED=norm,swiglu,rope` (or `all`)
 //!   runs each as one kernel forward and one backward (`fused.rs`, any cube backend: cuda, and
-//!   wgpu in the tests), keeping only the inputs (and the norm's per-row 1/rms).
+//!   wgpu in the tests), keeping only what the backward reads: the norm its input and 1/rms
+//!   per row, SwiGLU its inputs, RoPE the tables. The softmax and cross-entropy kernels run on
+//!   wgpu too (their rows reduce through shared memory there).
 //!
 //! On the CPU backend, and on cuda without the variables, every op is burn's, bit for bit.
 
