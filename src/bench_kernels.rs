@@ -134,6 +134,11 @@ fn median_s<B: AutodiffBackend>(device: &B::Device, iters: usize, mut f: impl Fn
     Ok(times[times.len() / 2])
 }
 
+/// Median seconds of `run(true)` (ours) and then of `run(false)` (burn's), as [`median_s`].
+fn ours_and_burn_s<B: AutodiffBackend>(device: &B::Device, iters: usize, run: impl Fn(bool)) -> Result<(f64, f64)> {
+    Ok((median_s::<B>(device, iters, || run(true))?, median_s::<B>(device, iters, || run(false))?))
+}
+
 fn ms(s: f64) -> f64 {
     (s * 1e5).round() / 100.0
 }
@@ -168,8 +173,7 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
         let y = if ours { kernels::softmax(x.clone()) } else { burn::tensor::activation::softmax(x.clone(), 2) };
         let _ = (y * w.clone()).sum().backward();
     };
-    let softmax_ms = median_s::<B>(device, args.iters, || run_softmax(true))?;
-    let softmax_burn_ms = median_s::<B>(device, args.iters, || run_softmax(false))?;
+    let (softmax_ms, softmax_burn_ms) = ours_and_burn_s::<B>(device, args.iters, run_softmax)?;
 
     // Matmul a·b, loss Σ g ⊙ (a·b): reference c, ∂/∂a = g·bᵀ, ∂/∂b = aᵀ·g.
     let a = tensor(values(m * k, 3, 1.0), vec![1, m, k]).require_grad();
@@ -232,8 +236,7 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
         };
         let _ = (ce * wt.clone()).sum().backward();
     };
-    let ce_ms = median_s::<B>(device, args.iters, || run_ce(true))?;
-    let ce_burn_ms = median_s::<B>(device, args.iters, || run_ce(false))?;
+    let (ce_ms, ce_burn_ms) = ours_and_burn_s::<B>(device, args.iters, run_ce)?;
 
     let attention = attention_checks::<B>(args, device)?;
     let fused = fused_checks::<B>(args, device)?;
@@ -274,7 +277,7 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
 }
 
 /// A fused check's figures: errors against the f64 reference and times against burn's form.
-fn fused_entry(shape: &[usize], errors: &[(&str, f64)], non_finite: bool, ours_s: f64, burn_s: f64) -> Value {
+fn fused_entry(shape: &[usize], errors: &[(&str, f64)], non_finite: bool, (ours_s, burn_s): (f64, f64)) -> Value {
     let mut entry =
         json!({"shape": shape, "non_finite": non_finite, "fwd_bwd_ms": ms(ours_s), "burn_fwd_bwd_ms": ms(burn_s)});
     for (key, e) in errors {
@@ -332,8 +335,7 @@ fn fused_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> R
             ("dw_rel_err", relative_error(&dw, &dw_ref)),
         ],
         any_non_finite(&[&yv, &dx, &dw]),
-        median_s::<B>(device, args.iters, || run_norm(true))?,
-        median_s::<B>(device, args.iters, || run_norm(false))?,
+        ours_and_burn_s::<B>(device, args.iters, run_norm)?,
     );
 
     // SwiGLU y = a σ(a) b: ∂a = g b σ (1 + a (1 − σ)), ∂b = g a σ.
@@ -362,8 +364,7 @@ fn fused_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> R
             ("dup_rel_err", relative_error(&db, &db_ref)),
         ],
         any_non_finite(&[&yv, &da, &db]),
-        median_s::<B>(device, args.iters, || run_swiglu(true))?,
-        median_s::<B>(device, args.iters, || run_swiglu(false))?,
+        ours_and_burn_s::<B>(device, args.iters, run_swiglu)?,
     );
 
     // RoPE y_i = x_i c_i + rot_i s_i, rot = [−x₂, x₁]; tables repeating over the halves (as
@@ -411,8 +412,7 @@ fn fused_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> R
         &[rb, rh, rs, rd],
         &[("output_rel_err", relative_error(&yv, &y_ref)), ("dx_rel_err", relative_error(&dxl, &dx_ref))],
         any_non_finite(&[&yv, &dxl]),
-        median_s::<B>(device, args.iters, || run_rope(true))?,
-        median_s::<B>(device, args.iters, || run_rope(false))?,
+        ours_and_burn_s::<B>(device, args.iters, run_rope)?,
     );
 
     Ok(json!({"kernels": kernels::fused_kernel_names(), "rms_norm": norm, "swiglu": swiglu, "rope": rope}))
@@ -431,7 +431,7 @@ fn matmul_times<B: AutodiffBackend>(
         let c = if ours { kernels::matmul(a.clone(), b.clone()) } else { a.clone().matmul(b.clone()) };
         let _ = (c * g.clone()).sum().backward();
     };
-    Ok((median_s::<B>(device, iters, || run(true))?, median_s::<B>(device, iters, || run(false))?))
+    ours_and_burn_s::<B>(device, iters, run)
 }
 
 /// Every `--time-matmul` shape, forward + both backward products (loss Σ g ⊙ a·b), ours and

@@ -25,17 +25,6 @@ BIN=${1:?hyworld binary}; L=${2:?output dir}; ROOT=$(cd "$(dirname "$0")/../.." 
 TORCH_REF=${3:-}
 T0=$(date +%s); mkdir -p "$L"
 source "$ROOT/ops/gpu/lib.sh"
-# The attention part of a `bench kernels` log, one line per check and the timings.
-summary() {
-  grep -E '^\{' "$1" | tail -1 | python3 -c '
-import json, sys
-a = json.load(sys.stdin)["attention"]
-print("   kernel %s plan %s seed %s max_rel_err %.3g non_finite %s" % (a["kernel"], a["plan"], a["seed"], a["max_rel_err"], a["non_finite"]))
-for c in a["checks"]:
-    print("   %-40s %-24s %-6s %-18s o %.2e dq %.2e dk %.2e dv %.2e%s" % (c["case"], c["b_h_kv_sq_sk_d"], c["kernel"], c["plan"],
-          c["o_rel_err"], c["dq_rel_err"], c["dk_rel_err"], c["dv_rel_err"], "  NON-FINITE/MISSING" if c["non_finite_or_missing"] else ""))
-print("   timed", json.dumps(a["timed"]))' 2>&1 | cut -c1-400
-}
 # 0 when the attention check of log $1 ran on the flash kernels and held to 1e-2 with nothing non-finite.
 held() {
   grep -E '^\{' "$1" 2>/dev/null | tail -1 | python3 -c '
@@ -45,10 +34,10 @@ ok = a["max_rel_err"] <= 1e-2 and not a["non_finite"] and all(c["kernel"] == "fl
 sys.exit(0 if ok else 1)' 2>/dev/null
 }
 KERNELS=(bench kernels --device cuda --attn 8 16 8 2048 64 --heads 16 --seq 512 --matmul 1024 1024 2048 --ce 256 43008)
-HYWORLD_ATTENTION=flash run kernels-flash 150 "$BIN" "${KERNELS[@]}" --dtype bf16 --iters 10; summary "$L/kernels-flash.log"
-HYWORLD_ATTENTION=flash_plain run kernels-flash-plain 110 "$BIN" "${KERNELS[@]}" --dtype bf16 --iters 3; summary "$L/kernels-flash-plain.log"
+HYWORLD_ATTENTION=flash run kernels-flash 150 "$BIN" "${KERNELS[@]}" --dtype bf16 --iters 10; attention_summary "$L/kernels-flash.log"
+HYWORLD_ATTENTION=flash_plain run kernels-flash-plain 110 "$BIN" "${KERNELS[@]}" --dtype bf16 --iters 3; attention_summary "$L/kernels-flash-plain.log"
 HYWORLD_ATTENTION=flash run kernels-flash-f32 80 "$BIN" bench kernels --device cuda --dtype f32 --attn 2 16 8 1024 64 --iters 3
-summary "$L/kernels-flash-f32.log"
+attention_summary "$L/kernels-flash-f32.log"
 # torch SDPA, flash backend, at the bench shape (bf16, causal; GQA as torch does it: k/v repeated).
 run torch-sdpa 60 python3 "$ROOT/ops/gpu/sdpa.py"; grep -E '^\{' "$L/torch-sdpa.log" | tail -1
 # The flash variant for the steps: matrix units if their check held, else the plain kernels.

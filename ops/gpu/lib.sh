@@ -26,15 +26,18 @@ run() {
   return $rc
 }
 # The attention part of a `bench kernels` log $1: the worst check and the kernels the checks ran
-# on, each check's errors, the timings.
+# on, each check's kernel, plan, errors and NVRTC calls, the timings.
 attention_summary() {
   grep -E '^\{' "$1" 2>/dev/null | tail -1 | python3 -c '
 import json, sys
 a = json.load(sys.stdin)["attention"]
-print("   plan %s max_rel_err %.3g non_finite %s kernels %s" % (a["plan"], a["max_rel_err"], a["non_finite"], sorted({c["kernel"] for c in a["checks"]})))
+print("   kernel %s plan %s seed %s max_rel_err %.3g non_finite %s kernels %s" % (a["kernel"], a["plan"], a.get("seed"),
+      a["max_rel_err"], a["non_finite"], sorted({c["kernel"] for c in a["checks"]})))
 for c in a["checks"]:
-    print("   %-40s %-22s o %.2e dq %.2e dk %.2e dv %.2e nvrtc %s" % (c["case"], c["b_h_kv_sq_sk_d"], c["o_rel_err"], c["dq_rel_err"], c["dk_rel_err"], c["dv_rel_err"], c.get("nvrtc_calls")))
-print("   timed", json.dumps(a["timed"]))' 2>&1 | cut -c1-300
+    print("   %-40s %-22s %-6s %-18s o %.2e dq %.2e dk %.2e dv %.2e nvrtc %s%s" % (c["case"], c["b_h_kv_sq_sk_d"], c["kernel"],
+          c["plan"], c["o_rel_err"], c["dq_rel_err"], c["dk_rel_err"], c["dv_rel_err"], c.get("nvrtc_calls"),
+          "  NON-FINITE/MISSING" if c["non_finite_or_missing"] else ""))
+print("   timed", json.dumps(a["timed"]))' 2>&1 | cut -c1-400
 }
 # The fused elementwise part (`HYWORLD_FUSED`) of a `bench kernels` log $1: per op, its errors
 # against the f64 reference and fwd+bwd ms against burn's composition.

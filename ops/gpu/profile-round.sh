@@ -20,17 +20,9 @@ set -uo pipefail
 OLD=${1:?old hyworld binary}; NEW=${2:?new hyworld binary}; L=${3:?output dir}; ROOT=$(cd "$(dirname "$0")/../.." && pwd)
 BIN=$NEW; T0=$(date +%s); mkdir -p "$L"
 source "$ROOT/ops/gpu/lib.sh"
-attention() {
-  grep -E '^\{' "$1" | tail -1 | python3 -c '
-import json, sys
-a = json.load(sys.stdin)["attention"]
-print("   kernel %s plan %s max_rel_err %.3g non_finite %s kernels %s" % (a["kernel"], a["plan"], a["max_rel_err"], a["non_finite"],
-      sorted(set(c["kernel"] for c in a["checks"]))))
-print("   timed", json.dumps(a["timed"]))' 2>&1 | cut -c1-400
-}
 KERNELS=(bench kernels --device cuda --dtype bf16 --attn 8 16 8 2048 64 --heads 16 --seq 512 --matmul 256 128 192 --ce 64 1000 --iters 10)
 for v in OLD NEW; do
-  HYWORLD_ATTENTION=flash run "kernels-$v" 90 "${!v}" "${KERNELS[@]}"; attention "$L/kernels-$v.log"
+  HYWORLD_ATTENTION=flash run "kernels-$v" 90 "${!v}" "${KERNELS[@]}"; attention_summary "$L/kernels-$v.log"
 done
 STACK=(env HYWORLD_ATTENTION=flash HYWORLD_MATMUL=cublas HYWORLD_CE=fused)
 STEP=(bench step --config "$ROOT/configs/bench-h100.toml" --device cuda --dtype bf16 --set train.micro_batch=8)

@@ -33,25 +33,50 @@ pub struct PoolMemory {
     pub reserved: u64,
 }
 
+/// Runs `f` on the device addresses of `tensors` (in their order) once every kernel cubecl has
+/// queued on this thread's stream is done, holding the buffers until `f` returns: for work on
+/// a stream of its own (cuBLAS, the NVRTC flash kernels, `model/kernels/`), since cubecl keeps
+/// its streams private. `f` must have finished its work on the device when it returns.
+#[cfg(feature = "cuda")]
+pub fn with_device_addresses<T>(
+    tensors: &[&burn_cubecl::tensor::CubeTensor<cubecl::cuda::CudaRuntime>],
+    f: impl FnOnce(&[u64]) -> Result<T, String>,
+) -> Result<T, String> {
+    let Some(first) = tensors.first() else { return f(&[]) };
+    let client = first.client.clone();
+    // Every kernel that writes the inputs (and the outputs' allocations) must be done before
+    // another stream reads or writes them.
+    cubecl::future::block_on(client.sync()).map_err(|e| format!("device sync: {e:?}"))?;
+    let held = tensors
+        .iter()
+        .map(|t| client.get_resource(t.handle.clone()).map_err(|e| format!("buffer address: {e:?}")))
+        .collect::<Result<Vec<_>, _>>()?;
+    let addresses: Vec<u64> = held.iter().map(|h| h.resource().ptr).collect();
+    let out = f(&addresses);
+    drop(held);
+    out
+}
+
 /// The pools' memory on `device` when it is a cuda or wgpu device, else None (and None if cubecl cannot
 /// say). The figure a memory plan predicts is `in_use`; nvidia-smi sees `reserved` plus the
 /// CUDA context.
 pub fn pool_memory<D: Clone + 'static>(device: &D) -> Option<PoolMemory> {
     #[cfg(feature = "cuda")]
     if let Ok(device) = same::<D, burn::backend::cuda::CudaDevice>(device.clone()) {
-        use cubecl::Runtime;
-        let usage = cubecl::cuda::CudaRuntime::client(&device).memory_usage().ok()?;
-        return Some(PoolMemory { in_use: usage.bytes_in_use, reserved: usage.bytes_reserved });
+        return pools_of::<cubecl::cuda::CudaRuntime>(&device);
     }
     // The same pools' count on wgpu (Mesa's lavapipe in the tests): what a step keeps, on the CPU.
     #[cfg(feature = "wgpu")]
     if let Ok(device) = same::<D, burn::backend::wgpu::WgpuDevice>(device.clone()) {
-        use cubecl::Runtime;
-        let usage = cubecl::wgpu::WgpuRuntime::client(&device).memory_usage().ok()?;
-        return Some(PoolMemory { in_use: usage.bytes_in_use, reserved: usage.bytes_reserved });
+        return pools_of::<cubecl::wgpu::WgpuRuntime>(&device);
     }
     let _ = device;
     None
+}
+
+fn pools_of<R: cubecl::Runtime>(device: &R::Device) -> Option<PoolMemory> {
+    let usage = R::client(device).memory_usage().ok()?;
+    Some(PoolMemory { in_use: usage.bytes_in_use, reserved: usage.bytes_reserved })
 }
 
 /// The most memory cubecl's pools held in use for the calling thread's stream while it ran:

@@ -3,8 +3,8 @@
 //!
 //! cubecl keeps its CUDA streams private, so a product cannot be queued behind its kernels:
 //! each one waits for cubecl's stream to drain, runs on a stream of its own, and is waited for
-//! before cubecl's next kernel can read the result. That costs one round trip per product,
-//! small next to the time cubecl's kernels spend on the product itself.
+//! before cubecl's next kernel can read the result (`cuda::with_device_addresses`). That costs
+//! two host waits per product; round 17 (docs/perf.md) put the step's host waits at ~19 %.
 
 use std::cell::RefCell;
 use std::sync::Arc;
@@ -18,6 +18,7 @@ use cudarc::driver::{CudaContext, CudaStream};
 use sys::cublasOperation_t::{CUBLAS_OP_N, CUBLAS_OP_T};
 
 use super::gemm_layout::{GemmLayout, gemm_layout};
+use crate::cuda::with_device_addresses;
 
 /// The product, or why cuBLAS did not run it (the caller then runs burn's).
 pub fn matmul(
@@ -48,54 +49,46 @@ pub fn matmul(
     let mut out_shape = a.clone();
     out_shape[d - 1] = n as usize;
     let out = empty_device_contiguous_dtype(lhs.client.clone(), lhs.device.clone(), out_shape.into(), lhs.dtype);
-    let client = lhs.client.clone();
-    // Every kernel that writes the operands (and the output's allocation) must be done before
-    // cuBLAS, on another stream, reads or writes them.
-    if let Err(e) = cubecl::future::block_on(client.sync()) {
-        return Err((format!("device sync: {e:?}"), lhs, rhs));
-    }
-    let address = |t: &CubeTensor<CudaRuntime>| client.get_resource(t.handle.clone());
-    let (lhs_buf, rhs_buf, out_buf) = match (address(&lhs), address(&rhs), address(&out)) {
-        (Ok(x), Ok(y), Ok(z)) => (x, y, z),
-        _ => return Err(("buffer address".into(), lhs, rhs)),
-    };
-    let (alpha, beta) = (1.0f32, 0.0f32);
-    let ran = with_blas(lhs.device.index, |blas| {
-        // Row-major C = A·B is column-major Cᵀ = Bᵀ·Aᵀ: cuBLAS's first operand is rhs.
-        // SAFETY: the three resources keep their buffers alive until the stream is synced
-        // below; each holds the elements its shape and strides address (checked by `gemm_layout`),
-        // and `out` is a fresh contiguous [batch.., m, n] buffer nothing else holds.
-        unsafe {
-            result::gemm_strided_batched_ex(
-                *blas.blas.handle(),
-                op(&r),
-                op(&l),
-                n,
-                m,
-                k,
-                (&alpha as *const f32).cast(),
-                rhs_buf.resource().ptr as *const _,
-                data_type,
-                r_lead,
-                r.batch_stride as i64,
-                lhs_buf.resource().ptr as *const _,
-                data_type,
-                l_lead,
-                l.batch_stride as i64,
-                (&beta as *const f32).cast(),
-                out_buf.resource().ptr as *mut _,
-                data_type,
-                n,
-                m as i64 * n as i64,
-                batch,
-                sys::cublasComputeType_t::CUBLAS_COMPUTE_32F,
-                sys::cublasGemmAlgo_t::CUBLAS_GEMM_DEFAULT,
-            )
-        }
-        .map_err(|e| format!("cublasGemmStridedBatchedEx: {e:?}"))?;
-        blas.stream.synchronize().map_err(|e| format!("cuBLAS stream sync: {e:?}"))
+    let ran = with_device_addresses(&[&lhs, &rhs, &out], |ptr| {
+        let [lhs_ptr, rhs_ptr, out_ptr] = [ptr[0], ptr[1], ptr[2]];
+        let (alpha, beta) = (1.0f32, 0.0f32);
+        with_blas(lhs.device.index, |blas| {
+            // Row-major C = A·B is column-major Cᵀ = Bᵀ·Aᵀ: cuBLAS's first operand is rhs.
+            // SAFETY: `with_device_addresses` keeps the three buffers alive until this returns,
+            // after the stream sync below; each holds the elements its shape and strides
+            // address (checked by `gemm_layout`), and `out` is a fresh contiguous
+            // [batch.., m, n] buffer nothing else holds.
+            unsafe {
+                result::gemm_strided_batched_ex(
+                    *blas.blas.handle(),
+                    op(&r),
+                    op(&l),
+                    n,
+                    m,
+                    k,
+                    (&alpha as *const f32).cast(),
+                    rhs_ptr as *const _,
+                    data_type,
+                    r_lead,
+                    r.batch_stride as i64,
+                    lhs_ptr as *const _,
+                    data_type,
+                    l_lead,
+                    l.batch_stride as i64,
+                    (&beta as *const f32).cast(),
+                    out_ptr as *mut _,
+                    data_type,
+                    n,
+                    m as i64 * n as i64,
+                    batch,
+                    sys::cublasComputeType_t::CUBLAS_COMPUTE_32F,
+                    sys::cublasGemmAlgo_t::CUBLAS_GEMM_DEFAULT,
+                )
+            }
+            .map_err(|e| format!("cublasGemmStridedBatchedEx: {e:?}"))?;
+            blas.stream.synchronize().map_err(|e| format!("cuBLAS stream sync: {e:?}"))
+        })
     });
-    drop((lhs_buf, rhs_buf, out_buf));
     match ran {
         Ok(()) => Ok(out),
         Err(why) => Err((why, lhs, rhs)),

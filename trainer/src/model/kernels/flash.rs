@@ -41,8 +41,7 @@ use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::tensor::ops::FloatTensor;
-use burn::tensor::ops::FloatTensorOps;
-use burn::tensor::{DType, FloatDType, Shape};
+use burn::tensor::{DType, Shape};
 use burn_cubecl::ops::numeric::empty_device_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
@@ -50,8 +49,8 @@ use cubecl::features::MmaConfig;
 use cubecl::ir::{ElemType, FloatKind};
 use cubecl::prelude::*;
 
-use super::address_type;
 use super::flash_plan::{FlashPlan, TILE_BLOCKED, TILE_MIXED, UNITS_PER_ROW};
+use super::{address_type, cast_to};
 
 /// Units of the tile-class kernel (one cube per tile; the kernel spells it out as 128).
 const CLASS_UNITS: u32 = 128;
@@ -1224,13 +1223,7 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<C
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [node_q, node_k, node_v] = ops.parents;
         let grad: CubeTensor<R> = grads.consume::<Cube<R, F, I, BT>>(&ops.node);
-        let dtype = ops.state.q.dtype;
-        let grad = match (grad.dtype == dtype, dtype) {
-            (true, _) => grad,
-            (false, DType::BF16) => Cube::<R, F, I, BT>::float_cast(grad, FloatDType::BF16),
-            (false, DType::F16) => Cube::<R, F, I, BT>::float_cast(grad, FloatDType::F16),
-            (false, _) => Cube::<R, F, I, BT>::float_cast(grad, FloatDType::F32),
-        };
+        let grad = cast_to::<R, F, I, BT>(grad, ops.state.q.dtype);
         let [dq, dk, dv] = backward(ops.state, grad);
         for (node, g) in [(node_q, dq), (node_k, dk), (node_v, dv)] {
             if let Some(node) = node {

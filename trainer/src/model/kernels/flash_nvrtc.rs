@@ -24,7 +24,7 @@ use cudarc::driver::{CudaContext, CudaFunction, CudaStream, LaunchArgs, LaunchCo
 use cudarc::nvrtc::{CompileOptions, compile_ptx_with_opts};
 
 use super::flash_plan::{FlashPlan, TILE_BLOCKED, TILE_MIXED};
-use crate::cuda::same;
+use crate::cuda::{same, with_device_addresses};
 
 const SOURCE: &str = include_str!("flash.cu");
 /// The kernels' tile (query rows and keys per cube) and units per cube (4 warps of 16 rows).
@@ -260,28 +260,19 @@ fn run<R: CubeRuntime>(
     tensors: &[&CubeTensor<R>],
     launch: impl FnOnce(&Kernels, &[u64]) -> Result<(), String>,
 ) -> Result<(), String> {
-    let mut cuda = Vec::with_capacity(tensors.len());
-    for t in tensors {
-        cuda.push(
-            same::<CubeTensor<R>, CubeTensor<CudaRuntime>>((*t).clone())
-                .map_err(|_| "not a cuda tensor".to_string())?,
-        );
-    }
-    let client = cuda[0].client.clone();
-    // Every kernel that writes the inputs (and the outputs' allocation) must be done before
-    // these kernels, on another stream, read or write them.
-    cubecl::future::block_on(client.sync()).map_err(|e| format!("device sync: {e:?}"))?;
-    let mut held = Vec::with_capacity(cuda.len());
-    for t in &cuda {
-        held.push(client.get_resource(t.handle.clone()).map_err(|e| format!("buffer address: {e:?}"))?);
-    }
-    let ptr: Vec<u64> = held.iter().map(|h| h.resource().ptr).collect();
-    let ran = with_kernels(cuda[0].device.index, |kernels| {
-        launch(kernels, &ptr)?;
-        kernels.stream.synchronize().map_err(|e| format!("flash stream sync: {e:?}"))
-    });
-    drop(held);
-    ran
+    let cuda = tensors
+        .iter()
+        .map(|t| {
+            same::<CubeTensor<R>, CubeTensor<CudaRuntime>>((*t).clone()).map_err(|_| "not a cuda tensor".to_string())
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let ordinal = cuda[0].device.index;
+    with_device_addresses(&cuda.iter().collect::<Vec<_>>(), |ptr| {
+        with_kernels(ordinal, |kernels| {
+            launch(kernels, ptr)?;
+            kernels.stream.synchronize().map_err(|e| format!("flash stream sync: {e:?}"))
+        })
+    })
 }
 
 struct Kernels {

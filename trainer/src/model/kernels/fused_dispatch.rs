@@ -13,11 +13,11 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::tensor::backend::Backend;
 use burn::tensor::ops::{FloatTensor, FloatTensorOps, IntTensor};
-use burn::tensor::{DType, FloatDType, Int, Tensor, TensorPrimitive};
+use burn::tensor::{DType, Int, Tensor, TensorPrimitive};
 use burn_cubecl::tensor::CubeTensor;
 use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
 
-use super::{ce_rows, fused, softmax_rows};
+use super::{cast_to, ce_rows, fused, softmax_rows};
 #[cfg(feature = "wgpu")]
 use crate::cuda::WgpuF32;
 use crate::cuda::same;
@@ -205,23 +205,6 @@ trait Fused: Backend {
 
 type Cube<R, F, I, BT> = CubeBackend<R, F, I, BT>;
 
-/// `t` in `dtype` (a no-op when it is already).
-fn cast<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement>(
-    t: CubeTensor<R>,
-    dtype: DType,
-) -> CubeTensor<R> {
-    if t.dtype == dtype {
-        return t;
-    }
-    let target = match dtype {
-        DType::BF16 => FloatDType::BF16,
-        DType::F16 => FloatDType::F16,
-        DType::F64 => FloatDType::F64,
-        _ => FloatDType::F32,
-    };
-    Cube::<R, F, I, BT>::float_cast(t, target)
-}
-
 impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Fused for Cube<R, F, I, BT> {
     fn fused_softmax(x: CubeTensor<R>) -> CubeTensor<R> {
         softmax_rows::forward(x)
@@ -254,7 +237,7 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<C
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [node_x] = ops.parents;
         let y = ops.state;
-        let grad = cast::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), y.dtype);
+        let grad = cast_to::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), y.dtype);
         if let Some(node) = node_x {
             grads.register::<Cube<R, F, I, BT>>(node.id, softmax_rows::backward(y, grad));
         }
@@ -276,7 +259,7 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<C
         let [node_logits] = ops.parents;
         let (logits, targets, lse) = ops.state;
         // The loss is f32, so its gradient is too, unless a later op narrowed it.
-        let grad = cast::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), DType::F32);
+        let grad = cast_to::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), DType::F32);
         if let Some(node) = node_logits {
             grads.register::<Cube<R, F, I, BT>>(node.id, ce_rows::backward(logits, targets, lse, grad));
         }
@@ -293,7 +276,7 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<C
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [node_x, node_w] = ops.parents;
         let (x, weight, rstd) = ops.state;
-        let grad = cast::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), x.dtype);
+        let grad = cast_to::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), x.dtype);
         let weight_dtype = weight.dtype;
         let (dx, partial) = fused::rms_norm_backward(x, weight, rstd, grad);
         if let Some(node) = node_x {
@@ -304,7 +287,7 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<C
             let cols = partial.meta.shape()[1];
             let summed = Cube::<R, F, I, BT>::float_sum_dim(partial, 0);
             let dw = Cube::<R, F, I, BT>::float_reshape(summed, burn::tensor::Shape::new([cols]));
-            grads.register::<Cube<R, F, I, BT>>(node.id, cast::<R, F, I, BT>(dw, weight_dtype));
+            grads.register::<Cube<R, F, I, BT>>(node.id, cast_to::<R, F, I, BT>(dw, weight_dtype));
         }
     }
 }
@@ -319,7 +302,7 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<C
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [node_gate, node_up] = ops.parents;
         let (gate, up) = ops.state;
-        let grad = cast::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), gate.dtype);
+        let grad = cast_to::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), gate.dtype);
         let (d_gate, d_up) = fused::swiglu_backward(gate, up, grad);
         for (node, g) in [(node_gate, d_gate), (node_up, d_up)] {
             if let Some(node) = node {
@@ -342,7 +325,7 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<C
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [node_x] = ops.parents;
         let (cos, sin, dtype) = ops.state;
-        let grad = cast::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), dtype);
+        let grad = cast_to::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), dtype);
         if let Some(node) = node_x {
             grads.register::<Cube<R, F, I, BT>>(node.id, fused::rotate_half(grad, cos, sin, -1.0));
         }

@@ -75,6 +75,24 @@ fn address_type<R: burn_cubecl::CubeRuntime>(
     tensors.iter().map(|t| t.required_address_type()).max().unwrap_or_default()
 }
 
+/// `t` in the float `dtype`, itself when it already is: an output gradient reaching a cube
+/// kernel's autodiff node in another dtype than the node's input (a later op widened or
+/// narrowed it).
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+fn cast_to<R, F, I, BT>(
+    t: burn_cubecl::tensor::CubeTensor<R>,
+    dtype: burn::tensor::DType,
+) -> burn_cubecl::tensor::CubeTensor<R>
+where
+    R: burn_cubecl::CubeRuntime,
+    F: burn_cubecl::FloatElement,
+    I: burn_cubecl::IntElement,
+    BT: burn_cubecl::BoolElement,
+{
+    use burn::tensor::ops::FloatTensorOps;
+    if t.dtype == dtype { t } else { burn_cubecl::CubeBackend::<R, F, I, BT>::float_cast(t, dtype.into()) }
+}
+
 /// `lhs · rhs` over the last two dimensions, batched over the rest.
 pub fn matmul<B: Backend, const D: usize>(lhs: Tensor<B, D>, rhs: Tensor<B, D>) -> Tensor<B, D> {
     #[cfg(feature = "cuda")]
