@@ -33,28 +33,54 @@ pub struct PoolMemory {
     pub reserved: u64,
 }
 
-/// Runs `f` on the device addresses of `tensors` (in their order) once every kernel cubecl has
-/// queued on this thread's stream is done, holding the buffers until `f` returns: for work on
-/// a stream of its own (cuBLAS, the NVRTC flash kernels, `model/kernels/`), since cubecl keeps
-/// its streams private. `f` must have finished its work on the device when it returns.
+/// Queues `f`'s device work (cuBLAS, the NVRTC flash kernels: `model/kernels/`) on cubecl's
+/// buffers `tensors` behind every kernel cubecl has queued for this thread. `f` gets the
+/// buffers' device addresses, in `tensors`' order, and the stream to queue on:
+/// - cubecl's own stream, when every buffer belongs to it (the patched cubecl-cuda says so,
+///   `vendor/cubecl-cuda/PATCHED.md`): nothing waits, cubecl's next kernels queue behind `f`'s;
+/// - else `fallback`, once cubecl's stream has drained, and this waits for `fallback` before
+///   it returns (two host waits; a buffer made on another thread's stream takes this way).
+///
+/// `context` is the caller's handle on the device's primary context, which cubecl's streams
+/// belong to.
 #[cfg(feature = "cuda")]
-pub fn with_device_addresses<T>(
+pub fn queue_behind_cubecl<T>(
     tensors: &[&burn_cubecl::tensor::CubeTensor<cubecl::cuda::CudaRuntime>],
-    f: impl FnOnce(&[u64]) -> Result<T, String>,
+    context: &std::sync::Arc<cudarc::driver::CudaContext>,
+    fallback: &std::sync::Arc<cudarc::driver::CudaStream>,
+    f: impl FnOnce(&[u64], &std::sync::Arc<cudarc::driver::CudaStream>) -> Result<T, String>,
 ) -> Result<T, String> {
-    let Some(first) = tensors.first() else { return f(&[]) };
+    let Some(first) = tensors.first() else { return f(&[], fallback) };
     let client = first.client.clone();
+    let resolve = || {
+        tensors
+            .iter()
+            .map(|t| client.get_resource(t.handle.clone()).map_err(|e| format!("buffer address: {e:?}")))
+            .collect::<Result<Vec<_>, _>>()
+    };
+    let held = resolve()?;
+    let streams: Vec<_> = held.iter().map(|h| h.resource().stream).collect();
+    if !streams[0].is_null() && streams.iter().all(|s| *s == streams[0]) {
+        let addresses: Vec<u64> = held.iter().map(|h| h.resource().ptr).collect();
+        // SAFETY: the stream is cubecl's for this thread, made in the device's primary context
+        // (`context`'s) and alive as long as cubecl's server, i.e. the process. cubecl launches
+        // its kernels as they are asked for, and `get_resource` answered after every earlier
+        // request, so `f`'s work runs after the kernels that wrote these buffers and before any
+        // cubecl queues later; a buffer dropped after this returns is reused only by work
+        // queued on the same stream, behind `f`'s.
+        let queue = unsafe { context.wrap_borrowed_stream(streams[0]) };
+        return f(&addresses, &queue);
+    }
+    drop(held);
     // Every kernel that writes the inputs (and the outputs' allocations) must be done before
     // another stream reads or writes them.
     cubecl::future::block_on(client.sync()).map_err(|e| format!("device sync: {e:?}"))?;
-    let held = tensors
-        .iter()
-        .map(|t| client.get_resource(t.handle.clone()).map_err(|e| format!("buffer address: {e:?}")))
-        .collect::<Result<Vec<_>, _>>()?;
+    let held = resolve()?;
     let addresses: Vec<u64> = held.iter().map(|h| h.resource().ptr).collect();
-    let out = f(&addresses);
+    let out = f(&addresses, fallback)?;
+    fallback.synchronize().map_err(|e| format!("stream sync: {e:?}"))?;
     drop(held);
-    out
+    Ok(out)
 }
 
 /// The pools' memory on `device` when it is a cuda or wgpu device, else None (and None if cubecl cannot

@@ -1,10 +1,10 @@
 //! Products on cuBLAS (`HYWORLD_MATMUL=cublas`): cubecl's own device buffers handed by address
 //! to `cublasGemmStridedBatchedEx`, bf16 or f32 in, f32 accumulation, on the same GPU.
 //!
-//! cubecl keeps its CUDA streams private, so a product cannot be queued behind its kernels:
-//! each one waits for cubecl's stream to drain, runs on a stream of its own, and is waited for
-//! before cubecl's next kernel can read the result (`cuda::with_device_addresses`). That costs
-//! two host waits per product; round 17 (docs/perf.md) put the step's host waits at ~19 %.
+//! Each product queues on cubecl's own stream, behind the kernels that wrote its operands and
+//! before those that read its result (`cuda::queue_behind_cubecl`, through the patched
+//! cubecl-cuda in `vendor/`): no host wait. Before the patch each product waited for cubecl's
+//! stream to drain and for its own (round 17 of docs/perf.md put those waits at ~19 % of the step).
 
 use std::cell::RefCell;
 use std::sync::Arc;
@@ -18,7 +18,7 @@ use cudarc::driver::{CudaContext, CudaStream};
 use sys::cublasOperation_t::{CUBLAS_OP_N, CUBLAS_OP_T};
 
 use super::gemm_layout::{GemmLayout, gemm_layout};
-use crate::cuda::with_device_addresses;
+use crate::cuda::queue_behind_cubecl;
 
 /// The product, or why cuBLAS did not run it (the caller then runs burn's).
 pub fn matmul(
@@ -49,15 +49,19 @@ pub fn matmul(
     let mut out_shape = a.clone();
     out_shape[d - 1] = n as usize;
     let out = empty_device_contiguous_dtype(lhs.client.clone(), lhs.device.clone(), out_shape.into(), lhs.dtype);
-    let ran = with_device_addresses(&[&lhs, &rhs, &out], |ptr| {
-        let [lhs_ptr, rhs_ptr, out_ptr] = [ptr[0], ptr[1], ptr[2]];
-        let (alpha, beta) = (1.0f32, 0.0f32);
-        with_blas(lhs.device.index, |blas| {
+    let ran = with_blas(lhs.device.index, |blas| {
+        queue_behind_cubecl(&[&lhs, &rhs, &out], &blas.context, &blas.stream, |ptr, stream| {
+            let [lhs_ptr, rhs_ptr, out_ptr] = [ptr[0], ptr[1], ptr[2]];
+            let (alpha, beta) = (1.0f32, 0.0f32);
+            // SAFETY: the handle is this thread's; the stream is live for the call (see
+            // `queue_behind_cubecl`).
+            unsafe { result::set_stream(*blas.blas.handle(), stream.cu_stream() as _) }
+                .map_err(|e| format!("cublasSetStream: {e:?}"))?;
             // Row-major C = A·B is column-major Cᵀ = Bᵀ·Aᵀ: cuBLAS's first operand is rhs.
-            // SAFETY: `with_device_addresses` keeps the three buffers alive until this returns,
-            // after the stream sync below; each holds the elements its shape and strides
-            // address (checked by `gemm_layout`), and `out` is a fresh contiguous
-            // [batch.., m, n] buffer nothing else holds.
+            // SAFETY: the product queues where `queue_behind_cubecl` says the three buffers
+            // are written and kept; each holds the elements its shape and strides address
+            // (checked by `gemm_layout`), and `out` is a fresh contiguous [batch.., m, n]
+            // buffer nothing else holds.
             unsafe {
                 result::gemm_strided_batched_ex(
                     *blas.blas.handle(),
@@ -85,8 +89,7 @@ pub fn matmul(
                     sys::cublasGemmAlgo_t::CUBLAS_GEMM_DEFAULT,
                 )
             }
-            .map_err(|e| format!("cublasGemmStridedBatchedEx: {e:?}"))?;
-            blas.stream.synchronize().map_err(|e| format!("cuBLAS stream sync: {e:?}"))
+            .map_err(|e| format!("cublasGemmStridedBatchedEx: {e:?}"))
         })
     });
     match ran {
@@ -123,6 +126,7 @@ fn with_blas<T>(ordinal: usize, f: impl FnOnce(&Blas) -> Result<T, String>) -> R
                 );
             }
             let context = CudaContext::new(ordinal).map_err(|e| format!("CUDA context {ordinal}: {e:?}"))?;
+            // The stream products take when their buffers are not all on cubecl's stream.
             let stream = context.new_stream().map_err(|e| format!("CUDA stream: {e:?}"))?;
             let blas = CudaBlas::new(stream.clone()).map_err(|e| format!("cuBLAS handle: {e:?}"))?;
             *slot = Some(Blas { ordinal, context, stream, blas });

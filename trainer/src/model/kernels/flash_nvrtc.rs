@@ -7,10 +7,9 @@
 //! form keeps a warp's rows in registers (the FlashAttention-2 layout).
 //! `tests/reference/flash_emulated.cpp` runs `flash.cu` on the host against an f64 reference.
 //!
-//! Like the cuBLAS products (`cublas.rs`), the kernels run on a stream of their own: cubecl keeps
-//! its streams private, so each call waits for cubecl's stream to drain before and for its own
-//! after. Any shape or layout the kernels do not take is an `Err` naming why; the caller then
-//! runs the cube kernels.
+//! Like the cuBLAS products (`cublas.rs`), the kernels queue on cubecl's own stream, behind the
+//! kernels that wrote their inputs (`cuda::queue_behind_cubecl`): no host wait. Any shape or
+//! layout the kernels do not take is an `Err` naming why; the caller then runs the cube kernels.
 
 use std::cell::RefCell;
 use std::sync::Arc;
@@ -24,7 +23,7 @@ use cudarc::driver::{CudaContext, CudaFunction, CudaStream, LaunchArgs, LaunchCo
 use cudarc::nvrtc::{CompileOptions, compile_ptx_with_opts};
 
 use super::flash_plan::{FlashPlan, TILE_BLOCKED, TILE_MIXED};
-use crate::cuda::{same, with_device_addresses};
+use crate::cuda::{queue_behind_cubecl, same};
 
 const SOURCE: &str = include_str!("flash.cu");
 /// The kernels' tile (query rows and keys per cube) and units per cube (4 warps of 16 rows).
@@ -164,15 +163,15 @@ pub fn forward<R: CubeRuntime>(
     let dims = dims(q, k, mask, classes, plan)?;
     let s = [strides(q, 2, "q")?, strides(k, 8, "k")?, strides(v, 8, "v")?, strides(out, 2, "out")?];
     let grid = (dims.ints[4] as u32, dims.heads as u32, dims.b as u32);
-    run(&[q, k, v, mask, classes, out, lse], |kernels, ptr| {
+    run(&[q, k, v, mask, classes, out, lse], |kernels, ptr, stream| {
         let f = if dims.wide { &kernels.forward_d128 } else { &kernels.forward_d64 };
-        let mut launch = kernels.stream.launch_builder(f);
+        let mut launch = stream.launch_builder(f);
         push(&mut launch, ptr, &dims, &s);
         let cfg = LaunchConfig { grid_dim: grid, block_dim: (UNITS, 1, 1), shared_mem_bytes: 0 };
-        // SAFETY: `run` holds the buffers until the stream is synced; the kernel reads q, k, v
-        // at the strides checked above (rows below sq / sk only), the mask and classes within
-        // their shapes, and writes out and lse, fresh [b, heads, sq, d] and [b, heads, sq]
-        // buffers nothing else holds.
+        // SAFETY: `run` queues the kernel where the buffers are written and kept (see
+        // `queue_behind_cubecl`); it reads q, k, v at the strides checked above (rows below
+        // sq / sk only), the mask and classes within their shapes, and writes out and lse,
+        // fresh [b, heads, sq, d] and [b, heads, sq] buffers nothing else holds.
         unsafe { launch.launch(cfg) }.map(|_| ()).map_err(|e| format!("launch flash_forward: {e:?}"))
     })?;
     count(0);
@@ -200,7 +199,7 @@ pub fn backward<R: CubeRuntime>(
     let (dqs, dks, dvs) = (strides(dq, 2, "dq")?, strides(dk, 2, "dk")?, strides(dv, 2, "dv")?);
     let d = if dims.wide { 128 } else { 64 };
     let dkv_shared = dkv_shared_bytes(d);
-    run(&[q, k, v, grad, lse, delta, mask, classes, dq, dk, dv], |kernels, ptr| {
+    run(&[q, k, v, grad, lse, delta, mask, classes, dq, dk, dv], |kernels, ptr, stream| {
         let (dq_f, dkv_f) =
             if dims.wide { (&kernels.dq_d128, &kernels.dkv_d128) } else { (&kernels.dq_d64, &kernels.dkv_d64) };
         // The kernels' pointer and stride arguments (the launches read them where they lie).
@@ -208,7 +207,7 @@ pub fn backward<R: CubeRuntime>(
         let dkv_ptr = [ptr[0], ptr[1], ptr[2], ptr[3], ptr[4], ptr[5], ptr[6], ptr[7], ptr[9], ptr[10]];
         let (dq_strides, dkv_strides) = ([qs, ks, vs, gs, dqs], [qs, ks, vs, gs, dks, dvs]);
         // dq: q k v grad lse delta mask classes dq.
-        let mut launch = kernels.stream.launch_builder(dq_f);
+        let mut launch = stream.launch_builder(dq_f);
         push(&mut launch, &dq_ptr, &dims, &dq_strides);
         let cfg = LaunchConfig {
             grid_dim: (dims.ints[4] as u32, dims.heads as u32, dims.b as u32),
@@ -219,7 +218,7 @@ pub fn backward<R: CubeRuntime>(
         // fresh [b, heads, sq, d] buffer only this kernel writes.
         unsafe { launch.launch(cfg) }.map_err(|e| format!("launch flash_dq: {e:?}"))?;
         // dk, dv: q k v grad lse delta mask classes dk dv.
-        let mut launch = kernels.stream.launch_builder(dkv_f);
+        let mut launch = stream.launch_builder(dkv_f);
         push(&mut launch, &dkv_ptr, &dims, &dkv_strides);
         let cfg = LaunchConfig {
             grid_dim: (dims.ints[5] as u32, dims.kv_heads as u32, dims.b as u32),
@@ -254,11 +253,11 @@ fn push<'a>(launch: &mut LaunchArgs<'a>, ptr: &'a [u64], dims: &'a Dims, strides
     launch.arg(&dims.mask_bytes).arg(&dims.scale);
 }
 
-/// Drains cubecl's stream, hands `launch` the buffers' device addresses (in `tensors`' order)
-/// and waits for this module's stream.
+/// Hands `launch` the buffers' device addresses (in `tensors`' order) and the stream that queues
+/// behind cubecl's kernels on them.
 fn run<R: CubeRuntime>(
     tensors: &[&CubeTensor<R>],
-    launch: impl FnOnce(&Kernels, &[u64]) -> Result<(), String>,
+    launch: impl FnOnce(&Kernels, &[u64], &Arc<CudaStream>) -> Result<(), String>,
 ) -> Result<(), String> {
     let cuda = tensors
         .iter()
@@ -267,10 +266,9 @@ fn run<R: CubeRuntime>(
         })
         .collect::<Result<Vec<_>, _>>()?;
     let ordinal = cuda[0].device.index;
-    with_device_addresses(&cuda.iter().collect::<Vec<_>>(), |ptr| {
-        with_kernels(ordinal, |kernels| {
-            launch(kernels, ptr)?;
-            kernels.stream.synchronize().map_err(|e| format!("flash stream sync: {e:?}"))
+    with_kernels(ordinal, |kernels| {
+        queue_behind_cubecl(&cuda.iter().collect::<Vec<_>>(), &kernels.context, &kernels.stream, |ptr, stream| {
+            launch(kernels, ptr, stream)
         })
     })
 }
@@ -332,6 +330,7 @@ fn compile(ordinal: usize) -> Result<Kernels, String> {
         dq_d128: load("flash_dq_d128")?,
         dkv_d64: load("flash_dkv_d64")?,
         dkv_d128: load("flash_dkv_d128")?,
+        // The stream the kernels take when their buffers are not all on cubecl's stream.
         stream: context.new_stream().map_err(|e| format!("CUDA stream: {e:?}"))?,
         context,
     };
