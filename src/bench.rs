@@ -767,9 +767,8 @@ fn step_on<B: burn::tensor::backend::AutodiffBackend>(
             (grads, None)
         };
         let coef = clip_coefficient(global_norm(&grads), cfg.optim.grad_clip); // reads back: syncs
-        let grads = if coef < 1.0 { grads.into_iter().map(|g| g * coef).collect() } else { grads };
         mark(timed(2), &mut since)?;
-        let updated = optim.update(values_in_order::<B, _>(&model), grads, cfg.optim.lr);
+        let updated = optim.update(values_in_order::<B, _>(&model), grads, coef, cfg.optim.lr);
         model = assign_in_order::<B, _>(model, updated);
         mark(timed(3), &mut since)?;
         let sums = sums.or_else(|| one_graph.take().map(|out| out.sums())).unwrap_or_default();

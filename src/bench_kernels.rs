@@ -58,6 +58,10 @@ pub struct KernelsArgs {
     /// (a [b, s, h, d] projection with its middle dimensions swapped; `HYWORLD_FUSED=rope`).
     #[arg(long, num_args = 4, value_names = ["B", "H", "S", "D"], default_values_t = [2, 3, 37, 16])]
     pub rope: Vec<usize>,
+    /// AdamW (`HYWORLD_FUSED=adamw`) and the gradient norm (`=grad_norm`) through the
+    /// optimizer, over two parameters of this many values each: checked and timed.
+    #[arg(long, default_value_t = 100_003)]
+    pub adamw: usize,
     /// Seed of the attention checks' inputs (default: drawn from the clock, printed).
     #[arg(long)]
     pub seed: Option<u64>,
@@ -240,6 +244,7 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
 
     let attention = attention_checks::<B>(args, device)?;
     let fused = fused_checks::<B>(args, device)?;
+    let optimizer = optimizer_checks::<B>(args, device)?;
 
     Ok(json!({
         "device": args.device,
@@ -273,10 +278,94 @@ fn check<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<V
         },
         "attention": attention,
         "fused": fused,
+        "optimizer": optimizer,
     }))
 }
 
 /// A fused check's figures: errors against the f64 reference and times against burn's form.
+/// AdamW as the trainer runs it (`optim::AdamW`: burn's ops, or the fused update with
+/// `HYWORLD_FUSED` naming `adamw`) for two updates of a decayed and an undecayed parameter in
+/// the model's dtype, the gradients scaled by a clip of 0.5, against AdamW worked in f64 on the
+/// host from the same rounded inputs: the updates (master after − parameter before) and the
+/// moments. Then `optim::global_norm` (the fused `grad_norm` pass) against the host's norm.
+fn optimizer_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> Result<Value> {
+    use trainer::config::OptimConfig;
+    use trainer::model::params::{DiskLayout, ParamSpec, ParamTable};
+    use trainer::optim::{AdamW, global_norm};
+    type I<B> = <B as AutodiffBackend>::InnerBackend;
+    let n = args.adamw;
+    let (clip, lr) = (0.5, 0.05);
+    let cfg = OptimConfig { weight_decay: 0.1, ..OptimConfig::default() };
+    let spec = |name: &str, decay| ParamSpec {
+        name: name.into(),
+        shape: vec![n],
+        id: burn::module::ParamId::new(),
+        layout: DiskLayout::Same,
+        decay,
+    };
+    let table = ParamTable { specs: vec![spec("weight", true), spec("norm", false)] };
+    let vector = |seed, scale| Tensor::<I<B>, 1>::from_data(TensorData::new(values(n, seed, scale), [n]), device);
+    let mut params = vec![vector(30, 1.0), vector(31, 1.0)];
+    let start: Vec<Vec<f64>> = params.iter().map(|p| host(p.clone())).collect();
+    let grads: Vec<Vec<Tensor<I<B>, 1>>> =
+        (0..2).map(|t| vec![vector(40 + 2 * t, 0.5), vector(41 + 2 * t, 0.5)]).collect();
+    let mut optim = AdamW::<I<B>>::new(&cfg, &table, device);
+    for g in &grads {
+        params = optim.update(params.clone(), g.clone(), clip, lr);
+    }
+    let masters = optim
+        .master_values_where(&[true, true])
+        .unwrap_or_else(|| params.iter().map(|p| tensor_to_vec(p.clone())).collect());
+    let moments = optim.export_raw();
+
+    let (b1, b2, eps) = (cfg.beta1, cfg.beta2, cfg.eps);
+    let mut errors = Vec::new();
+    let mut finite = true;
+    for (i, decay) in [(0, true), (1, false)] {
+        let (mut p, mut m, mut v) = (start[i].clone(), vec![0.0; n], vec![0.0; n]);
+        for (t, g) in grads.iter().enumerate() {
+            let g = host(g[i].clone());
+            let (bias1, bias2) = (1.0 - b1.powi(t as i32 + 1), 1.0 - b2.powi(t as i32 + 1));
+            for j in 0..n {
+                let g = g[j] * clip;
+                m[j] = b1 * m[j] + (1.0 - b1) * g;
+                v[j] = b2 * v[j] + (1.0 - b2) * g * g;
+                let keep = if decay { 1.0 - lr * cfg.weight_decay } else { 1.0 };
+                p[j] = keep * p[j] - lr * (m[j] / bias1) / ((v[j] / bias2).sqrt() + eps);
+            }
+        }
+        let ours: Vec<f64> = masters[i].iter().zip(&start[i]).map(|(a, s)| *a as f64 - s).collect();
+        let want: Vec<f64> = p.iter().zip(&start[i]).map(|(a, s)| a - s).collect();
+        let (ours_m, ours_v): (Vec<f64>, Vec<f64>) =
+            (moments[i].0.iter().map(|&x| x as f64).collect(), moments[i].1.iter().map(|&x| x as f64).collect());
+        finite &= !any_non_finite(&[&ours, &ours_m, &ours_v]);
+        errors.push((relative_error(&ours, &want), relative_error(&ours_m, &m), relative_error(&ours_v, &v)));
+    }
+    let last = &grads[1];
+    let norm = global_norm(last);
+    let norm_ref = last.iter().flat_map(|g| host(g.clone())).map(|x| x * x).sum::<f64>().sqrt();
+    let calls = kernels::fused_optimizer_calls();
+    let update_s = median_s::<B>(device, args.iters, || {
+        let _ = optim.update(params.clone(), last.clone(), clip, lr);
+    })?;
+    let norm_s = median_s::<B>(device, args.iters, || {
+        let _ = global_norm(last);
+    })?;
+    let worst = |f: fn(&(f64, f64, f64)) -> f64| errors.iter().map(f).fold(0.0, f64::max);
+    Ok(json!({
+        "kernels": kernels::fused_kernel_names(),
+        "values": [n, n],
+        "update_rel_err": worst(|e| e.0),
+        "exp_avg_rel_err": worst(|e| e.1),
+        "exp_avg_sq_rel_err": worst(|e| e.2),
+        "grad_norm_rel_err": (norm - norm_ref).abs() / norm_ref,
+        "non_finite": !finite || !norm.is_finite(),
+        "fused_calls": [calls.0, calls.1],
+        "update_ms": ms(update_s),
+        "grad_norm_ms": ms(norm_s),
+    }))
+}
+
 fn fused_entry(shape: &[usize], errors: &[(&str, f64)], non_finite: bool, (ours_s, burn_s): (f64, f64)) -> Value {
     let mut entry =
         json!({"shape": shape, "non_finite": non_finite, "fwd_bwd_ms": ms(ours_s), "burn_fwd_bwd_ms": ms(burn_s)});
@@ -298,8 +387,12 @@ fn fused_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> R
     let eps = 1e-5;
 
     // RMSNorm y = x r w, r = 1/√(mean x² + eps): ∂x = r (g w) − x r³ Σ(g w x)/d, ∂w = Σ_rows g x r.
+    // Inputs laid out column-major (transposed views): not dense row-major, as cubecl's padded
+    // allocations on CUDA are not (round 21 of docs/perf.md). A kernel that reads its saved
+    // inputs by linear index without making them contiguous fails here.
+    let strided = |v: Vec<f32>, [rows, cols]: [usize; 2]| t2(v, [cols, rows]).transpose();
     let [rows, cols] = <[usize; 2]>::try_from(args.norm.as_slice())?;
-    let x = t2(values(rows * cols, 20, 2.0), [rows, cols]).require_grad();
+    let x = strided(values(rows * cols, 20, 2.0), [rows, cols]).require_grad();
     let weight = Tensor::<B, 1>::from_data(TensorData::new(values(cols, 21, 1.5), [cols]), device).require_grad();
     let g = t2(values(rows * cols, 22, 1.0), [rows, cols]);
     let y = kernels::rms_norm(x.clone(), weight.clone(), eps);
@@ -340,8 +433,8 @@ fn fused_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> R
 
     // SwiGLU y = a σ(a) b: ∂a = g b σ (1 + a (1 − σ)), ∂b = g a σ.
     let [tokens, inner] = <[usize; 2]>::try_from(args.swiglu.as_slice())?;
-    let a = t2(values(tokens * inner, 23, 6.0), [tokens, inner]).require_grad();
-    let b = t2(values(tokens * inner, 24, 2.0), [tokens, inner]).require_grad();
+    let a = strided(values(tokens * inner, 23, 6.0), [tokens, inner]).require_grad();
+    let b = strided(values(tokens * inner, 24, 2.0), [tokens, inner]).require_grad();
     let g = t2(values(tokens * inner, 25, 1.0), [tokens, inner]);
     let y = kernels::swiglu(a.clone(), b.clone());
     let grads = (y.clone() * g.clone()).sum().backward();

@@ -129,7 +129,7 @@ pub fn memory_rank(args: &MemoryRankArgs) -> Result<()> {
     let (mut replicated, mut sharded) = (None, None);
     let new_params = match reduced.values {
         Reduced::Full(grads) => {
-            replicated.insert(AdamW::<Inner>::new(&cfg.optim, &table, &device)).update(params, grads, lr)
+            replicated.insert(AdamW::<Inner>::new(&cfg.optim, &table, &device)).update(params, grads, 1.0, lr)
         }
         Reduced::Shard(shard) => {
             let optim = sharded.insert(ShardedAdamW::<Inner>::new(&cfg.optim, &table, &layout, rank, &device));

@@ -12,7 +12,7 @@
 
 use std::process::Command;
 
-use serde_json::Value;
+use serde_json::{Value, json};
 
 /// `hyworld ARGS` with `HYWORLD_ATTENTION=attention`: the last JSON line it prints.
 fn hyworld_json(args: &[&str], attention: &str) -> Value {
@@ -105,14 +105,16 @@ fn a_training_step_on_the_flash_kernels_has_the_first_loss_of_burns_attention() 
 
 /// The fused kernels' checks (`HYWORLD_FUSED=all`): RMSNorm over 300 columns (no multiple of
 /// the 128 units that share a row) and 37 rows, SwiGLU, RoPE of strided queries; each output
-/// and input gradient at f32 level against the f64 reference, and the same checks through
-/// burn's compositions without the variable.
+/// and input gradient at f32 level against the f64 reference; two AdamW updates through the
+/// optimizer (the fused update, clipped gradients) and the gradient norm (the fused partial
+/// sums) against AdamW and the norm worked in f64; and the same checks through burn's
+/// compositions without the variable.
 #[test]
 fn the_fused_elementwise_kernels_match_the_f64_reference_on_mesa_vulkan() {
     let args = [
         "bench", "kernels", "--device", "wgpu", "--heads", "1", "--seq", "8", "--matmul", "8", "8", "8", "--ce", "4",
         "16", "--attn", "1", "1", "1", "8", "8", "--iters", "1", "--norm", "37", "300", "--swiglu", "37", "176",
-        "--rope", "2", "3", "37", "16",
+        "--rope", "2", "3", "37", "16", "--adamw", "20011",
     ];
     for fused in ["all", "burn"] {
         let v = hyworld_json_with(&args, &[("HYWORLD_FUSED", fused)]);
@@ -129,6 +131,16 @@ fn the_fused_elementwise_kernels_match_the_f64_reference_on_mesa_vulkan() {
                 let e = c[*key].as_f64().unwrap_or(f64::NAN);
                 assert!(e <= 1e-5, "HYWORLD_FUSED={fused} {op} {key} = {e}: {c}");
             }
+        }
+        let o = &v["optimizer"];
+        assert_eq!((&o["kernels"], &o["non_finite"]), (&json!(fused), &json!(false)), "{o}");
+        // Whether the fused update and norm ran (two parameters, two updates, one norm) or
+        // burn's ops did.
+        let calls = if fused == "all" { json!([4, 2]) } else { json!([0, 0]) };
+        assert_eq!(o["fused_calls"], calls, "{o}");
+        for key in ["update_rel_err", "exp_avg_rel_err", "exp_avg_sq_rel_err", "grad_norm_rel_err"] {
+            let e = o[key].as_f64().unwrap_or(f64::NAN);
+            assert!(e <= 1e-5, "HYWORLD_FUSED={fused} optimizer {key} = {e}: {o}");
         }
     }
 }

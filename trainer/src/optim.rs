@@ -15,6 +15,7 @@ use burn::tensor::{DType, FloatDType, Tensor, TensorData};
 
 use crate::collective::ddp::{FlatLayout, Piece, Slice};
 use crate::config::OptimConfig;
+use crate::model::kernels::{AdamWScalars, fused_adamw, fused_squares};
 use crate::model::params::{
     HostTensor, ParamTable, float_dtype, from_disk_layout, shared_tensor_to_vec, tensor_to_vec, to_disk_layout,
     wide_dtype,
@@ -38,9 +39,15 @@ pub fn learning_rate(cfg: &OptimConfig, step: u64, total: u64) -> f64 {
 /// burn-cubecl 0.21 has no atomic add and takes the chained fallback reduce (2.4 s of a 2.9 s
 /// bf16 step on an H100), and f32 also keeps the sum of 284 M squares from losing its small
 /// terms. For f32 gradients the cast is a no-op, so the result is bit-identical to before.
+/// With the fused pass (`HYWORLD_FUSED` naming `grad_norm`, cube backends) each gradient is
+/// read once into f32 partial sums, added up here in f64 in a fixed order.
 pub fn global_norm<B: Backend>(grads: &[Tensor<B, 1>]) -> f64 {
     if grads.is_empty() {
         return 0.0;
+    }
+    if let Some(partials) = fused_squares(grads) {
+        let total: f64 = tensor_to_vec(Tensor::cat(partials, 0)).iter().map(|&x| x as f64).sum();
+        return total.sqrt();
     }
     let squares: Vec<Tensor<B, 1>> =
         grads.iter().map(|g| g.clone().cast(FloatDType::F32).powi_scalar(2).sum()).collect();
@@ -82,6 +89,42 @@ impl Hyper {
             bias2: 1.0 - b2.powi(step as i32),
             lr,
         }
+    }
+
+    /// The fused update's f32 scalars for a parameter that `decay`s or not, its gradient
+    /// scaled by `clip` when that is below 1.
+    fn scalars(&self, decay: bool, clip: f64) -> AdamWScalars {
+        AdamWScalars {
+            scale: if clip < 1.0 { clip as f32 } else { 1.0 },
+            b1: self.b1 as f32,
+            one_minus_b1: (1.0 - self.b1) as f32,
+            b2: self.b2 as f32,
+            one_minus_b2: (1.0 - self.b2) as f32,
+            bias1: self.bias1 as f32,
+            bias2: self.bias2 as f32,
+            eps: self.eps as f32,
+            lr: self.lr as f32,
+            keep: if decay && self.wd > 0.0 { (1.0 - self.lr * self.wd) as f32 } else { 1.0 },
+        }
+    }
+}
+
+/// The update of one parameter as one kernel where it runs (a cube backend with `HYWORLD_FUSED`
+/// naming `adamw`): the new master (its moments updated in `mom`) and, given `narrow`, the
+/// master rounded to it. Else the master and the gradient back, for [`adamw_step`].
+fn fused_step<B: Backend>(
+    p: Tensor<B, 1>,
+    g: Tensor<B, 1>,
+    mom: &mut Moments<B>,
+    scalars: &AdamWScalars,
+    narrow: Option<DType>,
+) -> std::result::Result<(Tensor<B, 1>, Option<Tensor<B, 1>>), (Tensor<B, 1>, Tensor<B, 1>)> {
+    match fused_adamw((p, g, mom.exp_avg.clone(), mom.exp_avg_sq.clone()), scalars, narrow) {
+        Ok((p, exp_avg, exp_avg_sq, param)) => {
+            *mom = Moments { exp_avg, exp_avg_sq };
+            Ok((p, param))
+        }
+        Err((p, g, _, _)) => Err((p, g)),
     }
 }
 
@@ -149,9 +192,15 @@ impl<B: Backend> AdamW<B> {
         }
     }
 
-    /// One AdamW update: returns the new parameter values. `grads` must already be averaged
-    /// and clipped; all vectors are in walk order.
-    pub fn update(&mut self, params: Vec<Tensor<B, 1>>, grads: Vec<Tensor<B, 1>>, lr: f64) -> Vec<Tensor<B, 1>> {
+    /// One AdamW update: returns the new parameter values. `grads` must already be averaged;
+    /// they are scaled by `clip` when it is below 1. All vectors are in walk order.
+    pub fn update(
+        &mut self,
+        params: Vec<Tensor<B, 1>>,
+        grads: Vec<Tensor<B, 1>>,
+        clip: f64,
+        lr: f64,
+    ) -> Vec<Tensor<B, 1>> {
         self.step += 1;
         let state = state_dtype::<B>();
         let param_dtype = params.first().map(|p| p.dtype()).unwrap_or(state);
@@ -161,17 +210,31 @@ impl<B: Backend> AdamW<B> {
         }
         let masters = if half { std::mem::take(&mut self.master) } else { params };
         let hyper = Hyper::of(&self.cfg, self.step, lr);
-        let updated: Vec<Tensor<B, 1>> = masters
+        let narrow = half.then_some(param_dtype);
+        let (updated, rounded): (Vec<_>, Vec<_>) = masters
             .into_iter()
             .zip(grads)
             .zip(self.moments.iter_mut().zip(&self.decay))
-            .map(|((p, g), (mom, &decay))| adamw_step(p, if half { g.cast(state) } else { g }, mom, decay, &hyper))
-            .collect();
+            .map(|((p, g), (mom, &decay))| {
+                match fused_step(p, g, mom, &hyper.scalars(decay, clip), narrow) {
+                    Ok(done) => done,
+                    Err((p, g)) => {
+                        // burn's ops: the clip in the gradient's own dtype, then the update in the state's.
+                        let g = if clip < 1.0 { g * clip } else { g };
+                        (adamw_step(p, if half { g.cast(state) } else { g }, mom, decay, &hyper), None)
+                    }
+                }
+            })
+            .unzip();
         if !half {
             return updated;
         }
         self.master = updated;
-        self.master.iter().map(|m| m.clone().cast(param_dtype)).collect()
+        self.master
+            .iter()
+            .zip(rounded)
+            .map(|(m, rounded)| rounded.unwrap_or_else(|| m.clone().cast(param_dtype)))
+            .collect()
     }
 
     /// The state as named host tensors in file layout (`exp_avg.<name>`, `exp_avg_sq.<name>`).
@@ -365,10 +428,16 @@ impl<B: Backend> ShardedAdamW<B> {
         for ((piece, p), (mom, &decay)) in self.pieces.iter().zip(masters).zip(self.moments.iter_mut().zip(&self.decay))
         {
             let n = piece.within.len();
-            let g = grads.range(at, n, device).cast(state_dtype::<B>());
-            let g = if clip < 1.0 { g * clip } else { g };
+            let g = grads.range(at, n, device);
             at += n;
-            self.master.push(adamw_step(p, g, mom, decay, &hyper));
+            let p = match fused_step(p, g, mom, &hyper.scalars(decay, clip), None) {
+                Ok((p, _)) => p,
+                Err((p, g)) => {
+                    let g = g.cast(state_dtype::<B>());
+                    adamw_step(p, if clip < 1.0 { g * clip } else { g }, mom, decay, &hyper)
+                }
+            };
+            self.master.push(p);
         }
         // The new slice, where the gradient was (before the masters may be dropped below).
         let mine = match grads {
@@ -496,7 +565,7 @@ mod tests {
         let p = Tensor::<B, 1>::from_floats([1.0, -2.0, 0.5], &device);
         let g = Tensor::<B, 1>::from_floats([0.3, -0.1, 2.0], &device);
         let lr = 0.01;
-        let out = tensor_to_vec(opt.update(vec![p], vec![g], lr).remove(0));
+        let out = tensor_to_vec(opt.update(vec![p], vec![g], 1.0, lr).remove(0));
         let expect = [1.0 * (1.0 - lr * 0.1) - lr, -2.0 * (1.0 - lr * 0.1) + lr, 0.5 * (1.0 - lr * 0.1) - lr];
         for (o, e) in out.iter().zip(expect) {
             assert!((*o as f64 - e).abs() < 1e-6, "{o} vs {e}");
@@ -521,7 +590,7 @@ mod tests {
         let mut opt = AdamW::<B>::new(&OptimConfig::default(), &table, &device);
         let p = Tensor::<B, 1>::from_floats([1.0, 2.0], &device);
         let g = Tensor::<B, 1>::from_floats([0.5, -0.5], &device);
-        opt.update(vec![p], vec![g], 0.1);
+        opt.update(vec![p], vec![g], 1.0, 0.1);
         assert!(opt.master_values_where(&[true]).is_none());
         opt.set_master(vec![vec![9.0, 9.0]], &device);
         assert!(opt.master_values_where(&[true]).is_none());

@@ -148,8 +148,7 @@ pub fn train_step<B: AutodiffBackend, O: Objective<B>>(
     let coef = clip_coefficient(grad_norm, cfg.optim.grad_clip);
     let updated = match (reduced.values, &mut state.optim) {
         (Reduced::Full(grads), Optimizer::Replicated(optim)) => {
-            let grads = if coef < 1.0 { grads.into_iter().map(|g| g * coef).collect() } else { grads };
-            optim.update(values_in_order::<B, _>(&state.model), grads, lr)
+            optim.update(values_in_order::<B, _>(&state.model), grads, coef, lr)
         }
         (Reduced::Shard(grads), Optimizer::Sharded(optim)) => {
             let mine = optim.update(&values_in_order::<B, _>(&state.model), &grads, coef, lr, device);

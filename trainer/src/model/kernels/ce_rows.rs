@@ -9,12 +9,11 @@
 
 use burn_cubecl::CubeRuntime;
 use burn_cubecl::kernel::into_contiguous;
-use burn_cubecl::ops::numeric::empty_device_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::prelude::*;
 
-use super::address_type;
 use super::softmax_rows::{PlaneRow, end_past_rows, plane_row, planes, row_launch, row_max, row_sum, scratch_len};
+use super::{address_type, empty_contiguous};
 
 #[cube(launch, address_type = "dynamic")]
 fn ce_rows_kernel<E: Float, I: Int>(
@@ -86,14 +85,7 @@ fn ce_rows_backward_kernel<E: Float, I: Int>(
 pub fn forward<R: CubeRuntime>(logits: CubeTensor<R>, targets: CubeTensor<R>) -> (CubeTensor<R>, CubeTensor<R>) {
     let (logits, targets) = (into_contiguous(logits), into_contiguous(targets));
     let planes = planes(&logits);
-    let f32_rows = || {
-        empty_device_dtype(
-            logits.client.clone(),
-            logits.device.clone(),
-            targets.meta.shape().clone(),
-            burn::tensor::DType::F32,
-        )
-    };
+    let f32_rows = || empty_contiguous(&logits, targets.meta.shape().clone(), burn::tensor::DType::F32);
     let (loss, lse) = (f32_rows(), f32_rows());
     let (count, dim) = row_launch(&logits);
     let dtypes = [logits.dtype.into(), targets.dtype.into()];
@@ -122,8 +114,7 @@ pub fn backward<R: CubeRuntime>(
 ) -> CubeTensor<R> {
     let (logits, targets) = (into_contiguous(logits), into_contiguous(targets));
     let (lse, grad) = (into_contiguous(lse), into_contiguous(grad));
-    let logits_grad =
-        empty_device_dtype(logits.client.clone(), logits.device.clone(), logits.meta.shape().clone(), logits.dtype);
+    let logits_grad = empty_contiguous(&logits, logits.meta.shape().clone(), logits.dtype);
     let (count, dim) = row_launch(&logits);
     let dtypes = [logits.dtype.into(), targets.dtype.into()];
     ce_rows_backward_kernel::launch(

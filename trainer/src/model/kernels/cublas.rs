@@ -10,13 +10,13 @@ use std::cell::RefCell;
 use std::sync::Arc;
 
 use burn::tensor::DType;
-use burn_cubecl::ops::numeric::empty_device_contiguous_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::cuda::CudaRuntime;
 use cudarc::cublas::{CudaBlas, result, sys};
 use cudarc::driver::{CudaContext, CudaStream};
 use sys::cublasOperation_t::{CUBLAS_OP_N, CUBLAS_OP_T};
 
+use super::empty_contiguous;
 use super::gemm_layout::{GemmLayout, gemm_layout};
 use crate::cuda::queue_behind_cubecl;
 
@@ -48,7 +48,7 @@ pub fn matmul(
     };
     let mut out_shape = a.clone();
     out_shape[d - 1] = n as usize;
-    let out = empty_device_contiguous_dtype(lhs.client.clone(), lhs.device.clone(), out_shape.into(), lhs.dtype);
+    let out = empty_contiguous(&lhs, out_shape.into(), lhs.dtype);
     let ran = with_blas(lhs.device.index, |blas| {
         queue_behind_cubecl(&[&lhs, &rhs, &out], &blas.context, &blas.stream, |ptr, stream| {
             let [lhs_ptr, rhs_ptr, out_ptr] = [ptr[0], ptr[1], ptr[2]];

@@ -42,7 +42,6 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::tensor::ops::FloatTensor;
 use burn::tensor::{DType, Shape};
-use burn_cubecl::ops::numeric::empty_device_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
 use cubecl::features::MmaConfig;
@@ -50,7 +49,7 @@ use cubecl::ir::{ElemType, FloatKind};
 use cubecl::prelude::*;
 
 use super::flash_plan::{FlashPlan, TILE_BLOCKED, TILE_MIXED, UNITS_PER_ROW};
-use super::{address_type, cast_to};
+use super::{address_type, cast_to, empty_contiguous};
 
 /// Units of the tile-class kernel (one cube per tile; the kernel spells it out as 128).
 const CLASS_UNITS: u32 = 128;
@@ -990,7 +989,7 @@ fn cmma_supported<R: CubeRuntime>(q: &CubeTensor<R>) -> bool {
 /// 2 swapped back): the layout whose `swap_dims(1, 2).reshape(..)` the model takes for free.
 fn empty_heads_inner<R: CubeRuntime>(like: &CubeTensor<R>, shape: [usize; 4]) -> CubeTensor<R> {
     let [b, h, s, d] = shape;
-    let t = empty_device_dtype(like.client.clone(), like.device.clone(), Shape::new([b, s, h, d]), like.dtype);
+    let t = empty_contiguous(like, Shape::new([b, s, h, d]), like.dtype);
     burn_cubecl::ops::permute(t, &[0, 2, 1, 3])
 }
 
@@ -1004,7 +1003,7 @@ pub fn tile_classes<R: CubeRuntime>(mask: &CubeTensor<R>, plan: &FlashPlan) -> C
     let s = mask.meta.shape();
     let (mb, sq, sk) = (s[0], s[1], s[2]);
     let (nqt, nkt) = plan.tiles(sq, sk);
-    let classes = empty_device_dtype(mask.client.clone(), mask.device.clone(), Shape::new([mb, nqt, nkt]), DType::U32);
+    let classes = empty_contiguous(mask, Shape::new([mb, nqt, nkt]), DType::U32);
     let tiles = (mb * nqt * nkt) as u32;
     flash_tile_classes_kernel::launch(
         &mask.client,
@@ -1066,7 +1065,7 @@ fn forward_with<R: CubeRuntime>(
 ) -> (CubeTensor<R>, CubeTensor<R>) {
     let [b, h, sq, d] = dims4(&q);
     let out = empty_heads_inner(&q, [b, h, sq, d]);
-    let lse = empty_device_dtype(q.client.clone(), q.device.clone(), Shape::new([b, h, sq]), DType::F32);
+    let lse = empty_contiguous(&q, Shape::new([b, h, sq]), DType::F32);
     let scale = 1.0 / (d as f32).sqrt();
     let (nqt, _) = plan.tiles(sq, k.meta.shape()[2]);
     #[cfg(feature = "cuda")]
@@ -1138,7 +1137,7 @@ pub fn backward<R: CubeRuntime>(saved: Saved<R>, grad: CubeTensor<R>) -> [CubeTe
     let scale = 1.0 / (d as f32).sqrt();
     let client = q.client.clone();
 
-    let delta = empty_device_dtype(client.clone(), q.device.clone(), Shape::new([b, h, sq]), DType::F32);
+    let delta = empty_contiguous(&q, Shape::new([b, h, sq]), DType::F32);
     let rows = (b * h * sq) as u32;
     flash_delta_kernel::launch(
         &client,

@@ -13,16 +13,15 @@
 use burn::tensor::{DType, Shape};
 use burn_cubecl::CubeRuntime;
 use burn_cubecl::kernel::into_contiguous;
-use burn_cubecl::ops::numeric::empty_device_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::prelude::*;
 
-use super::address_type;
+use super::{address_type, empty_contiguous};
 
 /// Units of the cube that owns one row of a norm (a power of two: the tree sum halves it).
-const ROW_UNITS: usize = 128;
+pub(super) const ROW_UNITS: usize = 128;
 /// Units of a cube of the elementwise kernels.
-const ELEMENT_UNITS: u32 = 256;
+pub(super) const ELEMENT_UNITS: u32 = 256;
 /// Most cubes along one axis of a launch (wgpu's limit; CUDA's y and z too).
 const MAX_CUBES: usize = 65_535;
 /// Rows one cube of the weight gradient sums, per column.
@@ -32,7 +31,7 @@ const WEIGHT_GRAD_ROWS: usize = 64;
 /// writes its own, then half of them add the other half's until one is left (a fixed order). Every unit of the cube
 /// must call it; every one gets the same sum.
 #[cube]
-fn cube_sum(x: f32, shared: &mut SharedMemory<f32>) -> f32 {
+pub(super) fn cube_sum(x: f32, shared: &mut SharedMemory<f32>) -> f32 {
     let unit = UNIT_POS as usize;
     shared[unit] = x;
     sync_cube();
@@ -177,14 +176,14 @@ fn rms_norm_weight_grad_kernel<E: Float>(
 
 /// The elements of an `n`-element launch this unit takes: i = first + j · stride, j < count.
 #[derive(CubeType, Clone, Copy)]
-struct Elements {
-    first: usize,
-    stride: usize,
-    count: usize,
+pub(super) struct Elements {
+    pub first: usize,
+    pub stride: usize,
+    pub count: usize,
 }
 
 #[cube]
-fn elements(n: usize) -> Elements {
+pub(super) fn elements(n: usize) -> Elements {
     let stride = CUBE_COUNT * CUBE_DIM as usize;
     Elements { first: ABSOLUTE_POS, stride, count: n.div_ceil(stride) }
 }
@@ -272,12 +271,8 @@ fn per_row(rows: usize) -> CubeCount {
 }
 
 /// Enough cubes of ELEMENT_UNITS for `n` elements, at most MAX_CUBES (units then loop).
-fn per_element(n: usize) -> CubeCount {
+pub(super) fn per_element(n: usize) -> CubeCount {
     CubeCount::new_1d(n.div_ceil(ELEMENT_UNITS as usize).clamp(1, MAX_CUBES) as u32)
-}
-
-fn empty_like<R: CubeRuntime>(t: &CubeTensor<R>, shape: Shape, dtype: DType) -> CubeTensor<R> {
-    empty_device_dtype(t.client.clone(), t.device.clone(), shape, dtype)
 }
 
 /// RMSNorm of x over its last dimension with weight [cols]: (y, rstd [rows] f32).
@@ -286,8 +281,8 @@ pub fn rms_norm<R: CubeRuntime>(x: CubeTensor<R>, weight: CubeTensor<R>, eps: f3
     let weight = into_contiguous(weight);
     let shape = x.meta.shape().clone();
     let rows = x.meta.num_elements() / shape[shape.num_dims() - 1];
-    let y = empty_like(&x, shape, x.dtype);
-    let rstd = empty_like(&x, Shape::new([rows]), DType::F32);
+    let y = empty_contiguous(&x, shape, x.dtype);
+    let rstd = empty_contiguous(&x, Shape::new([rows]), DType::F32);
     let dtypes = [x.dtype.into(), weight.dtype.into()];
     rms_norm_kernel::launch(
         &x.client,
@@ -312,11 +307,12 @@ pub fn rms_norm_backward<R: CubeRuntime>(
     rstd: CubeTensor<R>,
     grad: CubeTensor<R>,
 ) -> (CubeTensor<R>, CubeTensor<R>) {
-    let grad = into_contiguous(grad);
+    // The autodiff node keeps its inputs as they came (any layout); the kernels read them dense.
+    let [x, weight, rstd, grad] = [x, weight, rstd, grad].map(into_contiguous);
     let shape = x.meta.shape().clone();
     let cols = shape[shape.num_dims() - 1];
     let rows = x.meta.num_elements() / cols;
-    let dx = empty_like(&x, shape, x.dtype);
+    let dx = empty_contiguous(&x, shape, x.dtype);
     rms_norm_backward_kernel::launch(
         &x.client,
         per_row(rows),
@@ -330,7 +326,7 @@ pub fn rms_norm_backward<R: CubeRuntime>(
         [x.dtype.into(), weight.dtype.into()],
     );
     let chunks = rows.div_ceil(WEIGHT_GRAD_ROWS).max(1);
-    let partial = empty_like(&x, Shape::new([chunks, cols]), DType::F32);
+    let partial = empty_contiguous(&x, Shape::new([chunks, cols]), DType::F32);
     rms_norm_weight_grad_kernel::launch(
         &x.client,
         CubeCount::Static(cols.div_ceil(ELEMENT_UNITS as usize) as u32, chunks as u32, 1),
@@ -349,7 +345,7 @@ pub fn rms_norm_backward<R: CubeRuntime>(
 pub fn swiglu<R: CubeRuntime>(gate: CubeTensor<R>, up: CubeTensor<R>) -> CubeTensor<R> {
     let gate = into_contiguous(gate);
     let up = into_contiguous(up);
-    let out = empty_like(&gate, gate.meta.shape().clone(), gate.dtype);
+    let out = empty_contiguous(&gate, gate.meta.shape().clone(), gate.dtype);
     let n = out.meta.num_elements();
     let dtype = gate.dtype;
     swiglu_kernel::launch(
@@ -371,10 +367,11 @@ pub fn swiglu_backward<R: CubeRuntime>(
     up: CubeTensor<R>,
     grad: CubeTensor<R>,
 ) -> (CubeTensor<R>, CubeTensor<R>) {
-    let grad = into_contiguous(grad);
+    // The autodiff node keeps its inputs as they came (any layout); the kernel reads them dense.
+    let [gate, up, grad] = [gate, up, grad].map(into_contiguous);
     let shape = gate.meta.shape().clone();
-    let d_gate = empty_like(&gate, shape.clone(), gate.dtype);
-    let d_up = empty_like(&gate, shape, gate.dtype);
+    let d_gate = empty_contiguous(&gate, shape.clone(), gate.dtype);
+    let d_up = empty_contiguous(&gate, shape, gate.dtype);
     let n = grad.meta.num_elements();
     let dtype = gate.dtype;
     swiglu_backward_kernel::launch(
@@ -402,7 +399,7 @@ pub fn rotate_half<R: CubeRuntime>(
 ) -> CubeTensor<R> {
     let cos = into_contiguous(cos);
     let sin = into_contiguous(sin);
-    let out = empty_like(&x, x.meta.shape().clone(), x.dtype);
+    let out = empty_contiguous(&x, x.meta.shape().clone(), x.dtype);
     let n = out.meta.num_elements();
     let dtypes = [x.dtype.into(), cos.dtype.into()];
     rotate_half_kernel::launch(

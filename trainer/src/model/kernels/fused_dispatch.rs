@@ -1,4 +1,5 @@
-//! The fused kernels' dispatch — the elementwise ones (`fused.rs`, chosen by `HYWORLD_FUSED`),
+//! The fused kernels' dispatch — the elementwise ones (`fused.rs`) and the optimizer's
+//! (`fused_optim.rs`: AdamW and the gradient norm, on the plain backend), chosen by `HYWORLD_FUSED`,
 //! the softmax (`softmax_rows.rs`, `HYWORLD_SOFTMAX=fused`) and the cross-entropy (`ce_rows.rs`,
 //! `HYWORLD_CE=fused`): which cube backend a generic tensor is on (cuda bf16 / f32, wgpu f32
 //! with the `wgpu` feature), and their burn-autodiff nodes, each keeping only what its backward
@@ -17,7 +18,7 @@ use burn::tensor::{DType, Int, Tensor, TensorPrimitive};
 use burn_cubecl::tensor::CubeTensor;
 use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
 
-use super::{cast_to, ce_rows, fused, softmax_rows};
+use super::{AdamWInputs, AdamWOutputs, AdamWScalars, cast_to, ce_rows, fused, fused_optim, softmax_rows};
 #[cfg(feature = "wgpu")]
 use crate::cuda::WgpuF32;
 use crate::cuda::same;
@@ -30,6 +31,10 @@ pub struct FusedPasses {
     pub norm: bool,
     pub swiglu: bool,
     pub rope: bool,
+    /// The optimizer's AdamW update (`fused_optim.rs`).
+    pub adamw: bool,
+    /// The gradients' squared norm for the clip (`fused_optim.rs`).
+    pub grad_norm: bool,
 }
 
 impl FusedPasses {
@@ -41,10 +46,14 @@ impl FusedPasses {
                 "norm" => passes.norm = true,
                 "swiglu" => passes.swiglu = true,
                 "rope" => passes.rope = true,
-                "all" => passes = FusedPasses { norm: true, swiglu: true, rope: true },
+                "adamw" => passes.adamw = true,
+                "grad_norm" => passes.grad_norm = true,
+                "all" => passes = FusedPasses { norm: true, swiglu: true, rope: true, adamw: true, grad_norm: true },
                 "burn" | "none" => {}
                 other => {
-                    return Err(format!("HYWORLD_FUSED: unknown pass {other:?} (expected norm, swiglu, rope or all)"));
+                    return Err(format!(
+                        "HYWORLD_FUSED: unknown pass {other:?} (expected norm, swiglu, rope, adamw, grad_norm or all)"
+                    ));
                 }
             }
         }
@@ -191,6 +200,107 @@ pub fn cross_entropy<B: Backend>(
 fn ce_on<X: Fused, B: Backend>(inputs: CeInputs<B>) -> Result<Tensor<B, 2>, CeInputs<B>> {
     let (logits, targets): CeInputs<X> = same(inputs)?;
     Ok(back::<X, B, 2>(X::cross_entropy(float(logits), targets.into_primitive())))
+}
+
+/// Runs `$op::<X>` on the first plain (not autodiff) cube backend X of the build that B is,
+/// returning its output from the enclosing function; falls through with the inputs when B is
+/// none. The optimizer's passes work on the inner backend's tensors.
+macro_rules! on_known_plain_backend {
+    ($op:ident, $inputs:expr, $b:ty) => {{
+        let inputs = $inputs;
+        #[cfg(feature = "cuda")]
+        let inputs = match $op::<CudaBf16, $b>(inputs).or_else($op::<CudaF32, $b>) {
+            Ok(out) => return Ok(out),
+            Err(inputs) => inputs,
+        };
+        #[cfg(feature = "wgpu")]
+        let inputs = match $op::<WgpuF32, $b>(inputs) {
+            Ok(out) => return Ok(out),
+            Err(inputs) => inputs,
+        };
+        Err(inputs)
+    }};
+}
+
+type AdamWCall<B> = (AdamWInputs<B>, AdamWScalars, Option<DType>);
+
+/// Parameters the fused update took and gradients the fused norm read, in this process.
+static OPTIMIZER_CALLS: [std::sync::atomic::AtomicU64; 2] =
+    [std::sync::atomic::AtomicU64::new(0), std::sync::atomic::AtomicU64::new(0)];
+
+/// (parameter updates, gradient norms' gradients) the fused optimizer passes ran.
+pub fn optimizer_calls() -> (u64, u64) {
+    let read = |i: usize| OPTIMIZER_CALLS[i].load(std::sync::atomic::Ordering::Relaxed);
+    (read(0), read(1))
+}
+
+/// The fused AdamW update of one parameter when chosen and B is a known plain cube backend.
+pub fn adamw<B: Backend>(
+    inputs: AdamWInputs<B>,
+    scalars: &AdamWScalars,
+    narrow: Option<DType>,
+) -> Result<AdamWOutputs<B>, AdamWInputs<B>> {
+    if !passes().adamw {
+        return Err(inputs);
+    }
+    let out: Result<_, AdamWCall<B>> = (|| on_known_plain_backend!(adamw_on, (inputs, *scalars, narrow), B))();
+    if out.is_ok() {
+        OPTIMIZER_CALLS[0].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+    out.map_err(|(inputs, _, _)| inputs)
+}
+
+fn adamw_on<X: FusedOptim, B: Backend>(call: AdamWCall<B>) -> Result<AdamWOutputs<B>, AdamWCall<B>> {
+    let ((master, grad, m, v), scalars, narrow): AdamWCall<X> = same(call)?;
+    let (master, m, v, param) = X::adamw(float(master), float(grad), float(m), float(v), &scalars, narrow);
+    Ok((back::<X, B, 1>(master), back::<X, B, 1>(m), back::<X, B, 1>(v), param.map(back::<X, B, 1>)))
+}
+
+/// Each gradient's partial sums of squares when chosen and B is a known plain cube backend.
+pub fn squares<B: Backend>(grads: &[Tensor<B, 1>]) -> Option<Vec<Tensor<B, 1>>> {
+    if !passes().grad_norm {
+        return None;
+    }
+    let out: Result<_, Vec<Tensor<B, 1>>> = (|| on_known_plain_backend!(squares_on, grads.to_vec(), B))();
+    if let Ok(partials) = &out {
+        OPTIMIZER_CALLS[1].fetch_add(partials.len() as u64, std::sync::atomic::Ordering::Relaxed);
+    }
+    out.ok()
+}
+
+fn squares_on<X: FusedOptim, B: Backend>(grads: Vec<Tensor<B, 1>>) -> Result<Vec<Tensor<B, 1>>, Vec<Tensor<B, 1>>> {
+    let grads: Vec<Tensor<X, 1>> = same(grads)?;
+    Ok(grads.into_iter().map(|g| back::<X, B, 1>(X::squares(float(g)))).collect())
+}
+
+/// A plain cube backend the optimizer's fused passes run on.
+trait FusedOptim: Backend {
+    fn adamw(
+        master: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        exp_avg: FloatTensor<Self>,
+        exp_avg_sq: FloatTensor<Self>,
+        scalars: &AdamWScalars,
+        narrow: Option<DType>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, Option<FloatTensor<Self>>);
+    fn squares(grad: FloatTensor<Self>) -> FloatTensor<Self>;
+}
+
+impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> FusedOptim for Cube<R, F, I, BT> {
+    fn adamw(
+        master: CubeTensor<R>,
+        grad: CubeTensor<R>,
+        exp_avg: CubeTensor<R>,
+        exp_avg_sq: CubeTensor<R>,
+        scalars: &AdamWScalars,
+        narrow: Option<DType>,
+    ) -> (CubeTensor<R>, CubeTensor<R>, CubeTensor<R>, Option<CubeTensor<R>>) {
+        fused_optim::adamw(master, grad, exp_avg, exp_avg_sq, scalars, narrow)
+    }
+
+    fn squares(grad: CubeTensor<R>) -> CubeTensor<R> {
+        fused_optim::squares(grad)
+    }
 }
 
 /// A backend the fused kernels run on: a cube backend as it is, or under autodiff as one node.
@@ -413,8 +523,12 @@ mod tests {
     #[test]
     fn the_variable_names_passes_and_refuses_unknown_ones() {
         assert_eq!(FusedPasses::parse("").unwrap(), FusedPasses::default());
-        assert_eq!(FusedPasses::parse("norm, rope").unwrap(), FusedPasses { norm: true, swiglu: false, rope: true });
-        assert_eq!(FusedPasses::parse("all").unwrap(), FusedPasses { norm: true, swiglu: true, rope: true });
+        let norm_rope = FusedPasses { norm: true, rope: true, ..FusedPasses::default() };
+        assert_eq!(FusedPasses::parse("norm, rope").unwrap(), norm_rope);
+        let optimizer = FusedPasses { adamw: true, grad_norm: true, ..FusedPasses::default() };
+        assert_eq!(FusedPasses::parse("adamw,grad_norm").unwrap(), optimizer);
+        let all = FusedPasses { norm: true, swiglu: true, rope: true, adamw: true, grad_norm: true };
+        assert_eq!(FusedPasses::parse("all").unwrap(), all);
         let err = FusedPasses::parse("norm,gelu").unwrap_err();
         assert!(err.contains("\"gelu\""), "{err}");
     }

@@ -61,6 +61,8 @@ pub mod flash_plan;
 mod fused;
 #[cfg(any(feature = "cuda", feature = "wgpu"))]
 mod fused_dispatch;
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+mod fused_optim;
 #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
 mod gemm_layout;
 #[cfg(any(feature = "cuda", feature = "wgpu"))]
@@ -73,6 +75,22 @@ fn address_type<R: burn_cubecl::CubeRuntime>(
     tensors: &[&burn_cubecl::tensor::CubeTensor<R>],
 ) -> cubecl::prelude::AddressType {
     tensors.iter().map(|t| t.required_address_type()).max().unwrap_or_default()
+}
+
+/// A fresh row-major [`shape`] tensor of `dtype` on `like`'s device, with no padding between
+/// rows: every cube kernel here writes its outputs (and reads its scratch) by linear index.
+/// burn-cubecl's `empty_device_dtype` takes cubecl's "optimized" layout, which on CUDA pads
+/// each row of a tensor of rank ≥ 2 to an alignment (a [37, 300] bf16 tensor gets rows of 320);
+/// linear writes into it land in the padding and the next rows (round 20 of docs/perf.md: the
+/// fused norm, SwiGLU and cross-entropy gradients wrong at widths off a 128-byte multiple).
+/// wgpu allocates contiguously, so the tests on lavapipe cannot see the difference.
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+fn empty_contiguous<R: burn_cubecl::CubeRuntime>(
+    like: &burn_cubecl::tensor::CubeTensor<R>,
+    shape: burn::tensor::Shape,
+    dtype: burn::tensor::DType,
+) -> burn_cubecl::tensor::CubeTensor<R> {
+    burn_cubecl::ops::numeric::empty_device_contiguous_dtype(like.client.clone(), like.device.clone(), shape, dtype)
 }
 
 /// `t` in the float `dtype`, itself when it already is: an output gradient reaching a cube
@@ -221,6 +239,70 @@ pub fn flash_attention<B: Backend>(
     }
 }
 
+/// One AdamW update's scalars in f32, as the fused update takes them (`optim.rs` makes them
+/// from its f64 hyper-parameters): the gradient's scale (the clip), β₁ and 1 − β₁, β₂ and
+/// 1 − β₂, the bias corrections 1 − β₁ᵗ and 1 − β₂ᵗ, ε, the learning rate, and what the
+/// parameter is multiplied by before the step (1 − lr · wd when it decays, else 1).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AdamWScalars {
+    pub scale: f32,
+    pub b1: f32,
+    pub one_minus_b1: f32,
+    pub b2: f32,
+    pub one_minus_b2: f32,
+    pub bias1: f32,
+    pub bias2: f32,
+    pub eps: f32,
+    pub lr: f32,
+    pub keep: f32,
+}
+
+/// One parameter's AdamW tensors: the f32 master, the gradient, the f32 moments.
+pub type AdamWInputs<B> = (Tensor<B, 1>, Tensor<B, 1>, Tensor<B, 1>, Tensor<B, 1>);
+
+/// What a fused AdamW update gives: the new master, exp_avg and exp_avg_sq (f32), and the
+/// master rounded to the model's dtype when one was asked for.
+pub type AdamWOutputs<B> = (Tensor<B, 1>, Tensor<B, 1>, Tensor<B, 1>, Option<Tensor<B, 1>>);
+
+/// One parameter's AdamW update as one kernel (`HYWORLD_FUSED` naming `adamw`, on a cube
+/// backend), the parameter rounded to `narrow` too when given; else the inputs back, for
+/// burn's ops (every CPU run).
+pub fn fused_adamw<B: Backend>(
+    inputs: AdamWInputs<B>,
+    scalars: &AdamWScalars,
+    narrow: Option<burn::tensor::DType>,
+) -> Result<AdamWOutputs<B>, AdamWInputs<B>> {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    return fused_dispatch::adamw(inputs, scalars, narrow);
+    #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
+    {
+        let _ = (scalars, narrow);
+        Err(inputs)
+    }
+}
+
+/// Each gradient's Σ g² as f32 partial sums, one kernel per gradient (`HYWORLD_FUSED` naming
+/// `grad_norm`, on a cube backend): their total is the squared global norm. None where burn's
+/// ops take it (every CPU run).
+pub fn fused_squares<B: Backend>(grads: &[Tensor<B, 1>]) -> Option<Vec<Tensor<B, 1>>> {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    return fused_dispatch::squares(grads);
+    #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
+    {
+        let _ = grads;
+        None
+    }
+}
+
+/// (parameters updated, gradients read for the norm) by the fused optimizer passes in this
+/// process: what ran, since burn's ops take over off the cube backends. (0, 0) on the CPU.
+pub fn fused_optimizer_calls() -> (u64, u64) {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    return fused_dispatch::optimizer_calls();
+    #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
+    (0, 0)
+}
+
 /// What `HYWORLD_ATTENTION` chose: `"burn"` (unset), `"flash"`, `"flash_plain"` or `"flash_cmma"`.
 pub fn attention_kernel_name() -> String {
     std::env::var("HYWORLD_ATTENTION").unwrap_or_else(|_| "burn".into())
@@ -279,6 +361,27 @@ mod tests {
 
     fn tensor<const D: usize>(values: &[f32], shape: [usize; D]) -> Tensor<B, D> {
         Tensor::from_data(TensorData::new(values.to_vec(), shape), &Default::default())
+    }
+
+    /// The cube and CUDA kernels here write by linear index, so none may allocate through
+    /// burn-cubecl's `empty_device_dtype`, which pads rows on CUDA (`empty_contiguous` says
+    /// why). No test here runs CUDA's allocator, so this reads the kernels' sources.
+    #[test]
+    fn kernel_outputs_are_allocated_without_row_padding() {
+        let sources = [
+            ("ce_rows.rs", include_str!("ce_rows.rs")),
+            ("cublas.rs", include_str!("cublas.rs")),
+            ("flash.rs", include_str!("flash.rs")),
+            ("flash_nvrtc.rs", include_str!("flash_nvrtc.rs")),
+            ("fused.rs", include_str!("fused.rs")),
+            ("fused_optim.rs", include_str!("fused_optim.rs")),
+            ("softmax_rows.rs", include_str!("softmax_rows.rs")),
+        ];
+        for (name, source) in sources {
+            for padded in ["empty_device_dtype", "empty_device::<", "client.empty_tensor("] {
+                assert!(!source.contains(padded), "{name} allocates with {padded}: use empty_contiguous");
+            }
+        }
     }
 
     /// Batched products with strided (transposed) operands, as the attention takes them, and a

@@ -12,12 +12,11 @@
 
 use burn_cubecl::CubeRuntime;
 use burn_cubecl::kernel::into_contiguous;
-use burn_cubecl::ops::numeric::empty_device_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::features::Plane;
 use cubecl::prelude::*;
 
-use super::address_type;
+use super::{address_type, empty_contiguous};
 
 /// Rows handled by one cube (one plane each).
 const ROWS_PER_CUBE: u32 = 8;
@@ -202,8 +201,7 @@ pub(super) fn row_launch<R: CubeRuntime>(reference: &CubeTensor<R>) -> (CubeCoun
 pub fn forward<R: CubeRuntime>(tensor: CubeTensor<R>) -> CubeTensor<R> {
     let tensor = into_contiguous(tensor);
     let planes = planes(&tensor);
-    let output =
-        empty_device_dtype(tensor.client.clone(), tensor.device.clone(), tensor.meta.shape().clone(), tensor.dtype);
+    let output = empty_contiguous(&tensor, tensor.meta.shape().clone(), tensor.dtype);
     let (count, dim) = row_launch(&tensor);
     let dtype = tensor.dtype;
     softmax_rows_kernel::launch(
@@ -225,8 +223,7 @@ pub fn backward<R: CubeRuntime>(output: CubeTensor<R>, grad: CubeTensor<R>) -> C
     let output = into_contiguous(output);
     let planes = planes(&output);
     let grad = into_contiguous(grad);
-    let input_grad =
-        empty_device_dtype(output.client.clone(), output.device.clone(), output.meta.shape().clone(), output.dtype);
+    let input_grad = empty_contiguous(&output, output.meta.shape().clone(), output.dtype);
     let (count, dim) = row_launch(&output);
     let dtype = output.dtype;
     softmax_rows_backward_kernel::launch(
