@@ -51,3 +51,51 @@ for op in ("rms_norm", "swiglu", "rope"):
     errs = " ".join("%s %.2e" % (k[:-8], v) for k, v in c.items() if k.endswith("_rel_err"))
     print("   %-9s %-20s %s non_finite %s  %.3f ms (burn %.3f ms)" % (op, c["shape"], errs, c["non_finite"], c["fwd_bwd_ms"], c["burn_fwd_bwd_ms"]))' 2>&1 | cut -c1-300
 }
+# The kernels of an `ncu --metrics gpu__time_duration.sum --csv --page raw` log $1 summed by
+# name, against the step wall time in the `bench step` log $2: how much of a step the GPU
+# computes, and on what.
+ncu_summary() {
+  python3 - "$1" "$2" <<'PY' 2>&1
+import csv, json, re, sys
+rows = [r for r in csv.reader(open(sys.argv[1], errors="replace")) if len(r) > 3]
+head = next(i for i, r in enumerate(rows) if "Kernel Name" in r)
+cols = rows[head]; name_at = cols.index("Kernel Name"); t_at = cols.index("gpu__time_duration.sum")
+unit = rows[head + 1][t_at] if head + 1 < len(rows) else ""
+scale = {"nsecond": 1e-6, "usecond": 1e-3, "msecond": 1.0, "second": 1e3}.get(unit.strip(), None)
+body = rows[head + 2:] if scale is not None else rows[head + 1:]
+scale = scale or 1e-6
+by = {}
+for r in body:
+    try:
+        ms = float(r[t_at].replace(",", "")) * scale
+    except (ValueError, IndexError):
+        continue
+    # cubecl names a kernel by its function and a hash of its compile-time arguments.
+    k = re.sub(r"_[0-9a-f]{8,}.*$", "", r[name_at])[:90]
+    c, t = by.get(k, (0, 0.0)); by[k] = (c + 1, t + ms)
+total = sum(t for _, t in by.values()); launches = sum(c for c, _ in by.values())
+step = None
+for line in open(sys.argv[2], errors="replace"):
+    if line.startswith("{"):
+        step = json.loads(line).get("step_ms_median")
+print("kernel time of one step: %.1f ms in %d launches (unit %r); step wall %s ms -> GPU busy %s"
+      % (total, launches, unit, step, "%.0f%%" % (100 * total / step) if step else "?"))
+for k, (c, t) in sorted(by.items(), key=lambda kv: -kv[1][1])[:30]:
+    print("   %8.2f ms %5.1f%% %6d x  %s" % (t, 100 * t / total, c, k))
+PY
+}
+# The checks of a `bench kernels` log named $1 in $L, one line each: attention, the fused
+# elementwise ops, softmax, cross-entropy and matmul, and the optimizer's passes.
+stack_checks() {
+  grep -E '^\{' "$L/$1.log" | tail -1 | python3 -c '
+import json, sys
+r = json.load(sys.stdin)
+a = r["attention"]; print("   attention max %.2e non_finite %s" % (a["max_rel_err"], a["non_finite"]))
+f = r["fused"]
+for k in ("rms_norm", "swiglu", "rope"):
+    errs = " ".join("%s %s" % (e[:-8], "%.2e" % v if v is not None else "NaN") for e, v in f[k].items() if e.endswith("_rel_err"))
+    print("   %-9s %-14s %s non_finite %s" % (k, f[k]["shape"], errs, f[k]["non_finite"]))
+for k in ("softmax", "cross_entropy", "matmul"):
+    print("   %-13s %-7s out %.2e grad %.2e" % (k, r[k]["kernel"], r[k]["output_rel_err"], r[k]["grad_rel_err"]))
+o = r["optimizer"]; print("   optimizer (%s) %s" % (o["kernels"], {k: v for k, v in o.items() if k != "kernels"}))' 2>&1 | cut -c1-400
+}

@@ -19,20 +19,8 @@ LIMIT=${LIMIT:-440}; T0=$(date +%s); mkdir -p "$L"
 source "$ROOT/ops/gpu/lib.sh"
 KERNELS=(env HYWORLD_ATTENTION=flash HYWORLD_FLASH_NVRTC=all HYWORLD_MATMUL=cublas HYWORLD_CE=fused HYWORLD_SOFTMAX=fused)
 STACK=(env HYWORLD_ATTENTION=flash HYWORLD_FLASH_NVRTC=all HYWORLD_MATMUL=cublas HYWORLD_CE=fused)
-checks() {
-  grep -E '^\{' "$L/$1.log" | tail -1 | python3 -c '
-import json, sys
-r = json.load(sys.stdin)
-a = r["attention"]; print("   attention max %.2e non_finite %s" % (a["max_rel_err"], a["non_finite"]))
-f = r["fused"]
-for k in ("rms_norm", "swiglu", "rope"):
-    print("   %-9s %-12s %s" % (k, f[k]["shape"], " ".join("%s %.2e" % (e[:-8], v) for e, v in f[k].items() if e.endswith("_rel_err"))))
-for k in ("softmax", "cross_entropy", "matmul"):
-    print("   %-13s %-7s out %.2e grad %.2e" % (k, r[k]["kernel"], r[k]["output_rel_err"], r[k]["grad_rel_err"]))
-o = r["optimizer"]; print("   optimizer (%s) %s" % (o["kernels"], {k: v for k, v in o.items() if k != "kernels"}))' 2>&1 | cut -c1-400
-}
 run kernels-bf16 40 "${KERNELS[@]}" HYWORLD_FUSED=all "$BIN" bench kernels --device cuda --dtype bf16 --attn 2 4 2 128 64 --iters 5 --adamw 1000003
-checks kernels-bf16
+stack_checks kernels-bf16
 W=$(mktemp -d)
 TINY=(train --config "$ROOT/configs/tiny-cpu.toml" --set train.steps=50 --set checkpoint.every_steps=1000
       --set job.run_dir="$W/runs" --set checkpoint.url="$W/ckpt" --set train.log_every=10 --set cluster.backend=cuda)
@@ -67,5 +55,5 @@ done
 run torch-eager-1b 60 python3 "$TORCH_REF" --config bench-1b --eager --steps 10 --warmup 3
 grep -E '^\{' "$L/torch-eager-1b.log" | tail -1 | cut -c1-300
 run kernels-f32 30 "${KERNELS[@]}" HYWORLD_FUSED=all "$BIN" bench kernels --device cuda --dtype f32 --attn 2 4 2 128 64 --iters 3
-checks kernels-f32
+stack_checks kernels-f32
 echo "end $(( $(date +%s) - T0 ))s"

@@ -58,34 +58,7 @@ if [ -n "$NCU" ]; then
   # time left and a cap on launches.
   run ncu-stack 400 "${STACK[@]}" "$NCU" --clock-control none --metrics gpu__time_duration.sum --csv --page raw \
     --launch-count 8000 "$NEW" "${STEP[@]}" --steps 1 --warmup 0
-  python3 - "$L/ncu-stack.log" "$L/stack-NEW.log" <<'PY' 2>&1 | tee "$L/ncu-summary.txt"
-import csv, json, re, sys
-rows = [r for r in csv.reader(open(sys.argv[1], errors="replace")) if len(r) > 3]
-head = next(i for i, r in enumerate(rows) if "Kernel Name" in r)
-cols = rows[head]; name_at = cols.index("Kernel Name"); t_at = cols.index("gpu__time_duration.sum")
-unit = rows[head + 1][t_at] if head + 1 < len(rows) else ""
-scale = {"nsecond": 1e-6, "usecond": 1e-3, "msecond": 1.0, "second": 1e3}.get(unit.strip(), None)
-body = rows[head + 2:] if scale is not None else rows[head + 1:]
-scale = scale or 1e-6
-by = {}
-for r in body:
-    try:
-        ms = float(r[t_at].replace(",", "")) * scale
-    except (ValueError, IndexError):
-        continue
-    # cubecl names a kernel by its function and a hash of its compile-time arguments.
-    k = re.sub(r"_[0-9a-f]{8,}.*$", "", r[name_at])[:90]
-    c, t = by.get(k, (0, 0.0)); by[k] = (c + 1, t + ms)
-total = sum(t for _, t in by.values()); launches = sum(c for c, _ in by.values())
-step = None
-for line in open(sys.argv[2], errors="replace"):
-    if line.startswith("{"):
-        step = json.loads(line).get("step_ms_median")
-print("kernel time of one step: %.1f ms in %d launches (unit %r); step wall (stack-NEW) %s ms -> GPU busy %s"
-      % (total, launches, unit, step, "%.0f%%" % (100 * total / step) if step else "?"))
-for k, (c, t) in sorted(by.items(), key=lambda kv: -kv[1][1])[:30]:
-    print("   %8.2f ms %5.1f%% %6d x  %s" % (t, 100 * t / total, c, k))
-PY
+  ncu_summary "$L/ncu-stack.log" "$L/stack-NEW.log" | tee "$L/ncu-summary.txt"
 else
   echo "== ncu not found"
 fi
