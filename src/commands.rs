@@ -9,6 +9,7 @@ use trainer::config::{CollectiveBackend, JobConfig};
 use trainer::data::batch::PretrainBatch;
 use trainer::data::shards::TokenDataset;
 use trainer::data::{pipeline, raw};
+use trainer::model::kernels::FusedPasses;
 use trainer::plan;
 use trainer::stages::{self, EvalRequest};
 use trainer::storage::Storage;
@@ -288,7 +289,7 @@ pub fn config_validate(args: &ConfigArgs) -> Result<()> {
     println!("ok: job {} ({} workers, global batch {})", cfg.job.name, cfg.cluster.world_size(), cfg.global_batch());
     // A GPU job whose memory plan does not fit the device is worth a word before it is launched.
     if cfg.cluster.backend == trainer::config::Backend::Cuda
-        && let Some(plan) = memory_plan(&cfg, None, None)
+        && let Some(plan) = memory_plan(&cfg, &PlanChoice::default())?
         && !plan.fits()
     {
         println!("warning: the memory plan {} (`hyworld plan` shows every term)", plan.overflow_message());
@@ -296,23 +297,37 @@ pub fn config_validate(args: &ConfigArgs) -> Result<()> {
     Ok(())
 }
 
-/// The job's memory plan with the attention and cross-entropy the run would use (the
-/// `HYWORLD_ATTENTION` and `HYWORLD_CE` variables, unless named here).
-fn memory_plan(cfg: &JobConfig, attention: Option<&str>, ce: Option<&str>) -> Option<plan::MemoryPlan> {
-    let shape = stages::model_shape(cfg)?;
-    let attention = attention.map(str::to_string).or_else(|| std::env::var("HYWORLD_ATTENTION").ok());
-    let attention = match attention.as_deref() {
+/// The kernels `hyworld plan` names, each None for the variable the run would read.
+#[derive(Default)]
+pub struct PlanChoice<'a> {
+    pub attention: Option<&'a str>,
+    pub ce: Option<&'a str>,
+    pub fused: Option<&'a str>,
+}
+
+/// The job's memory plan with the attention, cross-entropy and fused passes the run would use
+/// (the `HYWORLD_ATTENTION`, `HYWORLD_CE` and `HYWORLD_FUSED` variables, unless named here).
+fn memory_plan(cfg: &JobConfig, choice: &PlanChoice<'_>) -> Result<Option<plan::MemoryPlan>> {
+    let Some(shape) = stages::model_shape(cfg) else { return Ok(None) };
+    let chosen =
+        |named: Option<&str>, variable: &str| named.map(str::to_string).or_else(|| std::env::var(variable).ok());
+    let attention = match chosen(choice.attention, "HYWORLD_ATTENTION").as_deref() {
         Some(a) if a.starts_with("flash") => plan::AttentionKind::Flash,
         _ => plan::AttentionKind::Explicit,
     };
-    let fused_ce = ce.map(str::to_string).or_else(|| std::env::var("HYWORLD_CE").ok()).as_deref() == Some("fused");
-    Some(plan::plan(cfg, &shape, attention, fused_ce))
+    let fused_ce = chosen(choice.ce, "HYWORLD_CE").as_deref() == Some("fused");
+    let fused = FusedPasses::parse(&chosen(choice.fused, "HYWORLD_FUSED").unwrap_or_default()).map_err(|e| {
+        // The parser names the variable; the flag, when given, is what to correct.
+        anyhow::anyhow!("{}", if choice.fused.is_some() { e.replacen("HYWORLD_FUSED", "--fused", 1) } else { e })
+    })?;
+    let kernels = plan::PlanKernels { attention, fused_ce, fused_norm: fused.norm, fused_swiglu: fused.swiglu };
+    Ok(Some(plan::plan(cfg, &shape, kernels)))
 }
 
 /// `hyworld plan`: per-rank device memory and host RAM of a job, term by term.
-pub fn plan(args: &ConfigArgs, attention: Option<&str>, ce: Option<&str>) -> Result<()> {
+pub fn plan(args: &ConfigArgs, choice: &PlanChoice<'_>) -> Result<()> {
     let cfg = load_config(args)?;
-    let Some(plan) = memory_plan(&cfg, attention, ce) else {
+    let Some(plan) = memory_plan(&cfg, choice)? else {
         bail!("job.stage = {:?}: the memory plan covers the transformer stages (pretrain, cofinetune)", cfg.job.stage);
     };
     let c = &cfg.cluster;

@@ -273,6 +273,10 @@ enum Command {
         /// Token cross-entropy: `fused` or `burn` (default: `HYWORLD_CE`).
         #[arg(long)]
         ce: Option<String>,
+        /// Fused passes, as `HYWORLD_FUSED` names them (`norm,swiglu`, `all`, `burn`; default:
+        /// the variable): the norm's and SwiGLU's keep less for the backward.
+        #[arg(long)]
+        fused: Option<String>,
     },
     /// Show or check a config.
     Config {
@@ -520,7 +524,10 @@ fn run() -> Result<()> {
         Command::Data { command: DataCommand::Anchors { config, k, iters, out } } => {
             commands::data_anchors(&config, k, iters, out)
         }
-        Command::Plan { config, attention, ce } => commands::plan(&config, attention.as_deref(), ce.as_deref()),
+        Command::Plan { config, attention, ce, fused } => commands::plan(
+            &config,
+            &commands::PlanChoice { attention: attention.as_deref(), ce: ce.as_deref(), fused: fused.as_deref() },
+        ),
         Command::Config { command: ConfigCommand::Print { config } } => commands::config_print(&config),
         Command::Config { command: ConfigCommand::Validate { config } } => commands::config_validate(&config),
         Command::Debug { command: DebugCommand::DumpBatch { config, out } } => commands::dump_batch(&config, &out),

@@ -825,6 +825,32 @@ fn the_memory_plan_of_the_paper_config_fits_with_layer_checkpointing_and_validat
     assert!(explicit.contains("scores and probabilities"), "{explicit}");
 }
 
+/// `plan --fused`: the fused norm and SwiGLU keep 2 d + 3 FFN fewer values per token per layer
+/// (bench model, b 8, bf16: 22 016 → 11 520; round 19 measured 17.88 → 12.73 GiB in use after
+/// the forward on an H100, and the plan says 17.62 → 12.50), and a pass it does not know fails
+/// naming it.
+#[test]
+fn the_memory_plan_counts_what_the_fused_passes_do_not_keep() {
+    let path = Path::new(MANIFEST_DIR).join("configs/bench-h100.toml");
+    let plan = |fused: &str| {
+        let args = ["plan", "--config", path.to_str().unwrap(), "--set", "train.micro_batch=8", "--set"];
+        let more = ["cluster.precision=bf16", "--attention", "flash", "--ce", "fused", "--fused", fused];
+        run(&strings(&[&args[..], &more[..]].concat()))
+    };
+    let gib = |out: &str, term: &str| -> f64 {
+        let line = out.lines().find(|l| l.starts_with(term)).unwrap_or_else(|| panic!("no {term}:\n{out}"));
+        line[term.len()..].split_whitespace().next().unwrap().parse().unwrap()
+    };
+    let (burn, fused) = (plan("burn"), plan("norm,swiglu"));
+    assert!(burn.contains("22016 values per token + flash"), "{burn}");
+    assert!(fused.contains("11520 values per token (fused norm, SwiGLU)"), "{fused}");
+    assert_eq!((gib(&burn, "device total "), gib(&fused, "device total ")), (17.62, 12.50));
+    assert_eq!(plan("all"), fused);
+    let args = ["plan", "--config", path.to_str().unwrap(), "--fused", "norm,gelu"];
+    let err = run_fails(&strings(&args));
+    assert!(err.contains("--fused") && err.contains("\"gelu\""), "{err}");
+}
+
 /// `bench memory` at a small shape (2 ranks over TCP, 1 and 3 layers of width 256, 0.5 MiB
 /// buckets): the streamed exchanges' peak (stages 0 and 2) stays a bucket and a parameter or two
 /// whatever the model's size, the sharded optimizer is about half the replicated one, and every

@@ -175,9 +175,28 @@ pub fn check_host_fits(plan: &MemoryPlan, ranks_here: usize, available: f64) -> 
     )))
 }
 
-/// The plan of `cfg` for a model of `shape`, with `attention` and a fused (`fused_ce`) or
-/// composed token cross-entropy.
-pub fn plan(cfg: &JobConfig, shape: &ModelShape, attention: AttentionKind, fused_ce: bool) -> MemoryPlan {
+/// The kernels whose choice changes what a step keeps for its backward.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PlanKernels {
+    pub attention: AttentionKind,
+    /// The fused token cross-entropy (`HYWORLD_CE=fused`), else burn's composition.
+    pub fused_ce: bool,
+    /// The fused RMSNorm (`HYWORLD_FUSED` naming `norm`): no x · r kept.
+    pub fused_norm: bool,
+    /// The fused SwiGLU (`HYWORLD_FUSED` naming `swiglu`): none of SiLU's intermediates kept.
+    pub fused_swiglu: bool,
+}
+
+impl PlanKernels {
+    /// burn's own kernels throughout, with `attention`.
+    pub fn burn(attention: AttentionKind) -> Self {
+        PlanKernels { attention, fused_ce: false, fused_norm: false, fused_swiglu: false }
+    }
+}
+
+/// The plan of `cfg` for a model of `shape`, with `kernels`.
+pub fn plan(cfg: &JobConfig, shape: &ModelShape, kernels: PlanKernels) -> MemoryPlan {
+    let fused_ce = kernels.fused_ce;
     let c = &cfg.cluster;
     let (p, world, stage) = (shape.parameters as f64, c.world_size() as f64, c.zero_stage);
     let param_bytes = match c.precision {
@@ -226,7 +245,7 @@ pub fn plan(cfg: &JobConfig, shape: &ModelShape, attention: AttentionKind, fused
     let mut checkpointed_activations = 0.0;
     let checkpointing = cfg.train.activation_checkpointing == ActivationCheckpointing::Layer;
     for tower in &shape.towers {
-        let (per_layer, how) = layer_activations(tower, b, param_bytes, attention);
+        let (per_layer, how) = layer_activations(tower, b, param_bytes, &kernels);
         let layers = tower.layers as f64;
         let kept = (tower.hidden + tower.kept_per_token) as f64;
         let inputs = layers * b * tower.tokens as f64 * kept * param_bytes;
@@ -297,18 +316,31 @@ pub fn plan(cfg: &JobConfig, shape: &ModelShape, attention: AttentionKind, fused
 /// Bytes one layer keeps for the backward at micro-batch `b`, and how they are made up: the
 /// activations of `model/layers.rs` (input, norms, q/k/v before and after RoPE, the grouped
 /// k/v repeated per head, the attention output, the residual, the SwiGLU's gate, up, SiLU and
-/// product), plus the attention's own.
-fn layer_activations(t: &Tower, b: f64, bytes: f64, attention: AttentionKind) -> (f64, String) {
+/// product), plus the attention's own. The fused norm and SwiGLU keep less than burn's
+/// compositions by what was measured in cubecl's pools (docs/perf.md, round 19: 2 d for the
+/// two norms' x · r, 3 FFN for SiLU's intermediates, per token; 5.16 GiB at bench b 8 on an
+/// H100 against 5.13 counted so).
+fn layer_activations(t: &Tower, b: f64, bytes: f64, kernels: &PlanKernels) -> (f64, String) {
     let (s, keys, d, i) = (t.tokens as f64, t.keys as f64, t.hidden as f64, t.intermediate as f64);
     let (q, kv) = ((t.heads * t.head_dim) as f64, (t.kv_heads * t.head_dim) as f64);
-    let rows = 5.0 * d + 2.0 * q + 3.0 * kv + 2.0 * q + 4.0 * i;
+    let mut rows = 5.0 * d + 2.0 * q + 3.0 * kv + 2.0 * q + 4.0 * i;
+    let mut fused = Vec::new();
+    if kernels.fused_norm {
+        rows -= 2.0 * d;
+        fused.push("norm");
+    }
+    if kernels.fused_swiglu {
+        rows -= 3.0 * i;
+        fused.push("SwiGLU");
+    }
     let dense = b * s * rows * bytes;
     let heads = t.heads as f64;
-    let (attn, how) = match attention {
+    let (attn, how) = match kernels.attention {
         AttentionKind::Explicit => (2.0 * b * heads * s * keys * bytes, "scores and probabilities [b, h, s, s]"),
         AttentionKind::Flash => (b * heads * s * 4.0, "flash: a log-sum-exp per row"),
     };
-    (dense + attn, format!("{:.0} values per token + {how}", rows))
+    let fused = if fused.is_empty() { String::new() } else { format!(" (fused {})", fused.join(", ")) };
+    (dense + attn, format!("{:.0} values per token{fused} + {how}", rows))
 }
 
 /// A count with its order of magnitude (8.5 B, 284 M).
@@ -346,6 +378,28 @@ mod tests {
         }
     }
 
+    fn flash_fused_ce() -> PlanKernels {
+        PlanKernels { fused_ce: true, ..PlanKernels::burn(AttentionKind::Flash) }
+    }
+
+    /// The fused norm and SwiGLU take 2 d and 3 FFN values per token off each layer, what the
+    /// pools measured; nothing else changes.
+    #[test]
+    fn the_fused_norm_and_swiglu_keep_less_per_layer() {
+        let mut cfg = JobConfig::default();
+        cfg.train.micro_batch = 2;
+        let burn = plan(&cfg, &shape(), flash_fused_ce());
+        let norm = plan(&cfg, &shape(), PlanKernels { fused_norm: true, ..flash_fused_ce() });
+        let both = plan(&cfg, &shape(), PlanKernels { fused_norm: true, fused_swiglu: true, ..flash_fused_ce() });
+        let (tokens, layers) = (2.0 * 256.0, 2.0);
+        let saved = |p: &MemoryPlan| bytes(&burn, "activations: backbone") - bytes(p, "activations: backbone");
+        assert_eq!(saved(&norm), layers * tokens * 2.0 * 64.0 * 4.0);
+        assert_eq!(saved(&both), layers * tokens * (2.0 * 64.0 + 3.0 * 128.0) * 4.0);
+        assert_eq!(burn.device_total() - both.device_total(), saved(&both));
+        let how = &both.device.iter().find(|t| t.name == "activations: backbone").unwrap().how;
+        assert!(how.contains("fused norm, SwiGLU"), "{how}");
+    }
+
     fn bytes(plan: &MemoryPlan, name: &str) -> f64 {
         plan.device.iter().find(|t| t.name == name).map(|t| t.bytes).unwrap_or_else(|| panic!("no term {name}"))
     }
@@ -355,15 +409,15 @@ mod tests {
         let mut cfg = JobConfig::default();
         cfg.cluster.workers_per_node = 4;
         cfg.train.micro_batch = 2;
-        let replicated = plan(&cfg, &shape(), AttentionKind::Explicit, false);
+        let replicated = plan(&cfg, &shape(), PlanKernels::burn(AttentionKind::Explicit));
         assert_eq!(bytes(&replicated, "AdamW moments"), 8e6);
         assert_eq!(bytes(&replicated, "f32 master weights"), 0.0);
         cfg.cluster.zero_stage = 2;
-        let sharded = plan(&cfg, &shape(), AttentionKind::Explicit, false);
+        let sharded = plan(&cfg, &shape(), PlanKernels::burn(AttentionKind::Explicit));
         assert_eq!(bytes(&sharded, "AdamW moments"), 2e6);
         assert_eq!(bytes(&sharded, "f32 master weights"), 0.0);
         cfg.cluster.precision = Precision::Bf16;
-        let half = plan(&cfg, &shape(), AttentionKind::Explicit, false);
+        let half = plan(&cfg, &shape(), PlanKernels::burn(AttentionKind::Explicit));
         assert_eq!(bytes(&half, "f32 master weights"), 1e6);
         assert_eq!(bytes(&half, "parameters"), 2e6);
         cfg.cluster.precision = Precision::F32;
@@ -372,20 +426,20 @@ mod tests {
         let dense = 2.0 * 256.0 * (5.0 * 64.0 + 4.0 * 64.0 + 3.0 * 32.0 + 4.0 * 128.0) * 4.0;
         let scores = 2.0 * 2.0 * 4.0 * 256.0 * 256.0 * 4.0;
         assert_eq!(bytes(&sharded, "activations: backbone"), 2.0 * (dense + scores));
-        let flash = plan(&cfg, &shape(), AttentionKind::Flash, true);
+        let flash = plan(&cfg, &shape(), flash_fused_ce());
         assert_eq!(bytes(&flash, "activations: backbone"), 2.0 * (dense + 2.0 * 4.0 * 256.0 * 4.0));
         assert_eq!(bytes(&flash, "logits and cross-entropy"), 2.0 * 2.0 * 256.0 * 1000.0 * 4.0);
         assert!(flash.checkpointed_total() < flash.device_total());
         // With checkpointing on, the device terms are the checkpointed ones.
         cfg.train.activation_checkpointing = ActivationCheckpointing::Layer;
-        let checkpointed = plan(&cfg, &shape(), AttentionKind::Flash, true);
+        let checkpointed = plan(&cfg, &shape(), flash_fused_ce());
         assert_eq!(bytes(&checkpointed, "activations: backbone"), flash.checkpointed_activations);
         assert_eq!(checkpointed.device_total(), flash.checkpointed_total());
         // Two layer inputs of 2 × 256 × 64 f32, and one layer's graph.
         assert_eq!(flash.checkpointed_activations, 2.0 * 2.0 * 256.0 * 64.0 * 4.0 + (dense + 2.0 * 4.0 * 256.0 * 4.0));
         cfg.train.activation_checkpointing = ActivationCheckpointing::None;
         cfg.cluster.device_memory_gib = 1e-4;
-        let tight = plan(&cfg, &shape(), AttentionKind::Flash, true);
+        let tight = plan(&cfg, &shape(), flash_fused_ce());
         // 2 layers × 2.4 MB of activations outweigh the 4.1 MB of logits.
         // The host check: 3 ranks in one process need 3 × the total.
         let total = tight.device_total();

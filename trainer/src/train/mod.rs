@@ -94,7 +94,11 @@ pub fn train<B: AutodiffBackend>(
         && let (Some(shape), Some(available)) = (stages::model_shape(cfg), plan::host_memory_available())
     {
         let ranks_here = if cfg.cluster.collective == CollectiveBackend::Local { world } else { 1 };
-        plan::check_host_fits(&plan::plan(cfg, &shape, plan::AttentionKind::Explicit, false), ranks_here, available)?;
+        plan::check_host_fits(
+            &plan::plan(cfg, &shape, plan::PlanKernels::burn(plan::AttentionKind::Explicit)),
+            ranks_here,
+            available,
+        )?;
     }
     // Data, then what the stage needs besides it: rank 0 makes them while the others wait.
     let storage = if rank == 0 {

@@ -18,48 +18,12 @@ use burn::tensor::{DType, Int, Tensor, TensorPrimitive};
 use burn_cubecl::tensor::CubeTensor;
 use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
 
-use super::{AdamWInputs, AdamWOutputs, AdamWScalars, cast_to, ce_rows, fused, fused_optim, softmax_rows};
+use super::{AdamWInputs, AdamWOutputs, AdamWScalars, FusedPasses, cast_to, ce_rows, fused, fused_optim, softmax_rows};
 #[cfg(feature = "wgpu")]
 use crate::cuda::WgpuF32;
 use crate::cuda::same;
 #[cfg(feature = "cuda")]
 use crate::cuda::{CudaBf16, CudaF32};
-
-/// The passes `HYWORLD_FUSED` names (comma-separated `norm`, `swiglu`, `rope`, or `all`).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct FusedPasses {
-    pub norm: bool,
-    pub swiglu: bool,
-    pub rope: bool,
-    /// The optimizer's AdamW update (`fused_optim.rs`).
-    pub adamw: bool,
-    /// The gradients' squared norm for the clip (`fused_optim.rs`).
-    pub grad_norm: bool,
-}
-
-impl FusedPasses {
-    /// Parses the variable's value; the error names what it does not know.
-    pub fn parse(value: &str) -> Result<Self, String> {
-        let mut passes = FusedPasses::default();
-        for name in value.split(',').map(str::trim).filter(|n| !n.is_empty()) {
-            match name {
-                "norm" => passes.norm = true,
-                "swiglu" => passes.swiglu = true,
-                "rope" => passes.rope = true,
-                "adamw" => passes.adamw = true,
-                "grad_norm" => passes.grad_norm = true,
-                "all" => passes = FusedPasses { norm: true, swiglu: true, rope: true, adamw: true, grad_norm: true },
-                "burn" | "none" => {}
-                other => {
-                    return Err(format!(
-                        "HYWORLD_FUSED: unknown pass {other:?} (expected norm, swiglu, rope, adamw, grad_norm or all)"
-                    ));
-                }
-            }
-        }
-        Ok(passes)
-    }
-}
 
 /// What `HYWORLD_FUSED` chose, read once per process.
 pub fn passes() -> FusedPasses {
@@ -513,23 +477,5 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Fused for 
             }
             OpsKind::UnTracked(prep) => prep.finish(fused::rotate_half(x.primitive, cos, sin, 1.0)),
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::FusedPasses;
-
-    #[test]
-    fn the_variable_names_passes_and_refuses_unknown_ones() {
-        assert_eq!(FusedPasses::parse("").unwrap(), FusedPasses::default());
-        let norm_rope = FusedPasses { norm: true, rope: true, ..FusedPasses::default() };
-        assert_eq!(FusedPasses::parse("norm, rope").unwrap(), norm_rope);
-        let optimizer = FusedPasses { adamw: true, grad_norm: true, ..FusedPasses::default() };
-        assert_eq!(FusedPasses::parse("adamw,grad_norm").unwrap(), optimizer);
-        let all = FusedPasses { norm: true, swiglu: true, rope: true, adamw: true, grad_norm: true };
-        assert_eq!(FusedPasses::parse("all").unwrap(), all);
-        let err = FusedPasses::parse("norm,gelu").unwrap_err();
-        assert!(err.contains("\"gelu\""), "{err}");
     }
 }

@@ -239,6 +239,44 @@ pub fn flash_attention<B: Backend>(
     }
 }
 
+/// The passes `HYWORLD_FUSED` names (comma-separated `norm`, `swiglu`, `rope`, `adamw`,
+/// `grad_norm`, or `all`): the kernels run them on cuda and wgpu, `hyworld plan` counts what
+/// the norm and SwiGLU passes do not keep.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FusedPasses {
+    pub norm: bool,
+    pub swiglu: bool,
+    pub rope: bool,
+    /// The optimizer's AdamW update (`fused_optim.rs`).
+    pub adamw: bool,
+    /// The gradients' squared norm for the clip (`fused_optim.rs`).
+    pub grad_norm: bool,
+}
+
+impl FusedPasses {
+    /// Parses the variable's value; the error names what it does not know.
+    pub fn parse(value: &str) -> Result<Self, String> {
+        let mut passes = FusedPasses::default();
+        for name in value.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+            match name {
+                "norm" => passes.norm = true,
+                "swiglu" => passes.swiglu = true,
+                "rope" => passes.rope = true,
+                "adamw" => passes.adamw = true,
+                "grad_norm" => passes.grad_norm = true,
+                "all" => passes = FusedPasses { norm: true, swiglu: true, rope: true, adamw: true, grad_norm: true },
+                "burn" | "none" => {}
+                other => {
+                    return Err(format!(
+                        "HYWORLD_FUSED: unknown pass {other:?} (expected norm, swiglu, rope, adamw, grad_norm or all)"
+                    ));
+                }
+            }
+        }
+        Ok(passes)
+    }
+}
+
 /// One AdamW update's scalars in f32, as the fused update takes them (`optim.rs` makes them
 /// from its f64 hyper-parameters): the gradient's scale (the clip), β₁ and 1 − β₁, β₂ and
 /// 1 − β₂, the bias corrections 1 − β₁ᵗ and 1 − β₂ᵗ, ε, the learning rate, and what the
@@ -358,6 +396,20 @@ mod tests {
     use burn::tensor::{Tensor, TensorData};
 
     type B = NdArray<f32>;
+
+    #[test]
+    fn the_variable_names_passes_and_refuses_unknown_ones() {
+        use super::FusedPasses;
+        assert_eq!(FusedPasses::parse("").unwrap(), FusedPasses::default());
+        let norm_rope = FusedPasses { norm: true, rope: true, ..FusedPasses::default() };
+        assert_eq!(FusedPasses::parse("norm, rope").unwrap(), norm_rope);
+        let optimizer = FusedPasses { adamw: true, grad_norm: true, ..FusedPasses::default() };
+        assert_eq!(FusedPasses::parse("adamw,grad_norm").unwrap(), optimizer);
+        let all = FusedPasses { norm: true, swiglu: true, rope: true, adamw: true, grad_norm: true };
+        assert_eq!(FusedPasses::parse("all").unwrap(), all);
+        let err = FusedPasses::parse("norm,gelu").unwrap_err();
+        assert!(err.contains("\"gelu\""), "{err}");
+    }
 
     fn tensor<const D: usize>(values: &[f32], shape: [usize; D]) -> Tensor<B, D> {
         Tensor::from_data(TensorData::new(values.to_vec(), shape), &Default::default())
