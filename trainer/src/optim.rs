@@ -46,7 +46,7 @@ pub fn global_norm<B: Backend>(grads: &[Tensor<B, 1>]) -> f64 {
         return 0.0;
     }
     if let Some(partials) = fused_squares(grads) {
-        let total: f64 = tensor_to_vec(Tensor::cat(partials, 0)).iter().map(|&x| x as f64).sum();
+        let total: f64 = tensor_to_vec(partials).iter().map(|&x| x as f64).sum();
         return total.sqrt();
     }
     let squares: Vec<Tensor<B, 1>> =

@@ -220,21 +220,23 @@ fn adamw_on<X: FusedOptim, B: Backend>(call: AdamWCall<B>) -> Result<AdamWOutput
     Ok((back::<X, B, 1>(master), back::<X, B, 1>(m), back::<X, B, 1>(v), param.map(back::<X, B, 1>)))
 }
 
-/// Each gradient's partial sums of squares when chosen and B is a known plain cube backend.
-pub fn squares<B: Backend>(grads: &[Tensor<B, 1>]) -> Option<Vec<Tensor<B, 1>>> {
-    if !passes().grad_norm {
+/// The gradients' partial sums of squares, in one tensor, when chosen and B is a known plain
+/// cube backend.
+pub fn squares<B: Backend>(grads: &[Tensor<B, 1>]) -> Option<Tensor<B, 1>> {
+    if !passes().grad_norm || grads.is_empty() {
         return None;
     }
     let out: Result<_, Vec<Tensor<B, 1>>> = (|| on_known_plain_backend!(squares_on, grads.to_vec(), B))();
-    if let Ok(partials) = &out {
-        OPTIMIZER_CALLS[1].fetch_add(partials.len() as u64, std::sync::atomic::Ordering::Relaxed);
+    if out.is_ok() {
+        OPTIMIZER_CALLS[1].fetch_add(grads.len() as u64, std::sync::atomic::Ordering::Relaxed);
     }
     out.ok()
 }
 
-fn squares_on<X: FusedOptim, B: Backend>(grads: Vec<Tensor<B, 1>>) -> Result<Vec<Tensor<B, 1>>, Vec<Tensor<B, 1>>> {
+fn squares_on<X: FusedOptim, B: Backend>(grads: Vec<Tensor<B, 1>>) -> Result<Tensor<B, 1>, Vec<Tensor<B, 1>>> {
     let grads: Vec<Tensor<X, 1>> = same(grads)?;
-    Ok(grads.into_iter().map(|g| back::<X, B, 1>(X::squares(float(g)))).collect())
+    let partial = X::squares(grads.into_iter().map(float).collect()).expect("at least one gradient");
+    Ok(back::<X, B, 1>(partial))
 }
 
 /// A plain cube backend the optimizer's fused passes run on.
@@ -247,7 +249,7 @@ trait FusedOptim: Backend {
         scalars: &AdamWScalars,
         narrow: Option<DType>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, Option<FloatTensor<Self>>);
-    fn squares(grad: FloatTensor<Self>) -> FloatTensor<Self>;
+    fn squares(grads: Vec<FloatTensor<Self>>) -> Option<FloatTensor<Self>>;
 }
 
 impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> FusedOptim for Cube<R, F, I, BT> {
@@ -262,8 +264,8 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> FusedOptim
         fused_optim::adamw(master, grad, exp_avg, exp_avg_sq, scalars, narrow)
     }
 
-    fn squares(grad: CubeTensor<R>) -> CubeTensor<R> {
-        fused_optim::squares(grad)
+    fn squares(grads: Vec<CubeTensor<R>>) -> Option<CubeTensor<R>> {
+        fused_optim::squares(grads)
     }
 }
 

@@ -71,9 +71,15 @@ fn adamw_kernel<G: Float, P: Float>(
     }
 }
 
-/// `partial[cube]` = Σ grad² over the cube's strided share (f32). ROW_UNITS units a cube.
+/// `partial[offset + cube]` = Σ grad² over the cube's strided share (f32). ROW_UNITS units a
+/// cube. Each gradient's launch writes its own range of one buffer, so no concatenation follows.
 #[cube(launch, address_type = "dynamic")]
-fn squares_kernel<G: Float>(grad: &Tensor<G>, partial: &mut Tensor<f32>, #[define(G)] _dtype: StorageType) {
+fn squares_kernel<G: Float>(
+    grad: &Tensor<G>,
+    partial: &mut Tensor<f32>,
+    offset: u32,
+    #[define(G)] _dtype: StorageType,
+) {
     let n = grad.len();
     let Elements { first, stride, count } = elements(n);
     let mut sum = f32::new(0.0);
@@ -87,7 +93,7 @@ fn squares_kernel<G: Float>(grad: &Tensor<G>, partial: &mut Tensor<f32>, #[defin
     let mut shared = SharedMemory::<f32>::new(comptime!(ROW_UNITS));
     let total = cube_sum(sum, &mut shared);
     if UNIT_POS == 0 {
-        partial[CUBE_POS] = total;
+        partial[offset as usize + CUBE_POS] = total;
     }
 }
 
@@ -141,21 +147,27 @@ pub fn adamw<R: CubeRuntime>(
     (master_out, exp_avg_out, exp_avg_sq_out, narrow.map(|_| param_out))
 }
 
-/// Σ grad² of a 1-d gradient as partial sums, [cubes] f32 (their sum is the square norm).
-pub fn squares<R: CubeRuntime>(grad: CubeTensor<R>) -> CubeTensor<R> {
-    let grad = into_contiguous(grad);
-    let n = grad.meta.num_elements();
-    let cubes = n.div_ceil(ROW_UNITS).clamp(1, NORM_CUBES);
-    let partial = empty_contiguous(&grad, Shape::new([cubes]), DType::F32);
-    let (dtype, client) = (grad.dtype, grad.client.clone());
-    squares_kernel::launch(
-        &client,
-        CubeCount::new_1d(cubes as u32),
-        CubeDim::new_1d(ROW_UNITS as u32),
-        address_type(&[&grad, &partial]),
-        grad.into_tensor_arg(),
-        partial.clone().into_tensor_arg(),
-        dtype.into(),
-    );
-    partial
+/// Σ grad² of every 1-d gradient as partial sums in one f32 buffer, each gradient's cubes after
+/// the last's (their total is the squared norm). None for no gradients.
+pub fn squares<R: CubeRuntime>(grads: Vec<CubeTensor<R>>) -> Option<CubeTensor<R>> {
+    let grads: Vec<_> = grads.into_iter().map(into_contiguous).collect();
+    let cubes: Vec<usize> =
+        grads.iter().map(|g| g.meta.num_elements().div_ceil(ROW_UNITS).clamp(1, NORM_CUBES)).collect();
+    let partial = empty_contiguous(grads.first()?, Shape::new([cubes.iter().sum()]), DType::F32);
+    let mut offset = 0;
+    for (grad, cubes) in grads.into_iter().zip(cubes) {
+        let (dtype, client) = (grad.dtype, grad.client.clone());
+        squares_kernel::launch(
+            &client,
+            CubeCount::new_1d(cubes as u32),
+            CubeDim::new_1d(ROW_UNITS as u32),
+            address_type(&[&grad, &partial]),
+            grad.into_tensor_arg(),
+            partial.clone().into_tensor_arg(),
+            offset as u32,
+            dtype.into(),
+        );
+        offset += cubes;
+    }
+    Some(partial)
 }

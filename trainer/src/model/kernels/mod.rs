@@ -319,10 +319,10 @@ pub fn fused_adamw<B: Backend>(
     }
 }
 
-/// Each gradient's Σ g² as f32 partial sums, one kernel per gradient (`HYWORLD_FUSED` naming
-/// `grad_norm`, on a cube backend): their total is the squared global norm. None where burn's
-/// ops take it (every CPU run).
-pub fn fused_squares<B: Backend>(grads: &[Tensor<B, 1>]) -> Option<Vec<Tensor<B, 1>>> {
+/// The gradients' Σ g² as f32 partial sums in one tensor, one kernel per gradient
+/// (`HYWORLD_FUSED` naming `grad_norm`, on a cube backend): their total is the squared global
+/// norm. None where burn's ops take it (every CPU run).
+pub fn fused_squares<B: Backend>(grads: &[Tensor<B, 1>]) -> Option<Tensor<B, 1>> {
     #[cfg(any(feature = "cuda", feature = "wgpu"))]
     return fused_dispatch::squares(grads);
     #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
