@@ -52,16 +52,13 @@ pub fn queue_behind_cubecl<T>(
 ) -> Result<T, String> {
     let Some(first) = tensors.first() else { return f(&[], fallback) };
     let client = first.client.clone();
-    let resolve = || {
-        tensors
-            .iter()
-            .map(|t| client.get_resource(t.handle.clone()).map_err(|e| format!("buffer address: {e:?}")))
-            .collect::<Result<Vec<_>, _>>()
-    };
-    let held = resolve()?;
+    let held = tensors
+        .iter()
+        .map(|t| client.get_resource(t.handle.clone()).map_err(|e| format!("buffer address: {e:?}")))
+        .collect::<Result<Vec<_>, _>>()?;
+    let addresses: Vec<u64> = held.iter().map(|h| h.resource().ptr).collect();
     let streams: Vec<_> = held.iter().map(|h| h.resource().stream).collect();
     if !streams[0].is_null() && streams.iter().all(|s| *s == streams[0]) {
-        let addresses: Vec<u64> = held.iter().map(|h| h.resource().ptr).collect();
         // SAFETY: the stream is cubecl's for this thread, made in the device's primary context
         // (`context`'s) and alive as long as cubecl's server, i.e. the process. cubecl launches
         // its kernels as they are asked for, and `get_resource` answered after every earlier
@@ -71,12 +68,9 @@ pub fn queue_behind_cubecl<T>(
         let queue = unsafe { context.wrap_borrowed_stream(streams[0]) };
         return f(&addresses, &queue);
     }
-    drop(held);
     // Every kernel that writes the inputs (and the outputs' allocations) must be done before
-    // another stream reads or writes them.
+    // another stream reads or writes them; `held` keeps the buffers until `fallback` is too.
     cubecl::future::block_on(client.sync()).map_err(|e| format!("device sync: {e:?}"))?;
-    let held = resolve()?;
-    let addresses: Vec<u64> = held.iter().map(|h| h.resource().ptr).collect();
     let out = f(&addresses, fallback)?;
     fallback.synchronize().map_err(|e| format!("stream sync: {e:?}"))?;
     drop(held);
