@@ -51,6 +51,19 @@ for op in ("rms_norm", "swiglu", "rope"):
     errs = " ".join("%s %.2e" % (k[:-8], v) for k, v in c.items() if k.endswith("_rel_err"))
     print("   %-9s %-20s %s non_finite %s  %.3f ms (burn %.3f ms)" % (op, c["shape"], errs, c["non_finite"], c["fwd_bwd_ms"], c["burn_fwd_bwd_ms"]))' 2>&1 | cut -c1-300
 }
+# `ncu_step SECONDS STEP_LOG VAR=VALUE... -- BIN STEP_ARGS...`: one step of `BIN STEP_ARGS`
+# under Nsight Compute (one metric, every launch, at most 8000) with the variables set, as the
+# run `ncu-stack`, then its kernels summed by name against STEP_LOG's wall time
+# ($L/ncu-summary.txt). ncu writes nothing if it is stopped, so give it the time left.
+ncu_step() {
+  local seconds=$1 step_log=$2; shift 2; local vars=()
+  while [ $# -gt 0 ] && [ "$1" != -- ]; do vars+=("$1"); shift; done; shift
+  local ncu; ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
+  [ -n "$ncu" ] || { echo "== ncu not found"; return 1; }
+  run ncu-stack "$seconds" env "${vars[@]}" "$ncu" --clock-control none --metrics gpu__time_duration.sum --csv \
+    --page raw --launch-count 8000 "$@"
+  ncu_summary "$L/ncu-stack.log" "$step_log" | tee "$L/ncu-summary.txt"
+}
 # The kernels of an `ncu --metrics gpu__time_duration.sum --csv --page raw` log $1 summed by
 # name, against the step wall time in the `bench step` log $2: how much of a step the GPU
 # computes, and on what.

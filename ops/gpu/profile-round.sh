@@ -51,17 +51,8 @@ print("   %s check: out %.2e grad %.2e" % (m["kernel"], m["output_rel_err"], m["
 for t in m["timed"]:
     print("   %-18s %-20s %7.2f ms %6.1f TFLOP/s   burn %7.2f ms" % (t["mkn"], m["kernel"], t["fwd_bwd_ms"], t["tflops"], t["burn_fwd_bwd_ms"]))' 2>&1 | cut -c1-300
 done
-NCU=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
-if [ -n "$NCU" ]; then
-  # CSV, one row per kernel launch, of one step (with its first-call compiles and autotune
-  # trials, which run a few extra kernels); ncu writes nothing if it is stopped, so it gets the
-  # time left and a cap on launches.
-  run ncu-stack 400 "${STACK[@]}" "$NCU" --clock-control none --metrics gpu__time_duration.sum --csv --page raw \
-    --launch-count 8000 "$NEW" "${STEP[@]}" --steps 1 --warmup 0
-  ncu_summary "$L/ncu-stack.log" "$L/stack-NEW.log" | tee "$L/ncu-summary.txt"
-else
-  echo "== ncu not found"
-fi
+# (The step's first-call compiles and autotune trials run a few extra kernels.)
+ncu_step 400 "$L/stack-NEW.log" "${STACK[@]:1}" -- "$NEW" "${STEP[@]}" --steps 1 --warmup 0
 # The memory plan (host-side arithmetic) of each config above, beside its pools' in-use peak.
 for spec in "stack-NEW-phases bench-h100 8 none" "stack-ckpt-NEW-phases bench-h100 8 layer" "stack-1b-NEW bench-1b-h100 4 none"; do
   set -- $spec

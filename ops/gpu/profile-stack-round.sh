@@ -14,7 +14,8 @@ set -uo pipefail
 BIN=${1:?hyworld binary}; L=${2:?output dir}; ROOT=$(cd "$(dirname "$0")/../.." && pwd)
 LIMIT=${LIMIT:-540}; T0=$(date +%s); mkdir -p "$L"
 source "$ROOT/ops/gpu/lib.sh"
-STACK=(env HYWORLD_ATTENTION=flash HYWORLD_FLASH_NVRTC=all HYWORLD_MATMUL=cublas HYWORLD_CE=fused HYWORLD_FUSED=all)
+VARS=(HYWORLD_ATTENTION=flash HYWORLD_FLASH_NVRTC=all HYWORLD_MATMUL=cublas HYWORLD_CE=fused HYWORLD_FUSED=all)
+STACK=(env "${VARS[@]}")
 for dt in bf16 f32; do
   run "kernels-$dt" 40 "${STACK[@]}" HYWORLD_SOFTMAX=fused "$BIN" bench kernels --device cuda --dtype $dt \
     --attn 2 4 2 128 64 --iters 3
@@ -23,13 +24,5 @@ done
 STEP=(bench step --config "$ROOT/configs/bench-h100.toml" --device cuda --dtype bf16 --set train.micro_batch=8)
 run stack 50 "${STACK[@]}" "$BIN" "${STEP[@]}" --steps 6 --warmup 2 --phases
 grep -ho '"phase_ms_median":{[^}]*}' "$L/stack.log" | sed 's/^/   /'
-NCU=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
-if [ -n "$NCU" ]; then
-  # ncu writes nothing if it is stopped, so it gets the time left and a cap on launches.
-  run ncu-stack 450 "${STACK[@]}" "$NCU" --clock-control none --metrics gpu__time_duration.sum --csv --page raw \
-    --launch-count 8000 "$BIN" "${STEP[@]}" --steps 1 --warmup 0
-  ncu_summary "$L/ncu-stack.log" "$L/stack.log" | tee "$L/ncu-summary.txt"
-else
-  echo "== ncu not found"
-fi
+ncu_step 450 "$L/stack.log" "${VARS[@]}" -- "$BIN" "${STEP[@]}" --steps 1 --warmup 0
 echo "end $(( $(date +%s) - T0 ))s"
