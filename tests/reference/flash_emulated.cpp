@@ -1,16 +1,18 @@
 // The NVRTC flash kernels (trainer/src/model/kernels/flash.cu) run on the host: every CUDA
 // thread of a cube is a std::thread, and the warp-wide PTX instructions the kernels use
-// (mma.sync m16n8k16 bf16, ldmatrix x4 trans, shuffles) are carried out from the fragment
-// layouts the PTX ISA documents, all 32 lanes' registers gathered at a warp barrier. Per case the
-// forward, D = rowsum(dO ⊙ O) (in f32, as flash.rs's delta kernel) and the dQ and dK/dV kernels
-// run in turn, and o, lse, dq, dk, dv are checked against an f64 reference of masked softmax
+// (mma.sync m16n8k16 bf16, ldmatrix x4 with and without trans, shuffles) are carried out from
+// the fragment layouts the PTX ISA documents, all 32 lanes' registers gathered at a warp
+// barrier; cp.async copies land at the latest moment the ISA allows (the unit's wait). Per case
+// the forward, the D = rowsum(dO ⊙ O) kernel and the dQ and dK/dV kernels run in turn, and o, lse, D, dq, dk, dv are checked against an f64 reference of masked softmax
 // attention on the same bf16 inputs, at shapes with partial tiles, grouped heads, key padding
 // and a block mask. This checks the kernels' indexing, masking and softmax algebra against the
 // documented layouts; a GPU run (`bench kernels` with HYWORLD_FLASH_NVRTC=all) checks the
 // layouts themselves.
 //
-// Build and run (tests/flash_emulated.rs does this): g++ -std=c++20 -O2 -pthread
-// -fno-strict-aliasing tests/reference/flash_emulated.cpp -o /tmp/fe && /tmp/fe
+// Build and run (tests/flash_emulated.rs does this, with the rows per cube of flash_plan.rs's
+// NvrtcRows::defines): g++ -std=c++20 -O2 -pthread -fno-strict-aliasing -DFORWARD_ROWS_64=64
+// -DDQ_ROWS_64=64 -DFORWARD_ROWS_128=64 -DDQ_ROWS_128=64 tests/reference/flash_emulated.cpp
+// -o /tmp/fe && /tmp/fe
 // It prints one line per case and exits 1 when an error ‖Δ‖/‖ref‖ exceeds 1e-2 (lse: 1e-3) or
 // anything is non-finite.
 
@@ -45,6 +47,18 @@ struct uint4 {
 };
 inline uint4 make_uint4(unsigned a, unsigned b, unsigned c, unsigned d) { return uint4{a, b, c, d}; }
 inline float __expf(float x) { return std::exp(x); }
+inline float fast_exp2(float x) { return std::exp2(x); }
+inline float __int_as_float(int i) {
+  float f;
+  std::memcpy(&f, &i, 4);
+  return f;
+}
+inline float __uint_as_float(unsigned u) {
+  float f;
+  std::memcpy(&f, &u, 4);
+  return f;
+}
+using std::min;
 
 constexpr int kThreads = 128;
 std::barrier<>* cube_barrier = nullptr;
@@ -127,8 +141,43 @@ inline void ldmatrix_x4_trans(unsigned* r, const unsigned short* p) {
   warp_sync();
 }
 
-// Dynamic shared memory: one static block, large enough for the dK/dV kernel at head dim 128.
-#define FLASH_DYNAMIC_SHARED(name) static __attribute__((aligned(16))) unsigned char name[DKV_SHARED_BYTES(128)]
+// ldmatrix .x4: lanes 8i..8i+7 give the row addresses of matrix i; lane T's register i holds
+// matrix i's row T / 4 at columns 2·(T % 4) and +1 (the lower column in the low half).
+inline void ldmatrix_x4(unsigned* r, const unsigned short* p) {
+  Lanes& w = lanes[warp_id()];
+  const int l = lane_id();
+  w.p[l] = p;
+  warp_sync();
+  for (int i = 0; i < 4; ++i) {
+    const unsigned short* row = (const unsigned short*)w.p[8 * i + l / 4];
+    r[i] = unsigned(row[2 * (l % 4)]) | (unsigned(row[2 * (l % 4) + 1]) << 16);
+  }
+  warp_sync();
+}
+
+// cp.async as late as the PTX ISA lets it land: each unit's copies wait in a queue until its
+// cp.async.wait_group, so a kernel that reads a tile before waiting for it reads stale bytes.
+struct PendingCopy {
+  void* dst;
+  const void* src;
+  int bytes, size;
+};
+thread_local std::vector<PendingCopy> pending_copies;
+inline void cp_async16(void* dst, const void* src, int bytes) { pending_copies.push_back({dst, src, bytes, 16}); }
+inline void cp_async4(void* dst, const void* src, int bytes) { pending_copies.push_back({dst, src, bytes, 4}); }
+inline void cp_async_commit() {}
+inline void cp_async_wait_all() {
+  for (const PendingCopy& c : pending_copies) {
+    std::memset(c.dst, 0, c.size);
+    std::memcpy(c.dst, c.src, c.bytes);
+  }
+  pending_copies.clear();
+}
+
+// Dynamic shared memory: one static block per kernel, as large as the largest takes (d 128).
+#define FLASH_DYNAMIC_SHARED(name)                \
+  static __attribute__((aligned(16))) unsigned char \
+      name[std::max({FORWARD_SHARED_BYTES(128), DQ_SHARED_BYTES(128), DKV_SHARED_BYTES(128)})]
 #include "../../trainer/src/model/kernels/flash.cu"
 
 // Runs `kernel` over grid (x, y, z), one cube at a time, kThreads host threads a cube.
@@ -169,6 +218,8 @@ struct Case {
   bool causal;
   std::vector<int> lengths;  // key padding per mask row (empty: none)
   int hole_end;              // block mask: keys >= hole_end hidden from queries... (0: none)
+  int late_rows = 0;         // queries below this see no key of the first 64 (a row fully masked in a tile others see)
+  int empty_rows = 0;        // queries below this see no key at all (o 0, lse 0, no gradient)
 };
 
 int main() {
@@ -178,6 +229,7 @@ int main() {
       {"causal 77, 4 heads per kv, d 128", 2, 4, 1, 77, 77, 128, 1, true, {}, 0},
       {"1 head per kv, no mask, d 64", 1, 2, 2, 70, 150, 64, 1, false, {}, 0},
       {"block mask 5 x 133, d 128", 2, 4, 2, 5, 133, 128, 2, false, {70, 128}, 128},
+      {"rows masked in a tile or everywhere, d 64", 1, 2, 1, 150, 150, 64, 1, false, {}, 0, 40, 7},
   };
   std::mt19937_64 rng(7);
   std::normal_distribution<float> normal(0.0f, 1.0f);
@@ -202,6 +254,7 @@ int main() {
             const int len = c.lengths[m];
             blocked = blocked || (c.hole_end ? (j >= len && j < c.hole_end) : j >= len);
           }
+          blocked = blocked || (i < c.late_rows && j < 64) || i < c.empty_rows;
           mask[(size_t(m) * c.sq + i) * c.sk + j] = blocked;
         }
     const int nqt = (c.sq + 63) / 64, nkt = (c.sk + 63) / 64;
@@ -227,22 +280,31 @@ int main() {
     const long long ms[3] = {c.mb > 1 ? (long long)c.sq * c.sk : 0, c.sk, 1};
     const float scale = 1.0f / std::sqrt(float(c.d));
     const bool wide = c.d == 128;
-    launch(nqt, c.h, c.b, [&] {
+    const int forward_rows = wide ? FORWARD_ROWS(128) : FORWARD_ROWS(64);
+    launch((c.sq + forward_rows - 1) / forward_rows, c.h, c.b, [&] {
       (wide ? flash_forward_d128 : flash_forward_d64)(q.data(), k.data(), v.data(), mask.data(), classes.data(), o.data(),
                                                       lse.data(), c.h, c.kv, c.sq, c.sk, nqt, nkt, c.mb > 1, qs[0], qs[1],
                                                       qs[2], ks[0], ks[1], ks[2], ks[0], ks[1], ks[2], os[0], os[1], os[2],
                                                       ms[0], ms[1], ms[2], 1, scale);
     });
-    // D = rowsum(dO ⊙ O) in f32, in order, as flash.rs's delta kernel.
+    // D = rowsum(dO ⊙ O) by the delta kernel, checked against the same sum in f64.
+    const int delta_rows = 128 / (c.d / 8);
+    launch((c.b * c.h * c.sq + delta_rows - 1) / delta_rows, 1, 1, [&] {
+      (wide ? flash_delta_d128 : flash_delta_d64)(o.data(), g.data(), delta.data(), c.b, c.h, c.sq, os[0], os[1], os[2],
+                                                  qs[0], qs[1], qs[2]);
+    });
+    Error edelta;
     for (int b = 0; b < c.b; ++b)
       for (int h = 0; h < c.h; ++h)
         for (int i = 0; i < c.sq; ++i) {
-          float sum = 0;
+          double sum = 0;
           for (int e = 0; e < c.d; ++e)
-            sum += bf16_to_f32(o[b * os[0] + h * os[1] + i * os[2] + e]) * bf16_to_f32(g[b * qs[0] + h * qs[1] + i * qs[2] + e]);
-          delta[(size_t(b) * c.h + h) * c.sq + i] = sum;
+            sum += double(bf16_to_f32(o[b * os[0] + h * os[1] + i * os[2] + e])) *
+                   bf16_to_f32(g[b * qs[0] + h * qs[1] + i * qs[2] + e]);
+          edelta.add(delta[(size_t(b) * c.h + h) * c.sq + i], sum);
         }
-    launch(nqt, c.h, c.b, [&] {
+    const int dq_rows = wide ? DQ_ROWS(128) : DQ_ROWS(64);
+    launch((c.sq + dq_rows - 1) / dq_rows, c.h, c.b, [&] {
       (wide ? flash_dq_d128 : flash_dq_d64)(q.data(), k.data(), v.data(), g.data(), lse.data(), delta.data(), mask.data(),
                                             classes.data(), dq.data(), c.h, c.kv, c.sq, c.sk, nqt, nkt, c.mb > 1, qs[0],
                                             qs[1], qs[2], ks[0], ks[1], ks[2], ks[0], ks[1], ks[2], qs[0], qs[1], qs[2],
@@ -315,12 +377,12 @@ int main() {
             edk.add(at(dk, got), dk_ref[ref]);
             edv.add(at(dv, got), dv_ref[ref]);
           }
-    const bool finite = eo.finite && else_.finite && edq.finite && edk.finite && edv.finite;
+    const bool finite = eo.finite && else_.finite && edelta.finite && edq.finite && edk.finite && edv.finite;
     const double worst = std::max({eo.rel(), edq.rel(), edk.rel(), edv.rel()});
-    const bool held = finite && worst <= 1e-2 && else_.rel() <= 1e-3;
+    const bool held = finite && worst <= 1e-2 && else_.rel() <= 1e-3 && edelta.rel() <= 1e-5;
     ok = ok && held;
-    std::printf("%-40s o %.2e lse %.2e dq %.2e dk %.2e dv %.2e%s\n", c.name, eo.rel(), else_.rel(), edq.rel(), edk.rel(),
-                edv.rel(), held ? "" : (finite ? "  FAILED" : "  NON-FINITE"));
+    std::printf("%-40s o %.2e lse %.2e delta %.2e dq %.2e dk %.2e dv %.2e%s\n", c.name, eo.rel(), else_.rel(),
+                edelta.rel(), edq.rel(), edk.rel(), edv.rel(), held ? "" : (finite ? "  FAILED" : "  NON-FINITE"));
   }
   return ok ? 0 : 1;
 }

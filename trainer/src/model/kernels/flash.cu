@@ -3,16 +3,19 @@
 // cannot go. cubecl's matrix-unit fragments hide which lane holds which element, so its kernels
 // store every score tile to shared memory for the softmax and read it back for the next
 // product. Here the products are PTX `mma.sync.m16n8k16` with the documented fragment layout:
-// a warp's 16 rows stay in registers (S, P, dP, dS and the output accumulators), row
+// a warp's score rows stay in registers (S, P, dP, dS and the output accumulators), row
 // reductions are quad shuffles, and an accumulator's registers become the next product's A
-// fragment in place. Only the streamed tiles pass through shared memory.
+// fragment in place. The operands sit in shared memory, read as fragments by ldmatrix: a
+// cube's own rows (Q, dO; K, V for dK/dV) loaded once, the streamed tiles through two buffers
+// by cp.async, the next tile loading while the current one is used (round 23's profile: the
+// kernels waited on their global loads most of the time).
 //
 // Same contracts as flash.rs's kernels: q [b, h, sq, D], k and v [b, kvh, sk, D], dO like q
-// (bf16, the last stride 1), a mask read only on tiles classed mixed, tile classes
-// [mb, nqt, nkt] for 64 × 64 tiles; the forward writes o (bf16, any strides with the last 1) and
-// lse [b, h, sq] (f32; lse 0 and o 0 on rows with no visible key); the backward takes lse and
-// D = rowsum(dO ⊙ O) [b, h, sq] (f32) and writes dq, dk, dv (bf16). No headers: NVRTC's
-// built-ins only.
+// (bf16, the last stride 1, rows 16-byte aligned), a mask read only on tiles classed mixed,
+// tile classes [mb, nqt, nkt] for 64 × 64 tiles; the forward writes o (bf16, any strides with
+// the last 1) and lse [b, h, sq] (f32; lse 0 and o 0 on rows with no visible key); the backward
+// takes lse and D = rowsum(dO ⊙ O) [b, h, sq] (f32) and writes dq, dk, dv (bf16). No headers:
+// NVRTC's built-ins only.
 
 typedef unsigned short bf16_t;
 typedef unsigned int u32;
@@ -21,7 +24,8 @@ typedef unsigned int u32;
 #define BC 64
 #define WARPS 4
 // TILE_BLOCKED and TILE_MIXED come from flash_plan.rs, as -D options.
-#define MASKED -1.0e30f
+// −∞ for masked scores (no header: NVRTC's built-ins only).
+#define NEG_INF (-__int_as_float(0x7f800000))
 
 // The PTX helpers; tests/reference/flash_emulated.cpp gives host forms of the same
 // contracts, which is how this file is checked without a GPU.
@@ -55,6 +59,34 @@ __device__ __forceinline__ void ldmatrix_x4_trans(u32* r, const bf16_t* p) {
                : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
                : "r"(shared_address(p)));
 }
+
+// Four 8 × 8 bf16 matrices as they lie: lane L gives the address of row L % 8 of matrix L / 8;
+// register i then holds matrix i's row L / 4, columns 2·(L % 4) and +1 (lower column low).
+__device__ __forceinline__ void ldmatrix_x4(u32* r, const bf16_t* p) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];"
+               : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+               : "r"(shared_address(p)));
+}
+
+// 16 bytes from global to shared memory without passing through registers (sm_80's cp.async);
+// `bytes` 0 writes zeros and reads nothing. The copy lands after cp_async_wait_all.
+__device__ __forceinline__ void cp_async16(void* dst, const void* src, int bytes) {
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;" ::"r"(shared_address(dst)), "l"(src), "r"(bytes));
+}
+// 4 bytes likewise (for f32 rows with no 16-byte alignment); `bytes` 0 writes a zero.
+__device__ __forceinline__ void cp_async4(void* dst, const void* src, int bytes) {
+  asm volatile("cp.async.ca.shared.global [%0], [%1], 4, %2;" ::"r"(shared_address(dst)), "l"(src), "r"(bytes));
+}
+__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;"); }
+// Waits for every copy this unit issued (the cube's copies need a __syncthreads after).
+__device__ __forceinline__ void cp_async_wait_all() { asm volatile("cp.async.wait_group 0;" ::: "memory"); }
+
+// 2^x, the unit's approximation (what exp becomes under --use_fast_math; 2 ulp).
+__device__ __forceinline__ float fast_exp2(float x) {
+  float r;
+  asm("ex2.approx.ftz.f32 %0, %1;" : "=f"(r) : "f"(x));
+  return r;
+}
 #endif
 
 __device__ __forceinline__ float quad_max(float x) {
@@ -67,38 +99,32 @@ __device__ __forceinline__ float quad_sum(float x) {
   return x + __shfl_xor_sync(0xffffffffu, x, 2);
 }
 
-// Rows row0..row0 + 64 of a [len, D] matrix at `src` (row stride rs, 16-byte aligned rows) into
-// `dst` [64][D + 8]; rows at or past len become zeros. All units of the cube take part.
-template <int D>
-__device__ __forceinline__ void load_tile(bf16_t* dst, const bf16_t* src, int row0, int len, long long rs) {
-  for (int idx = threadIdx.x; idx < 64 * (D / 8); idx += WARPS * 32) {
+// Rows row0..row0 + ROWS of a [len, D] matrix at `src` (row stride rs, 16-byte aligned rows)
+// into `dst` [ROWS][D + 8] by cp.async; rows at or past len become zeros. All units take part;
+// the rows land after cp_async_wait_all and a __syncthreads.
+template <int D, int ROWS>
+__device__ __forceinline__ void load_tile_async(bf16_t* dst, const bf16_t* src, int row0, int len, long long rs) {
+#pragma unroll
+  for (int idx = threadIdx.x; idx < ROWS * (D / 8); idx += WARPS * 32) {
     const int r = idx / (D / 8), c = (idx % (D / 8)) * 8;
-    uint4 x = make_uint4(0u, 0u, 0u, 0u);
-    if (row0 + r < len) x = *(const uint4*)(src + (long long)(row0 + r) * rs + c);
-    *(uint4*)(dst + r * (D + 8) + c) = x;
+    const bool in = row0 + r < len;
+    cp_async16(dst + r * (D + 8) + c, in ? src + (long long)(row0 + r) * rs + c : src, in ? 16 : 0);
   }
 }
 
-// An A fragment (rows base + g, base + g + 8; columns 16kk + 2t, +8) of a [rows][D + 8] tile.
+// The A fragment of rows base..base + 16, columns 16kk..16kk + 16 of a [rows][D + 8] tile in
+// shared memory, by one ldmatrix: matrices (rows 0-7 | 8-15) × (columns 0-7 | 8-15), rows first.
 template <int D>
-__device__ __forceinline__ void a_fragment(u32* a, const bf16_t* tile, int base, int kk, int g, int t) {
-  const bf16_t* p0 = tile + (base + g) * (D + 8) + kk * 16 + 2 * t;
-  const bf16_t* p1 = p0 + 8 * (D + 8);
-  a[0] = *(const u32*)p0;
-  a[1] = *(const u32*)p1;
-  a[2] = *(const u32*)(p0 + 8);
-  a[3] = *(const u32*)(p1 + 8);
+__device__ __forceinline__ void a_fragment_ldm(u32* a, const bf16_t* tile, int base, int kk, int lane) {
+  ldmatrix_x4(a, tile + (base + (lane & 7) + ((lane >> 3) & 1) * 8) * (D + 8) + kk * 16 + (lane >> 4) * 8);
 }
 
-// An A fragment (rows r0 and r1 = r0 + 8 of the warp; columns 16kk + 2t, +8) read straight from
-// a [len, D] matrix in global memory at row stride rs; rows at or past len read as zeros.
-__device__ __forceinline__ void a_fragment_global(u32* a, const bf16_t* m, int r0, int r1, int len, long long rs, int kk,
-                                                  int t) {
-  const int c = kk * 16 + 2 * t;
-  a[0] = r0 < len ? *(const u32*)(m + r0 * rs + c) : 0u;
-  a[1] = r1 < len ? *(const u32*)(m + r1 * rs + c) : 0u;
-  a[2] = r0 < len ? *(const u32*)(m + r0 * rs + c + 8) : 0u;
-  a[3] = r1 < len ? *(const u32*)(m + r1 * rs + c + 8) : 0u;
+// The B fragments of key tiles n0..n0 + 8 and n0 + 8..n0 + 16 against columns 16kk..16kk + 16
+// of a [keys][D + 8] tile (B[k][n] = tile[n][k], the row-major K or V of S = Q Kᵀ): registers
+// 0, 1 the first tile's, 2, 3 the second's.
+template <int D>
+__device__ __forceinline__ void b_fragments_ldm(u32* b, const bf16_t* tile, int n0, int kk, int lane) {
+  ldmatrix_x4(b, tile + (n0 + (lane & 7) + (lane >> 4) * 8) * (D + 8) + kk * 16 + ((lane >> 3) & 1) * 8);
 }
 
 // The A fragment of 16 columns held as two 16 × 8 accumulator tiles `lo` and `hi` (columns
@@ -125,67 +151,6 @@ __device__ __forceinline__ void store_rows(bf16_t* m, const float (*acc)[4], int
   }
 }
 
-// Where a query-tile cube (the forward's and dQ's grid) works: query tile blockIdx.x (the last
-// first: causal rows there see the most keys), head blockIdx.y, batch row blockIdx.z; lane
-// (g = lane / 4, t = lane % 4) of warp w holds query rows r0 = 16w + g and r1 = r0 + 8 of it.
-struct QueryCube {
-  int qt, h, b, kvh, lane, g, t, r0, r1;
-};
-
-__device__ __forceinline__ QueryCube query_cube(int nqt, int heads, int kv_heads) {
-  QueryCube c;
-  c.qt = nqt - 1 - (int)blockIdx.x;
-  c.h = blockIdx.y;
-  c.b = blockIdx.z;
-  c.kvh = c.h / (heads / kv_heads);
-  c.lane = threadIdx.x & 31;
-  c.g = c.lane >> 2;
-  c.t = c.lane & 3;
-  c.r0 = c.qt * BR + (threadIdx.x >> 5) * 16 + c.g;
-  c.r1 = c.r0 + 8;
-  return c;
-}
-
-// acc[j] += a · tile[j·8 .. j·8 + 8]ᵀ for the 8 column tiles of a 64-row [64][D + 8] tile: the
-// warp's 16 rows (A fragments `a`, d in chunks of 16) against every row of `tile`, whose B
-// registers are neighbouring dims of one of its rows; and the same for acc2, a2, tile2 unless
-// acc2 is null (interleaved: two separate passes make ptxas spill at d 64).
-template <int D>
-__device__ __forceinline__ void rows_times_tiles(float (*acc)[4], const u32 (*a)[4], const bf16_t* tile,
-                                                 float (*acc2)[4], const u32 (*a2)[4], const bf16_t* tile2, int g,
-                                                 int t) {
-#pragma unroll
-  for (int j = 0; j < 8; ++j) {
-    const bf16_t* r = tile + (j * 8 + g) * (D + 8) + 2 * t;
-    const bf16_t* r2 = acc2 ? tile2 + (j * 8 + g) * (D + 8) + 2 * t : nullptr;
-#pragma unroll
-    for (int kk = 0; kk < D / 16; ++kk) {
-      mma_bf16(acc[j], a[kk], *(const u32*)(r + kk * 16), *(const u32*)(r + kk * 16 + 8));
-      if (acc2) mma_bf16(acc2[j], a2[kk], *(const u32*)(r2 + kk * 16), *(const u32*)(r2 + kk * 16 + 8));
-    }
-  }
-}
-
-// acc += h · tile for the warp's 16 × 64 matrix h held as 8 accumulator tiles (rounded to bf16
-// and repacked in place as A fragments, 16 columns at a time) and a [64][D + 8] tile, whose B
-// fragments (two neighbouring rows at one column) come transposed by ldmatrix.
-template <int D>
-__device__ __forceinline__ void held_times_tile(float (*acc)[4], const float (*h)[4], const bf16_t* tile, int lane) {
-#pragma unroll
-  for (int kc = 0; kc < 4; ++kc) {
-    u32 a[4];
-    a_from_accumulators(a, h[2 * kc], h[2 * kc + 1]);
-    const bf16_t* r = tile + (kc * 16 + ((lane >> 3) & 1) * 8 + (lane & 7)) * (D + 8) + (lane >> 4) * 8;
-#pragma unroll
-    for (int n = 0; n < D / 8; n += 2) {
-      u32 b4[4];
-      ldmatrix_x4_trans(b4, r + n * 8);
-      mma_bf16(acc[n], a, b4[0], b4[1]);
-      mma_bf16(acc[n + 1], a, b4[2], b4[3]);
-    }
-  }
-}
-
 // Whether query i sees key j: inside both lengths and, on a mixed tile, not blocked by the
 // mask (as flash.rs's `visible`). `mb` is the batch row's mask, ms1 / ms2 its element strides.
 __device__ __forceinline__ bool visible(const unsigned char* mb, int mask_bytes, long long ms1, long long ms2, int i,
@@ -196,10 +161,134 @@ __device__ __forceinline__ bool visible(const unsigned char* mb, int mask_bytes,
   return (mask_bytes == 1 ? (u32)mb[at] : ((const u32*)mb)[at]) == 0u;
 }
 
-// One cube: query tile blockIdx.x (the last first: causal rows there see the most keys), head
-// blockIdx.y, batch row blockIdx.z. Warp w owns query rows 16w..16w+16 of the tile; lane
-// (g = lane / 4, t = lane % 4) holds rows g and g + 8 of them, columns 2t, 2t + 1 of every
-// 8-wide accumulator tile.
+#ifndef FLASH_DYNAMIC_SHARED
+#define FLASH_DYNAMIC_SHARED(name) extern __shared__ __align__(16) unsigned char name[]
+#endif
+
+// log2(e): the kernels take e^x as 2^(x·log2 e), folding the factor into the scale.
+#define LOG2E 1.4426950408889634f
+
+// Query rows a forward cube and a dQ cube take at head dim D (flash_plan.rs's NvrtcRows, as -D
+// options): MT = rows / 64 slices of 16 per warp. Dynamic shared memory: the forward's Q rows
+// and two K and two V tiles (the next pair loads while the current one is used); dQ's Q and dO
+// rows and the same; dK/dV's K and V tiles and two buffers of a query tile's Q and dO rows and
+// their lse and D.
+#if !defined(FORWARD_ROWS_64) || !defined(FORWARD_ROWS_128) || !defined(DQ_ROWS_64) || !defined(DQ_ROWS_128)
+#error "flash.cu takes FORWARD_ROWS_64, FORWARD_ROWS_128, DQ_ROWS_64 and DQ_ROWS_128 (flash_plan.rs: NvrtcRows::defines)"
+#endif
+#define FORWARD_ROWS(D) ((D) == 64 ? FORWARD_ROWS_64 : FORWARD_ROWS_128)
+#define FORWARD_MT(D) (FORWARD_ROWS(D) / (16 * WARPS))
+#define FORWARD_SHARED_BYTES(D) ((FORWARD_ROWS(D) + 4 * BC) * ((D) + 8) * 2)
+#define DQ_ROWS(D) ((D) == 64 ? DQ_ROWS_64 : DQ_ROWS_128)
+#define DQ_MT(D) (DQ_ROWS(D) / (16 * WARPS))
+#define DQ_SHARED_BYTES(D) ((2 * DQ_ROWS(D) + 4 * BC) * ((D) + 8) * 2)
+#define DKV_SHARED_BYTES(D) ((2 * BC + 4 * BR) * ((D) + 8) * 2 + 4 * BR * 4)
+
+// Whether any query tile of the class rows ct0..ct1 sees key tile kt (the cube's rows span
+// them; a cube loads a key tile when one of its warps needs it).
+__device__ __forceinline__ bool any_open(const u32* classes, int ct0, int ct1, int nkt, int kt) {
+  bool open = false;
+  for (int ct = ct0; ct < ct1; ++ct) open = open || classes[ct * nkt + kt] != TILE_BLOCKED;
+  return open;
+}
+
+// Where a query-block cube (the forward's and dQ's grid, ROWS rows a cube) works: block qb
+// (blockIdx.x, the last first: causal rows there see the most keys), head h (blockIdx.y), batch
+// row b (blockIdx.z); warp w owns rows w0..w0 + 16·MT of the block, whose first row is q0; lane
+// (g = lane / 4, t = lane % 4) holds rows g and g + 8 of each 16-row slice. ct0..ct1 are the
+// 64-row class tiles the cube spans, ctw the warp's (past nqt: no rows, nothing to do).
+struct QueryBlock {
+  int qb, h, b, kvh, warp, lane, g, t, q0, w0, ct0, ct1, ctw;
+};
+
+template <int ROWS, int MT>
+__device__ __forceinline__ QueryBlock query_block(int sq, int heads, int kv_heads, int nqt) {
+  QueryBlock c;
+  c.qb = (sq + ROWS - 1) / ROWS - 1 - (int)blockIdx.x;
+  c.h = blockIdx.y;
+  c.b = blockIdx.z;
+  c.kvh = c.h / (heads / kv_heads);
+  c.warp = threadIdx.x >> 5;
+  c.lane = threadIdx.x & 31;
+  c.g = c.lane >> 2;
+  c.t = c.lane & 3;
+  c.q0 = c.qb * ROWS;
+  c.w0 = c.warp * 16 * MT;
+  c.ct0 = c.q0 / 64;
+  c.ct1 = min(nqt, (c.q0 + ROWS + 63) / 64);
+  c.ctw = (c.q0 + c.w0) / 64;
+  return c;
+}
+
+// The K and V tiles a query-block cube streams: the key tiles one of its class tiles sees, in
+// order, each pair into buffer 0 or 1 ([2][BC][D + 8] each) by cp.async.
+struct KvStream {
+  const bf16_t* k;
+  const bf16_t* v;
+  bf16_t* ks;
+  bf16_t* vs;
+  const u32* class_rows;
+  int ct0, ct1, nkt, sk;
+  long long ks2, vs2;
+};
+
+// The stream of cube c's key/value head (k and v at [b, kvh]) into ks_ and vs_.
+__device__ __forceinline__ KvStream kv_stream(const QueryBlock& c, const bf16_t* k, const bf16_t* v, bf16_t* ks_,
+                                              bf16_t* vs_, const u32* class_rows, int nkt, int sk, long long ks0,
+                                              long long ks1, long long ks2, long long vs0, long long vs1,
+                                              long long vs2) {
+  return KvStream{k + c.b * ks0 + c.kvh * ks1, v + c.b * vs0 + c.kvh * vs1, ks_, vs_, class_rows, c.ct0, c.ct1, nkt,
+                  sk, ks2, vs2};
+}
+
+// The first key tile from kt on that the cube loads (nkt when none is left).
+__device__ __forceinline__ int next_open(const KvStream& st, int kt) {
+  while (kt < st.nkt && !any_open(st.class_rows, st.ct0, st.ct1, st.nkt, kt)) ++kt;
+  return kt;
+}
+
+// Key tile kt's K and V into buffer `buf` (nothing past the last), and the copy group closed.
+template <int D>
+__device__ __forceinline__ void load_kv(const KvStream& st, int kt, int buf) {
+  if (kt < st.nkt) {
+    load_tile_async<D, BC>(st.ks + buf * BC * (D + 8), st.k, kt * BC, st.sk, st.ks2);
+    load_tile_async<D, BC>(st.vs + buf * BC * (D + 8), st.v, kt * BC, st.sk, st.vs2);
+  }
+  cp_async_commit();
+}
+
+// acc[mi] += h[mi] · tile for each of a warp's MT slices: h a 16 × 64 matrix held as 8
+// accumulator tiles (rounded to bf16 and repacked in place as A fragments, 16 columns at a
+// time), tile [64][D + 8], whose B fragments (two neighbouring rows at one column) come
+// transposed by ldmatrix: P V in the forward, dS K in dQ.
+template <int D, int MT>
+__device__ __forceinline__ void slices_times_tile(float (*acc)[D / 8][4], const float (*h)[BC / 8][4],
+                                                  const bf16_t* tile, int lane) {
+#pragma unroll
+  for (int kc = 0; kc < BC / 16; ++kc) {
+    u32 a[MT][4];
+#pragma unroll
+    for (int mi = 0; mi < MT; ++mi) a_from_accumulators(a[mi], h[mi][2 * kc], h[mi][2 * kc + 1]);
+    const bf16_t* r = tile + (kc * 16 + ((lane >> 3) & 1) * 8 + (lane & 7)) * (D + 8) + (lane >> 4) * 8;
+#pragma unroll
+    for (int n = 0; n < D / 8; n += 2) {
+      u32 b4[4];
+      ldmatrix_x4_trans(b4, r + n * 8);
+#pragma unroll
+      for (int mi = 0; mi < MT; ++mi) {
+        mma_bf16(acc[mi][n], a[mi], b4[0], b4[1]);
+        mma_bf16(acc[mi][n + 1], a[mi], b4[2], b4[3]);
+      }
+    }
+  }
+}
+
+// One cube: query rows FORWARD_ROWS · x.. of block blockIdx.x (the last first: causal rows
+// there see the most keys), head blockIdx.y, batch row blockIdx.z. Warp w owns 16·MT rows of
+// them, in MT slices of 16; lane (g = lane / 4, t = lane % 4) holds rows g and g + 8 of each
+// slice, columns 2t, 2t + 1 of every 8-wide accumulator tile. Q stays in shared memory (its A
+// fragments by ldmatrix per key tile, as FlashAttention-2 keeps it); K and V tiles stream
+// through two buffers by cp.async, the next pair loading while the current one is used.
 template <int D>
 __device__ __forceinline__ void flash_forward(
     const bf16_t* __restrict__ q, const bf16_t* __restrict__ k, const bf16_t* __restrict__ v,
@@ -208,95 +297,146 @@ __device__ __forceinline__ void flash_forward(
     long long qs0, long long qs1, long long qs2, long long ks0, long long ks1, long long ks2, long long vs0,
     long long vs1, long long vs2, long long os0, long long os1, long long os2, long long ms0, long long ms1,
     long long ms2, int mask_bytes, float scale) {
-  constexpr int LDS = D + 8;  // a row of 16-byte chunks plus one: conflict-free fragment reads
-  __shared__ __align__(16) bf16_t ks_[BC * LDS];
-  __shared__ __align__(16) bf16_t vs_[BC * LDS];
+  constexpr int LDS = D + 8;  // a row of 16-byte chunks plus one: conflict-free ldmatrix rows
+  constexpr int MT = FORWARD_MT(D), ROWS = FORWARD_ROWS(D);
+  FLASH_DYNAMIC_SHARED(shared);
+  bf16_t* qs_ = (bf16_t*)shared;
+  bf16_t* ks_ = qs_ + ROWS * LDS;  // [2][BC][LDS]
+  bf16_t* vs_ = ks_ + 2 * BC * LDS;
 
-  const QueryCube cube = query_cube(nqt, heads, kv_heads);
-  const int qt = cube.qt, h = cube.h, b = cube.b, kvh = cube.kvh, lane = cube.lane, g = cube.g, t = cube.t;
-  const int r0 = cube.r0, r1 = cube.r1;
-  const bf16_t* qb = q + b * qs0 + h * qs1;
-  const bf16_t* kb = k + b * ks0 + kvh * ks1;
-  const bf16_t* vb = v + b * vs0 + kvh * vs1;
+  const QueryBlock c = query_block<ROWS, MT>(sq, heads, kv_heads, nqt);
+  const int h = c.h, b = c.b, lane = c.lane, g = c.g, t = c.t, q0 = c.q0, w0 = c.w0, ctw = c.ctw;
   const unsigned char* mb = mask + b * ms0 * mask_bytes;
-  const u32* class_row = classes + (classes_batched ? b * nqt * nkt : 0) + qt * nkt;
+  const u32* class_rows = classes + (classes_batched ? b * nqt * nkt : 0);
+  const KvStream st = kv_stream(c, k, v, ks_, vs_, class_rows, nkt, sk, ks0, ks1, ks2, vs0, vs1, vs2);
+  const float scale2 = scale * LOG2E;
 
-  // Q as A fragments, d in chunks of 16: registers 0/1 rows g/g+8 at columns 2t, 2 and 3 at 2t+8.
-  u32 qa[D / 16][4];
-#pragma unroll
-  for (int kk = 0; kk < D / 16; ++kk) a_fragment_global(qa[kk], qb, r0, r1, sq, qs2, kk, t);
-  float o[D / 8][4];
-#pragma unroll
-  for (int n = 0; n < D / 8; ++n) o[n][0] = o[n][1] = o[n][2] = o[n][3] = 0.0f;
-  float m0 = MASKED, m1 = MASKED, l0 = 0.0f, l1 = 0.0f;  // l: this lane's part of the row sum
+  load_tile_async<D, ROWS>(qs_, q + b * qs0 + h * qs1, q0, sq, qs2);
+  int kt = next_open(st, 0);
+  load_kv<D>(st, kt, 0);  // one copy group with Q's rows
 
-  for (int kt = 0; kt < nkt; ++kt) {
-    const u32 cls = class_row[kt];
-    if (cls == TILE_BLOCKED) continue;  // the same for the whole cube
-    const int k0 = kt * BC;
-    __syncthreads();  // the last tile's readers are done
-    load_tile<D>(ks_, kb, k0, sk, ks2);
-    load_tile<D>(vs_, vb, k0, sk, vs2);
-    __syncthreads();
-
-    // S = Q Kᵀ: B[k][n] = K[key n][dim k], so a B register is two neighbouring dims of a key row.
-    float s[BC / 8][4] = {};
-    rows_times_tiles<D>(s, qa, ks_, nullptr, nullptr, nullptr, g, t);
-
-    // Scale and mask (as flash.rs's `visible`), then the online softmax per row.
-    float mx0 = MASKED, mx1 = MASKED;
+  float o[MT][D / 8][4];
 #pragma unroll
-    for (int j = 0; j < BC / 8; ++j) {
+  for (int mi = 0; mi < MT; ++mi)
 #pragma unroll
-      for (int e = 0; e < 2; ++e) {
-        const int col = k0 + j * 8 + 2 * t + e;
-        s[j][e] = visible(mb, mask_bytes, ms1, ms2, r0, col, sq, sk, cls) ? s[j][e] * scale : MASKED;
-        s[j][2 + e] = visible(mb, mask_bytes, ms1, ms2, r1, col, sq, sk, cls) ? s[j][2 + e] * scale : MASKED;
-        mx0 = fmaxf(mx0, s[j][e]);
-        mx1 = fmaxf(mx1, s[j][2 + e]);
+    for (int n = 0; n < D / 8; ++n) o[mi][n][0] = o[mi][n][1] = o[mi][n][2] = o[mi][n][3] = 0.0f;
+  // Per slice and row (0: g, 1: g + 8): the running max of scale2 · S (−∞ while no key is
+  // visible), and this lane's part of the row sum.
+  float m[MT][2], l[MT][2];
+#pragma unroll
+  for (int mi = 0; mi < MT; ++mi) m[mi][0] = m[mi][1] = NEG_INF, l[mi][0] = l[mi][1] = 0.0f;
+
+  for (int buf = 0; kt < nkt; buf ^= 1) {
+    const int next = next_open(st, kt + 1);
+    cp_async_wait_all();
+    __syncthreads();  // tile kt has landed for every unit, and the other buffer's readers are done
+    load_kv<D>(st, next, buf ^ 1);
+
+    const u32 cls = ctw < nqt ? class_rows[ctw * nkt + kt] : TILE_BLOCKED;
+    if (cls != TILE_BLOCKED) {  // the same for the whole warp
+      const int k0 = kt * BC;
+      const bf16_t* kt_ = ks_ + buf * BC * LDS;
+      const bf16_t* vt_ = vs_ + buf * BC * LDS;
+      // S = Q Kᵀ: B[k][n] = K[key n][dim k], so K's rows give the B fragments as they lie.
+      float s[MT][BC / 8][4];
+#pragma unroll
+      for (int mi = 0; mi < MT; ++mi)
+#pragma unroll
+        for (int j = 0; j < BC / 8; ++j) s[mi][j][0] = s[mi][j][1] = s[mi][j][2] = s[mi][j][3] = 0.0f;
+#pragma unroll
+      for (int kk = 0; kk < D / 16; ++kk) {
+        u32 qa[MT][4];
+#pragma unroll
+        for (int mi = 0; mi < MT; ++mi) a_fragment_ldm<D>(qa[mi], qs_, w0 + 16 * mi, kk, lane);
+#pragma unroll
+        for (int j = 0; j < BC / 8; j += 2) {
+          u32 kb4[4];
+          b_fragments_ldm<D>(kb4, kt_, j * 8, kk, lane);
+#pragma unroll
+          for (int mi = 0; mi < MT; ++mi) {
+            mma_bf16(s[mi][j], qa[mi], kb4[0], kb4[1]);
+            mma_bf16(s[mi][j + 1], qa[mi], kb4[2], kb4[3]);
+          }
+        }
       }
-    }
-    const float mn0 = fmaxf(m0, quad_max(mx0)), mn1 = fmaxf(m1, quad_max(mx1));
-    const float alpha0 = __expf(m0 - mn0), alpha1 = __expf(m1 - mn1);
-    m0 = mn0;
-    m1 = mn1;
-    float sum0 = 0.0f, sum1 = 0.0f;
+      // Mask (a mixed tile, or keys past sk: rows past sq are never stored) to −∞, in a pass
+      // of its own so that the softmax below has no branch per element.
+      if (cls == TILE_MIXED || k0 + BC > sk) {
 #pragma unroll
-    for (int j = 0; j < BC / 8; ++j) {
+        for (int mi = 0; mi < MT; ++mi) {
+          const int r0 = q0 + w0 + 16 * mi + g, r1 = r0 + 8;
 #pragma unroll
-      for (int e = 0; e < 2; ++e) {
-        s[j][e] = s[j][e] > -1.0e29f ? __expf(s[j][e] - mn0) : 0.0f;
-        s[j][2 + e] = s[j][2 + e] > -1.0e29f ? __expf(s[j][2 + e] - mn1) : 0.0f;
-        sum0 += s[j][e];
-        sum1 += s[j][2 + e];
+          for (int j = 0; j < BC / 8; ++j)
+#pragma unroll
+            for (int e = 0; e < 2; ++e) {
+              const int col = k0 + j * 8 + 2 * t + e;
+              if (!visible(mb, mask_bytes, ms1, ms2, r0, col, sq, sk, cls)) s[mi][j][e] = NEG_INF;
+              if (!visible(mb, mask_bytes, ms1, ms2, r1, col, sq, sk, cls)) s[mi][j][2 + e] = NEG_INF;
+            }
+        }
       }
-    }
-    l0 = l0 * alpha0 + sum0;
-    l1 = l1 * alpha1 + sum1;
+      // The online softmax per row, in base 2. A row with no visible key so far has max −∞:
+      // its terms are then taken against 0 (FlashAttention's check), which makes them 0.
 #pragma unroll
-    for (int n = 0; n < D / 8; ++n) {
-      o[n][0] *= alpha0;
-      o[n][1] *= alpha0;
-      o[n][2] *= alpha1;
-      o[n][3] *= alpha1;
+      for (int mi = 0; mi < MT; ++mi) {
+        float mx0 = NEG_INF, mx1 = NEG_INF;
+#pragma unroll
+        for (int j = 0; j < BC / 8; ++j)
+#pragma unroll
+          for (int e = 0; e < 2; ++e) {
+            mx0 = fmaxf(mx0, s[mi][j][e]);
+            mx1 = fmaxf(mx1, s[mi][j][2 + e]);
+          }
+        const float mn0 = fmaxf(m[mi][0], quad_max(mx0) * scale2), mn1 = fmaxf(m[mi][1], quad_max(mx1) * scale2);
+        const float base0 = mn0 == NEG_INF ? 0.0f : mn0, base1 = mn1 == NEG_INF ? 0.0f : mn1;
+        const float alpha0 = fast_exp2(m[mi][0] - base0), alpha1 = fast_exp2(m[mi][1] - base1);
+        m[mi][0] = mn0;
+        m[mi][1] = mn1;
+        float sum0 = 0.0f, sum1 = 0.0f;
+#pragma unroll
+        for (int j = 0; j < BC / 8; ++j)
+#pragma unroll
+          for (int e = 0; e < 2; ++e) {
+            s[mi][j][e] = fast_exp2(fmaf(s[mi][j][e], scale2, -base0));
+            s[mi][j][2 + e] = fast_exp2(fmaf(s[mi][j][2 + e], scale2, -base1));
+            sum0 += s[mi][j][e];
+            sum1 += s[mi][j][2 + e];
+          }
+        l[mi][0] = l[mi][0] * alpha0 + sum0;
+        l[mi][1] = l[mi][1] * alpha1 + sum1;
+#pragma unroll
+        for (int n = 0; n < D / 8; ++n) {
+          o[mi][n][0] *= alpha0;
+          o[mi][n][1] *= alpha0;
+          o[mi][n][2] *= alpha1;
+          o[mi][n][3] *= alpha1;
+        }
+      }
+      // O += P V, 16 keys at a time: S's accumulators of key tiles 2c and 2c + 1 are P's A
+      // fragment.
+      slices_times_tile<D, MT>(o, s, vt_, lane);
     }
-
-    // O += P V, 16 keys at a time: S's accumulators of key tiles 2c and 2c + 1 are P's A
-    // fragment; V's B fragments (two neighbouring keys of a dim) come transposed by ldmatrix.
-    held_times_tile<D>(o, s, vs_, lane);
+    kt = next;
   }
 
-  l0 = quad_sum(l0);
-  l1 = quad_sum(l1);
-  const float inv0 = l0 > 0.0f ? 1.0f / l0 : 0.0f, inv1 = l1 > 0.0f ? 1.0f / l1 : 0.0f;
-  store_rows<D>(out + b * os0 + h * os1, o, r0, r1, sq, os2, inv0, inv1, t);
-  if (t == 0 && r0 < sq) lse[((long long)b * heads + h) * sq + r0] = l0 > 0.0f ? m0 + logf(l0) : 0.0f;
-  if (t == 0 && r1 < sq) lse[((long long)b * heads + h) * sq + r1] = l1 > 0.0f ? m1 + logf(l1) : 0.0f;
+  // lse in base e: m is the max of scale · S times log2 e.
+  bf16_t* ob = out + b * os0 + h * os1;
+#pragma unroll
+  for (int mi = 0; mi < MT; ++mi) {
+    const int r0 = q0 + w0 + 16 * mi + g, r1 = r0 + 8;
+    const float l0 = quad_sum(l[mi][0]), l1 = quad_sum(l[mi][1]);
+    const float inv0 = l0 > 0.0f ? 1.0f / l0 : 0.0f, inv1 = l1 > 0.0f ? 1.0f / l1 : 0.0f;
+    store_rows<D>(ob, o[mi], r0, r1, sq, os2, inv0, inv1, t);
+    const float ln2 = 0.6931471805599453f;
+    if (t == 0 && r0 < sq) lse[((long long)b * heads + h) * sq + r0] = l0 > 0.0f ? (m[mi][0] + log2f(l0)) * ln2 : 0.0f;
+    if (t == 0 && r1 < sq) lse[((long long)b * heads + h) * sq + r1] = l1 > 0.0f ? (m[mi][1] + log2f(l1)) * ln2 : 0.0f;
+  }
 }
 
-// dQ of one query tile (grid as the forward's): Q and dO as A fragments in registers, K and V
-// tiles streamed; per key tile S = Q Kᵀ, P = e^(scale·S − lse), dP = dO Vᵀ, dS = P ⊙ (dP − D)
-// (bf16, as the cube kernel rounds it), dQ += dS K; dQ · scale at the end.
+// dQ of one query block (grid as the forward's, DQ_ROWS rows a cube): Q and dO rows in shared
+// memory, K and V tiles streamed through two buffers by cp.async; per key tile S = Q Kᵀ,
+// P = 2^(scale·log2e·S − lse·log2e), dP = dO Vᵀ, dS = P ⊙ (dP − D) (bf16, as the cube kernel
+// rounds it), dQ += dS K; dQ · scale at the end.
 template <int D>
 __device__ __forceinline__ void flash_dq(
     const bf16_t* __restrict__ q, const bf16_t* __restrict__ k, const bf16_t* __restrict__ v,
@@ -307,77 +447,125 @@ __device__ __forceinline__ void flash_dq(
     long long gs1, long long gs2, long long os0, long long os1, long long os2, long long ms0, long long ms1,
     long long ms2, int mask_bytes, float scale) {
   constexpr int LDS = D + 8;
-  __shared__ __align__(16) bf16_t ks_[BC * LDS];
-  __shared__ __align__(16) bf16_t vs_[BC * LDS];
+  constexpr int MT = DQ_MT(D), ROWS = DQ_ROWS(D);
+  FLASH_DYNAMIC_SHARED(shared);
+  bf16_t* qs_ = (bf16_t*)shared;
+  bf16_t* gs_ = qs_ + ROWS * LDS;
+  bf16_t* ks_ = gs_ + ROWS * LDS;  // [2][BC][LDS]
+  bf16_t* vs_ = ks_ + 2 * BC * LDS;
 
-  const QueryCube cube = query_cube(nqt, heads, kv_heads);
-  const int qt = cube.qt, h = cube.h, b = cube.b, kvh = cube.kvh, lane = cube.lane, g = cube.g, t = cube.t;
-  const int r0 = cube.r0, r1 = cube.r1;
-  const bf16_t* qb = q + b * qs0 + h * qs1;
-  const bf16_t* gb = grad + b * gs0 + h * gs1;
-  const bf16_t* kb = k + b * ks0 + kvh * ks1;
-  const bf16_t* vb = v + b * vs0 + kvh * vs1;
+  const QueryBlock c = query_block<ROWS, MT>(sq, heads, kv_heads, nqt);
+  const int h = c.h, b = c.b, lane = c.lane, g = c.g, t = c.t, q0 = c.q0, w0 = c.w0, ctw = c.ctw;
   const unsigned char* mb = mask + b * ms0 * mask_bytes;
-  const u32* class_row = classes + (classes_batched ? b * nqt * nkt : 0) + qt * nkt;
+  const u32* class_rows = classes + (classes_batched ? b * nqt * nkt : 0);
+  const KvStream st = kv_stream(c, k, v, ks_, vs_, class_rows, nkt, sk, ks0, ks1, ks2, vs0, vs1, vs2);
+  const float scale2 = scale * LOG2E;
 
-  u32 qa[D / 16][4], ga[D / 16][4];
-#pragma unroll
-  for (int kk = 0; kk < D / 16; ++kk) {
-    a_fragment_global(qa[kk], qb, r0, r1, sq, qs2, kk, t);
-    a_fragment_global(ga[kk], gb, r0, r1, sq, gs2, kk, t);
-  }
+  load_tile_async<D, ROWS>(qs_, q + b * qs0 + h * qs1, q0, sq, qs2);
+  load_tile_async<D, ROWS>(gs_, grad + b * gs0 + h * gs1, q0, sq, gs2);
+  int kt = next_open(st, 0);
+  load_kv<D>(st, kt, 0);  // one copy group with Q's and dO's rows
+
+  // Per slice and row (0: g, 1: g + 8): lse · log2 e and D (rows past sq: 0, which makes their
+  // dS 0).
+  float lse2[MT][2], dlt[MT][2];
   const long long stat = ((long long)b * heads + h) * sq;
-  const float lse0 = r0 < sq ? lse[stat + r0] : 0.0f, lse1 = r1 < sq ? lse[stat + r1] : 0.0f;
-  const float delta0 = r0 < sq ? delta[stat + r0] : 0.0f, delta1 = r1 < sq ? delta[stat + r1] : 0.0f;
-  float acc[D / 8][4];
 #pragma unroll
-  for (int n = 0; n < D / 8; ++n) acc[n][0] = acc[n][1] = acc[n][2] = acc[n][3] = 0.0f;
-
-  for (int kt = 0; kt < nkt; ++kt) {
-    const u32 cls = class_row[kt];
-    if (cls == TILE_BLOCKED) continue;
-    const int k0 = kt * BC;
-    __syncthreads();
-    load_tile<D>(ks_, kb, k0, sk, ks2);
-    load_tile<D>(vs_, vb, k0, sk, vs2);
-    __syncthreads();
-
-    // S = Q Kᵀ and dP = dO Vᵀ: B registers are neighbouring dims of a key's K or V row.
-    float s[BC / 8][4] = {}, dp[BC / 8][4] = {};
-    rows_times_tiles<D>(s, qa, ks_, dp, ga, vs_, g, t);
-    // dS in place of S.
+  for (int mi = 0; mi < MT; ++mi)
 #pragma unroll
-    for (int j = 0; j < BC / 8; ++j) {
-#pragma unroll
-      for (int e = 0; e < 2; ++e) {
-        const int col = k0 + j * 8 + 2 * t + e;
-        const float p0 = visible(mb, mask_bytes, ms1, ms2, r0, col, sq, sk, cls) ? __expf(s[j][e] * scale - lse0) : 0.0f;
-        const float p1 =
-            visible(mb, mask_bytes, ms1, ms2, r1, col, sq, sk, cls) ? __expf(s[j][2 + e] * scale - lse1) : 0.0f;
-        s[j][e] = p0 * (dp[j][e] - delta0);
-        s[j][2 + e] = p1 * (dp[j][2 + e] - delta1);
-      }
+    for (int hi = 0; hi < 2; ++hi) {
+      const int r = q0 + w0 + 16 * mi + g + 8 * hi;
+      lse2[mi][hi] = r < sq ? lse[stat + r] * LOG2E : 0.0f;
+      dlt[mi][hi] = r < sq ? delta[stat + r] : 0.0f;
     }
-    // dQ += dS K: K's B fragments (neighbouring keys of a dim) come transposed by ldmatrix.
-    held_times_tile<D>(acc, s, ks_, lane);
+  float acc[MT][D / 8][4];
+#pragma unroll
+  for (int mi = 0; mi < MT; ++mi)
+#pragma unroll
+    for (int n = 0; n < D / 8; ++n) acc[mi][n][0] = acc[mi][n][1] = acc[mi][n][2] = acc[mi][n][3] = 0.0f;
+
+  for (int buf = 0; kt < nkt; buf ^= 1) {
+    const int next = next_open(st, kt + 1);
+    cp_async_wait_all();
+    __syncthreads();  // tile kt has landed for every unit, and the other buffer's readers are done
+    load_kv<D>(st, next, buf ^ 1);
+
+    const u32 cls = ctw < nqt ? class_rows[ctw * nkt + kt] : TILE_BLOCKED;
+    if (cls != TILE_BLOCKED) {
+      const int k0 = kt * BC;
+      const bf16_t* kt_ = ks_ + buf * BC * LDS;
+      const bf16_t* vt_ = vs_ + buf * BC * LDS;
+      // S = Q Kᵀ and dP = dO Vᵀ: K's and V's rows give the B fragments as they lie.
+      float s[MT][BC / 8][4], dp[MT][BC / 8][4];
+#pragma unroll
+      for (int mi = 0; mi < MT; ++mi)
+#pragma unroll
+        for (int j = 0; j < BC / 8; ++j)
+#pragma unroll
+          for (int e = 0; e < 4; ++e) s[mi][j][e] = dp[mi][j][e] = 0.0f;
+#pragma unroll
+      for (int kk = 0; kk < D / 16; ++kk) {
+        u32 qa[MT][4], ga[MT][4];
+#pragma unroll
+        for (int mi = 0; mi < MT; ++mi) {
+          a_fragment_ldm<D>(qa[mi], qs_, w0 + 16 * mi, kk, lane);
+          a_fragment_ldm<D>(ga[mi], gs_, w0 + 16 * mi, kk, lane);
+        }
+#pragma unroll
+        for (int j = 0; j < BC / 8; j += 2) {
+          u32 kb4[4], vb4[4];
+          b_fragments_ldm<D>(kb4, kt_, j * 8, kk, lane);
+          b_fragments_ldm<D>(vb4, vt_, j * 8, kk, lane);
+#pragma unroll
+          for (int mi = 0; mi < MT; ++mi) {
+            mma_bf16(s[mi][j], qa[mi], kb4[0], kb4[1]);
+            mma_bf16(s[mi][j + 1], qa[mi], kb4[2], kb4[3]);
+            mma_bf16(dp[mi][j], ga[mi], vb4[0], vb4[1]);
+            mma_bf16(dp[mi][j + 1], ga[mi], vb4[2], vb4[3]);
+          }
+        }
+      }
+      // dS in place of S. Only a mixed tile reads the mask: past sk, K and V rows are zeros,
+      // so those keys add nothing to dQ; rows past sq are never stored.
+#pragma unroll
+      for (int mi = 0; mi < MT; ++mi) {
+        const int r0 = q0 + w0 + 16 * mi + g, r1 = r0 + 8;
+#pragma unroll
+        for (int j = 0; j < BC / 8; ++j) {
+#pragma unroll
+          for (int e = 0; e < 2; ++e) {
+            float p0 = fast_exp2(fmaf(s[mi][j][e], scale2, -lse2[mi][0]));
+            float p1 = fast_exp2(fmaf(s[mi][j][2 + e], scale2, -lse2[mi][1]));
+            if (cls == TILE_MIXED) {
+              const int col = k0 + j * 8 + 2 * t + e;
+              p0 = visible(mb, mask_bytes, ms1, ms2, r0, col, sq, sk, cls) ? p0 : 0.0f;
+              p1 = visible(mb, mask_bytes, ms1, ms2, r1, col, sq, sk, cls) ? p1 : 0.0f;
+            }
+            s[mi][j][e] = p0 * (dp[mi][j][e] - dlt[mi][0]);
+            s[mi][j][2 + e] = p1 * (dp[mi][j][2 + e] - dlt[mi][1]);
+          }
+        }
+      }
+      // dQ += dS K.
+      slices_times_tile<D, MT>(acc, s, kt_, lane);
+    }
+    kt = next;
   }
 
-  store_rows<D>(dq + b * os0 + h * os1, acc, r0, r1, sq, os2, scale, scale, t);
+#pragma unroll
+  for (int mi = 0; mi < MT; ++mi) {
+    const int r0 = q0 + w0 + 16 * mi + g;
+    store_rows<D>(dq + b * os0 + h * os1, acc[mi], r0, r0 + 8, sq, os2, scale, scale, t);
+  }
 }
-
-#ifndef FLASH_DYNAMIC_SHARED
-#define FLASH_DYNAMIC_SHARED(name) extern __shared__ __align__(16) unsigned char name[]
-#endif
-
-// Bytes of dynamic shared memory the dK/dV kernel takes: K, V, Q and dO tiles and the 64 rows'
-// lse and D.
-#define DKV_SHARED_BYTES(D) (4 * 64 * ((D) + 8) * 2 + 2 * 64 * 4)
 
 // dK and dV of one key tile (blockIdx.x) of key/value head blockIdx.y, batch row blockIdx.z,
 // summed over the query heads of its group. Warp w owns keys 16w..16w+16 of the tile and works
-// on the transposed scores: per query tile Sᵀ = K Qᵀ, Pᵀ = e^(scale·Sᵀ − lse), dPᵀ = V dOᵀ,
-// dSᵀ = Pᵀ ⊙ (dPᵀ − D); dV += Pᵀ dO and dK += dSᵀ Q (P and dS rounded to bf16, as the cube
-// kernel does); dK · scale at the end.
+// on the transposed scores: per query tile Sᵀ = K Qᵀ, Pᵀ = 2^(scale·log2e·Sᵀ − lse·log2e),
+// dPᵀ = V dOᵀ, dSᵀ = Pᵀ ⊙ (dPᵀ − D); dV += Pᵀ dO and dK += dSᵀ Q (P and dS rounded to bf16,
+// as the cube kernel does); dK · scale at the end. K and V stay in shared memory; the query
+// tiles (Q, dO, lse, D) stream through two buffers by cp.async, over every (head, query tile)
+// the key tile sees.
 template <int D>
 __device__ __forceinline__ void flash_dkv(
     const bf16_t* __restrict__ q, const bf16_t* __restrict__ k, const bf16_t* __restrict__ v,
@@ -391,11 +579,11 @@ __device__ __forceinline__ void flash_dkv(
   constexpr int LDS = D + 8;
   FLASH_DYNAMIC_SHARED(shared);
   bf16_t* ks_ = (bf16_t*)shared;
-  bf16_t* vs_ = ks_ + 64 * LDS;
-  bf16_t* qs_ = vs_ + 64 * LDS;
-  bf16_t* gs_ = qs_ + 64 * LDS;
-  float* lse_s = (float*)(gs_ + 64 * LDS);
-  float* delta_s = lse_s + 64;
+  bf16_t* vs_ = ks_ + BC * LDS;
+  bf16_t* qs_ = vs_ + BC * LDS;   // [2][BR][LDS]
+  bf16_t* gs_ = qs_ + 2 * BR * LDS;  // [2][BR][LDS]
+  float* lse_s = (float*)(gs_ + 2 * BR * LDS);  // [2][BR]
+  float* delta_s = lse_s + 2 * BR;              // [2][BR]
 
   const int kt = blockIdx.x, kvh = blockIdx.y, b = blockIdx.z;
   const int groups = heads / kv_heads;
@@ -405,9 +593,36 @@ __device__ __forceinline__ void flash_dkv(
   const int j0 = k0 + warp * 16 + g, j1 = j0 + 8;  // this lane's two keys
   const unsigned char* mb = mask + b * ms0 * mask_bytes;
   const u32* class_col = classes + (classes_batched ? b * nqt * nkt : 0) + kt;
+  const float scale2 = scale * LOG2E;
 
-  load_tile<D>(ks_, k + b * ks0 + kvh * ks1, k0, sk, ks2);
-  load_tile<D>(vs_, v + b * vs0 + kvh * vs1, k0, sk, vs2);
+  // The (head of the group, query tile) pairs in order, i = gi · nqt + qt, skipping tiles the
+  // key tile's column blocks (the same for every head).
+  const int pairs = groups * nqt;
+  auto open_from = [&](int i) {
+    while (i < pairs && class_col[(i % nqt) * nkt] == TILE_BLOCKED) ++i;
+    return i;
+  };
+  // Query tile i's Q, dO, lse and D into buffer `buf`.
+  auto load_query_tile = [&](int i, int buf) {
+    const int h = kvh * groups + i / nqt, q0 = (i % nqt) * BR;
+    load_tile_async<D, BR>(qs_ + buf * BR * LDS, q + b * qs0 + h * qs1, q0, sq, qs2);
+    load_tile_async<D, BR>(gs_ + buf * BR * LDS, grad + b * gs0 + h * gs1, q0, sq, gs2);
+    const long long stat = ((long long)b * heads + h) * sq;
+    for (int r = threadIdx.x; r < 2 * BR; r += WARPS * 32) {
+      const int row = r % BR;
+      const bool in = q0 + row < sq;
+      float* dst = (r < BR ? lse_s : delta_s) + buf * BR + row;
+      const float* src = (r < BR ? lse : delta) + (in ? stat + q0 + row : 0);
+      cp_async4(dst, src, in ? 4 : 0);
+    }
+  };
+
+  load_tile_async<D, BC>(ks_, k + b * ks0 + kvh * ks1, k0, sk, ks2);
+  load_tile_async<D, BC>(vs_, v + b * vs0 + kvh * vs1, k0, sk, vs2);
+  int i = open_from(0);
+  if (i < pairs) load_query_tile(i, 0);
+  cp_async_commit();
+
   float dka[D / 8][4], dva[D / 8][4];
 #pragma unroll
   for (int n = 0; n < D / 8; ++n) {
@@ -415,80 +630,83 @@ __device__ __forceinline__ void flash_dkv(
     dva[n][0] = dva[n][1] = dva[n][2] = dva[n][3] = 0.0f;
   }
 
-  for (int gi = 0; gi < groups; ++gi) {
-    const int h = kvh * groups + gi;
-    const bf16_t* qb = q + b * qs0 + h * qs1;
-    const bf16_t* gb = grad + b * gs0 + h * gs1;
-    const long long stat = ((long long)b * heads + h) * sq;
-    for (int qt = 0; qt < nqt; ++qt) {
-      const u32 cls = class_col[qt * nkt];
-      if (cls == TILE_BLOCKED) continue;
-      const int q0 = qt * BR;
-      __syncthreads();  // the last tile's readers are done (and K, V are in place)
-      load_tile<D>(qs_, qb, q0, sq, qs2);
-      load_tile<D>(gs_, gb, q0, sq, gs2);
-      for (int i = threadIdx.x; i < 64; i += WARPS * 32) {
-        lse_s[i] = q0 + i < sq ? lse[stat + q0 + i] : 0.0f;
-        delta_s[i] = q0 + i < sq ? delta[stat + q0 + i] : 0.0f;
-      }
-      __syncthreads();
+  for (int buf = 0; i < pairs; buf ^= 1) {
+    const int next = open_from(i + 1);
+    cp_async_wait_all();
+    __syncthreads();  // tile i (and K, V) landed for every unit; the other buffer's readers are done
+    if (next < pairs) load_query_tile(next, buf ^ 1);
+    cp_async_commit();
 
-      // Sᵀ = K Qᵀ and dPᵀ = V dOᵀ (the warp's 16 keys × 64 queries): A from the K and V tiles,
-      // B registers neighbouring dims of a query's Q or dO row.
-      float s[BR / 8][4], dp[BR / 8][4];
+    const int qt = i % nqt, q0 = qt * BR;
+    const u32 cls = class_col[qt * nkt];
+    const bf16_t* qt_ = qs_ + buf * BR * LDS;
+    const bf16_t* gt_ = gs_ + buf * BR * LDS;
+    const float* lt_ = lse_s + buf * BR;
+    const float* dt_ = delta_s + buf * BR;
+
+    // Sᵀ = K Qᵀ and dPᵀ = V dOᵀ (the warp's 16 keys × 64 queries): A from the K and V tiles,
+    // Q's and dO's rows give the B fragments as they lie.
+    float s[BR / 8][4], dp[BR / 8][4];
 #pragma unroll
-      for (int j = 0; j < BR / 8; ++j) {
-        s[j][0] = s[j][1] = s[j][2] = s[j][3] = 0.0f;
-        dp[j][0] = dp[j][1] = dp[j][2] = dp[j][3] = 0.0f;
-      }
+    for (int j = 0; j < BR / 8; ++j)
 #pragma unroll
-      for (int kk = 0; kk < D / 16; ++kk) {
-        u32 ka[4], va[4];
-        a_fragment<D>(ka, ks_, warp * 16, kk, g, t);
-        a_fragment<D>(va, vs_, warp * 16, kk, g, t);
+      for (int e = 0; e < 4; ++e) s[j][e] = dp[j][e] = 0.0f;
 #pragma unroll
-        for (int j = 0; j < BR / 8; ++j) {
-          const bf16_t* qr = qs_ + (j * 8 + g) * LDS + kk * 16 + 2 * t;
-          const bf16_t* gr = gs_ + (j * 8 + g) * LDS + kk * 16 + 2 * t;
-          mma_bf16(s[j], ka, *(const u32*)qr, *(const u32*)(qr + 8));
-          mma_bf16(dp[j], va, *(const u32*)gr, *(const u32*)(gr + 8));
-        }
-      }
-      // Pᵀ in place of Sᵀ, dSᵀ in place of dPᵀ; a column is a query.
+    for (int kk = 0; kk < D / 16; ++kk) {
+      u32 ka[4], va[4];
+      a_fragment_ldm<D>(ka, ks_, warp * 16, kk, lane);
+      a_fragment_ldm<D>(va, vs_, warp * 16, kk, lane);
 #pragma unroll
-      for (int j = 0; j < BR / 8; ++j) {
-#pragma unroll
-        for (int e = 0; e < 2; ++e) {
-          const int c = j * 8 + 2 * t + e;
-          const float row_lse = lse_s[c], row_delta = delta_s[c];
-          const float p0 = visible(mb, mask_bytes, ms1, ms2, q0 + c, j0, sq, sk, cls) ? __expf(s[j][e] * scale - row_lse) : 0.0f;
-          const float p1 =
-              visible(mb, mask_bytes, ms1, ms2, q0 + c, j1, sq, sk, cls) ? __expf(s[j][2 + e] * scale - row_lse) : 0.0f;
-          s[j][e] = p0;
-          s[j][2 + e] = p1;
-          dp[j][e] = p0 * (dp[j][e] - row_delta);
-          dp[j][2 + e] = p1 * (dp[j][2 + e] - row_delta);
-        }
-      }
-      // dV += Pᵀ dO, dK += dSᵀ Q: dO's and Q's B fragments come transposed by ldmatrix.
-#pragma unroll
-      for (int kc = 0; kc < BR / 16; ++kc) {
-        u32 pa[4], da[4];
-        a_from_accumulators(pa, s[2 * kc], s[2 * kc + 1]);
-        a_from_accumulators(da, dp[2 * kc], dp[2 * kc + 1]);
-        const int row = (kc * 16 + ((lane >> 3) & 1) * 8 + (lane & 7)) * LDS + (lane >> 4) * 8;
-#pragma unroll
-        for (int n = 0; n < D / 8; n += 2) {
-          u32 g4[4], q4[4];
-          ldmatrix_x4_trans(g4, gs_ + row + n * 8);
-          ldmatrix_x4_trans(q4, qs_ + row + n * 8);
-          mma_bf16(dva[n], pa, g4[0], g4[1]);
-          mma_bf16(dva[n + 1], pa, g4[2], g4[3]);
-          mma_bf16(dka[n], da, q4[0], q4[1]);
-          mma_bf16(dka[n + 1], da, q4[2], q4[3]);
-        }
+      for (int j = 0; j < BR / 8; j += 2) {
+        u32 qb4[4], gb4[4];
+        b_fragments_ldm<D>(qb4, qt_, j * 8, kk, lane);
+        b_fragments_ldm<D>(gb4, gt_, j * 8, kk, lane);
+        mma_bf16(s[j], ka, qb4[0], qb4[1]);
+        mma_bf16(s[j + 1], ka, qb4[2], qb4[3]);
+        mma_bf16(dp[j], va, gb4[0], gb4[1]);
+        mma_bf16(dp[j + 1], va, gb4[2], gb4[3]);
       }
     }
+    // Pᵀ in place of Sᵀ, dSᵀ in place of dPᵀ; a column is a query. Only a mixed tile reads the
+    // mask: queries past sq have zero Q and dO rows and lse = D = 0, so their dSᵀ and dO add
+    // nothing; keys past sk are never stored.
+#pragma unroll
+    for (int j = 0; j < BR / 8; ++j) {
+#pragma unroll
+      for (int e = 0; e < 2; ++e) {
+        const int c = j * 8 + 2 * t + e;
+        const float row_lse2 = lt_[c] * LOG2E, row_delta = dt_[c];
+        float p0 = fast_exp2(fmaf(s[j][e], scale2, -row_lse2));
+        float p1 = fast_exp2(fmaf(s[j][2 + e], scale2, -row_lse2));
+        if (cls == TILE_MIXED) {
+          p0 = visible(mb, mask_bytes, ms1, ms2, q0 + c, j0, sq, sk, cls) ? p0 : 0.0f;
+          p1 = visible(mb, mask_bytes, ms1, ms2, q0 + c, j1, sq, sk, cls) ? p1 : 0.0f;
+        }
+        s[j][e] = p0;
+        s[j][2 + e] = p1;
+        dp[j][e] = p0 * (dp[j][e] - row_delta);
+        dp[j][2 + e] = p1 * (dp[j][2 + e] - row_delta);
+      }
+    }
+    // dV += Pᵀ dO, dK += dSᵀ Q: dO's and Q's B fragments come transposed by ldmatrix.
+#pragma unroll
+    for (int kc = 0; kc < BR / 16; ++kc) {
+      u32 pa[4], da[4];
+      a_from_accumulators(pa, s[2 * kc], s[2 * kc + 1]);
+      a_from_accumulators(da, dp[2 * kc], dp[2 * kc + 1]);
+      const int row = (kc * 16 + ((lane >> 3) & 1) * 8 + (lane & 7)) * LDS + (lane >> 4) * 8;
+#pragma unroll
+      for (int n = 0; n < D / 8; n += 2) {
+        u32 g4[4], q4[4];
+        ldmatrix_x4_trans(g4, gt_ + row + n * 8);
+        ldmatrix_x4_trans(q4, qt_ + row + n * 8);
+        mma_bf16(dva[n], pa, g4[0], g4[1]);
+        mma_bf16(dva[n + 1], pa, g4[2], g4[3]);
+        mma_bf16(dka[n], da, q4[0], q4[1]);
+        mma_bf16(dka[n + 1], da, q4[2], q4[3]);
+      }
+    }
+    i = next;
   }
 
   // This lane's keys j0 and j1 are rows w0 and w0 + 8 of the tile that starts at key k0.
@@ -541,3 +759,44 @@ FLASH_DQ_ENTRY(64)
 FLASH_DQ_ENTRY(128)
 FLASH_DKV_ENTRY(64)
 FLASH_DKV_ENTRY(128)
+
+// D = rowsum(dO ⊙ O) [b, h, sq] (f32) for the backward, D / 8 units a row (each reading 16
+// bytes of O and of dO, then a shuffle sum): the rows of a warp lie side by side in memory,
+// where one unit a row (flash.rs's cube kernel) read 2-byte words 2 KiB apart (round 23: 159 µs
+// a layer at the bench shape). Grid: ⌈b·h·sq / (128 / (D / 8))⌉ cubes of 128 units.
+template <int D>
+__device__ __forceinline__ void flash_delta(const bf16_t* __restrict__ out, const bf16_t* __restrict__ grad,
+                                            float* __restrict__ delta, int batch, int heads, int sq,
+                                            long long os0, long long os1, long long os2, long long gs0,
+                                            long long gs1, long long gs2) {
+  constexpr int LANES = D / 8;
+  const long long row = ((long long)blockIdx.x * (WARPS * 32) + threadIdx.x) / LANES;
+  const int part = threadIdx.x % LANES;
+  const long long rows = (long long)batch * heads * sq;
+  float sum = 0.0f;
+  if (row < rows) {
+    const int i = (int)(row % sq), h = (int)((row / sq) % heads);
+    const long long b = row / ((long long)sq * heads);
+    const uint4 o = *(const uint4*)(out + b * os0 + h * os1 + i * os2 + part * 8);
+    const uint4 g = *(const uint4*)(grad + b * gs0 + h * gs1 + i * gs2 + part * 8);
+    const u32 ow[4] = {o.x, o.y, o.z, o.w}, gw[4] = {g.x, g.y, g.z, g.w};
+#pragma unroll
+    for (int w = 0; w < 4; ++w) {
+      sum += __uint_as_float(ow[w] << 16) * __uint_as_float(gw[w] << 16);
+      sum += __uint_as_float(ow[w] & 0xffff0000u) * __uint_as_float(gw[w] & 0xffff0000u);
+    }
+  }
+#pragma unroll
+  for (int m = LANES / 2; m > 0; m /= 2) sum += __shfl_xor_sync(0xffffffffu, sum, m);
+  if (row < rows && part == 0) delta[row] = sum;
+}
+
+#define FLASH_DELTA_ENTRY(D)                                                                                      \
+  extern "C" __global__ void __launch_bounds__(WARPS * 32)                                                       \
+      flash_delta_d##D(const bf16_t* out, const bf16_t* grad, float* delta, int batch, int heads, int sq,        \
+                       long long os0, long long os1, long long os2, long long gs0, long long gs1, long long gs2) { \
+    flash_delta<D>(out, grad, delta, batch, heads, sq, os0, os1, os2, gs0, gs1, gs2);                            \
+  }
+
+FLASH_DELTA_ENTRY(64)
+FLASH_DELTA_ENTRY(128)

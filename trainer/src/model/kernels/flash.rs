@@ -1138,17 +1138,26 @@ pub fn backward<R: CubeRuntime>(saved: Saved<R>, grad: CubeTensor<R>) -> [CubeTe
     let client = q.client.clone();
 
     let delta = empty_contiguous(&q, Shape::new([b, h, sq]), DType::F32);
-    let rows = (b * h * sq) as u32;
-    flash_delta_kernel::launch(
-        &client,
-        CubeCount::new_1d(rows.div_ceil(DELTA_UNITS)),
-        CubeDim::new_1d(DELTA_UNITS),
-        address_type(&[&o, &grad, &delta]),
-        o.into_tensor_arg(),
-        grad.clone().into_tensor_arg(),
-        delta.clone().into_tensor_arg(),
-        q.dtype.into(),
-    );
+    // With the CUDA C backward, its own D kernel (rows read 16 bytes a unit); else the cube one.
+    #[cfg(feature = "cuda")]
+    let delta_done = plan.cmma
+        && super::flash_nvrtc::backward_selected()
+        && super::flash_nvrtc::delta(&o, &grad, &delta).map_err(|why| super::flash_nvrtc::note_fallback(&why)).is_ok();
+    #[cfg(not(feature = "cuda"))]
+    let delta_done = false;
+    if !delta_done {
+        let rows = (b * h * sq) as u32;
+        flash_delta_kernel::launch(
+            &client,
+            CubeCount::new_1d(rows.div_ceil(DELTA_UNITS)),
+            CubeDim::new_1d(DELTA_UNITS),
+            address_type(&[&o, &grad, &delta]),
+            o.into_tensor_arg(),
+            grad.clone().into_tensor_arg(),
+            delta.clone().into_tensor_arg(),
+            q.dtype.into(),
+        );
+    }
 
     let (nqt, nkt) = plan.tiles(sq, sk);
     let dq = empty_heads_inner(&q, [b, h, sq, d]);

@@ -22,11 +22,12 @@ use cudarc::driver::sys::CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHA
 use cudarc::driver::{CudaContext, CudaFunction, CudaStream, LaunchArgs, LaunchConfig, PushKernelArg};
 use cudarc::nvrtc::{CompileOptions, compile_ptx_with_opts};
 
-use super::flash_plan::{FlashPlan, TILE_BLOCKED, TILE_MIXED};
+use super::flash_plan::{FlashPlan, NVRTC_HEAD_DIMS, NvrtcRows, TILE_BLOCKED, TILE_MIXED};
 use crate::cuda::{queue_behind_cubecl, same};
 
 const SOURCE: &str = include_str!("flash.cu");
-/// The kernels' tile (query rows and keys per cube) and units per cube (4 warps of 16 rows).
+/// The tile classes' tile (query rows and keys; the forward's and dQ's cubes take whole
+/// multiples of it, `NvrtcRows`) and units per cube (4 warps).
 const TILE: usize = 64;
 const UNITS: u32 = 128;
 
@@ -134,6 +135,16 @@ fn dims<R: CubeRuntime>(
     Ok(Dims { b, heads, kv_heads, ints, wide, scale: 1.0 / (d as f32).sqrt(), mask_strides, mask_bytes })
 }
 
+impl Dims {
+    fn head_dim(&self) -> usize {
+        if self.wide { 128 } else { 64 }
+    }
+
+    fn sq(&self) -> usize {
+        self.ints[2] as usize
+    }
+}
+
 /// A cuda tensor's first three strides, when it is bf16 with its last stride 1 and the others
 /// multiples of `align` (the kernels read pairs of bf16 as one word, tile rows as 16 bytes).
 fn strides<R: CubeRuntime>(t: &CubeTensor<R>, align: usize, name: &str) -> Result<[i64; 3], String> {
@@ -161,13 +172,16 @@ pub fn forward<R: CubeRuntime>(
     plan: &FlashPlan,
 ) -> Result<(), String> {
     let dims = dims(q, k, mask, classes, plan)?;
-    let s = [strides(q, 2, "q")?, strides(k, 8, "k")?, strides(v, 8, "v")?, strides(out, 2, "out")?];
-    let grid = (dims.ints[4] as u32, dims.heads as u32, dims.b as u32);
+    let s = [strides(q, 8, "q")?, strides(k, 8, "k")?, strides(v, 8, "v")?, strides(out, 2, "out")?];
+    let d = dims.head_dim();
+    let grid = (dims.sq().div_ceil(NvrtcRows::for_head_dim(d).forward) as u32, dims.heads as u32, dims.b as u32);
+    let shared = NvrtcRows::shared_bytes(d).forward as u32;
     run(&[q, k, v, mask, classes, out, lse], |kernels, ptr, stream| {
+        aligned(&ptr[..3], ["q", "k", "v"])?;
         let f = if dims.wide { &kernels.forward_d128 } else { &kernels.forward_d64 };
         let mut launch = stream.launch_builder(f);
         push(&mut launch, ptr, &dims, &s);
-        let cfg = LaunchConfig { grid_dim: grid, block_dim: (UNITS, 1, 1), shared_mem_bytes: 0 };
+        let cfg = LaunchConfig { grid_dim: grid, block_dim: (UNITS, 1, 1), shared_mem_bytes: shared };
         // SAFETY: `run` queues the kernel where the buffers are written and kept (see
         // `queue_behind_cubecl`); it reads q, k, v at the strides checked above (rows below
         // sq / sk only), the mask and classes within their shapes, and writes out and lse,
@@ -176,6 +190,39 @@ pub fn forward<R: CubeRuntime>(
     })?;
     count(0);
     Ok(())
+}
+
+/// Fills `delta` (f32 [b, heads, sq], dense) with D = rowsum(dO ⊙ O) of the forward's output
+/// `o` and its gradient `grad`; or says why this kernel cannot.
+pub fn delta<R: CubeRuntime>(o: &CubeTensor<R>, grad: &CubeTensor<R>, delta: &CubeTensor<R>) -> Result<(), String> {
+    let shape = o.meta.shape();
+    let (b, heads, sq, d) = (shape[0], shape[1], shape[2], shape[3]);
+    if !NVRTC_HEAD_DIMS.contains(&d) {
+        return Err(format!("head dim {d} (64 or 128)"));
+    }
+    let (os, gs) = (strides(o, 8, "o")?, strides(grad, 8, "output gradient")?);
+    let to_i32 = |x: usize| i32::try_from(x).map_err(|_| format!("dimension {x} exceeds i32"));
+    let ints = [to_i32(b)?, to_i32(heads)?, to_i32(sq)?];
+    let rows_per_cube = UNITS as usize / (d / 8);
+    let cubes = u32::try_from((b * heads * sq).div_ceil(rows_per_cube)).map_err(|_| "too many rows".to_string())?;
+    run(&[o, grad, delta], |kernels, ptr, stream| {
+        aligned(&ptr[..2], ["o", "output gradient"])?;
+        let f = if d == 128 { &kernels.delta_d128 } else { &kernels.delta_d64 };
+        let mut launch = stream.launch_builder(f);
+        for p in ptr {
+            launch.arg(p);
+        }
+        for x in &ints {
+            launch.arg(x);
+        }
+        for x in os.iter().chain(&gs) {
+            launch.arg(x);
+        }
+        let cfg = LaunchConfig { grid_dim: (cubes, 1, 1), block_dim: (UNITS, 1, 1), shared_mem_bytes: 0 };
+        // SAFETY: as the forward's: o and grad read at the checked strides within their shapes,
+        // delta a fresh dense [b, heads, sq] f32 buffer only this kernel writes.
+        unsafe { launch.launch(cfg) }.map(|_| ()).map_err(|e| format!("launch flash_delta: {e:?}"))
+    })
 }
 
 /// Fills `dq`, `dk`, `dv` (allocated as the cube backward does) from the forward's inputs, the
@@ -197,9 +244,11 @@ pub fn backward<R: CubeRuntime>(
     let (qs, ks, vs, gs) =
         (strides(q, 8, "q")?, strides(k, 8, "k")?, strides(v, 8, "v")?, strides(grad, 8, "output gradient")?);
     let (dqs, dks, dvs) = (strides(dq, 2, "dq")?, strides(dk, 2, "dk")?, strides(dv, 2, "dv")?);
-    let d = if dims.wide { 128 } else { 64 };
-    let dkv_shared = dkv_shared_bytes(d);
+    let d = dims.head_dim();
+    let shared = NvrtcRows::shared_bytes(d);
+    let dq_cubes = dims.sq().div_ceil(NvrtcRows::for_head_dim(d).dq) as u32;
     run(&[q, k, v, grad, lse, delta, mask, classes, dq, dk, dv], |kernels, ptr, stream| {
+        aligned(&ptr[..4], ["q", "k", "v", "output gradient"])?;
         let (dq_f, dkv_f) =
             if dims.wide { (&kernels.dq_d128, &kernels.dkv_d128) } else { (&kernels.dq_d64, &kernels.dkv_d64) };
         // The kernels' pointer and stride arguments (the launches read them where they lie).
@@ -210,9 +259,9 @@ pub fn backward<R: CubeRuntime>(
         let mut launch = stream.launch_builder(dq_f);
         push(&mut launch, &dq_ptr, &dims, &dq_strides);
         let cfg = LaunchConfig {
-            grid_dim: (dims.ints[4] as u32, dims.heads as u32, dims.b as u32),
+            grid_dim: (dq_cubes, dims.heads as u32, dims.b as u32),
             block_dim: (UNITS, 1, 1),
-            shared_mem_bytes: 0,
+            shared_mem_bytes: shared.dq as u32,
         };
         // SAFETY: as the forward's: inputs read at the checked strides within their shapes, dq a
         // fresh [b, heads, sq, d] buffer only this kernel writes.
@@ -223,19 +272,24 @@ pub fn backward<R: CubeRuntime>(
         let cfg = LaunchConfig {
             grid_dim: (dims.ints[5] as u32, dims.kv_heads as u32, dims.b as u32),
             block_dim: (UNITS, 1, 1),
-            shared_mem_bytes: dkv_shared,
+            shared_mem_bytes: shared.dkv as u32,
         };
         // SAFETY: the same, dk and dv fresh [b, kv_heads, sk, d] buffers; the dynamic shared
-        // memory is what the kernel lays its tiles in (DKV_SHARED_BYTES in flash.cu).
+        // memory is what the kernels lay their tiles in (NvrtcRows::shared_bytes, flash.cu's
+        // *_SHARED_BYTES).
         unsafe { launch.launch(cfg) }.map(|_| ()).map_err(|e| format!("launch flash_dkv: {e:?}"))
     })?;
     count(1);
     Ok(())
 }
 
-/// flash.cu's DKV_SHARED_BYTES: K, V, Q and dO tiles and 64 rows' lse and D.
-fn dkv_shared_bytes(d: usize) -> u32 {
-    (4 * TILE * (d + 8) * 2 + 2 * TILE * 4) as u32
+/// Whether the operands the kernels copy by 16-byte cp.async start on a 16-byte boundary (a
+/// view into a buffer may not).
+fn aligned<const N: usize>(ptr: &[u64], names: [&str; N]) -> Result<(), String> {
+    match ptr.iter().zip(names).find(|(p, _)| *p % 16 != 0) {
+        Some((p, name)) => Err(format!("{name} starts at {p:#x}, not on 16 bytes")),
+        None => Ok(()),
+    }
 }
 
 /// The kernels' arguments after the buffer pointers: the int dims, then each tensor's three
@@ -283,6 +337,8 @@ struct Kernels {
     dq_d128: CudaFunction,
     dkv_d64: CudaFunction,
     dkv_d128: CudaFunction,
+    delta_d64: CudaFunction,
+    delta_d128: CudaFunction,
 }
 
 thread_local! {
@@ -315,7 +371,10 @@ fn compile(ordinal: usize) -> Result<Kernels, String> {
             format!("-DTILE_BLOCKED={TILE_BLOCKED}u"),
             format!("-DTILE_MIXED={TILE_MIXED}u"),
             "--std=c++17".into(),
-        ],
+        ]
+        .into_iter()
+        .chain(NvrtcRows::defines())
+        .collect(),
         name: Some("flash.cu".into()),
         ..Default::default()
     };
@@ -330,21 +389,32 @@ fn compile(ordinal: usize) -> Result<Kernels, String> {
         dq_d128: load("flash_dq_d128")?,
         dkv_d64: load("flash_dkv_d64")?,
         dkv_d128: load("flash_dkv_d128")?,
+        delta_d64: load("flash_delta_d64")?,
+        delta_d128: load("flash_delta_d128")?,
         // The stream the kernels take when their buffers are not all on cubecl's stream.
         stream: context.new_stream().map_err(|e| format!("CUDA stream: {e:?}"))?,
         context,
     };
-    // The dK/dV kernel's tiles pass the 48 KiB a launch gets without asking.
-    for (f, d) in [(&kernels.dkv_d64, 64), (&kernels.dkv_d128, 128)] {
-        // SAFETY: the function was just loaded from this context's module.
-        unsafe {
-            cudarc::driver::result::function::set_function_attribute(
-                f.cu_function(),
-                CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
-                dkv_shared_bytes(d) as i32,
-            )
+    // The kernels' tiles pass the 48 KiB a launch gets without asking.
+    for d in NVRTC_HEAD_DIMS {
+        let shared = NvrtcRows::shared_bytes(d);
+        let (forward, dq, dkv) = if d == 64 {
+            (&kernels.forward_d64, &kernels.dq_d64, &kernels.dkv_d64)
+        } else {
+            (&kernels.forward_d128, &kernels.dq_d128, &kernels.dkv_d128)
+        };
+        for (f, bytes, name) in [(forward, shared.forward, "forward"), (dq, shared.dq, "dq"), (dkv, shared.dkv, "dkv")]
+        {
+            // SAFETY: the function was just loaded from this context's module.
+            unsafe {
+                cudarc::driver::result::function::set_function_attribute(
+                    f.cu_function(),
+                    CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES,
+                    bytes as i32,
+                )
+            }
+            .map_err(|e| format!("flash_{name}_d{d} shared memory: {e:?}"))?;
         }
-        .map_err(|e| format!("flash_dkv_d{d} shared memory: {e:?}"))?;
     }
     Ok(kernels)
 }

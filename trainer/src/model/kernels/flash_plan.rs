@@ -116,6 +116,98 @@ impl FlashPlan {
     }
 }
 
+/// Query rows per cube of the CUDA C kernels (`flash.cu`, through NVRTC) at one head dim: the
+/// forward's and dQ's, 16 per warp slice over 4 warps. Two slices a warp (128 rows) make every
+/// K and V fragment read from shared memory feed two products, but measured slower everywhere
+/// (round 25 of docs/perf.md, H100, bench shape: forward + backward 2.72 ms at 64 rows, 2.80
+/// with the forward at 128, 3.10 with dQ at 128; at d 128 2.73 against 2.81): the 128-row
+/// forward holds 244 registers a unit and stalls on instruction fetch, and at d 128 ptxas
+/// spills. So both default to 64; the dK/dV kernel always takes 64 keys. flash.cu takes these as -D options ([`NvrtcRows::defines`]);
+/// the host sizes grids and shared memory by them, and tests/flash_emulated.rs runs the same.
+/// `HYWORLD_FLASH_ROWS` overrides them, so a GPU round can compare the choices.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct NvrtcRows {
+    pub forward: usize,
+    pub dq: usize,
+}
+
+/// Head dims the CUDA C kernels are built for.
+pub const NVRTC_HEAD_DIMS: [usize; 2] = [64, 128];
+
+impl NvrtcRows {
+    /// The rows at head dim `d`: the defaults below, or what `HYWORLD_FLASH_ROWS` sets (read
+    /// once per process; for tuning on a GPU without a rebuild, see [`NvrtcRows::parse`]).
+    pub fn for_head_dim(d: usize) -> Self {
+        static CHOSEN: std::sync::OnceLock<[NvrtcRows; 2]> = std::sync::OnceLock::new();
+        let chosen = CHOSEN.get_or_init(|| {
+            Self::parse(&std::env::var("HYWORLD_FLASH_ROWS").unwrap_or_default())
+                .unwrap_or_else(|e| panic!("{e} (trainer/src/model/kernels/flash_plan.rs)"))
+        });
+        if d == 64 { chosen[0] } else { chosen[1] }
+    }
+
+    /// The rows at head dims 64 and 128 from `HYWORLD_FLASH_ROWS`'s value: comma-separated
+    /// `forward64=R`, `dq64=R`, `forward128=R`, `dq128=R` with R 64 or 128 (one or two 16-row
+    /// slices a warp); what it leaves out keeps its default (64). The error names the entry it
+    /// cannot take.
+    pub fn parse(value: &str) -> Result<[NvrtcRows; 2], String> {
+        let mut rows = [NvrtcRows { forward: 64, dq: 64 }; 2];
+        for entry in value.split(',').map(str::trim).filter(|e| !e.is_empty()) {
+            let bad =
+                || format!("HYWORLD_FLASH_ROWS: {entry:?} (expected forward64, dq64, forward128 or dq128 = 64 or 128)");
+            let (key, n) = entry.split_once('=').ok_or_else(bad)?;
+            let n: usize = n.trim().parse().map_err(|_| bad())?;
+            if n != 64 && n != 128 {
+                return Err(bad());
+            }
+            match key.trim() {
+                "forward64" => rows[0].forward = n,
+                "dq64" => rows[0].dq = n,
+                "forward128" => rows[1].forward = n,
+                "dq128" => rows[1].dq = n,
+                _ => return Err(bad()),
+            }
+        }
+        Ok(rows)
+    }
+
+    /// The `-D` options flash.cu is compiled with.
+    pub fn defines() -> Vec<String> {
+        Self::defines_of(NVRTC_HEAD_DIMS.map(Self::for_head_dim))
+    }
+
+    /// The `-D` options for the rows `rows` at head dims 64 and 128.
+    pub fn defines_of(rows: [NvrtcRows; 2]) -> Vec<String> {
+        NVRTC_HEAD_DIMS
+            .iter()
+            .zip(rows)
+            .flat_map(|(d, rows)| {
+                [format!("-DFORWARD_ROWS_{d}={}", rows.forward), format!("-DDQ_ROWS_{d}={}", rows.dq)]
+            })
+            .collect()
+    }
+
+    /// Dynamic shared memory of each kernel at head dim `d` (bf16 rows padded by 8 elements):
+    /// the forward's Q rows and two K and two V tiles; dQ's Q and dO rows and the same; dK/dV's K
+    /// and V tiles and two buffers of a query tile's Q and dO rows and their lse and D (f32).
+    pub fn shared_bytes(d: usize) -> NvrtcShared {
+        let (rows, row_bytes, tile) = (Self::for_head_dim(d), (d + 8) * 2, 64);
+        NvrtcShared {
+            forward: (rows.forward + 4 * tile) * row_bytes,
+            dq: (2 * rows.dq + 4 * tile) * row_bytes,
+            dkv: (2 * tile + 4 * tile) * row_bytes + 4 * tile * 4,
+        }
+    }
+}
+
+/// Bytes of dynamic shared memory per cube of the CUDA C kernels ([`NvrtcRows::shared_bytes`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct NvrtcShared {
+    pub forward: usize,
+    pub dq: usize,
+    pub dkv: usize,
+}
+
 /// The class ([`TILE_OPEN`], [`TILE_MIXED`], [`TILE_BLOCKED`]) of every (query tile, key tile)
 /// block of a row-major bool mask [mb, sq, sk], as [mb, sq/br, sk/bc] (rounded up): what the
 /// device kernel `flash_tile_classes` computes, here for the tests.
@@ -269,6 +361,31 @@ mod tests {
 
     use super::*;
     use crate::model::layers::{attend, repeat_kv};
+
+    #[test]
+    fn the_cuda_c_kernels_fit_two_cubes_an_sm_and_are_built_with_their_rows() {
+        // H100: 227 KiB a cube, 228 an SM; each kernel must leave room for two cubes at d 128.
+        for d in NVRTC_HEAD_DIMS {
+            let s = NvrtcRows::shared_bytes(d);
+            for bytes in [s.forward, s.dq, s.dkv] {
+                assert!(2 * (bytes + 1024) <= 228 * 1024, "d {d}: {s:?}");
+            }
+            let rows = NvrtcRows::for_head_dim(d);
+            // Whole 16-row slices over 4 warps, and whole 64-row tile classes.
+            assert!(rows.forward.is_multiple_of(64) && rows.dq.is_multiple_of(64), "{rows:?}");
+        }
+        assert_eq!(NvrtcRows::shared_bytes(64).forward, (64 + 256) * 72 * 2);
+        let [d64, d128] = NvrtcRows::parse("forward64=64, dq128=128").unwrap();
+        assert_eq!((d64, d128), (NvrtcRows { forward: 64, dq: 64 }, NvrtcRows { forward: 64, dq: 128 }));
+        for bad in ["forward64=96", "dq64", "dkv64=64", "forward64=x"] {
+            let err = NvrtcRows::parse(bad).unwrap_err();
+            assert!(err.contains(bad), "{bad}: {err}");
+        }
+        assert_eq!(
+            NvrtcRows::defines(),
+            ["-DFORWARD_ROWS_64=64", "-DDQ_ROWS_64=64", "-DFORWARD_ROWS_128=64", "-DDQ_ROWS_128=64"]
+        );
+    }
 
     #[test]
     fn plans_fit_the_shared_memory_and_the_matrix_units() {
