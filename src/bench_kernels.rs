@@ -8,8 +8,9 @@
 use std::time::Instant;
 
 use anyhow::{Result, bail};
+use burn::nn::Embedding;
 use burn::tensor::backend::AutodiffBackend;
-use burn::tensor::{Bool, Tensor, TensorData};
+use burn::tensor::{Bool, Int, Tensor, TensorData};
 use clap::Args;
 use serde_json::{Value, json};
 use trainer::model::kernels;
@@ -58,6 +59,10 @@ pub struct KernelsArgs {
     /// (a [b, s, h, d] projection with its middle dimensions swapped; `HYWORLD_FUSED=rope`).
     #[arg(long, num_args = 4, value_names = ["B", "H", "S", "D"], default_values_t = [2, 3, 37, 16])]
     pub rope: Vec<usize>,
+    /// The token embedding (`HYWORLD_FUSED=embed`): a [vocab, dim] table looked up by
+    /// [batch, tokens] ids drawn with repeats, its weight gradient checked and timed.
+    #[arg(long, num_args = 4, value_names = ["VOCAB", "BATCH", "TOKENS", "DIM"], default_values_t = [301, 3, 57, 40])]
+    pub embed: Vec<usize>,
     /// AdamW (`HYWORLD_FUSED=adamw`) and the gradient norm (`=grad_norm`) through the
     /// optimizer, over two parameters of this many values each: checked and timed.
     #[arg(long, default_value_t = 100_003)]
@@ -508,7 +513,46 @@ fn fused_checks<B: AutodiffBackend>(args: &KernelsArgs, device: &B::Device) -> R
         ours_and_burn_s::<B>(device, args.iters, run_rope)?,
     );
 
-    Ok(json!({"kernels": kernels::fused_kernel_names(), "rms_norm": norm, "swiglu": swiglu, "rope": rope}))
+    // The embedding y[b, s] = W[ids[b, s]]: ∂W[r] = Σ over the tokens with id r of g[b, s]. Ids
+    // drawn from a third of the vocabulary, so that rows repeat and some stay untouched.
+    let [vocab, eb, es, ed] = <[usize; 4]>::try_from(args.embed.as_slice())?;
+    if vocab == 0 || eb * es == 0 || ed == 0 {
+        bail!("--embed: every size must be positive, got {:?}", args.embed);
+    }
+    let table = Embedding {
+        weight: burn::module::Param::from_tensor(t2(values(vocab * ed, 29, 1.0), [vocab, ed])).set_require_grad(true),
+    };
+    let ids: Vec<i64> =
+        values(eb * es, 30, 1.0).iter().map(|v| ((v + 1.0) / 2.0 * (vocab / 3).max(1) as f32) as i64).collect();
+    let ids = ids.into_iter().map(|id| id.clamp(0, vocab as i64 - 1)).collect::<Vec<_>>();
+    let id_tensor = Tensor::<B, 2, Int>::from_data(TensorData::new(ids.clone(), [eb, es]), device);
+    let g = Tensor::<B, 3>::from_data(TensorData::new(values(eb * es * ed, 31, 1.0), [eb, es, ed]), device);
+    let y = kernels::embedding(&table, id_tensor.clone());
+    let grads = (y.clone() * g.clone()).sum().backward();
+    let dw = table.weight.grad(&grads).map(host).unwrap_or_default();
+    let (wv, gv) = (host(table.weight.val()), host(g.clone()));
+    let (mut y_ref, mut dw_ref) = (vec![0.0; eb * es * ed], vec![0.0; vocab * ed]);
+    for (t, &id) in ids.iter().enumerate() {
+        for c in 0..ed {
+            y_ref[t * ed + c] = wv[id as usize * ed + c];
+            dw_ref[id as usize * ed + c] += gv[t * ed + c];
+        }
+    }
+    let yv = host(y);
+    let run_embed = |ours: bool| {
+        let y = if ours { kernels::embedding(&table, id_tensor.clone()) } else { table.forward(id_tensor.clone()) };
+        let _ = (y * g.clone()).sum().backward();
+    };
+    let mut embed = fused_entry(
+        &[vocab, eb, es, ed],
+        &[("output_rel_err", relative_error(&yv, &y_ref)), ("dw_rel_err", relative_error(&dw, &dw_ref))],
+        any_non_finite(&[&yv, &dw]),
+        ours_and_burn_s::<B>(device, args.iters, run_embed)?,
+    );
+    embed["fused_backwards"] = json!(kernels::fused_embedding_backwards());
+
+    Ok(json!({"kernels": kernels::fused_kernel_names(), "rms_norm": norm, "swiglu": swiglu, "rope": rope,
+              "embedding": embed}))
 }
 
 /// Median seconds of a·b forward and backward (loss Σ g ⊙ a·b) on the chosen kernel, then on

@@ -124,6 +124,7 @@ fn the_fused_elementwise_kernels_match_the_f64_reference_on_mesa_vulkan() {
             ("rms_norm", &["output_rel_err", "dx_rel_err", "dw_rel_err"][..]),
             ("swiglu", &["output_rel_err", "dgate_rel_err", "dup_rel_err"][..]),
             ("rope", &["output_rel_err", "dx_rel_err"][..]),
+            ("embedding", &["output_rel_err", "dw_rel_err"][..]),
         ] {
             let c = &f[op];
             assert_eq!(c["non_finite"], false, "{fused} {op}: {c}");
@@ -132,6 +133,9 @@ fn the_fused_elementwise_kernels_match_the_f64_reference_on_mesa_vulkan() {
                 assert!(e <= 1e-5, "HYWORLD_FUSED={fused} {op} {key} = {e}: {c}");
             }
         }
+        // Whether the fused embedding's backward ran (the check, its warm-up and timed runs).
+        let ran = f["embedding"]["fused_backwards"].as_u64().unwrap_or(0);
+        assert_eq!(ran > 0, fused == "all", "HYWORLD_FUSED={fused}: {ran} fused embedding backwards");
         let o = &v["optimizer"];
         assert_eq!((&o["kernels"], &o["non_finite"]), (&json!(fused), &json!(false)), "{o}");
         // Whether the fused update and norm ran (two parameters, two updates, one norm) or

@@ -10,6 +10,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Int, Tensor};
 
 use super::init::Initializer;
+use super::kernels;
 use super::layers::{Attention, DecoderLayer, Mlp, RmsNorm, RotaryHalf, causal_mask, token_linear};
 use crate::config::ModelConfig;
 
@@ -72,7 +73,7 @@ impl<B: Backend> LlamaModel<B> {
         query_mask: Tensor<B, 2>,
         latent_query: &Param<Tensor<B, 1>>,
     ) -> Tensor<B, 3> {
-        let embedded = self.embed_tokens.forward(input_ids); // [b, s, d]
+        let embedded = kernels::embedding(&self.embed_tokens, input_ids); // [b, s, d]
         let qm = query_mask.unsqueeze_dim::<3>(2); // [b, s, 1]
         let query = latent_query.val().unsqueeze::<3>(); // [1, 1, d]
         embedded * (qm.clone().neg() + 1.0) + qm * query

@@ -230,7 +230,10 @@ fn swiglu_backward_kernel<E: Float>(
 /// Rotate-half RoPE of x [b, h, s, d] (any strides) into a contiguous out:
 /// out_i = x_i cos_i + sign · rot_i sin_i, rot = [−x_{d/2..}, x_{..d/2}], with cos and sin
 /// [s, d] contiguous. sign = 1 is the forward; sign = −1 is its backward (the inverse
-/// rotation, since the tables repeat over the two halves).
+/// rotation, since the tables repeat over the two halves). A unit takes `pairs` neighbouring
+/// columns i of the first half and their partners i + d/2: both read x_i and x_{i+d/2}, and the
+/// row's position comes from one division per unit instead of four per element (round 23: one
+/// unit an element ran at 430 GB/s).
 #[cube(launch, address_type = "dynamic")]
 fn rotate_half_kernel<E: Float, T: Float>(
     x: &Tensor<E>,
@@ -238,28 +241,77 @@ fn rotate_half_kernel<E: Float, T: Float>(
     sin: &Tensor<T>,
     out: &mut Tensor<E>,
     sign: f32,
+    #[comptime] pairs: usize,
     #[define(E, T)] _dtypes: [StorageType; 2],
 ) {
-    let n = out.len();
     let d = out.shape(3);
     let s = out.shape(2);
     let h = out.shape(1);
     let half = d / 2;
+    let groups = half / pairs;
+    let n = out.len() / d * groups;
+    let Elements { first, stride, count } = elements(n);
+    for j in 0..count {
+        let u = first + j * stride;
+        if u < n {
+            let p0 = (u % groups) * pairs;
+            let row = u / groups;
+            let si = row % s;
+            let hi = (row / s) % h;
+            let bi = row / (s * h);
+            let x_row = bi * x.stride(0) + hi * x.stride(1) + si * x.stride(2);
+            let out_row = row * d;
+            let table = si * d;
+            #[unroll]
+            for k in 0..pairs {
+                let lo = p0 + k;
+                let hi_col = lo + half;
+                let a = f32::cast_from(x[x_row + lo * x.stride(3)]);
+                let b = f32::cast_from(x[x_row + hi_col * x.stride(3)]);
+                out[out_row + lo] = E::cast_from(
+                    a * f32::cast_from(cos[table + lo]) + sign * f32::new(-1.0) * b * f32::cast_from(sin[table + lo]),
+                );
+                out[out_row + hi_col] = E::cast_from(
+                    b * f32::cast_from(cos[table + hi_col])
+                        + sign * f32::new(1.0) * a * f32::cast_from(sin[table + hi_col]),
+                );
+            }
+        }
+    }
+}
+
+/// The token embedding's weight gradient [vocab, d] (dense) from the output gradient [n, d]
+/// (dense): one unit per element, each row summing the gradients of its tokens in f32, in the
+/// order `perm` lists them. `perm` [n] holds the token positions sorted by id (stable),
+/// `starts` [segments + 1] where each id's run begins in it, and `segment` [vocab] 1 + the run
+/// of each row (0: no token has that id). burn's select_assign took one unit per column over
+/// every token (1 024 units at bench: 6.7 ms, round 23).
+#[cube(launch, address_type = "dynamic")]
+fn embedding_backward_kernel<E: Float, I: Numeric>(
+    grad: &Tensor<E>,
+    perm: &Tensor<I>,
+    starts: &Tensor<I>,
+    segment: &Tensor<I>,
+    out: &mut Tensor<E>,
+    #[define(E, I)] _dtypes: [StorageType; 2],
+) {
+    let n = out.len();
+    let d = out.shape(1);
     let Elements { first, stride, count } = elements(n);
     for j in 0..count {
         let i = first + j * stride;
         if i < n {
-            let di = i % d;
-            let si = (i / d) % s;
-            let hi = (i / (d * s)) % h;
-            let bi = i / (d * s * h);
-            let row = bi * x.stride(0) + hi * x.stride(1) + si * x.stride(2);
-            let partner = if di < half { di + half } else { di - half };
-            let turn = if di < half { f32::new(-1.0) } else { f32::new(1.0) };
-            let v = f32::cast_from(x[row + di * x.stride(3)]);
-            let p = f32::cast_from(x[row + partner * x.stride(3)]);
-            let table = si * d + di;
-            out[i] = E::cast_from(v * f32::cast_from(cos[table]) + sign * turn * p * f32::cast_from(sin[table]));
+            let c = i % d;
+            let run = usize::cast_from(segment[i / d]);
+            let mut sum = f32::new(0.0);
+            if run > 0 {
+                let begin = usize::cast_from(starts[run - 1]);
+                let end = usize::cast_from(starts[run]);
+                for k in begin..end {
+                    sum += f32::cast_from(grad[usize::cast_from(perm[k]) * d + c]);
+                }
+            }
+            out[i] = E::cast_from(sum);
         }
     }
 }
@@ -400,11 +452,13 @@ pub fn rotate_half<R: CubeRuntime>(
     let cos = into_contiguous(cos);
     let sin = into_contiguous(sin);
     let out = empty_contiguous(&x, x.meta.shape().clone(), x.dtype);
-    let n = out.meta.num_elements();
+    let half = x.meta.shape()[3] / 2;
+    let pairs = [4, 2, 1].into_iter().find(|p| half.is_multiple_of(*p)).unwrap_or(1);
+    let units = out.meta.num_elements() / 2 / pairs;
     let dtypes = [x.dtype.into(), cos.dtype.into()];
     rotate_half_kernel::launch(
         &out.client,
-        per_element(n),
+        per_element(units),
         CubeDim::new_1d(ELEMENT_UNITS),
         address_type(&[&x, &cos, &sin, &out]),
         x.into_tensor_arg(),
@@ -412,6 +466,35 @@ pub fn rotate_half<R: CubeRuntime>(
         sin.into_tensor_arg(),
         out.clone().into_tensor_arg(),
         sign,
+        pairs,
+        dtypes,
+    );
+    out
+}
+
+/// The token embedding's weight gradient [vocab, d] from the output gradient [.., d] and the
+/// host-sorted tokens ([`embedding_backward_kernel`]'s perm, starts and segment).
+pub fn embedding_backward<R: CubeRuntime>(
+    grad: CubeTensor<R>,
+    perm: CubeTensor<R>,
+    starts: CubeTensor<R>,
+    segment: CubeTensor<R>,
+    vocab: usize,
+) -> CubeTensor<R> {
+    let grad = into_contiguous(grad);
+    let d = *grad.meta.shape().last().expect("a gradient of rank >= 1");
+    let out = empty_contiguous(&grad, Shape::new([vocab, d]), grad.dtype);
+    let dtypes = [grad.dtype.into(), perm.dtype.into()];
+    embedding_backward_kernel::launch(
+        &out.client,
+        per_element(vocab * d),
+        CubeDim::new_1d(ELEMENT_UNITS),
+        address_type(&[&grad, &perm, &starts, &segment, &out]),
+        grad.into_tensor_arg(),
+        perm.into_tensor_arg(),
+        starts.into_tensor_arg(),
+        segment.into_tensor_arg(),
+        out.clone().into_tensor_arg(),
         dtypes,
     );
     out

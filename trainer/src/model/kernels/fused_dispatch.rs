@@ -4,7 +4,7 @@
 //! `HYWORLD_CE=fused`): which cube backend a generic tensor is on (cuda bf16 / f32, wgpu f32
 //! with the `wgpu` feature), and their burn-autodiff nodes, each keeping only what its backward
 //! reads: the norm its input, weight and per-row 1/rms; SwiGLU its two inputs; RoPE nothing but
-//! the tables; the softmax its output; the cross-entropy the logits, targets and each row's
+//! the tables; the embedding its ids, sorted on the host; the softmax its output; the cross-entropy the logits, targets and each row's
 //! log-sum-exp.
 
 use burn::backend::autodiff::Autodiff;
@@ -13,8 +13,8 @@ use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::tensor::backend::Backend;
-use burn::tensor::ops::{FloatTensor, FloatTensorOps, IntTensor};
-use burn::tensor::{DType, Int, Tensor, TensorPrimitive};
+use burn::tensor::ops::{FloatTensor, FloatTensorOps, IntTensor, ModuleOps};
+use burn::tensor::{DType, Int, Tensor, TensorData, TensorPrimitive};
 use burn_cubecl::tensor::CubeTensor;
 use burn_cubecl::{BoolElement, CubeBackend, CubeRuntime, FloatElement, IntElement};
 
@@ -129,6 +129,64 @@ pub fn rotate_half<B: Backend>(
 fn rope_on<X: Fused, B: Backend>(inputs: RopeInputs<B>) -> Result<Tensor<B, 4>, RopeInputs<B>> {
     let (x, cos, sin): RopeInputs<X> = same(inputs)?;
     Ok(back::<X, B, 4>(X::rotate_half(float(x), float(cos), float(sin))))
+}
+
+type EmbedInputs<B> = (Tensor<B, 2>, Tensor<B, 2, Int>);
+
+/// Rows `ids` [b, s] of `weight` [vocab, d] as [b, s, d], as one node whose backward sums each
+/// row's tokens in a fixed order with one unit per element of the weight's gradient, when
+/// chosen and B is a known cube backend.
+pub fn embedding<B: Backend>(weight: Tensor<B, 2>, ids: Tensor<B, 2, Int>) -> Result<Tensor<B, 3>, Tensor<B, 2, Int>> {
+    if !passes().embed || ids.shape().num_elements() == 0 || weight.shape().num_elements() == 0 {
+        return Err(ids);
+    }
+    let out: Result<_, EmbedInputs<B>> = (|| on_known_backend!(embed_on, (weight, ids), B))();
+    out.map_err(|(_, ids)| ids)
+}
+
+fn embed_on<X: Fused, B: Backend>(inputs: EmbedInputs<B>) -> Result<Tensor<B, 3>, EmbedInputs<B>> {
+    let (weight, ids): EmbedInputs<X> = same(inputs)?;
+    Ok(back::<X, B, 3>(X::embed_rows(float(weight), ids.into_primitive())))
+}
+
+/// Weight gradients the fused embedding's backward computed, in this process.
+static EMBEDDING_BACKWARDS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// How many times the fused embedding's backward ran (for `bench` to say what ran).
+pub fn embedding_backwards() -> u64 {
+    EMBEDDING_BACKWARDS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// The tokens of an embedding's ids sorted for its backward ([`fused::embedding_backward`]),
+/// computed on the host from the ids, which the forward reads back once a step.
+#[derive(Debug, PartialEq, Eq)]
+pub(super) struct SortedTokens {
+    /// The positions in id order (stable, so each id's run keeps the positions' order: the sums
+    /// are the same on every run).
+    pub perm: Vec<i32>,
+    /// Where each run starts in `perm`, and its end.
+    pub starts: Vec<i32>,
+    /// 1 + the run of each vocabulary row (0: no token has that id).
+    pub segment: Vec<i32>,
+}
+
+pub(super) fn sorted_tokens(ids: &[i64], vocab: usize) -> Result<SortedTokens, String> {
+    let n = i32::try_from(ids.len()).map_err(|_| format!("{} tokens exceed i32", ids.len()))?;
+    if let Some(bad) = ids.iter().find(|&&id| id < 0 || id as usize >= vocab) {
+        return Err(format!("token id {bad} outside the vocabulary of {vocab}"));
+    }
+    let mut perm: Vec<i32> = (0..n).collect();
+    perm.sort_by_key(|&p| ids[p as usize]);
+    let (mut starts, mut segment) = (Vec::new(), vec![0i32; vocab]);
+    for (k, &p) in perm.iter().enumerate() {
+        let id = ids[p as usize] as usize;
+        if segment[id] == 0 {
+            starts.push(k as i32);
+            segment[id] = starts.len() as i32;
+        }
+    }
+    starts.push(n);
+    Ok(SortedTokens { perm, starts, segment })
 }
 
 /// The fused softmax over the last dimension when `HYWORLD_SOFTMAX=fused` and B is a known cube
@@ -277,6 +335,9 @@ trait Fused: Backend {
     fn rms_norm(x: FloatTensor<Self>, weight: FloatTensor<Self>, eps: f32) -> FloatTensor<Self>;
     fn swiglu(gate: FloatTensor<Self>, up: FloatTensor<Self>) -> FloatTensor<Self>;
     fn rotate_half(x: FloatTensor<Self>, cos: FloatTensor<Self>, sin: FloatTensor<Self>) -> FloatTensor<Self>;
+    /// Rows `ids` [b, s] of weight [vocab, d], as [b, s, d] (burn's `embedding` with this
+    /// module's backward).
+    fn embed_rows(weight: FloatTensor<Self>, ids: IntTensor<Self>) -> FloatTensor<Self>;
 }
 
 type Cube<R, F, I, BT> = CubeBackend<R, F, I, BT>;
@@ -300,6 +361,10 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Fused for 
 
     fn rotate_half(x: CubeTensor<R>, cos: CubeTensor<R>, sin: CubeTensor<R>) -> CubeTensor<R> {
         fused::rotate_half(x, cos, sin, 1.0)
+    }
+
+    fn embed_rows(weight: CubeTensor<R>, ids: CubeTensor<R>) -> CubeTensor<R> {
+        <Self as ModuleOps<Self>>::embedding(weight, ids)
     }
 }
 
@@ -408,6 +473,27 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<C
     }
 }
 
+/// The token embedding as one node over the weight, keeping its ids sorted on the host
+/// (`sorted_tokens`: positions, run starts, each row's run), the vocabulary and the dtype.
+#[derive(Debug)]
+struct FusedEmbedding;
+
+impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Backward<Cube<R, F, I, BT>, 1>
+    for FusedEmbedding
+{
+    type State = (CubeTensor<R>, CubeTensor<R>, CubeTensor<R>, usize, DType);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_weight] = ops.parents;
+        let (perm, starts, segment, vocab, dtype) = ops.state;
+        let grad = cast_to::<R, F, I, BT>(grads.consume::<Cube<R, F, I, BT>>(&ops.node), dtype);
+        if let Some(node) = node_weight {
+            grads.register::<Cube<R, F, I, BT>>(node.id, fused::embedding_backward(grad, perm, starts, segment, vocab));
+            EMBEDDING_BACKWARDS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+    }
+}
+
 impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Fused for Autodiff<Cube<R, F, I, BT>> {
     fn fused_softmax(x: FloatTensor<Self>) -> FloatTensor<Self> {
         let prep = <FusedSoftmax as Backward<Cube<R, F, I, BT>, 1>>::prepare::<NoCheckpointing>(
@@ -479,5 +565,47 @@ impl<R: CubeRuntime, F: FloatElement, I: IntElement, BT: BoolElement> Fused for 
             }
             OpsKind::UnTracked(prep) => prep.finish(fused::rotate_half(x.primitive, cos, sin, 1.0)),
         }
+    }
+
+    fn embed_rows(weight: FloatTensor<Self>, ids: CubeTensor<R>) -> FloatTensor<Self> {
+        let prep = <FusedEmbedding as Backward<Cube<R, F, I, BT>, 1>>::prepare::<NoCheckpointing>(
+            FusedEmbedding,
+            [weight.node.clone()],
+        );
+        let lookup = |w| <Cube<R, F, I, BT> as ModuleOps<Cube<R, F, I, BT>>>::embedding(w, ids.clone());
+        match prep.compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (vocab, dtype) = (weight.primitive.meta.shape()[0], weight.primitive.dtype);
+                let host = Tensor::<Cube<R, F, I, BT>, 2, Int>::from_primitive(ids.clone());
+                let device = host.device();
+                let ids: Vec<i64> = host.into_data().iter::<i64>().collect();
+                let SortedTokens { perm, starts, segment } =
+                    sorted_tokens(&ids, vocab).unwrap_or_else(|e| panic!("embedding: {e}"));
+                let upload = |v: Vec<i32>| {
+                    let len = v.len();
+                    Tensor::<Cube<R, F, I, BT>, 1, Int>::from_data(TensorData::new(v, [len]), &device).into_primitive()
+                };
+                let out = lookup(weight.primitive);
+                prep.finish((upload(perm), upload(starts), upload(segment), vocab, dtype), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(lookup(weight.primitive)),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::sorted_tokens;
+
+    #[test]
+    fn sorted_tokens_keep_each_ids_positions_in_order_and_name_bad_ids() {
+        // ids by position: 3 1 3 0 1 3; vocabulary 5 (rows 2 and 4 untouched).
+        let sorted = sorted_tokens(&[3, 1, 3, 0, 1, 3], 5).unwrap();
+        assert_eq!(sorted.perm, [3, 1, 4, 0, 2, 5]);
+        assert_eq!(sorted.starts, [0, 1, 3, 6]);
+        assert_eq!(sorted.segment, [1, 2, 0, 3, 0]);
+        let err = sorted_tokens(&[0, 5], 5).unwrap_err();
+        assert!(err.contains("token id 5") && err.contains("vocabulary of 5"), "{err}");
+        assert!(sorted_tokens(&[-1], 5).is_err());
     }
 }

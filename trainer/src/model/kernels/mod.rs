@@ -37,7 +37,7 @@
 //!
 //! On the CPU backend, and on cuda without the variables, every op is burn's, bit for bit.
 
-use burn::nn::Linear;
+use burn::nn::{Embedding, Linear};
 use burn::tensor::activation::log_softmax;
 use burn::tensor::{Bool, Int, Tensor, backend::Backend};
 
@@ -189,6 +189,19 @@ pub fn burn_rotate_half<B: Backend>(x: Tensor<B, 4>, cos: &Tensor<B, 4>, sin: &T
     x * cos.clone() + rotated * sin.clone()
 }
 
+/// The token embedding: rows `ids` [b, s] of the table [vocab, d], as [b, s, d]. With
+/// `HYWORLD_FUSED` naming `embed` on a cube backend, one node whose weight gradient takes one
+/// unit per element (`fused.rs`); else burn's, whose backward (select_assign) takes one unit
+/// per column over every token (6.7 ms of the bench step on an H100, round 23).
+pub fn embedding<B: Backend>(table: &Embedding<B>, ids: Tensor<B, 2, Int>) -> Tensor<B, 3> {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    let ids = match fused_dispatch::embedding(table.weight.val(), ids) {
+        Ok(y) => return y,
+        Err(ids) => ids,
+    };
+    table.forward(ids)
+}
+
 /// Softmax along the last dimension.
 pub fn softmax<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
     #[cfg(any(feature = "cuda", feature = "wgpu"))]
@@ -251,6 +264,9 @@ pub struct FusedPasses {
     pub adamw: bool,
     /// The gradients' squared norm for the clip (`fused_optim.rs`).
     pub grad_norm: bool,
+    /// The token embedding's weight gradient (`fused.rs`), one unit per element over the
+    /// host-sorted tokens instead of burn's one unit per column.
+    pub embed: bool,
 }
 
 impl FusedPasses {
@@ -264,11 +280,15 @@ impl FusedPasses {
                 "rope" => passes.rope = true,
                 "adamw" => passes.adamw = true,
                 "grad_norm" => passes.grad_norm = true,
-                "all" => passes = FusedPasses { norm: true, swiglu: true, rope: true, adamw: true, grad_norm: true },
+                "embed" => passes.embed = true,
+                "all" => {
+                    passes =
+                        FusedPasses { norm: true, swiglu: true, rope: true, adamw: true, grad_norm: true, embed: true }
+                }
                 "burn" | "none" => {}
                 other => {
                     return Err(format!(
-                        "HYWORLD_FUSED: unknown pass {other:?} (expected norm, swiglu, rope, adamw, grad_norm or all)"
+                        "HYWORLD_FUSED: unknown pass {other:?} (expected norm, swiglu, rope, adamw, grad_norm, embed or all)"
                     ));
                 }
             }
@@ -380,6 +400,15 @@ pub fn cross_entropy_kernel_name() -> &'static str {
     fused_or_burn("HYWORLD_CE")
 }
 
+/// How many times the fused embedding's weight gradient ran in this process (0 where burn's
+/// did, every CPU run among them).
+pub fn fused_embedding_backwards() -> u64 {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    return fused_dispatch::embedding_backwards();
+    #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
+    0
+}
+
 /// What `HYWORLD_FUSED` named (`"norm,swiglu"`, `"all"`, …), `"burn"` when unset.
 pub fn fused_kernel_names() -> String {
     std::env::var("HYWORLD_FUSED").ok().filter(|v| !v.is_empty()).unwrap_or_else(|| "burn".into())
@@ -405,7 +434,7 @@ mod tests {
         assert_eq!(FusedPasses::parse("norm, rope").unwrap(), norm_rope);
         let optimizer = FusedPasses { adamw: true, grad_norm: true, ..FusedPasses::default() };
         assert_eq!(FusedPasses::parse("adamw,grad_norm").unwrap(), optimizer);
-        let all = FusedPasses { norm: true, swiglu: true, rope: true, adamw: true, grad_norm: true };
+        let all = FusedPasses { norm: true, swiglu: true, rope: true, adamw: true, grad_norm: true, embed: true };
         assert_eq!(FusedPasses::parse("all").unwrap(), all);
         let err = FusedPasses::parse("norm,gelu").unwrap_err();
         assert!(err.contains("\"gelu\""), "{err}");
