@@ -64,6 +64,42 @@ ncu_step() {
     --page raw --launch-count 8000 "$@"
   ncu_summary "$L/ncu-stack.log" "$step_log" | tee "$L/ncu-summary.txt"
 }
+# `ncu_kernels SECONDS "NCU_ARGS" VAR=VALUE... -- BIN ARGS...`: Nsight Compute's occupancy,
+# throughput, launch and warp-state sections over the launches NCU_ARGS pick (a -k filter and
+# launch counts, split on spaces), as the run `ncu-kernels`; per kernel name, the metrics of its longest launch
+# that say what holds it back ($L/ncu-kernels.txt).
+ncu_kernels() {
+  local seconds=$1; local -a pick; read -ra pick <<< "$2"; shift 2; local vars=()
+  while [ $# -gt 0 ] && [ "$1" != -- ]; do vars+=("$1"); shift; done; shift
+  local ncu; ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
+  [ -n "$ncu" ] || { echo "== ncu not found"; return 1; }
+  run ncu-kernels "$seconds" env "${vars[@]}" "$ncu" --clock-control none "${pick[@]}" \
+    --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
+    --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis --section SchedulerStats \
+    --csv --page raw "$@"
+  python3 - "$L/ncu-kernels.log" <<'PY' 2>&1 | tee "$L/ncu-kernels.txt"
+import csv, re, sys
+rows = [r for r in csv.reader(open(sys.argv[1], errors="replace")) if len(r) > 3]
+head = next(i for i, r in enumerate(rows) if "Kernel Name" in r)
+cols = rows[head]; units = rows[head + 1]
+name_at = cols.index("Kernel Name"); t_at = cols.index("gpu__time_duration.sum")
+longest = {}
+for r in rows[head + 2:]:
+    try:
+        t = float(r[t_at].replace(",", ""))
+    except (ValueError, IndexError):
+        continue
+    if t > longest.get(r[name_at], (-1, None))[0]:
+        longest[r[name_at]] = (t, r)
+keep = re.compile(r"time_duration|registers|occupancy|warps_active|throughput|pct_of_peak|stalled|bank_conflict"
+                  r"|shared_mem|issue_active|inst_executed.avg.per_cycle|pipe_tensor|block_size|grid_size|dram__bytes")
+for name, (t, r) in sorted(longest.items()):
+    print("== %s" % name[:80])
+    for i, c in enumerate(cols):
+        if keep.search(c) and i < len(r) and r[i] not in ("", "n/a"):
+            print("   %-90s %14s %s" % (c[:90], r[i], units[i] if i < len(units) else ""))
+PY
+}
 # The kernels of an `ncu --metrics gpu__time_duration.sum --csv --page raw` log $1 summed by
 # name, against the step wall time in the `bench step` log $2: how much of a step the GPU
 # computes, and on what.
@@ -98,17 +134,45 @@ for k, (c, t) in sorted(by.items(), key=lambda kv: -kv[1][1])[:30]:
 PY
 }
 # The checks of a `bench kernels` log named $1 in $L, one line each: attention, the fused
-# elementwise ops, softmax, cross-entropy and matmul, and the optimizer's passes.
+# elementwise ops and the embedding (with their times against burn's), softmax, cross-entropy and matmul, and the optimizer's passes.
 stack_checks() {
   grep -E '^\{' "$L/$1.log" | tail -1 | python3 -c '
 import json, sys
 r = json.load(sys.stdin)
 a = r["attention"]; print("   attention max %.2e non_finite %s" % (a["max_rel_err"], a["non_finite"]))
 f = r["fused"]
-for k in ("rms_norm", "swiglu", "rope"):
+for k in ("rms_norm", "swiglu", "rope", "embedding"):
+    if k not in f: continue
     errs = " ".join("%s %s" % (e[:-8], "%.2e" % v if v is not None else "NaN") for e, v in f[k].items() if e.endswith("_rel_err"))
-    print("   %-9s %-14s %s non_finite %s" % (k, f[k]["shape"], errs, f[k]["non_finite"]))
+    print("   %-9s %-14s %s non_finite %s %.3f ms (burn %.3f)%s" % (k, f[k]["shape"], errs, f[k]["non_finite"],
+          f[k]["fwd_bwd_ms"], f[k]["burn_fwd_bwd_ms"], " fused_backwards %s" % f[k]["fused_backwards"] if "fused_backwards" in f[k] else ""))
 for k in ("softmax", "cross_entropy", "matmul"):
     print("   %-13s %-7s out %.2e grad %.2e" % (k, r[k]["kernel"], r[k]["output_rel_err"], r[k]["grad_rel_err"]))
 o = r["optimizer"]; print("   optimizer (%s) %s" % (o["kernels"], {k: v for k, v in o.items() if k != "kernels"}))' 2>&1 | cut -c1-400
+}
+# `stack_kernel_checks BIN VAR=VALUE...`: `bench kernels` with the variables at its default (odd)
+# shapes in bf16, head dim 64 (every fused op's check with it) and head dim 128 (the
+# attention's), as the runs kernels-bf16 and kernels-d128, each summarised.
+stack_kernel_checks() {
+  local bin=$1; shift
+  run kernels-bf16 40 env "$@" HYWORLD_SOFTMAX=fused "$bin" bench kernels --device cuda --dtype bf16 \
+    --attn 2 4 2 128 64 --iters 3
+  stack_checks kernels-bf16
+  run kernels-d128 40 env "$@" "$bin" bench kernels --device cuda --dtype bf16 --attn 2 32 8 1024 128 --iters 3
+  attention_summary "$L/kernels-d128.log" | head -1
+}
+# `cofinetune_pair BIN VAR=VALUE...`: four co-fine-tuning steps of the tiny config on cuda with
+# burn's kernels (ft-burn), then with the variables (ft-stack): their losses by step, the
+# stack's tokens/s, and the metrics in $L.
+cofinetune_pair() {
+  local bin=$1; shift; local w; w=$(mktemp -d)
+  local ft=(train --config "$ROOT/configs/tiny-cpu-cofinetune.toml" --set train.steps=4 --set checkpoint.every_steps=1000
+            --set job.run_dir="$w/runs" --set checkpoint.url="$w/ckpt" --set train.log_every=1 --set cluster.backend=cuda)
+  run ft-burn 40 "$bin" "${ft[@]}" --set job.name=ft-burn
+  run ft-stack 40 env "$@" "$bin" "${ft[@]}" --set job.name=ft-stack
+  for n in ft-burn ft-stack; do
+    echo "   $n: $(grep -o '"step":[0-9]*\|"loss":[0-9.e+-]*' "$w/runs/$n/metrics.jsonl" 2>/dev/null | paste -sd' ' | cut -c1-300)"
+    grep -h "trained steps" "$L/$n.log" | sed 's/^/   /'
+    cp "$w/runs/$n/metrics.jsonl" "$L/$n.jsonl" 2>/dev/null
+  done
 }
