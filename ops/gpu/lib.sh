@@ -134,7 +134,8 @@ for k, (c, t) in sorted(by.items(), key=lambda kv: -kv[1][1])[:30]:
 PY
 }
 # The checks of a `bench kernels` log named $1 in $L, one line each: attention, the fused
-# elementwise ops and the embedding (with their times against burn's), softmax, cross-entropy and matmul, and the optimizer's passes.
+# elementwise ops and the embedding (with their times against burn's), softmax, cross-entropy
+# and matmul, and the optimizer's passes.
 stack_checks() {
   grep -E '^\{' "$L/$1.log" | tail -1 | python3 -c '
 import json, sys

@@ -122,9 +122,10 @@ impl FlashPlan {
 /// (round 25 of docs/perf.md, H100, bench shape: forward + backward 2.72 ms at 64 rows, 2.80
 /// with the forward at 128, 3.10 with dQ at 128; at d 128 2.73 against 2.81): the 128-row
 /// forward holds 244 registers a unit and stalls on instruction fetch, and at d 128 ptxas
-/// spills. So both default to 64; the dK/dV kernel always takes 64 keys. flash.cu takes these as -D options ([`NvrtcRows::defines`]);
-/// the host sizes grids and shared memory by them, and tests/flash_emulated.rs runs the same.
-/// `HYWORLD_FLASH_ROWS` overrides them, so a GPU round can compare the choices.
+/// spills. So both default to 64; the dK/dV kernel always takes 64 keys. flash.cu takes these
+/// as -D options ([`NvrtcRows::defines`]); the host sizes grids and shared memory by them, and
+/// tests/flash_emulated.rs runs the same. `HYWORLD_FLASH_ROWS` overrides them, so a GPU round
+/// can compare the choices.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct NvrtcRows {
     pub forward: usize,

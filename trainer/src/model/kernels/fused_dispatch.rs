@@ -4,8 +4,8 @@
 //! `HYWORLD_CE=fused`): which cube backend a generic tensor is on (cuda bf16 / f32, wgpu f32
 //! with the `wgpu` feature), and their burn-autodiff nodes, each keeping only what its backward
 //! reads: the norm its input, weight and per-row 1/rms; SwiGLU its two inputs; RoPE nothing but
-//! the tables; the embedding its ids, sorted on the host; the softmax its output; the cross-entropy the logits, targets and each row's
-//! log-sum-exp.
+//! the tables; the embedding its ids, sorted on the host; the softmax its output; the
+//! cross-entropy the logits, targets and each row's log-sum-exp.
 
 use burn::backend::autodiff::Autodiff;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
