@@ -14,12 +14,15 @@ use trainer::model::kernels::flash_plan::{NVRTC_HEAD_DIMS, NvrtcRows};
 
 /// Builds the emulation with flash.cu compiled at `rows` per cube, runs it and checks its report.
 fn emulate(rows: [NvrtcRows; 2], tag: &str) {
+    // The block the emulated kernels share: the most any takes, as the launches size it.
+    let shared = NVRTC_HEAD_DIMS.iter().zip(rows).map(|(&d, r)| r.shared_bytes(d).max()).max().unwrap_or(0);
     let root = env!("CARGO_MANIFEST_DIR");
     let exe = std::env::temp_dir().join(format!("hyworld-flash-emulated-{tag}-{}", std::process::id()));
     let cxx = std::env::var("CXX").unwrap_or_else(|_| "g++".into());
     let built = Command::new(&cxx)
         .args(["-std=c++20", "-O2", "-pthread", "-fno-strict-aliasing", "-Wall", "-Wno-unknown-pragmas", "-Werror"])
         .args(NvrtcRows::defines_of(rows))
+        .arg(format!("-DFLASH_SHARED_BYTES={shared}"))
         .arg(format!("{root}/tests/reference/flash_emulated.cpp"))
         .arg("-o")
         .arg(&exe)

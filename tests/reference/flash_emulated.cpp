@@ -10,9 +10,9 @@
 // layouts themselves.
 //
 // Build and run (tests/flash_emulated.rs does this, with the rows per cube of flash_plan.rs's
-// NvrtcRows::defines): g++ -std=c++20 -O2 -pthread -fno-strict-aliasing -DFORWARD_ROWS_64=64
-// -DDQ_ROWS_64=64 -DFORWARD_ROWS_128=64 -DDQ_ROWS_128=64 tests/reference/flash_emulated.cpp
-// -o /tmp/fe && /tmp/fe
+// NvrtcRows::defines and the shared memory they take): g++ -std=c++20 -O2 -pthread
+// -fno-strict-aliasing -DFORWARD_ROWS_64=64 -DDQ_ROWS_64=64 -DFORWARD_ROWS_128=64 -DDQ_ROWS_128=64
+// -DFLASH_SHARED_BYTES=105472 tests/reference/flash_emulated.cpp -o /tmp/fe && /tmp/fe
 // It prints one line per case and exits 1 when an error ‖Δ‖/‖ref‖ exceeds 1e-2 (lse: 1e-3) or
 // anything is non-finite.
 
@@ -174,14 +174,23 @@ inline void cp_async_wait_all() {
   pending_copies.clear();
 }
 
-// Dynamic shared memory: one static block per kernel, as large as the largest takes (d 128).
-#define FLASH_DYNAMIC_SHARED(name)                \
-  static __attribute__((aligned(16))) unsigned char \
-      name[std::max({FORWARD_SHARED_BYTES(128), DQ_SHARED_BYTES(128), DKV_SHARED_BYTES(128)})]
+// Dynamic shared memory: one block for every cube (they run one at a time) of
+// FLASH_SHARED_BYTES, a -D option: the most any kernel takes by NvrtcRows::shared_bytes, the
+// launches' own figure. A canary after it catches a kernel that lays out more than that.
+#ifndef FLASH_SHARED_BYTES
+#error "the emulation takes FLASH_SHARED_BYTES (tests/flash_emulated.rs passes it)"
+#endif
+struct alignas(16) SharedBlock {
+  unsigned char bytes[FLASH_SHARED_BYTES];
+  unsigned char canary[4096];
+};
+SharedBlock shared_block;
+#define FLASH_DYNAMIC_SHARED(name) unsigned char* name = shared_block.bytes
 #include "../../trainer/src/model/kernels/flash.cu"
 
 // Runs `kernel` over grid (x, y, z), one cube at a time, kThreads host threads a cube.
 void launch(int gx, int gy, int gz, const std::function<void()>& kernel) {
+  std::memset(shared_block.canary, 0xa5, sizeof shared_block.canary);
   cube_barrier = new std::barrier<>(kThreads);
   for (int w = 0; w < kThreads / 32; ++w) warp_barrier[w] = new std::barrier<>(32);
   for (int bz = 0; bz < gz; ++bz)
@@ -198,6 +207,12 @@ void launch(int gx, int gy, int gz, const std::function<void()>& kernel) {
       }
   for (int w = 0; w < kThreads / 32; ++w) delete warp_barrier[w];
   delete cube_barrier;
+  for (unsigned char c : shared_block.canary) {
+    if (c != 0xa5) {
+      std::printf("a kernel wrote past FLASH_SHARED_BYTES = %d of shared memory\n", FLASH_SHARED_BYTES);
+      std::exit(1);
+    }
+  }
 }
 
 // ‖got − ref‖ / ‖ref‖, and whether every value of got is finite.

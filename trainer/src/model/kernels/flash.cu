@@ -169,20 +169,15 @@ __device__ __forceinline__ bool visible(const unsigned char* mb, int mask_bytes,
 #define LOG2E 1.4426950408889634f
 
 // Query rows a forward cube and a dQ cube take at head dim D (flash_plan.rs's NvrtcRows, as -D
-// options): MT = rows / 64 slices of 16 per warp. Dynamic shared memory: the forward's Q rows
-// and two K and two V tiles (the next pair loads while the current one is used); dQ's Q and dO
-// rows and the same; dK/dV's K and V tiles and two buffers of a query tile's Q and dO rows and
-// their lse and D.
+// options): MT = rows / 64 slices of 16 per warp. Each kernel lays its tiles out in dynamic
+// shared memory at its start; NvrtcRows::shared_bytes states their size for the launches.
 #if !defined(FORWARD_ROWS_64) || !defined(FORWARD_ROWS_128) || !defined(DQ_ROWS_64) || !defined(DQ_ROWS_128)
 #error "flash.cu takes FORWARD_ROWS_64, FORWARD_ROWS_128, DQ_ROWS_64 and DQ_ROWS_128 (flash_plan.rs: NvrtcRows::defines)"
 #endif
 #define FORWARD_ROWS(D) ((D) == 64 ? FORWARD_ROWS_64 : FORWARD_ROWS_128)
 #define FORWARD_MT(D) (FORWARD_ROWS(D) / (16 * WARPS))
-#define FORWARD_SHARED_BYTES(D) ((FORWARD_ROWS(D) + 4 * BC) * ((D) + 8) * 2)
 #define DQ_ROWS(D) ((D) == 64 ? DQ_ROWS_64 : DQ_ROWS_128)
 #define DQ_MT(D) (DQ_ROWS(D) / (16 * WARPS))
-#define DQ_SHARED_BYTES(D) ((2 * DQ_ROWS(D) + 4 * BC) * ((D) + 8) * 2)
-#define DKV_SHARED_BYTES(D) ((2 * BC + 4 * BR) * ((D) + 8) * 2 + 4 * BR * 4)
 
 // Whether any query tile of the class rows ct0..ct1 sees key tile kt (the cube's rows span
 // them; a cube loads a key tile when one of its warps needs it).

@@ -94,7 +94,8 @@ struct Dims {
     kv_heads: usize,
     /// heads, kv_heads, sq, sk, nqt, nkt, classes batched (the kernels' int arguments).
     ints: [i32; 7],
-    wide: bool,
+    /// 64 or 128 (`NVRTC_HEAD_DIMS`).
+    head_dim: usize,
     scale: f32,
     mask_strides: [i64; 3],
     mask_bytes: i32,
@@ -113,11 +114,7 @@ fn dims<R: CubeRuntime>(
     let (qd, kd) = (q.meta.shape(), k.meta.shape());
     let (b, heads, sq, d) = (qd[0], qd[1], qd[2], qd[3]);
     let (kv_heads, sk) = (kd[1], kd[2]);
-    let wide = match d {
-        64 => false,
-        128 => true,
-        _ => return Err(format!("head dim {d} (64 or 128)")),
-    };
+    head_dim_taken(d)?;
     let ms = mask.meta.strides();
     let mask_strides = [if mask.meta.shape()[0] > 1 { ms[0] as i64 } else { 0 }, ms[1] as i64, ms[2] as i64];
     let mask_bytes = mask.dtype.size() as i32;
@@ -129,20 +126,29 @@ fn dims<R: CubeRuntime>(
     if nqt != sq.div_ceil(TILE) || nkt != sk.div_ceil(TILE) {
         return Err(format!("tile classes {cd:?} for sq {sq}, sk {sk}"));
     }
-    let to_i32 = |x: usize| i32::try_from(x).map_err(|_| format!("dimension {x} exceeds i32"));
     let ints =
         [to_i32(heads)?, to_i32(kv_heads)?, to_i32(sq)?, to_i32(sk)?, to_i32(nqt)?, to_i32(nkt)?, i32::from(cd[0] > 1)];
-    Ok(Dims { b, heads, kv_heads, ints, wide, scale: 1.0 / (d as f32).sqrt(), mask_strides, mask_bytes })
+    Ok(Dims { b, heads, kv_heads, ints, head_dim: d, scale: 1.0 / (d as f32).sqrt(), mask_strides, mask_bytes })
 }
 
 impl Dims {
-    fn head_dim(&self) -> usize {
-        if self.wide { 128 } else { 64 }
+    fn wide(&self) -> bool {
+        self.head_dim == 128
     }
 
     fn sq(&self) -> usize {
         self.ints[2] as usize
     }
+}
+
+/// Whether the kernels are built for head dim `d`.
+fn head_dim_taken(d: usize) -> Result<(), String> {
+    if NVRTC_HEAD_DIMS.contains(&d) { Ok(()) } else { Err(format!("head dim {d} (64 or 128)")) }
+}
+
+/// A dimension as the kernels' int argument.
+fn to_i32(x: usize) -> Result<i32, String> {
+    i32::try_from(x).map_err(|_| format!("dimension {x} exceeds i32"))
 }
 
 /// A cuda tensor's first three strides, when it is bf16 with its last stride 1 and the others
@@ -173,12 +179,12 @@ pub fn forward<R: CubeRuntime>(
 ) -> Result<(), String> {
     let dims = dims(q, k, mask, classes, plan)?;
     let s = [strides(q, 8, "q")?, strides(k, 8, "k")?, strides(v, 8, "v")?, strides(out, 2, "out")?];
-    let d = dims.head_dim();
+    let d = dims.head_dim;
     let grid = (dims.sq().div_ceil(NvrtcRows::for_head_dim(d).forward) as u32, dims.heads as u32, dims.b as u32);
-    let shared = NvrtcRows::shared_bytes(d).forward as u32;
+    let shared = NvrtcRows::for_head_dim(d).shared_bytes(d).forward as u32;
     run(&[q, k, v, mask, classes, out, lse], |kernels, ptr, stream| {
         aligned(&ptr[..3], ["q", "k", "v"])?;
-        let f = if dims.wide { &kernels.forward_d128 } else { &kernels.forward_d64 };
+        let f = if dims.wide() { &kernels.forward_d128 } else { &kernels.forward_d64 };
         let mut launch = stream.launch_builder(f);
         push(&mut launch, ptr, &dims, &s);
         let cfg = LaunchConfig { grid_dim: grid, block_dim: (UNITS, 1, 1), shared_mem_bytes: shared };
@@ -197,11 +203,8 @@ pub fn forward<R: CubeRuntime>(
 pub fn delta<R: CubeRuntime>(o: &CubeTensor<R>, grad: &CubeTensor<R>, delta: &CubeTensor<R>) -> Result<(), String> {
     let shape = o.meta.shape();
     let (b, heads, sq, d) = (shape[0], shape[1], shape[2], shape[3]);
-    if !NVRTC_HEAD_DIMS.contains(&d) {
-        return Err(format!("head dim {d} (64 or 128)"));
-    }
+    head_dim_taken(d)?;
     let (os, gs) = (strides(o, 8, "o")?, strides(grad, 8, "output gradient")?);
-    let to_i32 = |x: usize| i32::try_from(x).map_err(|_| format!("dimension {x} exceeds i32"));
     let ints = [to_i32(b)?, to_i32(heads)?, to_i32(sq)?];
     let rows_per_cube = UNITS as usize / (d / 8);
     let cubes = u32::try_from((b * heads * sq).div_ceil(rows_per_cube)).map_err(|_| "too many rows".to_string())?;
@@ -244,13 +247,13 @@ pub fn backward<R: CubeRuntime>(
     let (qs, ks, vs, gs) =
         (strides(q, 8, "q")?, strides(k, 8, "k")?, strides(v, 8, "v")?, strides(grad, 8, "output gradient")?);
     let (dqs, dks, dvs) = (strides(dq, 2, "dq")?, strides(dk, 2, "dk")?, strides(dv, 2, "dv")?);
-    let d = dims.head_dim();
-    let shared = NvrtcRows::shared_bytes(d);
+    let d = dims.head_dim;
+    let shared = NvrtcRows::for_head_dim(d).shared_bytes(d);
     let dq_cubes = dims.sq().div_ceil(NvrtcRows::for_head_dim(d).dq) as u32;
     run(&[q, k, v, grad, lse, delta, mask, classes, dq, dk, dv], |kernels, ptr, stream| {
         aligned(&ptr[..4], ["q", "k", "v", "output gradient"])?;
         let (dq_f, dkv_f) =
-            if dims.wide { (&kernels.dq_d128, &kernels.dkv_d128) } else { (&kernels.dq_d64, &kernels.dkv_d64) };
+            if dims.wide() { (&kernels.dq_d128, &kernels.dkv_d128) } else { (&kernels.dq_d64, &kernels.dkv_d64) };
         // The kernels' pointer and stride arguments (the launches read them where they lie).
         let dq_ptr = [ptr[0], ptr[1], ptr[2], ptr[3], ptr[4], ptr[5], ptr[6], ptr[7], ptr[8]];
         let dkv_ptr = [ptr[0], ptr[1], ptr[2], ptr[3], ptr[4], ptr[5], ptr[6], ptr[7], ptr[9], ptr[10]];
@@ -275,8 +278,7 @@ pub fn backward<R: CubeRuntime>(
             shared_mem_bytes: shared.dkv as u32,
         };
         // SAFETY: the same, dk and dv fresh [b, kv_heads, sk, d] buffers; the dynamic shared
-        // memory is what the kernels lay their tiles in (NvrtcRows::shared_bytes, flash.cu's
-        // *_SHARED_BYTES).
+        // memory is what the kernels lay their tiles in (NvrtcRows::shared_bytes).
         unsafe { launch.launch(cfg) }.map(|_| ()).map_err(|e| format!("launch flash_dkv: {e:?}"))
     })?;
     count(1);
@@ -397,7 +399,7 @@ fn compile(ordinal: usize) -> Result<Kernels, String> {
     };
     // The kernels' tiles pass the 48 KiB a launch gets without asking.
     for d in NVRTC_HEAD_DIMS {
-        let shared = NvrtcRows::shared_bytes(d);
+        let shared = NvrtcRows::for_head_dim(d).shared_bytes(d);
         let (forward, dq, dkv) = if d == 64 {
             (&kernels.forward_d64, &kernels.dq_d64, &kernels.dkv_d64)
         } else {

@@ -188,14 +188,16 @@ impl NvrtcRows {
             .collect()
     }
 
-    /// Dynamic shared memory of each kernel at head dim `d` (bf16 rows padded by 8 elements):
-    /// the forward's Q rows and two K and two V tiles; dQ's Q and dO rows and the same; dK/dV's K
-    /// and V tiles and two buffers of a query tile's Q and dO rows and their lse and D (f32).
-    pub fn shared_bytes(d: usize) -> NvrtcShared {
-        let (rows, row_bytes, tile) = (Self::for_head_dim(d), (d + 8) * 2, 64);
+    /// Dynamic shared memory of each kernel with these rows at head dim `d` (bf16 rows padded
+    /// by 8 elements), as flash.cu lays it out (the only statement of its size: the launches and
+    /// the host emulation's block take it from here): the forward's Q rows and two K and two V
+    /// tiles; dQ's Q and dO rows and the same; dK/dV's K and V tiles and two buffers of a query
+    /// tile's Q and dO rows and their lse and D (f32).
+    pub fn shared_bytes(&self, d: usize) -> NvrtcShared {
+        let (row_bytes, tile) = ((d + 8) * 2, 64);
         NvrtcShared {
-            forward: (rows.forward + 4 * tile) * row_bytes,
-            dq: (2 * rows.dq + 4 * tile) * row_bytes,
+            forward: (self.forward + 4 * tile) * row_bytes,
+            dq: (2 * self.dq + 4 * tile) * row_bytes,
             dkv: (2 * tile + 4 * tile) * row_bytes + 4 * tile * 4,
         }
     }
@@ -207,6 +209,13 @@ pub struct NvrtcShared {
     pub forward: usize,
     pub dq: usize,
     pub dkv: usize,
+}
+
+impl NvrtcShared {
+    /// The most any of the three kernels takes.
+    pub fn max(&self) -> usize {
+        self.forward.max(self.dq).max(self.dkv)
+    }
 }
 
 /// The class ([`TILE_OPEN`], [`TILE_MIXED`], [`TILE_BLOCKED`]) of every (query tile, key tile)
@@ -367,7 +376,7 @@ mod tests {
     fn the_cuda_c_kernels_fit_two_cubes_an_sm_and_are_built_with_their_rows() {
         // H100: 227 KiB a cube, 228 an SM; each kernel must leave room for two cubes at d 128.
         for d in NVRTC_HEAD_DIMS {
-            let s = NvrtcRows::shared_bytes(d);
+            let s = NvrtcRows::for_head_dim(d).shared_bytes(d);
             for bytes in [s.forward, s.dq, s.dkv] {
                 assert!(2 * (bytes + 1024) <= 228 * 1024, "d {d}: {s:?}");
             }
@@ -375,7 +384,7 @@ mod tests {
             // Whole 16-row slices over 4 warps, and whole 64-row tile classes.
             assert!(rows.forward.is_multiple_of(64) && rows.dq.is_multiple_of(64), "{rows:?}");
         }
-        assert_eq!(NvrtcRows::shared_bytes(64).forward, (64 + 256) * 72 * 2);
+        assert_eq!(NvrtcRows::for_head_dim(64).shared_bytes(64).forward, (64 + 256) * 72 * 2);
         let [d64, d128] = NvrtcRows::parse("forward64=64, dq128=128").unwrap();
         assert_eq!((d64, d128), (NvrtcRows { forward: 64, dq: 64 }, NvrtcRows { forward: 64, dq: 128 }));
         for bad in ["forward64=96", "dq64", "dkv64=64", "forward64=x"] {

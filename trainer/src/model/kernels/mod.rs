@@ -253,7 +253,7 @@ pub fn flash_attention<B: Backend>(
 }
 
 /// The passes `HYWORLD_FUSED` names (comma-separated `norm`, `swiglu`, `rope`, `adamw`,
-/// `grad_norm`, or `all`): the kernels run them on cuda and wgpu, `hyworld plan` counts what
+/// `grad_norm`, `embed`, or `all`): the kernels run them on cuda and wgpu, `hyworld plan` counts what
 /// the norm and SwiGLU passes do not keep.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct FusedPasses {
